@@ -1,0 +1,31 @@
+"""The one console entry point, `psr`.
+
+Each subcommand lives in the package that owns it and exposes `register(subparsers)`; this file only
+wires them together, importing each owner lazily so `psr --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# (subcommand name, module that defines `register(subparsers)`).
+_SUBCOMMANDS: tuple[tuple[str, str], ...] = ()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="psr", description="PSR-VLA in JAX: pi0.5 parity, training, evaluation.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for _, module in _SUBCOMMANDS:
+        importlib.import_module(module).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""psr_jax/data."""

@@ -1,0 +1,8 @@
+"""The console entry point wires every registered subcommand."""
+
+from psr_eval import cli
+
+
+def test_parser_builds():
+    parser = cli.build_parser()
+    assert parser.prog == "psr"
