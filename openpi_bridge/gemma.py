@@ -1,0 +1,364 @@
+"""The Gemma mixture of pi0.5: PaliGemma and the action expert as two token groups sharing one attention.
+
+Each token group ("expert") has its own projections, norms and MLP; at every layer the groups'
+queries, keys and values are concatenated along the sequence and attend jointly under one mask. Group 0
+(PaliGemma) uses plain RMSNorm; group 1 (the action expert) uses adaRMS conditioned on the flow time,
+whose gate scales each sublayer's residual. Parameters are openpi's pure dict, path for path: layer
+weights stacked on a leading depth axis under `layers/`, group 1's names carrying the `_1` suffix (so
+PaliGemma's own weights load unchanged).
+
+The depth loop is a `jax.lax.scan` over the stacked weights. The expert hook (ARCHITECTURE.md,
+contracts 1-3) splits it into contiguous segments [0, d_1], (d_1, d_2], ... of the same stacked
+arrays and calls the hook on the action-expert tokens between segments, so no layer is unrolled or
+computed twice and the parameter layout does not change.
+
+Einsum legend (openpi / big_vision):
+    L  layer (depth)          B  batch
+    T  query tokens           S  key/value tokens
+    N  query heads            K  key/value heads        G  query heads per key/value head
+    H  head dim               D  group width (d_model)  F  MLP hidden size
+    C  adaRMS condition width
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from openpi_bridge.config import GemmaConfig
+
+# A masked logit: openpi's (and Gemma's) constant, slightly above float32's minimum so the softmax of a
+# fully masked row stays finite.
+MASKED_LOGIT = -2.3819763e38
+RMS_EPS = 1e-6
+ROPE_MAX_WAVELENGTH = 10_000
+
+Params = dict[str, Any]
+KVCache = tuple[Float[Array, "L B S K H"], Float[Array, "L B S K H"]]
+# expert_hook(site_index j, action-expert tokens (B, S, D)) -> same shape and dtype.
+ExpertHook = Callable[[int, Array], Array]
+
+
+def group_name(name: str, group: int) -> str:
+    """openpi's naming: group 0 has no suffix (PaliGemma weights load as they are), group i gets `_i`."""
+    return name if group == 0 else f"{name}_{group}"
+
+
+def rms_norm(
+    params: Params, x: Float[Array, "B T D"], cond: Float[Array, "B C"] | None
+) -> tuple[Float[Array, "B T D"], Float[Array, "B 1 D"] | None]:
+    """RMSNorm (variance in float32), plain `* (1 + scale)` or adaptive with (scale, shift, gate).
+
+    Returns the normed tokens in x's dtype and the residual gate (None for a plain norm).
+    """
+    dtype = x.dtype
+    var = jnp.mean(jnp.square(x.astype(jnp.float32)), axis=-1, keepdims=True)
+    normed = x * jnp.reciprocal(jnp.sqrt(var + RMS_EPS))  # float32
+    if cond is None:
+        return (normed * (1 + params["scale"])).astype(dtype), None
+    dense = params["Dense_0"]
+    # flax Dense(dtype=x.dtype): input and weights cast to the activation dtype before the matmul.
+    modulation = jnp.dot(cond.astype(dtype), dense["kernel"].astype(dtype)) + dense["bias"].astype(dtype)
+    scale, shift, gate = jnp.split(modulation[:, None, :], 3, axis=-1)
+    return (normed * (1 + scale) + shift).astype(dtype), gate
+
+
+def apply_rope(x: Float[Array, "B T N H"], positions: Int[Array, "B T"]) -> Float[Array, "B T N H"]:
+    """Rotary position embedding, halves convention (first half pairs with second half), in float32."""
+    half = x.shape[-1] // 2
+    freq_exponents = (2.0 / x.shape[-1]) * jnp.arange(half, dtype=jnp.float32)
+    timescale = ROPE_MAX_WAVELENGTH**freq_exponents
+    numerator = positions[..., None].astype(jnp.float32)  # B T 1
+    # A true float32 division, as openpi's compiled graph computes it. Current XLA rewrites a division
+    # by a broadcast into a multiplication by the reciprocal, which moves angles ~1e3 by an ulp (4e-5
+    # in k); materialising the broadcast divisor behind a barrier keeps the exact division.
+    divisor = jax.lax.optimization_barrier(jnp.broadcast_to(timescale, (*positions.shape, half)))
+    radians = (numerator / divisor)[..., None, :]  # B T 1 H/2
+    sin, cos = jnp.sin(radians), jnp.cos(radians)
+    x1, x2 = jnp.split(x, 2, axis=-1)
+    return jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], axis=-1).astype(x.dtype)
+
+
+def _residual(x, y, gate):
+    return x + y if gate is None else x + y * gate
+
+
+def feed_forward(params: Params, x: Float[Array, "B T D"]) -> Float[Array, "B T D"]:
+    """Gated GELU (tanh approximation): (gelu(x W_gate) * x W_up) W_down."""
+    dtype = x.dtype
+    w_gating = params["gating_einsum"].astype(dtype)  # 2 D F
+    gate = nn.gelu(jnp.dot(x, w_gating[0]))
+    hidden = gate * jnp.dot(x, w_gating[1])
+    return jnp.dot(hidden, params["linear"].astype(dtype))
+
+
+@dataclasses.dataclass(frozen=True)
+class GemmaMixture:
+    """The mixture transformer. Stateless: every method takes the `llm` parameter dict.
+
+    `adarms_cond_dims[i]` is the width of group i's adaRMS condition, or None for plain RMSNorm
+    (pi0.5: (None, action_expert.width)).
+    """
+
+    configs: tuple[GemmaConfig, ...]
+    adarms_cond_dims: tuple[int | None, ...]
+    vocab_size: int
+    embed_dtype: str = "float32"  # activation dtype
+    remat: bool = True  # recompute each layer in the backward pass (openpi: nothing_saveable)
+
+    def __post_init__(self):
+        object.__setattr__(self, "configs", tuple(self.configs))
+        object.__setattr__(self, "adarms_cond_dims", tuple(self.adarms_cond_dims))
+        if len(self.adarms_cond_dims) != len(self.configs):
+            raise ValueError(f"adarms_cond_dims has {len(self.adarms_cond_dims)} entries for {len(self.configs)} groups")
+        first = self.configs[0]
+        for c in self.configs[1:]:
+            for field in ("depth", "num_heads", "num_kv_heads", "head_dim"):
+                if getattr(c, field) != getattr(first, field):
+                    raise ValueError(f"all token groups must share {field}: {[getattr(x, field) for x in self.configs]}")
+
+    @property
+    def depth(self) -> int:
+        return self.configs[0].depth
+
+    @property
+    def expert_group(self) -> int:
+        """The group the hook touches: the last one (the action expert)."""
+        return len(self.configs) - 1
+
+    # ---------------------------------------------------------------------------------------------
+    # Parameters
+
+    def init(self, rng: jax.Array, param_dtype: Any = jnp.float32) -> Params:
+        """Fresh parameters with openpi's initializers (norm scales and adaRMS modulation start at zero)."""
+        lecun = nn.initializers.lecun_normal
+        depth = self.depth
+        keys = iter(jax.random.split(rng, 64))
+
+        def stacked(init_fn, shape):
+            return jax.vmap(lambda k: init_fn(k, shape, param_dtype))(jax.random.split(next(keys), depth))
+
+        zeros = nn.initializers.zeros
+        layers: Params = {"attn": {}}
+        final: Params = {}
+        for i, c in enumerate(self.configs):
+            attn = layers["attn"]
+            if c.num_kv_heads == c.num_heads:
+                init = lecun(in_axis=-2, out_axis=-1, batch_axis=(0, 1))
+                attn[group_name("qkv_einsum", i)] = {"w": stacked(init, (3, c.num_heads, c.width, c.head_dim))}
+            else:
+                init_q = lecun(in_axis=-2, out_axis=-1, batch_axis=(0,))
+                init_kv = lecun(in_axis=-2, out_axis=-1, batch_axis=(0, 1))
+                attn[group_name("q_einsum", i)] = {"w": stacked(init_q, (c.num_heads, c.width, c.head_dim))}
+                attn[group_name("kv_einsum", i)] = {"w": stacked(init_kv, (2, c.num_kv_heads, c.width, c.head_dim))}
+            init_o = lecun(in_axis=(-3, -2), out_axis=-1)
+            attn[group_name("attn_vec_einsum", i)] = {"w": stacked(init_o, (c.num_heads, c.head_dim, c.width))}
+            layers[group_name("mlp", i)] = {
+                "gating_einsum": stacked(lecun(in_axis=-2, out_axis=-1, batch_axis=(0,)), (2, c.width, c.mlp_dim)),
+                "linear": stacked(lecun(in_axis=-2, out_axis=-1), (c.mlp_dim, c.width)),
+            }
+            cond_dim = self.adarms_cond_dims[i]
+            for norm in ("pre_attention_norm", "pre_ffw_norm"):
+                if cond_dim is None:
+                    layers[group_name(norm, i)] = {"scale": stacked(zeros, (c.width,))}
+                else:
+                    layers[group_name(norm, i)] = {
+                        "Dense_0": {"kernel": stacked(zeros, (cond_dim, 3 * c.width)), "bias": stacked(zeros, (3 * c.width,))}
+                    }
+            if cond_dim is None:
+                final[group_name("final_norm", i)] = {"scale": jnp.zeros((c.width,), param_dtype)}
+            else:
+                final[group_name("final_norm", i)] = {
+                    "Dense_0": {
+                        "kernel": jnp.zeros((cond_dim, 3 * c.width), param_dtype),
+                        "bias": jnp.zeros((3 * c.width,), param_dtype),
+                    }
+                }
+        embedding = nn.initializers.normal()(next(keys), (self.vocab_size, self.configs[0].width), param_dtype)
+        return {"embedder": {"input_embedding": embedding}, "layers": layers, **final}
+
+    # ---------------------------------------------------------------------------------------------
+    # Compute
+
+    def embed(self, params: Params, tokens: Int[Array, "B T"]) -> Float[Array, "B T D"]:
+        """Token embedding of group 0, scaled by sqrt(width) as Gemma does."""
+        table = params["embedder"]["input_embedding"]
+        x = table[(tokens,)]
+        x = x * jnp.sqrt(self.configs[0].width).astype(x.dtype)
+        return x.astype(self.embed_dtype)
+
+    def _attention(self, lp: Params, xs, positions, mask, kv_cache):
+        """One shared attention over the present groups; returns per-group outputs and this layer's k, v."""
+        cfg0 = self.configs[0]
+        dtype = next(x.dtype for x in xs if x is not None)
+        qs, ks, vs = [], [], []
+        for i, (x, c) in enumerate(zip(xs, self.configs, strict=True)):
+            if x is None:
+                continue
+            attn = lp["attn"]
+            if c.num_kv_heads == c.num_heads:
+                q, k, v = jnp.einsum("BSD,3KDH->3BSKH", x, attn[group_name("qkv_einsum", i)]["w"].astype(dtype))
+            else:
+                q = jnp.einsum("BTD,NDH->BTNH", x, attn[group_name("q_einsum", i)]["w"].astype(dtype))
+                k, v = jnp.einsum("BSD,2KDH->2BSKH", x, attn[group_name("kv_einsum", i)]["w"].astype(dtype))
+            qs.append(q)
+            ks.append(k)
+            vs.append(v)
+        q, k, v = (jnp.concatenate(y, axis=1) for y in (qs, ks, vs))
+
+        q = apply_rope(q, positions)
+        q = q * cfg0.head_dim**-0.5  # scaled after RoPE, in the activation dtype
+        k = apply_rope(k, positions)
+        new_kv = (k, v)  # this layer's cache entry: k after RoPE, v
+
+        if kv_cache is not None:
+            cache_k, cache_v = kv_cache
+            k = jnp.concatenate([cache_k.astype(dtype), k], axis=1)
+            v = jnp.concatenate([cache_v.astype(dtype), v], axis=1)
+
+        b, t, n, h = q.shape
+        q = q.reshape(b, t, cfg0.num_kv_heads, n // cfg0.num_kv_heads, h)  # B T K G H
+        logits = jnp.einsum("BTKGH,BSKH->BKGTS", q, k, preferred_element_type=jnp.float32)
+        masked = jnp.where(mask[:, None, None, :, :], logits, MASKED_LOGIT)
+        probs = jax.nn.softmax(masked, axis=-1).astype(dtype)
+        encoded = jnp.einsum("BKGTS,BSKH->BTKGH", probs, v).reshape(b, t, n, h)
+
+        outs, start = [], 0
+        for i, x in enumerate(xs):
+            if x is None:
+                outs.append(None)
+                continue
+            end = start + x.shape[1]
+            w = lp["attn"][group_name("attn_vec_einsum", i)]["w"].astype(dtype)
+            outs.append(jnp.einsum("BTNH,NHD->BTD", encoded[:, start:end], w))
+            start = end
+        return outs, new_kv
+
+    def _layer(self, lp: Params, xs, kv_cache, positions, mask, conds):
+        """One transformer block: pre-norm attention and pre-norm MLP, each with a (gated) residual."""
+        normed, gates = [], []
+        for i, x in enumerate(xs):
+            if x is None:
+                normed.append(None)
+                gates.append(None)
+                continue
+            y, g = rms_norm(lp[group_name("pre_attention_norm", i)], x, conds[i])
+            normed.append(y)
+            gates.append(g)
+        attn_out, new_kv = self._attention(lp, normed, positions, mask, kv_cache)
+        xs = [None if x is None else _residual(x, y, g) for x, y, g in zip(xs, attn_out, gates, strict=True)]
+
+        out = []
+        for i, x in enumerate(xs):
+            if x is None:
+                out.append(None)
+                continue
+            y, g = rms_norm(lp[group_name("pre_ffw_norm", i)], x, conds[i])
+            out.append(_residual(x, feed_forward(lp[group_name("mlp", i)], y), g))
+        return tuple(out), new_kv
+
+    def _scan(self, layer_params: Params, xs, kv_cache, positions, mask, conds):
+        """Run a contiguous stack of layers (leading axis of `layer_params`) with `lax.scan`."""
+
+        def body(carry, per_layer):
+            lp, kv = per_layer
+            return self._layer(lp, carry, kv, positions, mask, conds)
+
+        if self.remat:
+            body = jax.checkpoint(body, prevent_cse=False, policy=jax.checkpoint_policies.nothing_saveable)
+        return jax.lax.scan(body, xs, (layer_params, kv_cache))
+
+    def __call__(
+        self,
+        params: Params,
+        xs: Sequence[Float[Array, "B _T _D"] | None],
+        positions: Int[Array, "B T"],
+        mask: Bool[Array, "B T S"],
+        adarms_cond: Sequence[Float[Array, "B C"] | None] | None = None,
+        *,
+        kv_cache: KVCache | None = None,
+        expert_hook: ExpertHook | None = None,
+        hook_layers: tuple[int, ...] = (),
+    ) -> tuple[list[Float[Array, "B _T _D"] | None], KVCache]:
+        """Forward the present token groups (None = group absent) through every layer and the final norms.
+
+        Three uses: the joint prefix+suffix pass (training), the prefix-only pass whose returned
+        (k, v) is the KV cache, and the suffix-only pass given the prefix `kv_cache` (keys/values of
+        the cached tokens are prepended at every layer). The returned (k, v) are those of the tokens in
+        `xs` only, stacked over layers: (L, B, T, K, H), k after RoPE.
+
+        `expert_hook(j, h)` runs on the action-expert tokens right after layer `hook_layers[j]`
+        (0-indexed, strictly increasing) and returns tokens of the same shape; it is skipped when the
+        action expert is absent (the prefix-only pass).
+        """
+        xs = tuple(xs)
+        if len(xs) != len(self.configs):
+            raise ValueError(f"expected {len(self.configs)} token groups, got {len(xs)}")
+        if all(x is None for x in xs):
+            raise ValueError("at least one token group must be present")
+        dtype = jnp.dtype(self.embed_dtype)
+        xs = tuple(None if x is None else x.astype(dtype) for x in xs)
+        total = sum(x.shape[1] for x in xs if x is not None)
+        batch = next(x.shape[0] for x in xs if x is not None)
+        cached = 0 if kv_cache is None else kv_cache[0].shape[2]
+        if positions.shape != (batch, total):
+            raise ValueError(f"positions: expected shape {(batch, total)}, got {positions.shape}")
+        if mask.shape != (batch, total, cached + total):
+            raise ValueError(f"attention mask: expected shape {(batch, total, cached + total)}, got {mask.shape}")
+        conds = tuple(adarms_cond) if adarms_cond is not None else (None,) * len(self.configs)
+        for i, (c, dim) in enumerate(zip(conds, self.adarms_cond_dims, strict=True)):
+            if xs[i] is not None and (c is None) != (dim is None):
+                raise ValueError(f"group {i}: adaRMS condition {'missing' if dim else 'given to a plain-RMSNorm group'}")
+            if c is not None and c.shape != (batch, dim):
+                raise ValueError(f"adarms_cond[{i}]: expected shape {(batch, dim)}, got {c.shape}")
+
+        layer_params = params["layers"]
+        segments = self._segments(hook_layers) if (expert_hook is not None and xs[self.expert_group] is not None) else [
+            (0, self.depth)
+        ]
+        kvs_k, kvs_v = [], []
+        for j, (lo, hi) in enumerate(segments):
+            if hi > lo:
+                seg = jax.tree.map(lambda p, lo=lo, hi=hi: p[lo:hi], layer_params)
+                seg_cache = None if kv_cache is None else (kv_cache[0][lo:hi], kv_cache[1][lo:hi])
+                xs, (k, v) = self._scan(seg, xs, seg_cache, positions, mask, conds)
+                kvs_k.append(k)
+                kvs_v.append(v)
+            if j < len(segments) - 1:  # a hook site follows this segment
+                xs = self._run_hook(expert_hook, j, xs)
+        new_kv = (jnp.concatenate(kvs_k, axis=0), jnp.concatenate(kvs_v, axis=0))
+
+        outs = []
+        for i, x in enumerate(xs):
+            if x is None:
+                outs.append(None)
+                continue
+            name = group_name("final_norm", i)
+            outs.append(rms_norm(params[name], x, conds[i])[0])
+        return outs, new_kv
+
+    def _segments(self, hook_layers: tuple[int, ...]) -> list[tuple[int, int]]:
+        """[0, d1+1), [d1+1, d2+1), ..., [dn+1, depth): one segment per hook site plus the remainder."""
+        layers = tuple(int(d) for d in hook_layers)
+        if not layers:
+            raise ValueError("expert_hook given with empty hook_layers")
+        if any(b <= a for a, b in zip(layers, layers[1:], strict=False)) or layers[0] < 0 or layers[-1] >= self.depth:
+            raise ValueError(f"hook_layers must be strictly increasing in [0, {self.depth - 1}], got {layers}")
+        bounds = [0, *(d + 1 for d in layers), self.depth]
+        return list(zip(bounds[:-1], bounds[1:], strict=True))
+
+    def _run_hook(self, expert_hook: ExpertHook, j: int, xs):
+        g = self.expert_group
+        h = xs[g]
+        out = expert_hook(j, h)
+        if out.shape != h.shape or out.dtype != h.dtype:
+            raise ValueError(
+                f"expert_hook at site {j} returned {out.shape} {out.dtype}; expected the input's {h.shape} {h.dtype}"
+            )
+        return tuple(out if i == g else x for i, x in enumerate(xs))
