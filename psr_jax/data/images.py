@@ -1,0 +1,67 @@
+"""Camera images to the model's resolution and range, as pi0.5 does it, in numpy (data-loader side).
+
+openpi resizes with `image_tools.resize_with_pad` (a port of `tf.image.resize_with_pad`): scale the image
+by one factor so that it fits inside (height, width) without distortion, resize it with
+`jax.image.resize(..., "linear")` (antialiased triangle filter when shrinking), round back to uint8, and
+pad with black, centred (the odd pixel goes to the bottom / right). `Observation.from_dict` then maps
+uint8 to [-1, 1] as x / 255 * 2 - 1. This module computes the same separable weight matrices in numpy
+(float32, as jax does), so the loader's worker threads need no XLA compile per image shape.
+
+Einsum letters: h, w input rows/columns; H, W output rows/columns; c colour channels; t leading
+(time/batch) axis.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+from jaxtyping import Float, UInt8
+
+
+@functools.lru_cache(maxsize=64)
+def _linear_weights(in_size: int, out_size: int) -> np.ndarray:
+    """float32[out, in]: jax.image's triangle-kernel weights (antialiased) for one axis."""
+    scale = np.float32(out_size / in_size)
+    inv = np.float32(1.0) / scale
+    kernel_scale = max(inv, np.float32(1.0))  # widen the kernel only when shrinking (low-pass filter)
+    centre = (np.arange(out_size, dtype=np.float32) + np.float32(0.5)) * inv - np.float32(0.5)
+    dist = np.abs(centre[:, None] - np.arange(in_size, dtype=np.float32)[None, :]) / kernel_scale
+    w = np.maximum(np.float32(0.0), np.float32(1.0) - dist)
+    total = w.sum(axis=1, keepdims=True)
+    w = np.where(np.abs(total) > 1000.0 * np.finfo(np.float32).eps, w / np.where(total != 0, total, 1), 0)
+    inside = (centre >= -0.5) & (centre <= in_size - 0.5)
+    w = np.where(inside[:, None], w, 0).astype(np.float32)
+    w.setflags(write=False)  # cached and shared between threads
+    return w
+
+
+def resize_with_pad(images: UInt8[np.ndarray, "*t h w c"], height: int, width: int) -> UInt8[np.ndarray, "*t {height} {width} c"]:
+    """openpi's `resize_with_pad` for uint8 images (any leading axes): fit, linear resize, round, pad black."""
+    images = np.asarray(images)
+    if images.dtype != np.uint8 or images.ndim < 3:
+        raise ValueError(f"resize_with_pad: expected uint8[..., H, W, C], got {images.dtype}{list(images.shape)}")
+    cur_h, cur_w = images.shape[-3:-1]
+    if (cur_h, cur_w) == (height, width):
+        return images
+    ratio = max(cur_w / width, cur_h / height)
+    new_h, new_w = int(cur_h / ratio), int(cur_w / ratio)
+    x = images.astype(np.float32)
+    # Row pass then column pass, the order jax contracts the spatial dims in (same float32 rounding).
+    # (optimize=True routes both through BLAS.)
+    if new_h != cur_h:
+        x = np.einsum("Hh,...hwc->...Hwc", _linear_weights(cur_h, new_h), x, optimize=True)
+    if new_w != cur_w:
+        x = np.einsum("Ww,...hwc->...hWc", _linear_weights(cur_w, new_w), x, optimize=True)
+    resized = np.clip(np.round(x), 0, 255).astype(np.uint8)
+    top, extra_h = divmod(height - new_h, 2)
+    left, extra_w = divmod(width - new_w, 2)
+    if (new_h, new_w) == (height, width):
+        return resized
+    pad = [(0, 0)] * (images.ndim - 3) + [(top, top + extra_h), (left, left + extra_w), (0, 0)]
+    return np.pad(resized, pad, constant_values=0)
+
+
+def to_model_range(images: UInt8[np.ndarray, "*t h w c"]) -> Float[np.ndarray, "*t h w c"]:
+    """uint8 [0, 255] -> float32 [-1, 1] (openpi `Observation.from_dict`)."""
+    return images.astype(np.float32) / np.float32(255.0) * np.float32(2.0) - np.float32(1.0)

@@ -1,0 +1,501 @@
+"""Episodes to and from RLDS datasets, through a tensorflow-datasets builder (no TensorFlow needed).
+
+Layout of a dataset written by `write_dataset(out_dir, ...)` (a tfds "builder directory"):
+
+    out_dir/dataset_info.json, features.json            tfds metadata (`tfds.builder_from_directory`)
+    out_dir/<name>-train.array_record-XXXXX-of-YYYYY     training episodes, in arrival order
+    out_dir/<name>-heldout.array_record-...              held-out episodes (absent if there are none)
+    out_dir/psr_dataset.json                             the manifest: the split of every episode, the spec
+    out_dir/norm_stats/<task>/norm_stats.json            openpi layout; training split of that task only
+
+Each record is one RLDS episode (`episode.py` lists the keys): `steps` is a `tfds.features.Dataset` of
+per-step dicts, images are uint8 `Tensor` features (zlib-compressed bytes; `tfds.features.Image` cannot
+encode without TensorFlow), `episode_metadata` holds task, seed and success. The array_record format
+is the default because tfds reads and writes it without TensorFlow (`builder.as_data_source()`); episodes
+come back as random-access records whose `steps` are indexed one by one (slicing them breaks).
+
+Train / held-out split: per task, by whole episodes, decided while streaming (so the episodes can come
+from a generator that is consumed once): the i-th episode of a task (0-based, arrival order) is held out
+when round((i + 1) f) > round(i f) for the held-out fraction f, i.e. round(n f) of n episodes are held
+out, spread evenly (f = 0.1: episodes 4, 14, 24, ...). `heldout_seeds` overrides this by seed.
+
+Writing is atomic: everything goes to a hidden sibling directory that is renamed onto `out_dir` only
+after the last byte is written; an exception (or Ctrl-C) in the episode iterator removes it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import json
+import os
+import pathlib
+import re
+import shutil
+import uuid
+from collections.abc import Collection, Iterable, Iterator, Mapping
+from typing import Any
+
+import numpy as np
+
+from openpi_bridge.norm_stats import NormStats, compute_norm_stats, load_norm_stats, save_norm_stats
+from psr_jax.data.episode import Episode, EpisodeError, EpisodeSpec
+from psr_jax.data.normalization import NORM_KEYS
+
+MANIFEST = "psr_dataset.json"
+NORM_STATS_DIR = "norm_stats"
+FORMAT_VERSION = 1
+TRAIN, HELDOUT = "train", "heldout"
+SPLITS: tuple[str, ...] = (TRAIN, HELDOUT)
+
+
+class DatasetError(ValueError):
+    """A dataset directory that cannot be read (missing manifest, unknown split, TensorFlow needed, ...)."""
+
+
+# ---------------------------------------------------------------------------------------------- splitting
+
+
+def heldout_by_fraction(index_in_task: int, fraction: float) -> bool:
+    """Whether the `index_in_task`-th episode of a task is held out (see the module docstring)."""
+    if not 0.0 <= fraction < 1.0:
+        raise ValueError(f"heldout_fraction must be in [0, 1), got {fraction}")
+    # floor(x + 0.5): round half up, so that f = 0.1 holds out 1 of 5 episodes (Python's round() is banker's).
+    target = lambda n: int(np.floor(n * fraction + 0.5))  # noqa: E731
+    return target(index_in_task + 1) > target(index_in_task)
+
+
+# ---------------------------------------------------------------------------------------------- writing
+
+
+def _features(spec: EpisodeSpec, image_encoding: str) -> Any:
+    import tensorflow_datasets as tfds
+
+    tensor = tfds.features.Tensor
+    enc = tfds.features.Encoding(image_encoding)
+    h, w = spec.image_size
+    observation = {cam: tensor(shape=(h, w, 3), dtype=np.uint8, encoding=enc) for cam in spec.cameras}
+    observation |= {
+        "ft": tensor(shape=(spec.ft_channels,), dtype=np.float32),
+        "joint_state": tensor(shape=(spec.joint_dim,), dtype=np.float32),
+        "joint_effort": tensor(shape=(spec.effort_channels,), dtype=np.float32),
+    }
+    return tfds.features.FeaturesDict(
+        {
+            "steps": tfds.features.Dataset(
+                {
+                    "observation": observation,
+                    "action": tensor(shape=(spec.action_dim,), dtype=np.float32),
+                    "reward": tensor(shape=(), dtype=np.float32),
+                    "is_first": tensor(shape=(), dtype=np.bool_),
+                    "is_last": tensor(shape=(), dtype=np.bool_),
+                    "is_terminal": tensor(shape=(), dtype=np.bool_),
+                    "language_instruction": tfds.features.Text(),
+                }
+            ),
+            "episode_metadata": {
+                "task": tfds.features.Text(),
+                "seed": tensor(shape=(), dtype=np.int64),
+                "success": tensor(shape=(), dtype=np.bool_),
+            },
+        }
+    )
+
+
+def _record(ep: Episode) -> dict[str, Any]:
+    """An Episode as the tfds example of one RLDS episode (per-step values stacked on the time axis)."""
+    d = ep.to_dict()
+    steps = dict(d["steps"])
+    steps["observation"] = {k: np.ascontiguousarray(v, np.uint8 if v.dtype == np.uint8 else np.float32) for k, v in steps["observation"].items()}
+    for k in ("action", "reward"):
+        steps[k] = np.asarray(steps[k], np.float32)
+    steps["language_instruction"] = [ep.language_instruction] * ep.num_steps
+    return {"steps": steps, "episode_metadata": d["episode_metadata"]}
+
+
+class _Stream:
+    """Consumes the episode iterator once, validating, splitting and collecting training statistics.
+
+    The tfds builder asks for the train split's examples first and the held-out split's second; held-out
+    episodes met while streaming the train split are spooled to `.npz` files in the temporary directory.
+    """
+
+    def __init__(self, episodes: Iterable[Any], spec: EpisodeSpec | None, fraction: float,
+                 heldout_seeds: Collection[int] | None, spool: pathlib.Path):
+        self._it = iter(episodes)
+        self.spec = spec
+        self._fraction, self._seeds = fraction, None if heldout_seeds is None else {int(s) for s in heldout_seeds}
+        self._spool = spool
+        self._first: Episode | None = None
+        self._heldout_files: list[pathlib.Path] = []
+        self.entries: list[dict[str, Any]] = []  # manifest rows, in arrival order
+        self.train_values: dict[str, dict[str, list[np.ndarray]]] = {}  # task -> stats key -> arrays
+        self._per_task: dict[str, int] = {}
+        self._n_split = {TRAIN: 0, HELDOUT: 0}
+
+    def peek_spec(self) -> EpisodeSpec:
+        """Reads the first episode (the features need its shapes) and returns the dataset's spec."""
+        if self._first is None:
+            try:
+                raw = next(self._it)
+            except StopIteration:
+                raise ValueError("write_dataset: the episode iterator yielded no episodes") from None
+            self._first = self._coerce(raw, 0, self.spec)
+            self.spec = EpisodeSpec.of(self._first, self.spec.cameras if self.spec else None)
+        return self.spec
+
+    def _coerce(self, raw: Any, i: int, spec: EpisodeSpec | None) -> Episode:
+        if isinstance(raw, Episode):
+            name = raw.name if raw.name != "?" else f"#{i}"
+            return dataclasses.replace(raw, name=name).validate(spec)
+        return Episode.from_dict(raw, name=f"#{i}", spec=spec)
+
+    def _episodes(self) -> Iterator[Episode]:
+        spec = self.peek_spec()
+        yield self._first
+        for i, raw in enumerate(self._it, start=1):
+            yield self._coerce(raw, i, spec)
+
+    def train_examples(self) -> Iterator[tuple[int, dict[str, Any]]]:
+        for ep in self._episodes():
+            k = self._per_task.get(ep.task, 0)
+            self._per_task[ep.task] = k + 1
+            held = (ep.seed in self._seeds) if self._seeds is not None else heldout_by_fraction(k, self._fraction)
+            split = HELDOUT if held else TRAIN
+            self.entries.append({"split": split, "index": self._n_split[split], "task": ep.task, "seed": ep.seed,
+                                 "success": ep.success, "num_steps": ep.num_steps, "name": ep.name})
+            self._n_split[split] += 1
+            if held:
+                f = self._spool / f"{len(self._heldout_files):06d}.npz"
+                np.savez(f, **_flatten(ep.to_dict()))
+                self._heldout_files.append(f)
+                continue
+            values = self.train_values.setdefault(ep.task, {k: [] for k in NORM_KEYS.values()})
+            for field, key in NORM_KEYS.items():
+                values[key].append(getattr(ep, field))
+            yield self._n_split[TRAIN] - 1, _record(ep)
+        if not self._n_split[TRAIN]:
+            raise ValueError(f"write_dataset: every one of the {len(self.entries)} episodes is held out; "
+                             "the train split (and the norm stats) need at least one")
+
+    @property
+    def num_heldout(self) -> int:
+        return len(self._heldout_files)
+
+    def heldout_examples(self) -> Iterator[tuple[int, dict[str, Any]]]:
+        for i, f in enumerate(self._heldout_files):
+            with np.load(f) as z:
+                d = _unflatten({k: z[k] for k in z.files})
+            ep = Episode.from_dict(d, name=f"heldout[{i}]", spec=self.spec)
+            yield i, _record(ep)
+            f.unlink()
+
+
+def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, np.ndarray]:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, Mapping):
+            out |= _flatten(v, f"{prefix}{k}/")
+        else:
+            out[f"{prefix}{k}"] = np.asarray(v)
+    return out
+
+
+def _unflatten(flat: Mapping[str, np.ndarray]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for path, v in flat.items():
+        *parents, leaf = path.split("/")
+        node = out
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = v.item() if v.ndim == 0 else v
+    return out
+
+
+class _SplitsAfterTrain(dict):
+    """The split generators: train first, then held-out only if streaming the train split spooled any.
+
+    tfds builds the splits one after another, in `items()` order, each to the end before the next is
+    asked for; tfds refuses an empty split, and whether the held-out split is empty is known only after
+    the train split has consumed the episode stream.
+    """
+
+    def __init__(self, stream: _Stream):
+        super().__init__({TRAIN: stream.train_examples(), HELDOUT: stream.heldout_examples()})
+        self._stream = stream
+
+    def items(self) -> Iterator[tuple[str, Any]]:  # type: ignore[override]
+        yield TRAIN, self[TRAIN]
+        if self._stream.num_heldout:
+            yield HELDOUT, self[HELDOUT]
+
+
+def _builder_class(name: str) -> type:
+    import tensorflow_datasets as tfds
+
+    class _RLDSBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
+        VERSION = tfds.core.Version("1.0.0")
+        RELEASE_NOTES = {"1.0.0": "psr-jax RLDS episodes"}
+        # No source file / checksums to look up: tfds's lookup of them inspects the defining package with
+        # `importlib_resources`, which is not installed and not needed for a generated dataset.
+        code_path = None
+
+        def __init__(self, *, stream: _Stream, image_encoding: str, **kwargs: Any):
+            self._stream, self._image_encoding = stream, image_encoding
+            super().__init__(**kwargs)
+
+        def _info(self) -> Any:
+            return tfds.core.DatasetInfo(
+                builder=self,
+                description="RLDS episodes with wrist F/T, joint state and joint effort (psr-jax).",
+                features=_features(self._stream.peek_spec(), self._image_encoding),
+                disable_shuffling=True,  # keep arrival order, so index i of a split is the manifest's row
+            )
+
+        def _split_generators(self, dl_manager: Any) -> dict[str, Any]:
+            return _SplitsAfterTrain(self._stream)
+
+        def _generate_examples(self) -> Any:  # required by the abstract base; the splits above are used
+            raise NotImplementedError
+
+    _RLDSBuilder.name = name
+    return _RLDSBuilder
+
+
+def _spec_json(spec: EpisodeSpec) -> dict[str, Any]:
+    return {"cameras": list(spec.cameras), "ft_channels": spec.ft_channels, "joint_dim": spec.joint_dim,
+            "effort_channels": spec.effort_channels, "action_dim": spec.action_dim, "image_size": list(spec.image_size)}
+
+
+def write_dataset(
+    out_dir: str | os.PathLike,
+    episodes: Iterable[Episode | Mapping[str, Any]],
+    *,
+    name: str,
+    heldout_fraction: float = 0.1,
+    heldout_seeds: Collection[int] | None = None,
+    spec: EpisodeSpec | None = None,
+    image_encoding: str = "zlib",
+    file_format: str = "array_record",
+    overwrite: bool = False,
+) -> pathlib.Path:
+    """Writes `episodes` (Episodes or their RLDS dicts, any iterable, consumed once) as an RLDS dataset.
+
+    Args:
+      out_dir: the dataset directory to create (must not exist unless `overwrite`).
+      name: the tfds dataset name (snake_case), used in file names.
+      heldout_fraction: per-task fraction of episodes held out (see the module docstring).
+      heldout_seeds: if given, exactly the episodes with these seeds are held out (overrides the fraction).
+      spec: what every episode must agree on; by default the first episode's shapes (and 12 F/T channels).
+      image_encoding: "zlib" (default), "bytes" or "none" (tfds Tensor encodings).
+      file_format: "array_record" (default, no TensorFlow needed) or "tfrecord" (needs TensorFlow).
+    Returns:
+      The dataset directory. Norm stats per task (training split) are in `out_dir/norm_stats/<task>/`.
+    """
+    import tensorflow_datasets as tfds
+
+    out = pathlib.Path(out_dir).absolute()
+    if not re.fullmatch(r"[a-z][a-z0-9_]*", name):
+        raise ValueError(f"dataset name must be snake_case ([a-z][a-z0-9_]*), got {name!r}")
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out} exists; pass overwrite=True (CLI: --overwrite) to replace it")
+    if file_format == "tfrecord":
+        _require_tensorflow("write tfrecord datasets")
+    elif file_format != "array_record":
+        raise ValueError(f"file_format must be 'array_record' or 'tfrecord', got {file_format!r}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.partial-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    try:
+        spool = tmp / "spool"
+        spool.mkdir()
+        stream = _Stream(episodes, spec, heldout_fraction, heldout_seeds, spool)
+        builder = _builder_class(name)(stream=stream, image_encoding=image_encoding, data_dir=str(tmp / "tfds"), file_format=file_format)
+        # tfds prints "Downloading and preparing ..." with the temporary path on stdout; progress is the
+        # caller's to report (wrap the episode iterator in tqdm), so both are kept off the console.
+        with contextlib.redirect_stdout(io.StringIO()), _tfds_progress_bar(False):
+            builder.download_and_prepare(download_config=tfds.download.DownloadConfig(try_download_gcs=False))
+        built = pathlib.Path(builder.data_dir)
+        stats_paths = {}
+        for task, values in sorted(stream.train_values.items()):
+            stats = {key: compute_norm_stats(np.concatenate(v), key=f"{task}/{key}") for key, v in values.items()}
+            rel = pathlib.Path(NORM_STATS_DIR) / task
+            save_norm_stats(built / rel, stats)
+            stats_paths[task] = str(rel / "norm_stats.json")
+        missing = sorted({e["task"] for e in stream.entries} - set(stats_paths))
+        if missing:
+            raise ValueError(f"tasks {missing} have no training episodes (all held out); norm stats need some")
+        manifest = {
+            "format": "psr-rlds", "version": FORMAT_VERSION, "name": name, "file_format": file_format,
+            "image_encoding": image_encoding, "spec": _spec_json(stream.spec),
+            "split_rule": {"heldout_fraction": heldout_fraction,
+                           "heldout_seeds": None if heldout_seeds is None else sorted(int(s) for s in heldout_seeds)},
+            "norm_stats": stats_paths, "episodes": stream.entries,
+        }
+        (built / MANIFEST).write_text(json.dumps(manifest, indent=2))
+        if out.exists():  # overwrite: swap in, then delete the old one
+            old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
+            os.rename(out, old)
+            os.rename(built, out)
+            shutil.rmtree(old)
+        else:
+            os.rename(built, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
+@contextlib.contextmanager
+def _tfds_progress_bar(enable: bool) -> Iterator[None]:
+    import tensorflow_datasets as tfds
+    from tensorflow_datasets.core.utils import tqdm_utils
+
+    before = tqdm_utils._active  # tfds keeps this switch module-global; restore it afterwards
+    tfds.display_progress_bar(enable)
+    try:
+        yield
+    finally:
+        tfds.display_progress_bar(before)
+
+
+# ---------------------------------------------------------------------------------------------- reading
+
+
+def _require_tensorflow(what: str) -> None:
+    try:
+        import tensorflow  # noqa: F401
+    except ImportError:
+        raise DatasetError(
+            f"TensorFlow is needed to {what} (tfrecord RLDS datasets such as Open-X); install the `tf` extra: "
+            "pip install 'psr-jax[tf]'. Datasets written by psr-jax (array_record) need no TensorFlow."
+        ) from None
+
+
+def _decode_str(v: Any) -> str:
+    return v.decode() if isinstance(v, bytes) else str(v)
+
+
+def episode_from_record(record: Mapping[str, Any], *, name: str, spec: EpisodeSpec | None = None) -> Episode:
+    """An Episode from one decoded tfds record (`steps` a per-step indexable source, or stacked arrays)."""
+    steps = record["steps"]
+    if isinstance(steps, Mapping):  # already stacked along time
+        stacked = steps
+    else:
+        # A tfds data source is indexed step by step (slicing it breaks); tf.data steps only iterate.
+        rows = [steps[j] for j in range(len(steps))] if hasattr(steps, "__getitem__") else list(steps)
+        if not rows:
+            raise EpisodeError(name, "steps", "episode has no steps")
+        stacked = _stack_rows(rows)
+    d = {"steps": stacked, "episode_metadata": dict(record["episode_metadata"])}
+    return Episode.from_dict(d, name=name, spec=spec)
+
+
+def _stack_rows(rows: list[Mapping[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in rows[0].items():
+        out[k] = _stack_rows([r[k] for r in rows]) if isinstance(v, Mapping) else np.stack([np.asarray(r[k]) for r in rows])
+    return out
+
+
+class RLDSDataset:
+    """Random access to a dataset written by `write_dataset` (array_record; no TensorFlow).
+
+    `len(ds.split(s))` episodes per split; `ds.record(s, i)` is the raw tfds record (its `steps` decode
+    lazily, one step per index), `ds.episode(s, i)` the decoded, validated `Episode`; `ds.entries(s)` the
+    manifest rows (task, seed, success, num_steps); `ds.norm_stats(task)` the task's openpi stats.
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        import tensorflow_datasets as tfds
+
+        self.path = pathlib.Path(path).absolute()
+        manifest_file = self.path / MANIFEST
+        if not manifest_file.is_file():
+            if (self.path / "dataset_info.json").is_file():
+                raise DatasetError(f"{self.path} is a tfds dataset without a psr-jax manifest ({MANIFEST}); read it with read_dataset()")
+            raise DatasetError(f"{self.path}: not a dataset directory (no {MANIFEST})")
+        self.manifest = json.loads(manifest_file.read_text())
+        if self.manifest.get("format") != "psr-rlds" or self.manifest.get("version") != FORMAT_VERSION:
+            raise DatasetError(f"{manifest_file}: unsupported format {self.manifest.get('format')!r} "
+                               f"version {self.manifest.get('version')!r} (expected 'psr-rlds' {FORMAT_VERSION})")
+        s = self.manifest["spec"]
+        self.spec = EpisodeSpec(cameras=tuple(s["cameras"]), ft_channels=s["ft_channels"], joint_dim=s["joint_dim"],
+                                effort_channels=s["effort_channels"], action_dim=s["action_dim"], image_size=tuple(s["image_size"]))
+        if self.manifest["file_format"] != "array_record":
+            _require_tensorflow("read tfrecord datasets")
+        self._builder = tfds.builder_from_directory(self.path)
+        self._sources: dict[str, Any] = {}
+
+    @property
+    def splits(self) -> tuple[str, ...]:
+        return tuple(s for s in SPLITS if any(e["split"] == s for e in self.manifest["episodes"]))
+
+    @property
+    def tasks(self) -> tuple[str, ...]:
+        return tuple(sorted({e["task"] for e in self.manifest["episodes"]}))
+
+    def entries(self, split: str) -> list[dict[str, Any]]:
+        self._check_split(split)
+        return [e for e in self.manifest["episodes"] if e["split"] == split]
+
+    def _check_split(self, split: str) -> None:
+        if split not in SPLITS:
+            raise DatasetError(f"unknown split {split!r}; expected one of {list(SPLITS)}")
+
+    def source(self, split: str) -> Any:
+        """The tfds random-access data source of a split (thread-safe reads)."""
+        self._check_split(split)
+        if split not in self._sources:
+            if split not in self._builder.info.splits:
+                self._sources[split] = []
+            else:
+                self._sources[split] = self._builder.as_data_source(split=split)
+        return self._sources[split]
+
+    def record(self, split: str, index: int) -> Mapping[str, Any]:
+        return self.source(split)[index]
+
+    def episode(self, split: str, index: int) -> Episode:
+        return episode_from_record(self.record(split, index), name=f"{split}[{index}]", spec=self.spec)
+
+    def episodes(self, split: str | None = None) -> Iterator[Episode]:
+        for s in (split,) if split else self.splits:
+            for i in range(len(self.entries(s))):
+                yield self.episode(s, i)
+
+    def norm_stats(self, task: str) -> dict[str, NormStats]:
+        rel = self.manifest["norm_stats"].get(task)
+        if rel is None:
+            raise DatasetError(f"{self.path}: no norm stats for task {task!r}; tasks with stats: {sorted(self.manifest['norm_stats'])}")
+        return load_norm_stats(self.path / rel)
+
+
+def read_dataset(path: str | os.PathLike, split: str | None = None) -> Iterator[Episode]:
+    """Episodes of a dataset directory: one written by `write_dataset`, or any RLDS tfds builder directory.
+
+    A foreign tfrecord RLDS dataset (Open-X, DROID) is read through tf.data and needs TensorFlow (the `tf`
+    extra); its steps must carry the keys of `episode.py` (`observation/{cameras, ft, joint_state,
+    joint_effort}`, `action`, ...), otherwise the error names the missing key.
+    """
+    p = pathlib.Path(path)
+    if (p / MANIFEST).is_file():
+        yield from RLDSDataset(p).episodes(split)
+        return
+    info = p / "dataset_info.json"
+    if not info.is_file():
+        raise DatasetError(f"{p}: not a dataset directory (neither {MANIFEST} nor dataset_info.json)")
+    import tensorflow_datasets as tfds
+
+    fmt = json.loads(info.read_text()).get("fileFormat", "tfrecord")
+    if fmt != "array_record":
+        _require_tensorflow("read tfrecord datasets")
+    builder = tfds.builder_from_directory(p)
+    for s in (split,) if split else tuple(builder.info.splits):
+        if fmt == "array_record":
+            src = builder.as_data_source(split=s)
+            for i in range(len(src)):
+                yield episode_from_record(src[i], name=f"{s}[{i}]")
+        else:
+            for i, rec in enumerate(tfds.as_numpy(builder.as_dataset(split=s))):
+                yield episode_from_record(rec, name=f"{s}[{i}]")
