@@ -457,7 +457,9 @@ class RLDSDataset:
         return self.source(split)[index]
 
     def episode(self, split: str, index: int) -> Episode:
-        return episode_from_record(self.record(split, index), name=f"{split}[{index}]", spec=self.spec)
+        e = self.entries(split)[index]
+        name = f"{split}[{index}] ({e['task']}, seed {e['seed']})"
+        return episode_from_record(self.record(split, index), name=name, spec=self.spec)
 
     def episodes(self, split: str | None = None) -> Iterator[Episode]:
         for s in (split,) if split else self.splits:
