@@ -11,7 +11,9 @@ import importlib
 import sys
 
 # (subcommand name, module that defines `register(subparsers)`).
-_SUBCOMMANDS: tuple[tuple[str, str], ...] = ()
+_SUBCOMMANDS: tuple[tuple[str, str], ...] = (
+    ("parity", "openpi_bridge.parity"),
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
