@@ -146,10 +146,15 @@ class _Stream:
         return self.spec
 
     def _coerce(self, raw: Any, i: int, spec: EpisodeSpec | None) -> Episode:
+        """Validates the i-th episode of the stream; errors call it "#i (task, seed s)"."""
         if isinstance(raw, Episode):
-            name = raw.name if raw.name != "?" else f"#{i}"
+            name = raw.name if raw.name != "?" else f"#{i} ({raw.task}, seed {raw.seed})"
             return dataclasses.replace(raw, name=name).validate(spec)
-        return Episode.from_dict(raw, name=f"#{i}", spec=spec)
+        name = f"#{i}"
+        with contextlib.suppress(Exception):  # best effort: the metadata itself may be what is broken
+            meta = raw["episode_metadata"]
+            name = f"#{i} ({_decode_str(meta['task'])}, seed {int(meta['seed'])})"
+        return Episode.from_dict(raw, name=name, spec=spec)
 
     def _episodes(self) -> Iterator[Episode]:
         spec = self.peek_spec()
