@@ -13,6 +13,7 @@ import sys
 # (subcommand name, module that defines `register(subparsers)`).
 _SUBCOMMANDS: tuple[tuple[str, str], ...] = (
     ("parity", "openpi_bridge.parity"),
+    ("params", "psr_jax.params_cli"),
 )
 
 

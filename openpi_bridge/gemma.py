@@ -45,9 +45,41 @@ KVCache = tuple[Float[Array, "L B S K H"], Float[Array, "L B S K H"]]
 ExpertHook = Callable[[int, Array], Array]
 
 
+# Parameter names that exist once per token group (`group_name` gives group i's copy).
+GROUPED_NAMES: tuple[str, ...] = (
+    "q_einsum",
+    "kv_einsum",
+    "qkv_einsum",
+    "attn_vec_einsum",
+    "mlp",
+    "pre_attention_norm",
+    "pre_ffw_norm",
+    "final_norm",
+)
+
+
 def group_name(name: str, group: int) -> str:
     """openpi's naming: group 0 has no suffix (PaliGemma weights load as they are), group i gets `_i`."""
     return name if group == 0 else f"{name}_{group}"
+
+
+def split_groups(llm_params: Params, num_groups: int) -> list[Params]:
+    """Split an `llm` parameter tree into one subtree per token group (the embedder goes to group 0)."""
+    names = {group_name(n, g): g for g in range(num_groups) for n in GROUPED_NAMES}
+
+    def walk(tree: Params, group: int | None) -> list[Params]:
+        out: list[Params] = [{} for _ in range(num_groups)]
+        for key, value in tree.items():
+            g = names.get(key, group)
+            if isinstance(value, dict):
+                for i, sub in enumerate(walk(value, g)):
+                    if sub:
+                        out[i][key] = sub
+            else:
+                out[0 if g is None else g][key] = value
+        return out
+
+    return walk(llm_params, None)
 
 
 def rms_norm(

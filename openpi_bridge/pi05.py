@@ -38,7 +38,7 @@ from flax import struct
 from jaxtyping import Array, Bool, Float, Int
 
 from openpi_bridge.config import Pi05Config
-from openpi_bridge.gemma import ExpertHook, GemmaMixture, KVCache, Params
+from openpi_bridge.gemma import ExpertHook, GemmaMixture, KVCache, Params, split_groups
 from openpi_bridge.observation import Observation, preprocess_observation
 from openpi_bridge.siglip import Siglip
 
@@ -104,6 +104,19 @@ def posemb_sincos(t: Float[Array, " B"], dim: int, min_period: float, max_period
     period = min_period * (max_period / min_period) ** fraction
     angle = jnp.einsum("i,j->ij", t, 1.0 / period * 2 * jnp.pi, precision=jax.lax.Precision.HIGHEST)
     return jnp.concatenate([jnp.sin(angle), jnp.cos(angle)], axis=-1)
+
+
+def param_groups(params: Params) -> dict[str, Params]:
+    """pi0.5's parameters by component: SigLIP, token embedder, PaliGemma layers, action expert, heads.
+
+    Works on arrays and on `jax.ShapeDtypeStruct`s; every leaf lands in exactly one group.
+    """
+    llm = dict(params["PaliGemma"]["llm"])
+    embedder = llm.pop("embedder")
+    paligemma, action_expert = split_groups(llm, 2)
+    groups = {"siglip": params["PaliGemma"]["img"], "embedder": embedder, "paligemma": paligemma, "action_expert": action_expert}
+    groups.update({k: v for k, v in params.items() if k != "PaliGemma"})
+    return groups
 
 
 def _linear(p: Params, x: Array) -> Array:
