@@ -1,0 +1,112 @@
+"""What every task provides, and the per-episode monitor that judges success.
+
+A task is a frozen dataclass (its fields are the task's tolerances and randomization ranges) with:
+    scene()                     tools held in each hand + task objects (MJCF), built once per env
+    sample(seed)                the episode's hidden parameters; a pure function of the seed, so the
+                                variation schedule is fixed before evaluation (paper Sec. IV)
+    perceive(params, rng)       what a camera-based estimate would report: object poses with noise of a
+                                few millimetres, and only *nominal* values for what cameras can't resolve
+                                (heights, tilts, press-fit tightness); scripted policies get this
+    apply(model, data, params)  place the objects for this episode (mocap poses, joint friction, marks)
+    initial_tcp(params, rng)    where each arm's tool tip starts
+    monitor(model, params)      a fresh `Monitor` whose `update(...)` is called after every physics
+                                substep and whose `status()` says success / failure / progress
+
+Success criteria use ground-truth contact forces from the simulator (not the noisy sensors).
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+from typing import Any
+
+import mujoco
+import numpy as np
+from psr_eval.sim.scene import TaskScene
+
+TOOL_DOWN = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+"""TCP rotation with the tool pointing straight down (hand x -> world -z, hand y -> world y)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Status:
+    """A task's verdict after a control step."""
+
+    success: bool  # every success condition holds (and has held for the task's hold time)
+    failure: str | None  # why the episode failed irrecoverably (e.g. "peak force 41.2 N > 30 N"), else None
+    metrics: dict[str, float]  # task-specific numbers for reports (peak force, depth, marks cleared, ...)
+
+
+class Monitor(abc.ABC):
+    """Per-episode success bookkeeping; `update` runs after every physics substep."""
+
+    @abc.abstractmethod
+    def update(self, model: mujoco.MjModel, data: mujoco.MjData) -> None: ...
+
+    @abc.abstractmethod
+    def end_control_step(self, model: mujoco.MjModel, data: mujoco.MjData) -> Status:
+        """Called once per 30 Hz control step, after its substeps."""
+
+
+class Task(abc.ABC):
+    """Base of the task presets (see the module docstring for the contract)."""
+
+    name: str
+    max_steps: int
+
+    @abc.abstractmethod
+    def scene(self) -> TaskScene: ...
+
+    @abc.abstractmethod
+    def sample(self, seed: int) -> Any: ...
+
+    @abc.abstractmethod
+    def instruction(self, params: Any) -> str: ...
+
+    @abc.abstractmethod
+    def perceive(self, params: Any, rng: np.random.Generator) -> Any: ...
+
+    @abc.abstractmethod
+    def apply(self, model: mujoco.MjModel, data: mujoco.MjData, params: Any) -> None: ...
+
+    @abc.abstractmethod
+    def initial_tcp(self, params: Any, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """side -> TCP start position float64[3] (the tool starts pointing down)."""
+
+    @abc.abstractmethod
+    def monitor(self, model: mujoco.MjModel, params: Any) -> Monitor: ...
+
+
+def sensor_slice(model: mujoco.MjModel, name: str) -> slice:
+    """The `sensordata` slice of a named sensor."""
+    sensor = model.sensor(name)
+    return slice(int(sensor.adr[0]), int(sensor.adr[0] + sensor.dim[0]))
+
+
+def polygon_ring_xml(
+    *, name: str, cls: str, inner_radius: float, thickness: float, depth: float, sides: int, rgba: str, top: float = 0.0
+) -> str:
+    """A ring (hole) of `sides` boxes whose inner faces are at `inner_radius` from the axis.
+
+    MuJoCo collides convex shapes only, so a round hole is built from boxes: box i is centred at
+    angle 2 pi i / sides, its inner face a chord of the inscribed circle (the clearance a cylinder sees
+    is then exactly inner_radius - r, at the chord midpoints; at the box corners it is larger by
+    inner_radius (1/cos(pi/sides) - 1), 0.02 mm for 16 sides at 1 cm).
+    """
+    half_chord = (inner_radius + thickness) * np.tan(np.pi / sides) + 1e-4
+    lines = []
+    for i in range(sides):
+        ang = 2 * np.pi * i / sides
+        r = inner_radius + thickness / 2
+        lines.append(
+            f'<geom name="{name}_{i}" class="{cls}" type="box" pos="{r * np.cos(ang):.6f} {r * np.sin(ang):.6f} '
+            f'{top - depth / 2:.6f}" size="{thickness / 2:.6f} {half_chord:.6f} {depth / 2:.6f}" '
+            f'euler="0 0 {ang:.6f}" rgba="{rgba}"/>'
+        )
+    return "\n".join(lines)
+
+
+def clipped_normal(rng: np.random.Generator, std: float, clip: float, size: int) -> np.ndarray:
+    """Gaussian noise clipped to +/-clip (a perception error that is never wildly off)."""
+    return np.clip(rng.normal(0.0, std, size=size), -clip, clip)
