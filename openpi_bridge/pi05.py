@@ -383,11 +383,13 @@ class Pi05:
         noise: Float[Array, "B S A"] | None = None,
         hook_factory: HookFactory | None = None,
         hook_layers: tuple[int, ...] = (),
+        hook_per_step: bool = False,
     ) -> Float[Array, "B S A"]:
         """Euler integration of the flow from t = 1 (noise) to t = 0 with the prefix KV cache.
 
         The prefix (and `hook_factory(prefix)`) is computed once; each of the `num_steps` steps runs
-        only the suffix against the cached prefix keys/values.
+        only the suffix against the cached prefix keys/values. `hook_per_step=True` calls the factory
+        inside every step instead (only to measure what computing it once saves).
         """
         if not isinstance(num_steps, int) or num_steps < 1:
             raise ValueError(f"num_steps must be a positive int, got {num_steps!r}")
@@ -396,14 +398,21 @@ class Pi05:
         if noise is None:
             noise = jax.random.normal(rng, (b, c.action_horizon, c.action_dim))
         self._check_actions("noise", noise)
-        prefix, hook = self._prefix_and_hook(params, obs, hook_factory)
+        prefix, hook = self._prefix_and_hook(params, obs, None if hook_per_step else hook_factory)
         kv_cache = self.prefix_kv_cache(params, prefix)
         dt = -1.0 / num_steps
 
         def step(carry):
             x_t, time = carry
+            step_hook = hook_factory(prefix) if (hook_per_step and hook_factory is not None) else hook
             v_t = self.velocity_cached(
-                params, prefix.input_mask, kv_cache, x_t, jnp.broadcast_to(time, (b,)), expert_hook=hook, hook_layers=hook_layers
+                params,
+                prefix.input_mask,
+                kv_cache,
+                x_t,
+                jnp.broadcast_to(time, (b,)),
+                expert_hook=step_hook,
+                hook_layers=hook_layers,
             )
             return x_t + dt * v_t, time + dt
 

@@ -1,0 +1,363 @@
+"""PSR-VLA: pi0.5 whose action expert is augmented at several depths by the PSR hierarchy Z (Sec. III-D).
+
+    obs ──► SigLIP ──► image tokens ──► prefix (+ prompt) ─────────────► PaliGemma ┐ shared attention
+                            │                                                       │ per layer
+    sensor history ─────────┴──► PSR encoder ──► Z = [z_1..z_6] ──► K/V per site ──► action expert
+                                                   │                 (Eq. 4 after layers d_j)
+                                                   └──► prediction decoder (Stage 1 only, Eq. 2)
+
+Three entry points, all pure functions of a parameter tree (see `partition.py` for its layout):
+  * `stage1_loss`   Eq. 2 with pi0.5 frozen: pi0.5 only supplies image tokens, under stop_gradient.
+  * `stage2_loss`   pi0.5's flow-matching loss through the augmented action expert; no decoder.
+  * `sample_actions` Euler flow with the prefix KV cache; Z and every site's K/V are computed once per
+                    call, before the flow loop, and reused by every step (Sec. III-D).
+
+The PSR encoder is traced inside a nested `jax.jit` named `psr_encoder`, so a traced program shows each
+encoder evaluation as one call site (the tests count them).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import functools
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from jaxtyping import Array, Bool, Float
+
+from openpi_bridge.config import Pi05Config, pi05_preset
+from openpi_bridge.observation import Observation, preprocess_observation, validate_observation
+from openpi_bridge.pi05 import Pi05, Prefix
+from psr_jax import partition
+from psr_jax.checks import check_array
+from psr_jax.config import PSRConfig, get_config
+from psr_jax.decoder import PredictionDecoder
+from psr_jax.encoder import EncoderOutput, PSREncoder
+from psr_jax.injection import InjectionBlocks, InjectionCache, InjectionConfig, injection_sites
+from psr_jax.losses import stage1_loss as prediction_loss
+
+Params = dict[str, Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class PSRVLAConfig:
+    """pi0.5 + PSR encoder/decoder + injection, with the cross-part shape rules checked once here."""
+
+    pi05: Pi05Config
+    psr: PSRConfig
+    injection: InjectionConfig = dataclasses.field(default_factory=InjectionConfig)
+
+    def __post_init__(self):
+        p, s = self.pi05, self.psr
+        rules = {
+            "psr.action_dim == pi05.action_dim": (s.action_dim, p.action_dim),
+            "psr.image_token_width == pi05.paligemma.width": (s.image_token_width, p.paligemma.width),
+            "psr.num_cameras == len(pi05.image_keys)": (s.num_cameras, len(p.image_keys)),
+            "psr.image_tokens_per_camera == pi05.num_image_tokens": (s.image_tokens_per_camera, p.num_image_tokens),
+        }
+        for rule, (a, b) in rules.items():
+            if a != b:
+                raise ValueError(f"PSRVLAConfig: {rule} violated ({a} != {b})")
+        # Validates the alignment against the expert depth now rather than at first trace.
+        injection_sites(self.injection.alignment, p.action_expert.depth, s.num_layers)
+
+    def replace(self, **changes: Any) -> PSRVLAConfig:
+        return dataclasses.replace(self, **changes)
+
+
+def _paper() -> PSRVLAConfig:
+    # The paper: pi0.5 base (18-layer expert), k = p = 30, the 1.17 B-parameter PSR encoder.
+    psr = get_config("paper")
+    return PSRVLAConfig(pi05=pi05_preset("pi05_base").replace(action_horizon=psr.horizon), psr=psr)
+
+
+def _mid() -> PSRVLAConfig:
+    pi05 = pi05_preset("pi05_mid")
+    psr = get_config("mid", horizon=pi05.action_horizon, image_token_width=pi05.paligemma.width)
+    return PSRVLAConfig(pi05=pi05, psr=psr, injection=InjectionConfig(num_heads=4, head_dim=64))
+
+
+def _dummy() -> PSRVLAConfig:
+    pi05 = pi05_preset("pi05_dummy")
+    psr = get_config(
+        "tiny",
+        horizon=pi05.action_horizon,
+        image_token_width=pi05.paligemma.width,
+        image_tokens_per_camera=pi05.num_image_tokens,
+    )
+    return PSRVLAConfig(pi05=pi05, psr=psr, injection=InjectionConfig(num_heads=2, head_dim=16))
+
+
+PRESETS: Mapping[str, Callable[[], PSRVLAConfig]] = {"paper": _paper, "mid": _mid, "dummy": _dummy}
+
+
+def vla_preset(name: str) -> PSRVLAConfig:
+    if name not in PRESETS:
+        close = difflib.get_close_matches(name, list(PRESETS), n=1)
+        hint = f" Did you mean {close[0]!r}?" if close else ""
+        raise ValueError(f"PSR-VLA preset {name!r} not found; available: {sorted(PRESETS)}.{hint}")
+    return PRESETS[name]()
+
+
+def tiny_config_for(pi05: Pi05Config, **injection: Any) -> PSRVLAConfig:
+    """The `tiny` PSR preset fitted to a given (e.g. fixture-built) pi0.5 config."""
+    psr = get_config(
+        "tiny",
+        horizon=pi05.action_horizon,
+        action_dim=pi05.action_dim,
+        num_cameras=len(pi05.image_keys),
+        image_token_width=pi05.paligemma.width,
+        image_tokens_per_camera=pi05.num_image_tokens,
+    )
+    return PSRVLAConfig(pi05=pi05, psr=psr, injection=InjectionConfig(**{"num_heads": 2, "head_dim": 16, **injection}))
+
+
+# -------------------------------------------------------------------------------------------------
+# Inputs
+
+
+@struct.dataclass
+class SensorHistory:
+    """The sensorimotor history H_t of Sec. III-A, normalized, with masks (schema.py's history keys)."""
+
+    ft_history: Float[Array, "B h C_ft"]
+    joint_state_history: Float[Array, "B h A"]
+    joint_effort_history: Float[Array, "B h C_eff"]
+    history_mask: Bool[Array, "B h"]
+    joint_mask: Bool[Array, "B A"]
+
+    @classmethod
+    def from_batch(cls, batch: Mapping[str, Any]) -> SensorHistory:
+        missing = [k for k in ("ft_history", "joint_state_history", "joint_effort_history", "history_mask", "joint_mask") if k not in batch]
+        if missing:
+            raise ValueError(f"batch lacks sensor keys {missing}; has {sorted(batch)}")
+        jm = batch["joint_mask"]
+        b = batch["ft_history"].shape[0]
+        if getattr(jm, "ndim", 0) == 1:
+            jm = jnp.broadcast_to(jm, (b, jm.shape[0]))
+        return cls(
+            ft_history=batch["ft_history"],
+            joint_state_history=batch["joint_state_history"],
+            joint_effort_history=batch["joint_effort_history"],
+            history_mask=batch["history_mask"],
+            joint_mask=jm,
+        )
+
+
+def validate_sensors(sensors: SensorHistory, config: PSRConfig, batch_size: int) -> None:
+    """Shapes/dtypes of every sensor field, and (on concrete arrays) no NaN/Inf; errors name the field."""
+    if not isinstance(sensors, SensorHistory):
+        raise TypeError(f"expected a SensorHistory, got {type(sensors).__name__}")
+    c, b = config, batch_size
+    check_array("ft_history", sensors.ft_history, {"B": b, "h": c.history, "C_ft": c.ft_channels}, "float")
+    check_array("joint_state_history", sensors.joint_state_history, {"B": b, "h": c.history, "A": c.action_dim}, "float")
+    check_array("joint_effort_history", sensors.joint_effort_history, {"B": b, "h": c.history, "C_eff": c.effort_channels}, "float")
+    check_array("history_mask", sensors.history_mask, {"B": b, "h": c.history}, "bool")
+    check_array("joint_mask", sensors.joint_mask, {"B": b, "A": c.action_dim}, "bool")
+    for name in ("ft_history", "joint_state_history", "joint_effort_history"):
+        x = getattr(sensors, name)
+        if isinstance(x, jax.core.Tracer):
+            continue  # values are checked where they are concrete (before jit)
+        finite = np.isfinite(np.asarray(x, np.float32))
+        if not finite.all():
+            idx = tuple(int(i) for i in np.argwhere(~finite)[0])
+            raise ValueError(f"{name}: non-finite value {np.asarray(x)[idx]} at index {idx} (batch, frame, channel)")
+
+
+def validate_inputs(config: PSRVLAConfig, obs: Observation, sensors: SensorHistory) -> None:
+    """Everything PSR-VLA reads, checked before tracing (contract 5)."""
+    validate_observation(obs, config.pi05)
+    validate_sensors(sensors, config.psr, obs.batch_size)
+
+
+# -------------------------------------------------------------------------------------------------
+# The model
+
+
+@dataclasses.dataclass(frozen=True)
+class PSRVLA:
+    config: PSRVLAConfig
+    remat: bool = True
+
+    @functools.cached_property
+    def pi05(self) -> Pi05:
+        return Pi05(self.config.pi05, remat=self.remat)
+
+    @functools.cached_property
+    def encoder(self) -> PSREncoder:
+        return PSREncoder(self.config.psr)
+
+    @functools.cached_property
+    def decoder(self) -> PredictionDecoder:
+        return PredictionDecoder(self.config.psr)
+
+    @functools.cached_property
+    def sites(self):
+        return injection_sites(self.config.injection.alignment, self.config.pi05.action_expert.depth, self.config.psr.num_layers)
+
+    @functools.cached_property
+    def injection(self) -> InjectionBlocks:
+        c = self.config
+        return InjectionBlocks(
+            c.injection,
+            self.sites,
+            expert_width=c.pi05.action_expert.width,
+            z_width=c.psr.width,
+            dtype=jnp.dtype(c.pi05.dtype),
+        )
+
+    # ---- parameters ----
+
+    def _example_inputs(self, batch: int = 1):
+        c, p = self.config.psr, self.config.pi05
+        image_tokens = jnp.zeros((batch, c.num_cameras, c.image_tokens_per_camera, c.image_token_width), jnp.float32)
+        sensors = SensorHistory(
+            ft_history=jnp.zeros((batch, c.history, c.ft_channels), jnp.float32),
+            joint_state_history=jnp.zeros((batch, c.history, c.action_dim), jnp.float32),
+            joint_effort_history=jnp.zeros((batch, c.history, c.effort_channels), jnp.float32),
+            history_mask=jnp.ones((batch, c.history), jnp.bool_),
+            joint_mask=jnp.ones((batch, c.action_dim), jnp.bool_),
+        )
+        z = jnp.zeros((c.num_layers, batch, c.num_tokens, c.width), jnp.float32)
+        z_mask = jnp.ones((batch, c.num_tokens), jnp.bool_)
+        h = jnp.zeros((batch, p.action_horizon, p.action_expert.width), jnp.float32)
+        return image_tokens, jnp.ones((batch, c.num_cameras), jnp.bool_), sensors, z, z_mask, h
+
+    def init_psr(self, rng: jax.Array) -> Params:
+        """Fresh PSR parameters: encoder, injection (zero output projections), decoder."""
+        k_enc, k_inj, k_dec = jax.random.split(rng, 3)
+        tokens, masks, s, z, z_mask, h = self._example_inputs()
+        enc = self.encoder.init(
+            k_enc, tokens, masks, s.ft_history, s.joint_state_history, s.joint_effort_history, s.history_mask, s.joint_mask
+        )["params"]
+        inj = self.injection.init(k_inj, z, z_mask, h)["params"]
+        dec = self.decoder.init(k_dec, z, z_mask)["params"]
+        return {"psr_encoder": enc, "psr_injection": inj, "psr_decoder": dec}
+
+    def init(self, rng: jax.Array, pi05_params: Params | None = None) -> Params:
+        """PSR-VLA parameters on top of `pi05_params` (a loaded openpi checkpoint) or a fresh pi0.5."""
+        k_pi, k_psr = jax.random.split(rng)
+        base = self.pi05.init(k_pi) if pi05_params is None else dict(pi05_params)
+        unknown = sorted(set(base) - set(partition.PI05_KEYS))
+        if unknown:
+            raise ValueError(f"pi05_params has keys that are not pi0.5's: {unknown}")
+        return {**base, **self.init_psr(k_psr)}
+
+    def abstract_params(self) -> Params:
+        return jax.eval_shape(self.init, jax.random.key(0))
+
+    # ---- the PSR encoder and the hook into the action expert ----
+
+    def encode(
+        self,
+        params: Params,
+        image_tokens: Float[Array, "B C N W"],
+        image_masks: Bool[Array, "B C"],
+        sensors: SensorHistory,
+        *,
+        deterministic: bool = True,
+    ) -> EncoderOutput:
+        """Z = PSR encoder(image tokens of the pi0.5 prefix, sensor history)."""
+        encoder = self.encoder
+
+        def psr_encoder(enc_params, tokens, masks, sensors):
+            return encoder.apply(
+                {"params": enc_params},
+                tokens.astype(jnp.float32),
+                masks,
+                sensors.ft_history,
+                sensors.joint_state_history,
+                sensors.joint_effort_history,
+                sensors.history_mask,
+                sensors.joint_mask,
+                deterministic=deterministic,
+            )
+
+        return jax.jit(psr_encoder)(params["psr_encoder"], image_tokens, image_masks, sensors)
+
+    def injection_cache(self, params: Params, encoded: EncoderOutput) -> InjectionCache:
+        return self.injection.apply({"params": params["psr_injection"]}, encoded.z, encoded.z_mask, method="precompute")
+
+    def hook_from_cache(self, params: Params, cache: InjectionCache):
+        inj_params = {"params": params["psr_injection"]}
+
+        def expert_hook(j: int, h: jax.Array) -> jax.Array:
+            return self.injection.apply(inj_params, j, h, cache, method="apply_site")
+
+        return expert_hook
+
+    def hook_factory(self, params: Params, sensors: SensorHistory):
+        """prefix -> expert hook. Z and the per-site K/V are computed when the factory is called
+        (once per pi0.5 call: once per `sample_actions`, before its flow loop)."""
+
+        def factory(prefix: Prefix):
+            encoded = self.encode(params, prefix.image_tokens, prefix.image_masks, sensors)
+            return self.hook_from_cache(params, self.injection_cache(params, encoded))
+
+        return factory
+
+    # ---- Stage 1 ----
+
+    def stage1_loss(
+        self, params: Params, obs: Observation, sensors: SensorHistory, targets: Mapping[str, jax.Array]
+    ) -> tuple[jax.Array, dict[str, jax.Array]]:
+        """Eq. 2 on one batch. pi0.5 is frozen: its parameters enter under stop_gradient, so their
+        gradient is exactly zero; train with `partition.split(params, "stage1")` so they are not even
+        differentiated (and get no optimizer state)."""
+        validate_inputs(self.config, obs, sensors)
+        frozen_pi05 = jax.lax.stop_gradient({k: params[k] for k in partition.PI05_KEYS})
+        obs = preprocess_observation(obs, self.config.pi05)
+        tokens, masks = self.pi05.embed_images(frozen_pi05, obs)
+        encoded = self.encode(params, jax.lax.stop_gradient(tokens), masks, sensors)
+        pred = self.decoder.apply({"params": params["psr_decoder"]}, encoded.z, encoded.z_mask)
+        loss, metrics = prediction_loss(pred, targets, encoded.route_loss, self.config.psr)
+        return loss, {**metrics, **{k: v for k, v in encoded.metrics.items() if k != "route_loss"}}
+
+    # ---- Stage 2 and inference ----
+
+    def stage2_loss(
+        self, params: Params, rng: jax.Array, obs: Observation, sensors: SensorHistory, actions: Float[Array, "B S A"]
+    ) -> Float[Array, "B S"]:
+        """pi0.5's flow-matching loss (noise/time drawn from `rng` exactly as openpi does) through the
+        augmented action expert. The prediction decoder is not called."""
+        validate_inputs(self.config, obs, sensors)
+        return self.pi05.compute_loss(
+            params, rng, obs, actions, hook_factory=self.hook_factory(params, sensors), hook_layers=self.sites.layers
+        )
+
+    def velocity(
+        self, params: Params, obs: Observation, sensors: SensorHistory, x_t: Float[Array, "B S A"], time: Float[Array, " B"]
+    ) -> Float[Array, "B S A"]:
+        validate_inputs(self.config, obs, sensors)
+        return self.pi05.velocity(params, obs, x_t, time, hook_factory=self.hook_factory(params, sensors), hook_layers=self.sites.layers)
+
+    def sample_actions(
+        self,
+        params: Params,
+        rng: jax.Array,
+        obs: Observation,
+        sensors: SensorHistory,
+        *,
+        num_steps: int = 10,
+        noise: Float[Array, "B S A"] | None = None,
+        cache_z: bool = True,
+    ) -> Float[Array, "B S A"]:
+        """Actions from noise by Euler flow. With `cache_z` (the default and the paper's scheme) Z and
+        the injection K/V are computed once; `cache_z=False` recomputes them at every flow step, which
+        exists only to measure what the cache saves."""
+        validate_inputs(self.config, obs, sensors)
+        return self.pi05.sample_actions(
+            params,
+            rng,
+            obs,
+            num_steps=num_steps,
+            noise=noise,
+            hook_factory=self.hook_factory(params, sensors),
+            hook_layers=self.sites.layers,
+            hook_per_step=not cache_z,
+        )
