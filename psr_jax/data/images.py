@@ -5,7 +5,9 @@ by one factor so that it fits inside (height, width) without distortion, resize 
 `jax.image.resize(..., "linear")` (antialiased triangle filter when shrinking), round back to uint8, and
 pad with black, centred (the odd pixel goes to the bottom / right). `Observation.from_dict` then maps
 uint8 to [-1, 1] as x / 255 * 2 - 1. This module computes the same separable weight matrices in numpy
-(float32, as jax does), so the loader's worker threads need no XLA compile per image shape.
+(float32, as jax does), so the loader's worker threads need no XLA compile per image shape. It agrees
+with `jax.image.resize` on CPU to within one uint8 level, on ~1e-4 of the values for 128 -> 224 px (XLA
+adds the float32 products in another order, so a value sitting on .5 can round the other way).
 
 Einsum letters: h, w input rows/columns; H, W output rows/columns; c colour channels; t leading
 (time/batch) axis.
