@@ -141,8 +141,7 @@ def test_mismatched_norm_stats(setup):
         prepare_episode(ep, TaskNormalizer({"plug_insertion": missing}), CFG)
 
 
-def test_too_many_joints_for_the_model(setup):
-    _, _, _ = setup
+def test_too_many_joints_for_the_model():
     ep = synthetic_episode("t", 0, 8, joint_dim=12)
     stats = {key: compute_norm_stats(getattr(ep, f), key=key) for f, key in NORM_KEYS.items()}
     with pytest.raises(EpisodeError, match=r"key 'steps/observation/joint_state': 12 channels do not fit the model's action_dim 10"):

@@ -1,0 +1,151 @@
+"""The window loader: deterministic order, host sharding, mesh placement, exact resume mid-epoch."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+
+from psr_jax.data.episode import EpisodeError
+from psr_jax.data.loader import LoaderConfig, WindowLoader
+from psr_jax.data.rlds import RLDSDataset, write_dataset
+from psr_jax.data.synthetic import synthetic_episode
+from psr_jax.data.windowing import get_window_config, make_window
+
+CFG = get_window_config("tiny")  # h = 3, k = 4, p = 4, A = 10, 24 px
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("loader") / "ds"
+    eps = [synthetic_episode(task, 10 * ti + i, 10 + i) for ti, task in enumerate(("plug_insertion", "board_wiping")) for i in range(4)]
+    write_dataset(out, eps, name="synthetic", heldout_fraction=0.0)
+    return RLDSDataset(out)
+
+
+def _loader(ds, **kw):
+    lc = dict(batch_size=8, seed=3, prefetch=2, num_workers=2)
+    lc.update({k: kw.pop(k) for k in list(kw) if k in LoaderConfig.__dataclass_fields__})
+    return WindowLoader(ds, CFG, LoaderConfig(**lc), process_index=kw.pop("process_index", 0),
+                        process_count=kw.pop("process_count", 1), **kw)
+
+
+def _equal(a, b) -> bool:
+    return all(jax.tree.leaves(jax.tree.map(lambda x, y: np.array_equal(np.asarray(x), np.asarray(y)), a, b)))
+
+
+def test_windows_and_batches(dataset):
+    with _loader(dataset) as loader:
+        # 2 tasks x (10 + 11 + 12 + 13) steps, one window per step; batches of 8, the remainder dropped.
+        assert loader.num_windows == 92 and loader.batches_per_epoch == 11
+        batch = next(loader)
+        assert batch["ft_history"].shape == (8, 3, 12) and batch["actions"].shape == (8, 4, 10)
+        assert batch["images"]["left_wrist_0_rgb"].shape == (8, 24, 24, 3) and batch["image_masks"]["base_0_rgb"].all()
+        # Each row is exactly the window `windowing` cuts at that (episode, t).
+        rows = loader.batch_indices(0, 0)
+        for r, row in enumerate(rows[:3]):
+            e, t = loader.index[row]
+            ep = dataset.episode("train", int(e))
+            want = make_window(ep, int(t), loader.normalizer, CFG)
+            assert _equal({k: batch[k][r] for k in want if k not in ("images", "image_masks")},
+                          {k: v for k, v in want.items() if k not in ("images", "image_masks")})
+            np.testing.assert_array_equal(batch["images"]["base_0_rgb"][r], want["images"]["base_0_rgb"])
+
+
+def test_epochs_are_seeded_permutations(dataset):
+    with _loader(dataset, with_images=False) as loader:
+        seen = [loader.batch_indices(0, b) for b in range(loader.batches_per_epoch)]
+        flat = np.concatenate(seen)
+        assert len(np.unique(flat)) == 88  # 11 batches x 8 distinct windows, no repeats within an epoch
+        np.testing.assert_array_equal(loader.epoch_order(0), np.random.default_rng((3, 0)).permutation(92))
+        assert not np.array_equal(loader.epoch_order(0), loader.epoch_order(1))
+    with _loader(dataset, with_images=False, seed=4) as other:
+        assert not np.array_equal(other.epoch_order(0), np.random.default_rng((3, 0)).permutation(92))
+    with _loader(dataset, with_images=False, shuffle=False) as ordered:
+        np.testing.assert_array_equal(ordered.batch_indices(0, 1), np.arange(8, 16))
+
+
+def test_resume_mid_epoch_gives_identical_batches(dataset):
+    # Stop after 7 batches of the 11-batch epoch 0, then compare the next 9 (crossing into epoch 1).
+    with _loader(dataset) as run:
+        for _ in range(7):
+            next(run)
+        state = json.loads(json.dumps(run.state()))  # what a checkpoint stores
+        assert state["epoch"] == 0 and state["batch"] == 7
+        reference = [next(run) for _ in range(9)]
+        assert run.state()["epoch"] == 1 and run.state()["batch"] == 5
+    with _loader(dataset) as resumed:
+        resumed.restore(state)
+        again = [next(resumed) for _ in range(9)]
+    assert all(_equal(a, b) for a, b in zip(reference, again, strict=True))
+    # The prefetch thread changes nothing: building on the caller's thread gives the same batches.
+    with _loader(dataset, prefetch=0) as inline:
+        inline.restore(state)
+        assert _equal(next(inline), reference[0])
+
+
+def test_restore_rejects_foreign_state(dataset):
+    with _loader(dataset, with_images=False) as loader:
+        state = loader.state()
+        with pytest.raises(ValueError, match="seed is 9 in the state, 3 here"):
+            loader.restore({**state, "seed": 9})
+        with pytest.raises(ValueError, match="batch 11 outside"):
+            loader.restore({**state, "batch": 11})
+
+
+def test_hosts_take_disjoint_rows_of_the_global_batch(dataset):
+    with _loader(dataset, with_images=False) as single:
+        whole = [next(single) for _ in range(2)]
+    parts = []
+    for i in range(2):
+        with _loader(dataset, with_images=False, process_index=i, process_count=2) as host:
+            assert host.local_batch_size == 4
+            parts.append([next(host) for _ in range(2)])
+    for b in range(2):
+        joined = jax.tree.map(lambda x, y: np.concatenate([x, y]), parts[0][b], parts[1][b])
+        assert _equal(joined, whole[b])
+    with pytest.raises(ValueError, match="not divisible by the process count 3"):
+        _loader(dataset, process_count=3)
+
+
+def test_num_epochs_and_errors_propagate(dataset, tmp_path):
+    with _loader(dataset, with_images=False, num_epochs=1) as loader:
+        assert sum(1 for _ in loader) == 11
+    short = [synthetic_episode("plug_insertion", 0, 12), synthetic_episode("plug_insertion", 7, 4)]
+    write_dataset(tmp_path / "short", short, name="x", heldout_fraction=0.0)
+    with pytest.raises(EpisodeError, match=r"episode 'train\[1\] \(plug_insertion, seed 7\)', key 'steps': episode has 4 steps"):
+        _loader(RLDSDataset(tmp_path / "short"))
+
+
+def test_mesh_placement(dataset):
+    mesh = jax.make_mesh((len(jax.devices()), 1), ("batch", "fsdp"), axis_types=(jax.sharding.AxisType.Auto,) * 2)
+    with _loader(dataset, with_images=False, mesh=mesh) as loader, _loader(dataset, with_images=False) as plain:
+        a, b = next(loader), next(plain)
+    assert isinstance(a["actions"], jax.Array) and a["actions"].sharding.spec == jax.sharding.PartitionSpec(("batch", "fsdp"))
+    assert _equal(a, b)
+
+
+def test_mesh_placement_on_8_devices(dataset):
+    # A fresh interpreter (~3 s): the device count is fixed when jax initialises its backend.
+    code = textwrap.dedent(f"""
+        import jax, numpy as np
+        jax.config.update("jax_num_cpu_devices", 8)
+        from psr_jax.data.loader import LoaderConfig, WindowLoader
+        from psr_jax.data.rlds import RLDSDataset
+        from psr_jax.data.windowing import get_window_config
+        mesh = jax.make_mesh((4, 2), ("batch", "fsdp"), axis_types=(jax.sharding.AxisType.Auto,) * 2)
+        ds = RLDSDataset({str(dataset.path)!r})
+        with WindowLoader(ds, get_window_config("tiny"), LoaderConfig(batch_size=8, seed=3), mesh=mesh) as l:
+            b = next(l)
+        x = b["actions"]
+        assert x.shape == (8, 4, 10) and len(x.addressable_shards) == 8, x.sharding
+        assert {{s.data.shape for s in x.addressable_shards}} == {{(1, 4, 10)}}
+        print("ok")
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-3000:]
