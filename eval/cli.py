@@ -14,6 +14,7 @@ import sys
 _SUBCOMMANDS: tuple[tuple[str, str], ...] = (
     ("parity", "openpi_bridge.parity"),
     ("params", "psr_jax.params_cli"),
+    ("data", "psr_jax.data.stats_cli"),
 )
 
 

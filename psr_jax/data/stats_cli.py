@@ -1,0 +1,81 @@
+"""`psr data stats DIR`: what a dataset holds (episodes per split and task, channel ranges, q01/q99).
+
+    psr data stats /data/plug            # tables on stdout
+    psr data stats /data/plug --json     # the same as one JSON object
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+import numpy as np
+
+from psr_jax.data.normalization import NORM_KEYS
+from psr_jax.data.rlds import RLDSDataset
+
+
+def dataset_stats(path: str) -> dict[str, Any]:
+    """Counts per split and task, and per task and stream: per-channel min / max over every episode
+    of the dataset, and the stored q01 / q99 (training split only)."""
+    ds = RLDSDataset(path)
+    counts: dict[str, dict[str, dict[str, int]]] = {}
+    for e in ds.manifest["episodes"]:
+        c = counts.setdefault(e["split"], {}).setdefault(e["task"], {"episodes": 0, "successes": 0, "steps": 0})
+        c["episodes"] += 1
+        c["successes"] += int(e["success"])
+        c["steps"] += e["num_steps"]
+    lo: dict[str, dict[str, np.ndarray]] = {}
+    hi: dict[str, dict[str, np.ndarray]] = {}
+    for ep in ds.episodes():
+        task_lo, task_hi = lo.setdefault(ep.task, {}), hi.setdefault(ep.task, {})
+        for field in NORM_KEYS:
+            x = getattr(ep, field)
+            task_lo[field] = np.minimum(task_lo.get(field, np.inf), x.min(axis=0))
+            task_hi[field] = np.maximum(task_hi.get(field, -np.inf), x.max(axis=0))
+    channels: dict[str, dict[str, Any]] = {}
+    for task in ds.tasks:
+        stats = ds.norm_stats(task)
+        channels[task] = {
+            field: {"min": lo[task][field].tolist(), "max": hi[task][field].tolist(),
+                    "q01": stats[key].q01.tolist(), "q99": stats[key].q99.tolist(), "norm_stats_key": key}
+            for field, key in NORM_KEYS.items()
+        }
+    return {"path": str(ds.path), "name": ds.manifest["name"], "spec": ds.manifest["spec"],
+            "split_rule": ds.manifest["split_rule"], "counts": counts, "channels": channels}
+
+
+def format_stats(s: dict[str, Any]) -> str:
+    spec = s["spec"]
+    lines = [f"dataset {s['name']!r} at {s['path']}",
+             f"  cameras {', '.join(spec['cameras'])} at {spec['image_size'][0]}x{spec['image_size'][1]}; "
+             f"ft {spec['ft_channels']}, joints {spec['joint_dim']}, effort {spec['effort_channels']}, actions {spec['action_dim']}",
+             f"  split rule {s['split_rule']}", "", f"  {'split':<8} {'task':<24} {'episodes':>8} {'successes':>9} {'steps':>8}"]
+    for split, tasks in s["counts"].items():
+        for task, c in sorted(tasks.items()):
+            lines.append(f"  {split:<8} {task:<24} {c['episodes']:>8} {c['successes']:>9} {c['steps']:>8}")
+    for task, fields in s["channels"].items():
+        lines += ["", f"  task {task}: per-channel range over all episodes; q01/q99 of the training split"]
+        for field, v in fields.items():
+            lines.append(f"    {field} (norm_stats key {v['norm_stats_key']!r})")
+            lines.append(f"      {'ch':>3} {'min':>10} {'max':>10} {'q01':>10} {'q99':>10}")
+            for i, row in enumerate(zip(v["min"], v["max"], v["q01"], v["q99"], strict=True)):
+                lines.append(f"      {i:>3} " + " ".join(f"{x:>10.4g}" for x in row))
+    return "\n".join(lines)
+
+
+def _run(args: argparse.Namespace) -> int:
+    s = dataset_stats(args.dir)
+    sys.stdout.write((json.dumps(s, indent=2) if args.json else format_stats(s)) + "\n")
+    return 0
+
+
+def register(subparsers: Any) -> None:
+    data = subparsers.add_parser("data", help="inspect RLDS datasets")
+    sub = data.add_subparsers(dest="data_command", required=True)
+    stats = sub.add_parser("stats", help="episode counts per split/task, channel ranges, q01/q99")
+    stats.add_argument("dir", help="dataset directory (written by write_dataset / psr sim generate)")
+    stats.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
+    stats.set_defaults(func=_run)
