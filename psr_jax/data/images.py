@@ -38,6 +38,39 @@ def _linear_weights(in_size: int, out_size: int) -> np.ndarray:
     return w
 
 
+@functools.lru_cache(maxsize=64)
+def _band(in_size: int, out_size: int) -> tuple[np.ndarray, np.ndarray]:
+    """The weight matrix as a band: (taps int[out, K], weights float32[out, K]), K = widest row.
+
+    The triangle kernel touches 2 inputs per output when enlarging (about 2 in/out when shrinking), so
+    a few gather-multiply-adds replace the dense product: no BLAS, whose thread pool oversubscribes a
+    busy host (measured: 0.7 ms single-threaded vs 30-60 ms with OpenBLAS threads on 2 loaded cores).
+    """
+    w = _linear_weights(in_size, out_size)
+    nz = w != 0
+    first = np.where(nz.any(axis=1), nz.argmax(axis=1), 0)
+    last = np.where(nz.any(axis=1), in_size - 1 - nz[:, ::-1].argmax(axis=1), -1)
+    k = max(int((last - first).max()) + 1, 1)
+    taps = first[:, None] + np.arange(k)[None, :]
+    inside = taps <= last[:, None]
+    taps = np.minimum(taps, in_size - 1)
+    weights = np.where(inside, np.take_along_axis(w, taps, axis=1), 0).astype(np.float32)
+    for a in (taps, weights):
+        a.setflags(write=False)
+    return taps, weights
+
+
+def _resample(x: np.ndarray, band: tuple[np.ndarray, np.ndarray], axis: int) -> np.ndarray:
+    """Applies a banded weight matrix along `axis`: out[o] = sum_j weights[o, j] x[taps[o, j]]."""
+    taps, weights = band
+    shape = [1] * x.ndim
+    shape[axis] = taps.shape[0]
+    out = np.zeros(x.shape[:axis % x.ndim] + (taps.shape[0],) + x.shape[axis % x.ndim + 1:], np.float32)
+    for j in range(taps.shape[1]):
+        out += weights[:, j].reshape(shape) * np.take(x, taps[:, j], axis=axis)
+    return out
+
+
 def resize_with_pad(images: UInt8[np.ndarray, "*t h w c"], height: int, width: int) -> UInt8[np.ndarray, "*t {height} {width} c"]:
     """openpi's `resize_with_pad` for uint8 images (any leading axes): fit, linear resize, round, pad black."""
     images = np.asarray(images)
@@ -49,12 +82,11 @@ def resize_with_pad(images: UInt8[np.ndarray, "*t h w c"], height: int, width: i
     ratio = max(cur_w / width, cur_h / height)
     new_h, new_w = int(cur_h / ratio), int(cur_w / ratio)
     x = images.astype(np.float32)
-    # Row pass then column pass, the order jax contracts the spatial dims in (same float32 rounding).
-    # (optimize=True routes both through BLAS.)
+    # Row pass then column pass, the order jax contracts the spatial dims in.
     if new_h != cur_h:
-        x = np.einsum("Hh,...hwc->...Hwc", _linear_weights(cur_h, new_h), x, optimize=True)
+        x = _resample(x, _band(cur_h, new_h), axis=-3)
     if new_w != cur_w:
-        x = np.einsum("Ww,...hwc->...hWc", _linear_weights(cur_w, new_w), x, optimize=True)
+        x = _resample(x, _band(cur_w, new_w), axis=-2)
     resized = np.clip(np.round(x), 0, 255).astype(np.uint8)
     top, extra_h = divmod(height - new_h, 2)
     left, extra_w = divmod(width - new_w, 2)
