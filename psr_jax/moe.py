@@ -194,6 +194,7 @@ class MoEFeedForward(nn.Module):
                 f"MoEFeedForward: expected x float[g, s, d] and token_mask bool[g, s]; got x {x.dtype}"
                 f"{list(x.shape)}, token_mask {token_mask.dtype}{list(token_mask.shape)}"
             )
+        x, token_mask = jnp.asarray(x), jnp.asarray(token_mask)
         g, s, d = x.shape
         e, f, dt = self.num_experts, self.hidden, self.dtype
         capacity = expert_capacity(s, e, self.top_k, self.capacity_factor)
