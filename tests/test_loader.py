@@ -149,3 +149,27 @@ def test_mesh_placement_on_8_devices(dataset):
     """)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-3000:]
+
+
+def test_prompt_tokenized_with_the_unpadded_state(dataset, tmp_path):
+    import sentencepiece
+
+    from openpi_bridge.tokenizer import PaligemmaTokenizer
+
+    words = "do the plug insertion board wiping Task State Action".split()
+    sentences = [f"Task: do the {words[i % 5]} {words[(i + 2) % 5]}, State: {i % 256} {(7 * i) % 256};\nAction: " for i in range(300)]
+    prefix = tmp_path / "spm"
+    sentencepiece.SentencePieceTrainer.train(
+        sentence_iterator=iter(sentences), model_prefix=str(prefix), vocab_size=400, model_type="bpe", byte_fallback=True,
+        character_coverage=1.0, normalization_rule_name="identity", remove_extra_whitespaces=False,
+        pad_id=0, eos_id=1, bos_id=2, unk_id=3, minloglevel=2)
+    tok = PaligemmaTokenizer(prefix.with_suffix(".model"), max_len=64)
+    with _loader(dataset, with_images=False, tokenizer=tok.tokenize) as loader:
+        batch = next(loader)
+        e, t = loader.index[loader.batch_indices(0, 0)[0]]
+        state = batch["state"][0]
+    assert batch["tokenized_prompt"].shape == (8, 64) and batch["tokenized_prompt"].dtype == np.int32
+    # openpi tokenizes the normalized state before padding it to the action dimension: 7 joints, not 10.
+    want, mask = tok.tokenize(dataset.episode("train", int(e)).language_instruction, state[:7])
+    np.testing.assert_array_equal(batch["tokenized_prompt"][0], want)
+    np.testing.assert_array_equal(batch["tokenized_prompt_mask"][0], mask)
