@@ -100,6 +100,7 @@ class SimEnv:
         self._renderer = mujoco.Renderer(m, config.image_size, config.image_size) if config.render else None
         self._sensors: NoisySensors | None = None
         self._monitor = None
+        self._filtered: dict[str, np.ndarray] | None = None
         self.episode: EpisodeInfo | None = None
         self.params: Any = None
         self.steps = 0
@@ -130,6 +131,7 @@ class SimEnv:
             d.ctrl[arm.stop] = 0.0  # grippers hold their tools closed
         mujoco.mj_forward(m, d)
         self._monitor = self.task.monitor(m, self.params)
+        self._filtered = None
         self.steps = 0
         self.episode = EpisodeInfo(self.task.name, int(seed), self.task.instruction(self.params), perception)
         return self.observation()
@@ -145,9 +147,14 @@ class SimEnv:
             raise ValueError(f"action: non-finite values in channels {bad}")
         m, d = self.model, self.data
         d.ctrl[:] = np.clip(action, self._ctrl_range[:, 0], self._ctrl_range[:, 1])
+        ft_sum = np.zeros(len(self._ft))
+        effort_sum = np.zeros(len(self._dadr))
         for _ in range(SUBSTEPS):
             mujoco.mj_step(m, d)
             self._monitor.update(m, d)
+            ft_sum += d.sensordata[self._ft]
+            effort_sum += d.qfrc_actuator[self._dadr]
+        self._filtered = {"ft": ft_sum / SUBSTEPS, "joint_effort": effort_sum / SUBSTEPS}
         status = self._monitor.end_control_step(m, d)
         self.steps += 1
         terminated = status.success or status.failure is not None
@@ -157,12 +164,19 @@ class SimEnv:
 
     # -- readings ------------------------------------------------------------------------------
     def true_readings(self) -> dict[str, np.ndarray]:
-        """Noise-free F/T, joint state and effort (float64), for tests and diagnostics."""
+        """Noise-free F/T, joint state and effort (float64), for tests and diagnostics.
+
+        F/T and effort are the means over the last control period's physics substeps (a box
+        anti-aliasing filter, as a kHz sensor logged at 30 Hz would be): instantaneous values at the end
+        of a step alias the kHz chatter of stiff contacts. Joint state is the end-of-step value.
+        """
         d = self.data
+        if self._filtered is None:  # right after reset: nothing to average yet
+            self._filtered = {"ft": d.sensordata[self._ft].copy(), "joint_effort": d.qfrc_actuator[self._dadr].copy()}
         return {
-            "ft": d.sensordata[self._ft].copy(),
+            "ft": self._filtered["ft"].copy(),
             "joint_state": d.qpos[self._qadr].copy(),
-            "joint_effort": d.qfrc_actuator[self._dadr].copy(),
+            "joint_effort": self._filtered["joint_effort"].copy(),
         }
 
     def observation(self) -> dict[str, np.ndarray]:

@@ -126,7 +126,138 @@ class PlugInsertionScript(ScriptedPolicy):
                 self.phase = "seated"
 
 
-_SCRIPTS: dict[str, type[ScriptedPolicy]] = {"plug_insertion": PlugInsertionScript}
+class BoardWipingScript(ScriptedPolicy):
+    """Each arm (in parallel): hover over its mark, touch down, scrub back and forth across the mark
+    while holding the normal force mid-band, lift. Blind: the same strokes at the nominal board height."""
+
+    hover: float = 0.035  # m above the nominal board
+    descend_speed: float = 0.02
+    touch_force: float = 2.0
+    wipe_force: float = 8.0  # N, inside the clearing band
+    stroke: float = 0.015  # m, half-amplitude of the scrub along x
+    period: float = 1.0  # s per back-and-forth
+    scrub_time: float = 2.5  # s
+    blind_push: float = 0.003  # m below the nominal surface
+
+    def begin(self, observation):
+        self.phase = "wiping"
+        self.arm_phase = {"left": "approach", "right": "approach"}
+        self.settle = {"left": 0, "right": 0}
+        self.scrub_t = {"left": 0, "right": 0}
+
+    def control(self, obs):
+        for i, side in enumerate(("left", "right")):
+            self._arm(obs, side, self.perception.marks_xy[i])
+        if all(p == "done" for p in self.arm_phase.values()):
+            self.phase = "done"
+
+    def _arm(self, obs, side, mark_xy):
+        p, c, phase = self.perception, self.cmd, self.arm_phase[side]
+        if phase == "approach":
+            if c.move_towards(side, np.array([*mark_xy, p.board_top + self.hover]), 0.12, DT) == 0.0:
+                self.settle[side] += 1
+                if self.settle[side] >= 8:
+                    if self.force_feedback:
+                        c.tare(obs, (side,))
+                    self.arm_phase[side] = "descend"
+        elif phase == "descend":
+            if not self.force_feedback:
+                surface = np.array([*mark_xy, p.board_top - self.blind_push])
+                if c.move_towards(side, surface, self.descend_speed, DT) == 0.0:
+                    self.arm_phase[side] = "scrub"
+            elif c.contact_force(side, obs)[2] > self.touch_force:
+                self.arm_phase[side] = "scrub"
+            else:
+                c.pos[side][2] -= self.descend_speed * DT
+        elif phase == "scrub":
+            k = self.scrub_t[side]
+            self.scrub_t[side] += 1
+            offset = self.stroke * np.sin(2 * np.pi * k * DT / self.period)
+            c.pos[side][:2] = mark_xy + np.array([offset, 0.0])
+            if self.force_feedback:
+                self.regulate_normal_force(side, c.contact_force(side, obs)[2], self.wipe_force)
+            if k * DT >= self.scrub_time:
+                self.arm_phase[side] = "lift"
+        elif phase == "lift":
+            if c.move_towards(side, np.array([*mark_xy, p.board_top + self.hover]), 0.05, DT) == 0.0:
+                self.arm_phase[side] = "done"
+
+
+class PressFitScript(ScriptedPolicy):
+    """Stage 1: hover, touch down, let the rim's lateral push centre the shaft, slide in under a light
+    push (below any press-fit force) until the shoulder lands on the bushing. Stage 2: ramp the push
+    until the bushing breaks loose, keep it just above that while the bushing moves, and stop pushing
+    once it has travelled its nominal stroke and stalled (the seat). Blind: one position-controlled
+    stroke to the nominal seated height plus a fixed overdrive."""
+
+    hover: float = 0.03  # m above the nominal bushing top
+    descend_speed: float = 0.02
+    touch_force: float = 2.5
+    align_force: float = 5.0  # N, below the lightest press-fit: stage 1 never moves the bushing
+    ramp_rate: float = 15.0  # N/s while looking for breakaway
+    press_margin: float = 3.0  # N above the breakaway push while the bushing moves
+    max_press: float = 38.0  # N, under the force limit
+    hold_force: float = 4.0
+    lateral_gain: float = 4e-5
+    blind_overdrive: float = 0.008  # m past the nominal seated height
+
+    def begin(self, observation):
+        self.phase = "approach"
+        self.settle = 0
+        self.tip_history: list[float] = []
+        self.push = self.align_force
+        self.press_start = np.nan
+
+    def control(self, obs):
+        p, c, side = self.perception, self.cmd, "right"
+        top = p.housing_top + p.protrusion  # nominal bushing top before pressing
+        if self.phase == "approach":
+            if c.move_towards(side, np.array([*p.housing_xy, top + self.hover]), 0.12, DT) == 0.0:
+                self.settle += 1
+                if self.settle >= 8:
+                    if self.force_feedback:
+                        c.tare(obs)
+                    self.phase = "descend"
+            return
+        if not self.force_feedback:  # blind: straight to the nominal seat plus overdrive
+            seat = np.array([*p.housing_xy, p.housing_top - p.shaft_length - self.blind_overdrive])
+            c.move_towards(side, seat, self.descend_speed, DT)
+            return
+        f = c.contact_force(side, obs)
+        tip_z = float(c.measured_tcp(side, obs)[0][2])
+        self.tip_history.append(tip_z)
+        recent = self.tip_history[-5:]
+        stalled = len(recent) == 5 and max(recent) - min(recent) < 2e-4
+        if self.phase == "descend":
+            if f[2] > self.touch_force:
+                self.phase = "align"
+            else:
+                c.pos[side][2] -= self.descend_speed * DT
+            return
+        c.pos[side][:2] += np.clip(self.lateral_gain * f[:2], -3e-4, 3e-4)
+        if self.phase == "align":
+            self.regulate_normal_force(side, f[2], self.align_force)
+            if stalled and abs(f[2] - self.align_force) < 1.5 and np.linalg.norm(f[:2]) < 1.5:
+                self.phase, self.press_start = "press", tip_z
+        elif self.phase == "press":
+            moving = len(recent) == 5 and recent[0] - recent[-1] > 1e-3
+            travelled = self.press_start - tip_z
+            if moving:
+                self.push = min(self.push, f[2] + self.press_margin)
+            else:
+                self.push = min(self.push + self.ramp_rate * DT, self.max_press)
+            self.regulate_normal_force(side, f[2], self.push)
+            if travelled > p.protrusion - 0.0015 and stalled:
+                self.phase = "seated"
+        elif self.phase == "seated":
+            self.regulate_normal_force(side, f[2], self.hold_force)
+
+
+_SCRIPTS: dict[str, type[ScriptedPolicy]] = {
+    "plug_insertion": PlugInsertionScript,
+    "board_wiping": BoardWipingScript,
+    "press_fit_assembly": PressFitScript,
+}
 POLICY_KINDS: tuple[str, ...] = ("scripted", "blind")
 
 

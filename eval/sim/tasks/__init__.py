@@ -10,13 +10,15 @@ from __future__ import annotations
 import difflib
 
 from psr_eval.sim.tasks.base import Monitor, Status, Task
+from psr_eval.sim.tasks.board_wiping import BoardWiping
 from psr_eval.sim.tasks.plug_insertion import PlugInsertion
+from psr_eval.sim.tasks.press_fit_assembly import PressFitAssembly
 
 __all__ = ["TASK_NAMES", "Monitor", "Status", "Task", "get_task"]
 
 
 def _presets() -> dict[str, Task]:
-    tasks: list[Task] = [PlugInsertion()]
+    tasks: list[Task] = [PlugInsertion(), BoardWiping(), PressFitAssembly()]
     by_name = {t.name: t for t in tasks}
     assert len(by_name) == len(tasks), "duplicate task names"
     return by_name

@@ -23,6 +23,7 @@ from typing import Any
 
 import mujoco
 import numpy as np
+from psr_eval.sim.mjcf import mat_to_quat, rot_xyz, vec
 from psr_eval.sim.scene import TaskScene
 
 TOOL_DOWN = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
@@ -103,6 +104,32 @@ def polygon_ring_xml(
             f'<geom name="{name}_{i}" class="{cls}" type="box" pos="{r * np.cos(ang):.6f} {r * np.sin(ang):.6f} '
             f'{top - depth / 2:.6f}" size="{thickness / 2:.6f} {half_chord:.6f} {depth / 2:.6f}" '
             f'euler="0 0 {ang:.6f}" rgba="{rgba}"/>'
+        )
+    return "\n".join(lines)
+
+
+def chamfer_ring_xml(
+    *, name: str, cls: str, inner_radius: float, chamfer: float, thickness: float, sides: int, rgba: str
+) -> str:
+    """A 45-degree lead-in cone of `sides` tilted boxes: from `inner_radius` at depth `chamfer` below the
+    top (z = 0) out to `inner_radius + chamfer` at the top. Pair it with a `polygon_ring_xml` whose top is
+    at -chamfer.
+
+    Box i is rotated Rz(2 pi i / sides) Ry(45 deg): its local x then points radially out and down (the
+    outward normal of the cone face), its local z up the slope; its inner face is the cone's chord.
+    """
+    half_slope = chamfer * np.sqrt(0.5)
+    half_chord = (inner_radius + chamfer + thickness) * np.tan(np.pi / sides) + 1e-4
+    off = thickness / 2 * np.sqrt(0.5)
+    lines = []
+    for i in range(sides):
+        ang = 2 * np.pi * i / sides
+        r = inner_radius + chamfer / 2 + off
+        quat = mat_to_quat(rot_xyz(0.0, 0.0, ang) @ rot_xyz(0.0, np.pi / 4, 0.0))
+        lines.append(
+            f'<geom name="{name}_{i}" class="{cls}" type="box" pos="{r * np.cos(ang):.6f} {r * np.sin(ang):.6f} '
+            f'{-chamfer / 2 - off:.6f}" size="{thickness / 2:.6f} {half_chord:.6f} {half_slope:.6f}" '
+            f'quat="{vec(quat)}" rgba="{rgba}"/>'
         )
     return "\n".join(lines)
 

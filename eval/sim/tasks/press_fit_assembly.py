@@ -1,0 +1,222 @@
+"""`press_fit_assembly`: a two-stage assembly: align a pin with a bushing's bore, then press the bushing
+into its housing until it seats.
+
+Stands in for the paper's LEGO and Three-Way Interlocking Joint Assembly (Sec. IV: "require every stage
+to succeed"). The right hand holds a stepped pin: a 6 mm-radius round-tipped shaft, 18 mm long, below a
+12 mm-radius shoulder. The bushing sits in the housing's bore on a vertical slide, protruding 12 mm;
+its bore is 0.4 mm wider than the shaft (radial), with a 3 mm 45-degree lead-in chamfer. Its press-fit is a Coulomb friction on the slide
+(`frictionloss`, with `solimpfriction` at 0.9999 so that it is Coulomb-like: below the press-fit force
+the bushing creeps < 0.1 mm/s, MuJoCo's default soft friction lets it flow like a damper): the bushing
+does not move until the push exceeds it, then moves at that force until it hits its seat (the slide's
+lower limit).
+
+Stage 1 (align): the shaft is inside the bushing's bore, at least `insert_depth` deep.
+Stage 2 (press): the bushing is within `seat_tolerance` of its seat, while stage 1 holds (pressing the
+bushing down with the shaft's tip on its rim, unaligned, does not count).
+Success: both stages hold for `hold_steps` consecutive control steps, and the contact force on the pin
+(mean per 33 ms control step, as in `plug_insertion`) never exceeded `force_limit`.
+
+Randomization (by seed): housing height +/-10 mm and the press-fit force 12-28 N in every trial; the
+housing's x/y follows the paper's schedule within every block of 20 seeds: seeds 0-9 at the nominal
+place, 10-19 anywhere in a 10 x 12 cm area. The camera-level estimate knows x/y to ~1.5 mm, the height
+and the press-fit force not at all (nominal height; no force), so a position-only press either stalls
+before the seat or slams into it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import mujoco
+import numpy as np
+from psr_eval.sim.robot import ToolSpec
+from psr_eval.sim.scene import TaskScene
+from psr_eval.sim.tasks.base import (
+    Monitor,
+    Status,
+    Task,
+    chamfer_ring_xml,
+    clipped_normal,
+    polygon_ring_xml,
+    sensor_slice,
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class PressFitParams:
+    housing_xy: tuple[float, float]
+    housing_top: float  # height of the housing's top face (the bushing's top when seated)
+    press_force: float  # N, the bushing's press-fit (slide friction)
+
+
+@dataclasses.dataclass(frozen=True)
+class PressFitPerception:
+    housing_xy: np.ndarray  # float64[2], estimate with a few mm of error
+    housing_top: float  # nominal
+    protrusion: float  # bushing top above the housing top before pressing (= the travel to the seat)
+    shaft_length: float  # pin tip below the shoulder
+    bore_radius: float
+    force_limit: float
+
+
+@dataclasses.dataclass(frozen=True)
+class PressFitAssembly(Task):
+    name: str = "press_fit_assembly"
+    max_steps: int = 330  # 11 s
+    shaft_radius: float = 0.006
+    shaft_length: float = 0.018
+    shoulder_radius: float = 0.012
+    clearance: float = 0.0004  # radial, shaft in bushing bore
+    bushing_height: float = 0.02
+    chamfer: float = 0.003  # 45-degree lead-in at the top of the bushing's bore
+    travel: float = 0.012  # bushing protrusion = travel to the seat
+    nominal_xy: tuple[float, float] = (0.08, -0.2)
+    x_range: tuple[float, float] = (0.03, 0.13)
+    y_range: tuple[float, float] = (-0.26, -0.14)
+    nominal_top: float = 0.04
+    height_range: float = 0.01
+    press_force_range: tuple[float, float] = (12.0, 28.0)
+    perception_std: float = 0.0015
+    perception_clip: float = 0.004
+    force_limit: float = 45.0
+    insert_depth: float = 0.015  # stage 1: shaft this deep in the bore
+    seat_tolerance: float = 0.0005
+    hold_steps: int = 15
+
+    @property
+    def bore_radius(self) -> float:
+        return self.shaft_radius + self.clearance
+
+    def scene(self) -> TaskScene:
+        r, length, shoulder = self.shaft_radius, self.shaft_length, 0.108
+        pin = ToolSpec(
+            geoms=(
+                f'<geom name="{{side}}_shoulder" class="tool" type="cylinder" fromto="0.1 0 0 {shoulder:g} 0 0" '
+                f'size="{self.shoulder_radius:g}" mass="0.03" rgba="0.55 0.58 0.62 1"/>'
+                f'<geom name="{{side}}_shaft" class="tool" type="capsule" fromto="{shoulder:g} 0 0 {shoulder + length - r:g} 0 0" '
+                f'size="{r:g}" mass="0.01" rgba="0.8 0.82 0.85 1"/>'
+            ),
+            tcp=shoulder + length,
+        )
+        wall, lead = 0.007, self.chamfer
+        bushing = "\n".join(
+            [
+                polygon_ring_xml(
+                    name="bushing_wall", cls="moving", inner_radius=self.bore_radius, thickness=wall,
+                    depth=self.bushing_height - lead, sides=16, rgba="0.85 0.55 0.15 1", top=-lead,
+                ),
+                chamfer_ring_xml(
+                    name="bushing_lead", cls="moving", inner_radius=self.bore_radius, chamfer=lead, thickness=0.003,
+                    sides=16, rgba="0.85 0.55 0.15 1",
+                ),
+                polygon_ring_xml(
+                    name="bushing_face", cls="moving", inner_radius=self.bore_radius + lead + 0.001,
+                    thickness=wall - lead - 0.001, depth=lead, sides=16, rgba="0.85 0.55 0.15 1",
+                ),
+            ]
+        )
+        housing_ring = polygon_ring_xml(
+            name="housing_wall", cls="scene", inner_radius=self.bore_radius + wall + 0.002, thickness=0.02,
+            depth=0.04, sides=16, rgba="0.3 0.34 0.42 1",
+        )
+        worldbody = f"""
+    <body name="housing" mocap="true" pos="{self.nominal_xy[0]:g} {self.nominal_xy[1]:g} {self.nominal_top:g}">
+      {housing_ring}
+      <geom class="visual" type="box" pos="0 0 -0.1" size="0.03 0.03 0.06" rgba="0.4 0.42 0.45 1"/>
+      <body name="bushing" pos="0 0 {self.travel:g}">
+        <joint name="bushing_slide" type="slide" axis="0 0 1" range="{-self.travel:g} 0" frictionloss="20"
+               damping="5" armature="0.02" solreffriction="0.004 1" solimpfriction="0.9999 0.9999 0.001"
+               solreflimit="0.004 1"/>
+        {bushing}
+        <geom class="visual" type="cylinder" pos="0 0 {-self.bushing_height - 0.002:g}" size="0.012 0.002" mass="0.05"
+              rgba="0.85 0.55 0.15 1"/>
+      </body>
+    </body>"""
+        sensors = (
+            '<contact name="pin_bushing" body1="bushing" subtree2="right_hand" data="force" reduce="netforce"/>\n    '
+            '<contact name="pin_housing" body1="housing" subtree2="right_hand" data="force" reduce="netforce"/>'
+        )
+        return TaskScene(tools={"left": None, "right": pin}, worldbody=worldbody, sensors=sensors)
+
+    def sample(self, seed: int) -> PressFitParams:
+        rng = np.random.default_rng([seed, 0])
+        x, y = float(rng.uniform(*self.x_range)), float(rng.uniform(*self.y_range))
+        if seed % 20 < 10:  # the first half of each block of 20 keeps the housing's place fixed
+            x, y = self.nominal_xy
+        return PressFitParams(
+            housing_xy=(x, y),
+            housing_top=float(self.nominal_top + rng.uniform(-self.height_range, self.height_range)),
+            press_force=float(rng.uniform(*self.press_force_range)),
+        )
+
+    def instruction(self, params: PressFitParams) -> str:
+        del params
+        return "align the pin with the bushing and press the bushing until it is seated"
+
+    def perceive(self, params: PressFitParams, rng: np.random.Generator) -> PressFitPerception:
+        est = np.asarray(params.housing_xy) + clipped_normal(rng, self.perception_std, self.perception_clip, 2)
+        return PressFitPerception(
+            housing_xy=est,
+            housing_top=self.nominal_top,
+            protrusion=self.travel,
+            shaft_length=self.shaft_length,
+            bore_radius=self.bore_radius,
+            force_limit=self.force_limit,
+        )
+
+    def apply(self, model: mujoco.MjModel, data: mujoco.MjData, params: PressFitParams) -> None:
+        mocap = model.body("housing").mocapid[0]
+        data.mocap_pos[mocap] = (*params.housing_xy, params.housing_top)
+        data.mocap_quat[mocap] = (1.0, 0.0, 0.0, 0.0)
+        model.dof_frictionloss[model.joint("bushing_slide").dofadr[0]] = params.press_force
+
+    def initial_tcp(self, params: PressFitParams, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        del params
+        right = np.array([0.0, -0.20, 0.17]) + rng.uniform(-1, 1, 3) * np.array([0.03, 0.03, 0.02])
+        left = np.array([-0.02, 0.22, 0.15]) + rng.uniform(-1, 1, 3) * 0.01
+        return {"left": left, "right": right}
+
+    def monitor(self, model: mujoco.MjModel, params: PressFitParams) -> Monitor:
+        return _PressFitMonitor(self, model, params)
+
+
+class _PressFitMonitor(Monitor):
+    def __init__(self, task: PressFitAssembly, model: mujoco.MjModel, params: PressFitParams):
+        self.task, self.params = task, params
+        self.forces = [sensor_slice(model, "pin_bushing"), sensor_slice(model, "pin_housing")]
+        self.slide = model.jnt_qposadr[model.joint("bushing_slide").id]
+        self.tcp = model.site("right_tcp").id
+        self.bushing = model.body("bushing").id
+        self.peak = 0.0
+        self._force_sum = 0.0
+        self._substeps = 0
+        self.held = 0
+        self.stage1_ever = False
+
+    def update(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        self._force_sum += float(np.linalg.norm(sum(data.sensordata[s] for s in self.forces)))
+        self._substeps += 1
+
+    def end_control_step(self, model: mujoco.MjModel, data: mujoco.MjData) -> Status:
+        t = self.task
+        self.peak = max(self.peak, self._force_sum / max(self._substeps, 1))
+        self._force_sum, self._substeps = 0.0, 0
+        tip = data.site_xpos[self.tcp]
+        bushing_top = float(data.xpos[self.bushing][2])
+        depth = bushing_top - float(tip[2])
+        radial = float(np.linalg.norm(tip[:2] - np.asarray(self.params.housing_xy)))
+        aligned = depth >= t.insert_depth and radial < t.bore_radius
+        self.stage1_ever |= aligned
+        press = -float(data.qpos[self.slide])  # 0 at the start, travel when seated
+        seated = press >= t.travel - t.seat_tolerance
+        self.held = self.held + 1 if aligned and seated else 0
+        failure = f"peak force {self.peak:.1f} N > limit {t.force_limit:g} N" if self.peak > t.force_limit else None
+        metrics = {
+            "peak_force": self.peak,
+            "stage_align": float(aligned),
+            "stage_press": float(seated),
+            "press_travel": press,
+            "insert_depth": depth,
+            "radial_error": radial,
+        }
+        return Status(success=failure is None and self.held >= t.hold_steps, failure=failure, metrics=metrics)
