@@ -182,3 +182,22 @@ def test_foreign_tfrecord_needs_tensorflow(tmp_path):
         next(read_dataset(tmp_path))
     with pytest.raises(DatasetError, match="not a dataset directory"):
         RLDSDataset(tmp_path / "nowhere")
+
+
+def test_tfrecord_round_trip_with_tensorflow(tmp_path):
+    # Runs only where the optional `tf` extra is installed (pip install 'psr-jax[tf]').
+    pytest.importorskip("tensorflow")
+    eps = _episodes()[:4]
+    write_dataset(tmp_path / "ds", eps, name="x", heldout_fraction=0.25, file_format="tfrecord")
+    assert any(".tfrecord" in n for n in os.listdir(tmp_path / "ds"))
+    with pytest.raises(DatasetError, match="no random access"):
+        RLDSDataset(tmp_path / "ds")
+    back = list(read_dataset(tmp_path / "ds"))
+    assert [e.seed for e in back] == [0, 2, 3, 1]  # episode 1 of 4 held out (round(2 x 0.25) = 1)
+    for ep in back:
+        raw = eps[ep.seed]
+        np.testing.assert_array_equal(ep.ft, raw.ft)
+        np.testing.assert_array_equal(ep.images["base_0_rgb"], raw.images["base_0_rgb"])
+        assert ep.language_instruction == raw.language_instruction and ep.success == raw.success
+    renamed = list(read_dataset(tmp_path / "ds", "heldout", rename={"joint_effort": "joint_state", "joint_state": "joint_effort"}))
+    np.testing.assert_array_equal(renamed[0].joint_effort, eps[1].joint_state)

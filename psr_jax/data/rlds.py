@@ -428,7 +428,8 @@ class RLDSDataset:
         self.spec = EpisodeSpec(cameras=tuple(s["cameras"]), ft_channels=s["ft_channels"], joint_dim=s["joint_dim"],
                                 effort_channels=s["effort_channels"], action_dim=s["action_dim"], image_size=tuple(s["image_size"]))
         if self.manifest["file_format"] != "array_record":
-            _require_tensorflow("read tfrecord datasets")
+            raise DatasetError(f"{self.path} is stored as {self.manifest['file_format']}, which has no random access; "
+                               "read it with read_dataset() (needs TensorFlow) or rewrite it as array_record")
         self._builder = tfds.builder_from_directory(self.path)
         self._sources: dict[str, Any] = {}
 
@@ -478,31 +479,49 @@ class RLDSDataset:
         return load_norm_stats(self.path / rel)
 
 
-def read_dataset(path: str | os.PathLike, split: str | None = None) -> Iterator[Episode]:
+def read_dataset(path: str | os.PathLike, split: str | None = None, *,
+                 rename: Mapping[str, str] | None = None) -> Iterator[Episode]:
     """Episodes of a dataset directory: one written by `write_dataset`, or any RLDS tfds builder directory.
 
-    A foreign tfrecord RLDS dataset (Open-X, DROID) is read through tf.data and needs TensorFlow (the `tf`
-    extra); its steps must carry the keys of `episode.py` (`observation/{cameras, ft, joint_state,
-    joint_effort}`, `action`, ...), otherwise the error names the missing key.
+    tfrecord datasets (ours written with file_format="tfrecord", or foreign ones such as Open-X and
+    DROID) are read through tf.data and need TensorFlow (the `tf` extra). Their steps must carry the keys
+    of `episode.py`; `rename` maps our observation keys to a foreign dataset's (e.g.
+    {"base_0_rgb": "image", "joint_state": "state"}); a key still missing is an error naming it.
     """
     p = pathlib.Path(path)
-    if (p / MANIFEST).is_file():
+    manifest = json.loads((p / MANIFEST).read_text()) if (p / MANIFEST).is_file() else None
+    if manifest is not None and manifest.get("file_format") == "array_record" and not rename:
         yield from RLDSDataset(p).episodes(split)
         return
     info = p / "dataset_info.json"
     if not info.is_file():
         raise DatasetError(f"{p}: not a dataset directory (neither {MANIFEST} nor dataset_info.json)")
-    import tensorflow_datasets as tfds
-
     fmt = json.loads(info.read_text()).get("fileFormat", "tfrecord")
     if fmt != "array_record":
         _require_tensorflow("read tfrecord datasets")
+    import tensorflow_datasets as tfds
+
     builder = tfds.builder_from_directory(p)
-    for s in (split,) if split else tuple(builder.info.splits):
+    splits = (split,) if split else tuple(s for s in SPLITS if s in builder.info.splits) or tuple(builder.info.splits)
+    for s in splits:
         if fmt == "array_record":
             src = builder.as_data_source(split=s)
-            for i in range(len(src)):
-                yield episode_from_record(src[i], name=f"{s}[{i}]")
+            records: Iterable[Any] = (src[i] for i in range(len(src)))
         else:
-            for i, rec in enumerate(tfds.as_numpy(builder.as_dataset(split=s))):
-                yield episode_from_record(rec, name=f"{s}[{i}]")
+            records = tfds.as_numpy(builder.as_dataset(split=s, shuffle_files=False))
+        for i, rec in enumerate(records):
+            yield episode_from_record(_renamed(rec, rename), name=f"{s}[{i}]")
+
+
+def _renamed(record: Mapping[str, Any], rename: Mapping[str, str] | None) -> Mapping[str, Any]:
+    if not rename:
+        return record
+    steps = record["steps"]
+    rows = [steps[j] for j in range(len(steps))] if hasattr(steps, "__getitem__") else list(steps)
+    renamed = []
+    for row in rows:
+        obs = row["observation"]
+        out = {k: v for k, v in obs.items() if k not in set(rename.values())}
+        out |= {ours: obs[theirs] for ours, theirs in rename.items() if theirs in obs}  # all at once: swaps work
+        renamed.append({**row, "observation": out})
+    return {**record, "steps": renamed}
