@@ -432,6 +432,7 @@ class RLDSDataset:
                                "read it with read_dataset() (needs TensorFlow) or rewrite it as array_record")
         self._builder = tfds.builder_from_directory(self.path)
         self._sources: dict[str, Any] = {}
+        self._entries: dict[str, list[dict[str, Any]]] = {}
 
     @property
     def splits(self) -> tuple[str, ...]:
@@ -442,8 +443,11 @@ class RLDSDataset:
         return tuple(sorted({e["task"] for e in self.manifest["episodes"]}))
 
     def entries(self, split: str) -> list[dict[str, Any]]:
+        """The manifest rows of a split, in index order (task, seed, success, num_steps, name)."""
         self._check_split(split)
-        return [e for e in self.manifest["episodes"] if e["split"] == split]
+        if split not in self._entries:
+            self._entries[split] = [e for e in self.manifest["episodes"] if e["split"] == split]
+        return self._entries[split]
 
     def _check_split(self, split: str) -> None:
         if split not in SPLITS:
