@@ -173,3 +173,13 @@ def test_prompt_tokenized_with_the_unpadded_state(dataset, tmp_path):
     want, mask = tok.tokenize(dataset.episode("train", int(e)).language_instruction, state[:7])
     np.testing.assert_array_equal(batch["tokenized_prompt"][0], want)
     np.testing.assert_array_equal(batch["tokenized_prompt_mask"][0], mask)
+
+
+def test_error_in_the_prefetch_thread_reaches_the_consumer(dataset):
+    def tokenizer(prompt, state):
+        raise ValueError(f"prompt too long: {prompt!r}")
+
+    with _loader(dataset, with_images=False, tokenizer=tokenizer) as loader:
+        with pytest.raises(ValueError, match="prompt too long: 'do the "):
+            next(loader)
+        assert loader.state()["batch"] == 0  # nothing was consumed
