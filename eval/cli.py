@@ -15,6 +15,7 @@ _SUBCOMMANDS: tuple[tuple[str, str], ...] = (
     ("parity", "openpi_bridge.parity"),
     ("params", "psr_jax.params_cli"),
     ("data", "psr_jax.data.stats_cli"),
+    ("sim", "psr_eval.sim.cli"),
 )
 
 

@@ -86,9 +86,9 @@ class RobotConfig:
     gripper_kv: float = 20.0
     gripper_force_limit: float = 30.0
     gripper_max_opening: float = 0.04
-    head_camera_pos: tuple[float, float, float] = (-0.50, 0.0, 0.78)
-    head_camera_target: tuple[float, float, float] = (0.10, 0.0, 0.0)
-    head_camera_fovy: float = 55.0
+    head_camera_pos: tuple[float, float, float] = (-0.42, 0.0, 0.74)
+    head_camera_target: tuple[float, float, float] = (0.12, 0.0, 0.0)
+    head_camera_fovy: float = 50.0
     wrist_camera_pos: tuple[float, float, float] = (0.02, 0.0, -0.075)  # hand frame
     wrist_camera_target: tuple[float, float, float] = (0.22, 0.0, 0.0)  # hand frame
     wrist_camera_fovy: float = 70.0

@@ -1,8 +1,10 @@
 """Assemble the full MJCF model: physics options, lighting, table, robot and one task's objects.
 
-Rendering: shadows are off everywhere (`castshadow="false"`, `shadowsize="0"`) and there is no
+Rendering (software OpenGL, llvmpipe, on these CPUs): shadows are off everywhere (`castshadow="false"`, `shadowsize="0"`) and there is no
 offscreen multisampling (`offsamples="0"`); one shadow-casting light costs ~6x in frame rate on these
-CPUs (../shared/design/STACK.md, "Simulation on these CPUs").
+CPUs (../shared/design/STACK.md, "Simulation on these CPUs"). There are no textures, and collision-only
+geometry (the many boxes that make up round holes) is in group 3, which the cameras do not draw: frame
+time grows with the number of drawn geoms.
 
 Time: a 1/600 s physics step with 20 substeps per control step gives exactly 30 Hz control.
 
@@ -68,17 +70,11 @@ def build_mjcf(robot: RobotConfig, scene: TaskScene, *, offscreen_size: int = 64
     {robot_defaults_xml(robot)}
     {scene.defaults}
   </default>
-  <asset>
-    <texture name="floor" type="2d" builtin="checker" rgb1="0.42 0.42 0.45" rgb2="0.36 0.36 0.39" width="64" height="64"/>
-    <material name="floor" texture="floor" texrepeat="6 6"/>
-    <texture name="wood" type="2d" builtin="flat" rgb1="0.62 0.50 0.36" width="16" height="16"/>
-    <material name="table" texture="wood"/>
-  </asset>
   <worldbody>
     <light name="key" pos="0.2 -0.4 1.6" dir="-0.1 0.25 -1" castshadow="false" diffuse="0.6 0.6 0.6"/>
     <light name="fill" pos="-0.4 0.6 1.2" dir="0.3 -0.4 -1" castshadow="false" diffuse="0.3 0.3 0.3"/>
-    <geom name="floor" class="visual" type="plane" pos="0 0 -0.75" size="2 2 0.1" material="floor"/>
-    <geom name="table" class="scene" type="box" pos="0.08 0 -0.02" size="0.42 0.6 0.02" material="table"/>
+    <geom name="floor" class="visual" type="plane" pos="0 0 -0.75" size="2 2 0.1" rgba="0.4 0.4 0.43 1"/>
+    <geom name="table" class="scene" type="box" pos="0.08 0 -0.02" size="0.42 0.6 0.02" rgba="0.62 0.5 0.36 1"/>
     {robot_worldbody_xml(robot, scene.tools)}
     {scene.worldbody}
   </worldbody>

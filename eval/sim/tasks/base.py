@@ -86,9 +86,12 @@ def sensor_slice(model: mujoco.MjModel, name: str) -> slice:
 
 
 def polygon_ring_xml(
-    *, name: str, cls: str, inner_radius: float, thickness: float, depth: float, sides: int, rgba: str, top: float = 0.0
+    *, name: str, cls: str, inner_radius: float, thickness: float, depth: float, sides: int, top: float = 0.0
 ) -> str:
     """A ring (hole) of `sides` boxes whose inner faces are at `inner_radius` from the axis.
+
+    The boxes are collision geometry only (group 3, which the cameras do not draw): the software
+    renderer's cost grows with the number of geoms, so each task draws a few visual stand-ins instead.
 
     MuJoCo collides convex shapes only, so a round hole is built from boxes: box i is centred at
     angle 2 pi i / sides, its inner face a chord of the inscribed circle (the clearance a cylinder sees
@@ -103,13 +106,13 @@ def polygon_ring_xml(
         lines.append(
             f'<geom name="{name}_{i}" class="{cls}" type="box" pos="{r * np.cos(ang):.6f} {r * np.sin(ang):.6f} '
             f'{top - depth / 2:.6f}" size="{thickness / 2:.6f} {half_chord:.6f} {depth / 2:.6f}" '
-            f'euler="0 0 {ang:.6f}" rgba="{rgba}"/>'
+            f'euler="0 0 {ang:.6f}" group="3"/>'
         )
     return "\n".join(lines)
 
 
 def chamfer_ring_xml(
-    *, name: str, cls: str, inner_radius: float, chamfer: float, thickness: float, sides: int, rgba: str
+    *, name: str, cls: str, inner_radius: float, chamfer: float, thickness: float, sides: int
 ) -> str:
     """A 45-degree lead-in cone of `sides` tilted boxes: from `inner_radius` at depth `chamfer` below the
     top (z = 0) out to `inner_radius + chamfer` at the top. Pair it with a `polygon_ring_xml` whose top is
@@ -129,7 +132,7 @@ def chamfer_ring_xml(
         lines.append(
             f'<geom name="{name}_{i}" class="{cls}" type="box" pos="{r * np.cos(ang):.6f} {r * np.sin(ang):.6f} '
             f'{-chamfer / 2 - off:.6f}" size="{thickness / 2:.6f} {half_chord:.6f} {half_slope:.6f}" '
-            f'quat="{vec(quat)}" rgba="{rgba}"/>'
+            f'quat="{vec(quat)}" group="3"/>'
         )
     return "\n".join(lines)
 

@@ -87,26 +87,25 @@ class PlugInsertion(Task):
         frame = "\n".join(
             [
                 f'<geom class="scene" type="box" pos="{sx * (inner + outer) / 2:g} 0 {-frame_h / 2:g}" '
-                f'size="{(outer - inner) / 2:g} {outer:g} {frame_h / 2:g}" rgba="0.25 0.3 0.38 1"/>'
+                f'size="{(outer - inner) / 2:g} {outer:g} {frame_h / 2:g}" group="3"/>'
                 for sx in (-1, 1)
             ]
             + [
                 f'<geom class="scene" type="box" pos="0 {sy * (inner + outer) / 2:g} {-frame_h / 2:g}" '
-                f'size="{inner:g} {(outer - inner) / 2:g} {frame_h / 2:g}" rgba="0.25 0.3 0.38 1"/>'
+                f'size="{inner:g} {(outer - inner) / 2:g} {frame_h / 2:g}" group="3"/>'
                 for sy in (-1, 1)
             ]
         )
-        ring = polygon_ring_xml(
-            name="socket_wall", cls="scene", inner_radius=hr, thickness=wall, depth=depth, sides=16,
-            rgba="0.12 0.14 0.18 1",
-        )
+        ring = polygon_ring_xml(name="socket_wall", cls="scene", inner_radius=hr, thickness=wall, depth=depth, sides=16)
         worldbody = f"""
     <body name="socket" mocap="true" pos="0.08 -0.2 {self.nominal_top:g}">
       {ring}
       {frame}
       <geom name="socket_floor" class="scene" type="box" pos="0 0 {-depth - 0.005:g}" size="{inner:g} {inner:g} 0.005"
-            rgba="0.12 0.14 0.18 1"/>
-      <geom class="visual" type="box" pos="0 0 {-frame_h - 0.06:g}" size="0.022 0.022 0.06" rgba="0.4 0.42 0.45 1"/>
+            group="3"/>
+      <geom class="visual" type="box" pos="0 0 {-(frame_h + 0.12) / 2:g}" size="{outer:g} {outer:g} {(frame_h + 0.12) / 2:g}"
+            rgba="0.25 0.3 0.38 1"/>
+      <geom class="visual" type="cylinder" pos="0 0 0.0003" size="{hr:g} 0.0003" rgba="0.05 0.05 0.07 1"/>
     </body>"""
         sensors = '<contact name="plug_contact" body1="socket" subtree2="right_hand" data="force" reduce="netforce"/>'
         return TaskScene(tools={"left": None, "right": plug}, worldbody=worldbody, sensors=sensors)

@@ -103,33 +103,36 @@ class PressFitAssembly(Task):
             [
                 polygon_ring_xml(
                     name="bushing_wall", cls="moving", inner_radius=self.bore_radius, thickness=wall,
-                    depth=self.bushing_height - lead, sides=16, rgba="0.85 0.55 0.15 1", top=-lead,
+                    depth=self.bushing_height - lead, sides=16, top=-lead,
                 ),
                 chamfer_ring_xml(
                     name="bushing_lead", cls="moving", inner_radius=self.bore_radius, chamfer=lead, thickness=0.003,
-                    sides=16, rgba="0.85 0.55 0.15 1",
+                    sides=16,
                 ),
                 polygon_ring_xml(
                     name="bushing_face", cls="moving", inner_radius=self.bore_radius + lead + 0.001,
-                    thickness=wall - lead - 0.001, depth=lead, sides=16, rgba="0.85 0.55 0.15 1",
+                    thickness=wall - lead - 0.001, depth=lead, sides=16,
                 ),
             ]
         )
         housing_ring = polygon_ring_xml(
             name="housing_wall", cls="scene", inner_radius=self.bore_radius + wall + 0.002, thickness=0.02,
-            depth=0.04, sides=16, rgba="0.3 0.34 0.42 1",
+            depth=0.04, sides=16,
         )
+        outer = self.bore_radius + wall  # the bushing's outer radius
         worldbody = f"""
     <body name="housing" mocap="true" pos="{self.nominal_xy[0]:g} {self.nominal_xy[1]:g} {self.nominal_top:g}">
       {housing_ring}
-      <geom class="visual" type="box" pos="0 0 -0.1" size="0.03 0.03 0.06" rgba="0.4 0.42 0.45 1"/>
+      <geom class="visual" type="box" pos="0 0 -0.08" size="0.034 0.034 0.08" rgba="0.3 0.34 0.42 1"/>
+      <geom class="visual" type="cylinder" pos="0 0 0.0003" size="{outer + 0.002:g} 0.0003" rgba="0.08 0.08 0.1 1"/>
       <body name="bushing" pos="0 0 {self.travel:g}">
         <joint name="bushing_slide" type="slide" axis="0 0 1" range="{-self.travel:g} 0" frictionloss="20"
                damping="5" armature="0.02" solreffriction="0.004 1" solimpfriction="0.9999 0.9999 0.001"
                solreflimit="0.004 1"/>
         {bushing}
-        <geom class="visual" type="cylinder" pos="0 0 {-self.bushing_height - 0.002:g}" size="0.012 0.002" mass="0.05"
-              rgba="0.85 0.55 0.15 1"/>
+        <geom class="visual" type="cylinder" pos="0 0 {-self.bushing_height / 2:g}" size="{outer:g} {self.bushing_height / 2:g}"
+              mass="0.05" rgba="0.85 0.55 0.15 1"/>
+        <geom class="visual" type="cylinder" pos="0 0 0.0003" size="{self.bore_radius + lead:g} 0.0003" rgba="0.25 0.15 0.05 1"/>
       </body>
     </body>"""
         sensors = (
