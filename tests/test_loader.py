@@ -183,3 +183,16 @@ def test_error_in_the_prefetch_thread_reaches_the_consumer(dataset):
         with pytest.raises(ValueError, match="prompt too long: 'do the "):
             next(loader)
         assert loader.state()["batch"] == 0  # nothing was consumed
+
+
+def test_mismatched_norm_stats_file_names_episode_and_key(tmp_path):
+    from openpi_bridge.norm_stats import load_norm_stats, save_norm_stats
+
+    write_dataset(tmp_path / "ds", [synthetic_episode("board_wiping", s, 12) for s in range(3)], name="x", heldout_fraction=0.0)
+    stats_dir = tmp_path / "ds" / "norm_stats" / "board_wiping"
+    stats = load_norm_stats(stats_dir)
+    stats["joint_effort"] = type(stats["ft"])(**{f: getattr(stats["joint_effort"], f)[:5] for f in ("mean", "std", "q01", "q99")})
+    save_norm_stats(stats_dir, stats)  # e.g. stats of another robot copied over
+    with pytest.raises(EpisodeError, match=r"episode 'train\[0\] \(board_wiping, seed 0\)', key 'norm_stats/board_wiping/joint_effort': "
+                                           r"mismatched norm stats: 5 channels, the episode's joint_effort has 7"):
+        _loader(RLDSDataset(tmp_path / "ds"))
