@@ -168,49 +168,50 @@ class GemmaMixture:
     # Parameters
 
     def init(self, rng: jax.Array, param_dtype: Any = jnp.float32) -> Params:
-        """Fresh parameters with openpi's initializers (norm scales and adaRMS modulation start at zero)."""
-        lecun = nn.initializers.lecun_normal
+        """Fresh parameters with openpi's initializers (norm scales and adaRMS modulation start at zero).
+
+        Each stacked weight is drawn in one call with the depth axis as an extra batch axis of its
+        lecun-normal initializer (fans exclude it), so layers are independent draws of openpi's
+        per-layer distribution. (The random stream differs from openpi's `nn.scan` init.)
+        """
         depth = self.depth
-        keys = iter(jax.random.split(rng, 64))
+        keys = iter(jax.random.split(rng, 8 * len(self.configs) + 1))
 
-        def stacked(init_fn, shape):
-            return jax.vmap(lambda k: init_fn(k, shape, param_dtype))(jax.random.split(next(keys), depth))
+        def lecun(shape, in_axis, batch_axis=()):
+            # Per-layer shape `shape`; axis 0 of the drawn array is depth, a batch axis.
+            batch = (0, *(a + 1 for a in batch_axis))
+            init = nn.initializers.lecun_normal(in_axis=in_axis, out_axis=-1, batch_axis=batch)
+            return init(next(keys), (depth, *shape), param_dtype)
 
-        zeros = nn.initializers.zeros
+        def zeros(*shape):
+            return jnp.zeros(shape, param_dtype)
+
         layers: Params = {"attn": {}}
         final: Params = {}
         for i, c in enumerate(self.configs):
             attn = layers["attn"]
             if c.num_kv_heads == c.num_heads:
-                init = lecun(in_axis=-2, out_axis=-1, batch_axis=(0, 1))
-                attn[group_name("qkv_einsum", i)] = {"w": stacked(init, (3, c.num_heads, c.width, c.head_dim))}
+                attn[group_name("qkv_einsum", i)] = {"w": lecun((3, c.num_heads, c.width, c.head_dim), -2, (0, 1))}
             else:
-                init_q = lecun(in_axis=-2, out_axis=-1, batch_axis=(0,))
-                init_kv = lecun(in_axis=-2, out_axis=-1, batch_axis=(0, 1))
-                attn[group_name("q_einsum", i)] = {"w": stacked(init_q, (c.num_heads, c.width, c.head_dim))}
-                attn[group_name("kv_einsum", i)] = {"w": stacked(init_kv, (2, c.num_kv_heads, c.width, c.head_dim))}
-            init_o = lecun(in_axis=(-3, -2), out_axis=-1)
-            attn[group_name("attn_vec_einsum", i)] = {"w": stacked(init_o, (c.num_heads, c.head_dim, c.width))}
+                attn[group_name("q_einsum", i)] = {"w": lecun((c.num_heads, c.width, c.head_dim), -2, (0,))}
+                attn[group_name("kv_einsum", i)] = {"w": lecun((2, c.num_kv_heads, c.width, c.head_dim), -2, (0, 1))}
+            attn[group_name("attn_vec_einsum", i)] = {"w": lecun((c.num_heads, c.head_dim, c.width), (-3, -2))}
             layers[group_name("mlp", i)] = {
-                "gating_einsum": stacked(lecun(in_axis=-2, out_axis=-1, batch_axis=(0,)), (2, c.width, c.mlp_dim)),
-                "linear": stacked(lecun(in_axis=-2, out_axis=-1), (c.mlp_dim, c.width)),
+                "gating_einsum": lecun((2, c.width, c.mlp_dim), -2, (0,)),
+                "linear": lecun((c.mlp_dim, c.width), -2),
             }
             cond_dim = self.adarms_cond_dims[i]
-            for norm in ("pre_attention_norm", "pre_ffw_norm"):
-                if cond_dim is None:
-                    layers[group_name(norm, i)] = {"scale": stacked(zeros, (c.width,))}
-                else:
-                    layers[group_name(norm, i)] = {
-                        "Dense_0": {"kernel": stacked(zeros, (cond_dim, 3 * c.width)), "bias": stacked(zeros, (3 * c.width,))}
-                    }
             if cond_dim is None:
-                final[group_name("final_norm", i)] = {"scale": jnp.zeros((c.width,), param_dtype)}
+                for norm in ("pre_attention_norm", "pre_ffw_norm"):
+                    layers[group_name(norm, i)] = {"scale": zeros(depth, c.width)}
+                final[group_name("final_norm", i)] = {"scale": zeros(c.width)}
             else:
-                final[group_name("final_norm", i)] = {
-                    "Dense_0": {
-                        "kernel": jnp.zeros((cond_dim, 3 * c.width), param_dtype),
-                        "bias": jnp.zeros((3 * c.width,), param_dtype),
+                for norm in ("pre_attention_norm", "pre_ffw_norm"):
+                    layers[group_name(norm, i)] = {
+                        "Dense_0": {"kernel": zeros(depth, cond_dim, 3 * c.width), "bias": zeros(depth, 3 * c.width)}
                     }
+                final[group_name("final_norm", i)] = {
+                    "Dense_0": {"kernel": zeros(cond_dim, 3 * c.width), "bias": zeros(3 * c.width)}
                 }
         embedding = nn.initializers.normal()(next(keys), (self.vocab_size, self.configs[0].width), param_dtype)
         return {"embedder": {"input_embedding": embedding}, "layers": layers, **final}
