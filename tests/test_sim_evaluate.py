@@ -1,0 +1,162 @@
+"""Closed-loop evaluator (Wilson interval, replan interval, results JSON) and the `psr sim` CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from psr_eval import cli
+from psr_eval.sim.env import SimConfig, SimEnv
+from psr_eval.sim.evaluate import evaluate, rollout, wilson_interval
+from psr_eval.sim.experts import make_scripted_policy
+from psr_eval.sim.generate import expert_episodes
+
+
+@pytest.mark.parametrize(
+    ("successes", "trials", "lo", "hi"),
+    [
+        # By hand, z = 1.959964, z^2 = 3.841459. 8/10: p = 0.8, z^2/n = 0.3841459, denominator 1.3841459,
+        # centre = (0.8 + 0.1920729) / 1.3841459 = 0.716740, half = z sqrt(0.016 + 0.0096036) / 1.3841459
+        # = 1.959964 * 0.1600113 / 1.3841459 = 0.226578 -> [0.490162, 0.943318].
+        (8, 10, 0.490162, 0.943318),
+        # 0/10: centre = half = 0.1920729 / 1.3841459 = 0.138766 -> [0, 0.277533].
+        (0, 10, 0.0, 0.277533),
+        # 10/10: the mirror image -> [1 - 0.277533, 1].
+        (10, 10, 0.722467, 1.0),
+        # 50/50: lower = 1 / (1 + 3.841459 / 50) = 0.928652.
+        (50, 50, 0.928652, 1.0),
+        # 45/50: p = 0.9, denominator 1.0768292, centre = (0.9 + 0.0384146) / 1.0768292 = 0.871461,
+        # half = z sqrt(0.0018 + 0.00038415) / 1.0768292 = 0.0850639 -> [0.786397, 0.956525].
+        (45, 50, 0.786397, 0.956525),
+    ],
+)
+def test_wilson_interval_against_hand_computed_values(successes, trials, lo, hi):
+    got = wilson_interval(successes, trials)
+    assert got == pytest.approx((lo, hi), abs=2e-6)
+
+
+def test_wilson_interval_rejects_bad_counts():
+    with pytest.raises(ValueError, match="trials"):
+        wilson_interval(0, 0)
+    with pytest.raises(ValueError, match="successes"):
+        wilson_interval(11, 10)
+
+
+class ChunkPolicy:
+    """Returns chunks of `k` hold-still actions, each marked in the (empty) left gripper channel with
+    (call index, position in chunk), so the executed sequence can be checked."""
+
+    def __init__(self, k: int):
+        self.k, self.calls = k, 0
+
+    def infer(self, observation):
+        assert "prompt" in observation
+        chunk = np.tile(observation["joint_state"].astype(np.float64), (self.k, 1))
+        chunk[:, 6] = 100.0 * self.calls + np.arange(self.k)
+        self.calls += 1
+        return {"actions": chunk}
+
+
+@pytest.fixture(scope="module")
+def short_env():
+    with SimEnv("plug_insertion", SimConfig(render=False, max_steps=13)) as env:
+        yield env
+
+
+@pytest.mark.parametrize(("chunk", "replan", "calls"), [(5, 3, 5), (5, 7, 3), (5, 1, 13), (1, 4, 13)])
+def test_replan_interval_is_honoured(short_env, chunk, replan, calls):
+    policy = ChunkPolicy(chunk)
+    trial, rec = rollout(short_env, policy, 0, replan_interval=replan, record=True)
+    assert trial.steps == 13 and trial.failure == "timeout"
+    assert trial.infer_calls == policy.calls == calls
+    used = min(replan, chunk)  # a chunk shorter than the interval is executed whole
+    expected = [100.0 * (t // used) + t % used for t in range(13)]
+    np.testing.assert_array_equal([a[6] for a in rec.actions], expected)
+
+
+def test_evaluator_rejects_malformed_chunks(short_env):
+    class Bad:
+        def __init__(self, result):
+            self.result = result
+
+        def infer(self, observation):
+            return self.result
+
+    with pytest.raises(ValueError, match="key 'actions'"):
+        rollout(short_env, Bad({"action": np.zeros((1, 14))}), 0)
+    with pytest.raises(ValueError, match=r"shape \(k >= 1, 14\), got \(2, 12\)"):
+        rollout(short_env, Bad({"actions": np.zeros((2, 12))}), 0)
+    with pytest.raises(ValueError, match="NaN"):
+        rollout(short_env, Bad({"actions": np.full((1, 14), np.nan)}), 0)
+    with pytest.raises(ValueError, match="replan_interval"):
+        rollout(short_env, ChunkPolicy(2), 0, replan_interval=0)
+
+
+def test_evaluate_counts_trials_and_reports_exact_json_keys():
+    with SimEnv("plug_insertion", SimConfig(render=False)) as env:
+        policy = make_scripted_policy("plug_insertion", "blind", env.kinematics)
+        result = evaluate(env, policy, episodes=4, seed=10)
+    assert [t.seed for t in result.trials] == [10, 11, 12, 13]
+    out = result.to_json()
+    assert list(out) == ["task", "policy", "success_rate", "wilson95", "trials"]
+    assert out["task"] == "plug_insertion" and out["policy"] == "blind"
+    wins = sum(t["success"] for t in out["trials"])
+    assert out["success_rate"] == wins / 4
+    assert out["wilson95"] == list(wilson_interval(wins, 4))
+    assert all(t["failure"] is not None for t in out["trials"] if not t["success"])
+    json.dumps(out)  # serializable
+
+
+def test_cli_eval_writes_the_result_file(tmp_path, capsys):
+    out = tmp_path / "res" / "plug.json"
+    rc = cli.main(["sim", "eval", "--task", "plug_insertion", "--policy", "scripted", "--episodes", "2",
+                   "--seed", "4", "--out", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    assert list(res) == ["task", "policy", "success_rate", "wilson95", "trials"]
+    assert res["policy"] == "scripted" and res["success_rate"] == 1.0 and len(res["trials"]) == 2
+    assert res["wilson95"] == pytest.approx([0.342380, 1.0], abs=1e-6)  # 2/2: 1 / (1 + 3.841459 / 2)
+    assert "2/2 = 1.000" in capsys.readouterr().out
+
+
+def test_cli_eval_checkpoint_path_is_not_supported_yet(tmp_path, capsys):
+    rc = cli.main(["sim", "eval", "--task", "board_wiping", "--policy", str(tmp_path), "--episodes", "1"])
+    assert rc == 2
+    assert "not supported yet: policy checkpoints arrive with the training issue" in capsys.readouterr().err
+
+
+def test_cli_eval_video(tmp_path):
+    rc = cli.main(["sim", "eval", "--task", "plug_insertion", "--policy", "blind", "--episodes", "1",
+                   "--image-size", "24", "--video", str(tmp_path / "vid")])
+    assert rc == 0
+    files = sorted(p.name for p in (tmp_path / "vid").iterdir())
+    assert files and all(f.startswith("plug_insertion_seed00000_") for f in files)
+    npz = [tmp_path / "vid" / f for f in files if f.endswith(".npz")]
+    if npz:  # no imageio here: frames as npz (three cameras side by side) + a PNG strip
+        with np.load(npz[0]) as z:
+            frames = z["frames"]
+        assert frames.dtype == np.uint8 and frames.shape[1:] == (24, 72, 3) and len(frames) > 50
+
+
+def test_cli_generate_writes_a_dataset_that_reads_back(tmp_path):
+    from psr_jax.data.rlds import RLDSDataset
+
+    out = tmp_path / "ds"
+    rc = cli.main(["sim", "generate", "--task", "plug_insertion", "--episodes", "2", "--out", str(out),
+                   "--seed", "1", "--image-size", "24"])
+    assert rc == 0
+    ds = RLDSDataset(out)
+    assert ds.tasks == ("plug_insertion",)
+    assert (out / "norm_stats" / "plug_insertion" / "norm_stats.json").exists()
+    episodes = list(ds.episodes())
+    assert sorted(e.seed for e in episodes) == [1, 2] and all(e.success for e in episodes)
+    ep = next(e for e in episodes if e.seed == 1)
+    assert ep.images["base_0_rgb"].shape == (ep.num_steps, 24, 24, 3)
+    assert ep.ft.shape == (ep.num_steps, 12) and ep.joint_effort.shape == (ep.num_steps, 14)
+    assert ep.is_first[0] and ep.is_last[-1] and ep.is_terminal[-1] and ep.reward[-1] == 1.0
+    assert ep.language_instruction == "insert the plug into the socket"
+    # The stored episode is exactly what the expert did on that seed.
+    fresh = next(expert_episodes("plug_insertion", episodes=1, seed=1, image_size=24))
+    np.testing.assert_array_equal(ep.action, fresh["steps"]["action"])
+    np.testing.assert_array_equal(ep.images["right_wrist_0_rgb"], fresh["steps"]["observation"]["right_wrist_0_rgb"])
