@@ -39,6 +39,7 @@ from psr_jax.config import PSRConfig, get_config
 from psr_jax.decoder import PredictionDecoder
 from psr_jax.encoder import EncoderOutput, PSREncoder
 from psr_jax.injection import InjectionBlocks, InjectionCache, InjectionConfig, injection_sites
+from psr_jax.losses import check_targets
 from psr_jax.losses import stage1_loss as prediction_loss
 
 Params = dict[str, Any]
@@ -310,6 +311,8 @@ class PSRVLA:
         gradient is exactly zero; train with `partition.split(params, "stage1")` so they are not even
         differentiated (and get no optimizer state)."""
         validate_inputs(self.config, obs, sensors)
+        c = self.config.psr
+        check_targets(targets, obs.batch_size, c.horizon, c.ft_channels, c.effort_channels, c.action_dim)
         frozen_pi05 = jax.lax.stop_gradient({k: params[k] for k in partition.PI05_KEYS})
         obs = preprocess_observation(obs, self.config.pi05)
         tokens, masks = self.pi05.embed_images(frozen_pi05, obs)

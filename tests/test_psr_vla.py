@@ -1,0 +1,242 @@
+"""PSR-VLA (issue 4): identity at init on the openpi fixture, gradient isolation, alignment wiring,
+Z computed once per `sample_actions`, and named errors for bad observations."""
+
+from __future__ import annotations
+
+import jax
+import jax.extend
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from conftest import FIXTURES
+
+from openpi_bridge.config import GemmaConfig, Pi05Config, SiglipConfig
+from openpi_bridge.observation import Observation
+from psr_jax import partition
+from psr_jax.injection import ALIGNMENTS
+from psr_jax.psr_vla import PSRVLA, SensorHistory, tiny_config_for
+from psr_jax.vla_parity import perturb_injection, random_sensors, run_vla_parity
+
+B = 2
+
+
+def small_pi05() -> Pi05Config:
+    """A pi0.5 small enough to differentiate in seconds: 28 px images (4 tokens per camera)."""
+    gemma = GemmaConfig(width=32, depth=6, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=8)
+    return Pi05Config(
+        paligemma=gemma,
+        action_expert=GemmaConfig(width=16, depth=6, mlp_dim=32, num_heads=2, num_kv_heads=1, head_dim=8),
+        siglip=SiglipConfig(width=16, depth=1, mlp_dim=32, num_heads=2, patch_size=(14, 14)),
+        action_dim=8,
+        action_horizon=4,
+        max_token_len=6,
+        vocab_size=64,
+        dtype="float32",
+        image_resolution=(28, 28),
+    )
+
+
+def make_model(alignment: str = "default") -> PSRVLA:
+    return PSRVLA(tiny_config_for(small_pi05(), alignment=alignment), remat=False)
+
+
+def make_inputs(model: PSRVLA, seed: int = 0):
+    c = model.config.pi05
+    rng = np.random.default_rng(seed)
+    obs = Observation(
+        images={k: rng.uniform(-1, 1, (B, 28, 28, 3)).astype(np.float32) for k in c.image_keys},
+        image_masks={k: np.array([True, k != "left_wrist_0_rgb"]) for k in c.image_keys},
+        state=rng.standard_normal((B, c.action_dim)).astype(np.float32),
+        tokenized_prompt=rng.integers(0, c.vocab_size, (B, c.max_token_len)).astype(np.int32),
+        tokenized_prompt_mask=np.array([[True] * 6, [True] * 3 + [False] * 3]),
+    )
+    sensors = random_sensors(model, B, seed)
+    p = model.config.psr
+    targets = {
+        "future_ft": rng.standard_normal((B, p.horizon, p.ft_channels)).astype(np.float32),
+        "future_effort": rng.standard_normal((B, p.horizon, p.effort_channels)).astype(np.float32),
+        "future_mask": np.ones((B, p.horizon), bool),
+        "displacement": rng.standard_normal((B, p.action_dim)).astype(np.float32),
+        "displacement_mask": np.ones((B, p.action_dim), bool),
+    }
+    actions = rng.standard_normal((B, c.action_horizon, c.action_dim)).astype(np.float32)
+    return obs, sensors, targets, actions
+
+
+@pytest.fixture(scope="module")
+def small():
+    model = make_model()
+    params = model.init(jax.random.key(0))
+    return model, params, *make_inputs(model)
+
+
+def test_identity_at_init_on_openpi_fixture():
+    report = run_vla_parity(FIXTURES / "openpi_pi05_tiny_a")
+    print(report.format_table())
+    assert report.identity.passed, report.format_table()
+    assert {r.name for r in report.identity.rows} == {"v_t", "sample_actions", "sample_actions_num_steps_1"}
+    assert report.identity.worst_rel <= 1e-5
+    assert all(r.passed for r in report.changes), report.format_table()
+
+
+def test_parameter_partition(small):
+    model, params, *_ = small
+    assert set(partition.groups(params)) == {"pi05", "psr_encoder", "psr_injection", "psr_decoder"}
+    t1, f1 = partition.split(params, "stage1")
+    assert set(t1) == {"psr_encoder", "psr_decoder"}
+    assert set(f1) == set(partition.PI05_KEYS) | {"psr_injection"}
+    t2, f2 = partition.split(params, "stage2")
+    assert set(f2) == {"psr_decoder"}
+    assert partition.merge(t2, f2) == params
+    with pytest.raises(KeyError, match="belongs to no PSR-VLA part"):
+        partition.group_of("mystery")
+
+
+def test_stage1_gradients_never_reach_pi05(small):
+    model, params, obs, sensors, targets, _ = small
+    trainable, frozen = partition.split(params, "stage1")
+
+    @jax.jit
+    def both_grads(params, trainable, frozen):
+        full = jax.grad(lambda p: model.stage1_loss(p, obs, sensors, targets)[0])(params)
+        split = jax.grad(lambda t: model.stage1_loss(partition.merge(t, frozen), obs, sensors, targets)[0])(trainable)
+        return full, split
+
+    grads, split_grads = both_grads(params, trainable, frozen)
+    for key in partition.PI05_KEYS:
+        for leaf in jax.tree.leaves(grads[key]):
+            assert not np.any(np.asarray(leaf)), f"pi0.5 leaf under {key} got a Stage-1 gradient"
+    assert float(optax.tree.norm(grads["psr_encoder"])) > 0
+    assert float(optax.tree.norm(grads["psr_decoder"])) > 0
+
+    # The training split differentiates only the trainable part and plans no optimizer state for pi0.5.
+    assert set(split_grads) == {"psr_encoder", "psr_decoder"}
+    opt_state = optax.adamw(1e-4).init(trainable)
+    state_keys = {k for path, _ in jax.tree_util.tree_leaves_with_path(opt_state) for k in _dict_keys(path)}
+    assert not state_keys & set(partition.PI05_KEYS)
+    assert "psr_encoder" in state_keys
+
+
+def _dict_keys(path):
+    return [p.key for p in path if isinstance(p, jax.tree_util.DictKey)]
+
+
+def test_stage2_trains_all_but_decoder(small):
+    model, params, obs, sensors, _, actions = small
+    pi05_only = {k: params[k] for k in partition.PI05_KEYS}
+
+    @jax.jit
+    def run(params, bumped, pi05_only):
+        loss = lambda p: jnp.mean(model.stage2_loss(p, jax.random.key(3), obs, sensors, actions))  # noqa: E731
+        ours = model.stage2_loss(params, jax.random.key(3), obs, sensors, actions)
+        base = model.pi05.compute_loss(pi05_only, jax.random.key(3), obs, actions)
+        return jax.grad(loss)(bumped), ours, base
+
+    # Non-zero injections (perturbed), so that gradients reach the encoder through them.
+    grads, ours, base = run(params, perturb_injection(params), pi05_only)
+    assert all(not np.any(np.asarray(x)) for x in jax.tree.leaves(grads["psr_decoder"]))
+    for key in ("psr_encoder", "psr_injection", "PaliGemma", "action_in_proj"):
+        assert float(optax.tree.norm(grads[key])) > 0, key
+    # At init (zero output projections) Stage 2 equals pi0.5's own loss.
+    np.testing.assert_allclose(np.asarray(ours), np.asarray(base), rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("alignment", ALIGNMENTS)
+def test_alignment_wires_levels_to_sites(alignment, small):
+    _, base_params, obs, sensors, *_ = small
+    model = make_model(alignment)
+    params = perturb_injection(model.init(jax.random.key(0), {k: base_params[k] for k in partition.PI05_KEYS}))
+    n_sites = len(model.sites.layers)
+    h = jax.random.normal(jax.random.key(5), (B, model.config.pi05.action_horizon, model.config.pi05.action_expert.width))
+    z = jax.random.normal(jax.random.key(6), (model.config.psr.num_layers, B, model.config.psr.num_tokens, model.config.psr.width))
+    z_mask = jnp.ones(z.shape[1:3], bool)
+
+    @jax.jit
+    def site_outputs(z):
+        cache = model.injection.apply({"params": params["psr_injection"]}, z, z_mask, method="precompute")
+        hook = model.hook_from_cache(params, cache)
+        return jnp.stack([hook(j, h) for j in range(n_sites)])
+
+    base = site_outputs(z)
+    wiring = []
+    for level in range(z.shape[0]):
+        changed = jnp.abs(site_outputs(z.at[level].add(1.0)) - base).max(axis=(1, 2, 3)) > 0
+        wiring.append([j for j in range(n_sites) if bool(changed[j])])
+    expected = {
+        "default": [[0], [1], [2], [3], [4], [5]],
+        "reversed": [[5], [4], [3], [2], [1], [0]],
+        "shared_z6": [[], [], [], [], [], [0, 1, 2, 3, 4, 5]],
+        "output_level": [[0]] * 6,
+    }[alignment]
+    assert wiring == expected
+    expected_layers = (5,) if alignment == "output_level" else (0, 1, 2, 3, 4, 5)
+    assert model.sites.layers == expected_layers
+
+
+def _count_calls(jaxpr, name, inside_loop=False):
+    """(calls outside any while loop, calls inside one) of nested jit `name` in a closed jaxpr."""
+    outside = inside = 0
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name in ("pjit", "jit") and eqn.params.get("name") == name:
+            if inside_loop:
+                inside += 1
+            else:
+                outside += 1
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            o, i = _count_calls(sub, name, inside_loop or eqn.primitive.name == "while")
+            outside, inside = outside + o, inside + i
+    return outside, inside
+
+
+@pytest.mark.parametrize("cache_z", [True, False])
+def test_encoder_runs_once_per_sample_actions(cache_z, small):
+    model, params, obs, sensors, *_ = small
+
+    def sample(p):
+        return model.sample_actions(p, jax.random.key(0), obs, sensors, num_steps=5, cache_z=cache_z)
+
+    jaxpr = jax.make_jaxpr(sample)(params).jaxpr
+    outside, inside = _count_calls(jaxpr, "psr_encoder")
+    assert (outside, inside) == ((1, 0) if cache_z else (0, 1))
+    if cache_z:
+        # Caching changes where Z is computed, not what is computed.
+        @jax.jit
+        def both(p):
+            again = model.sample_actions(p, jax.random.key(0), obs, sensors, num_steps=5, cache_z=False)
+            return sample(p), again
+
+        a, b = both(perturb_injection(params))
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
+
+
+def test_bad_observations_raise_named_errors(small):
+    model, params, obs, sensors, targets, actions = small
+
+    def replace(**kw):
+        return SensorHistory(**{**{f: getattr(sensors, f) for f in sensors.__dataclass_fields__}, **kw})
+
+    nan_effort = np.array(sensors.joint_effort_history)
+    nan_effort[1, 2, 3] = np.nan
+    cases = {
+        "ft_history: expected float\\[B=2, h=6, C_ft=12\\], got float32\\[2, 6, 6\\]": replace(
+            ft_history=np.zeros((B, 6, 6), np.float32)
+        ),
+        "joint_effort_history: non-finite value nan at index \\(1, 2, 3\\)": replace(joint_effort_history=nan_effort),
+        "history_mask: expected bool": replace(history_mask=np.ones((B, 6), np.float32)),
+        "ft_history: non-finite value inf": replace(ft_history=np.full((B, 6, 12), np.inf, np.float32)),
+    }
+    for pattern, bad in cases.items():
+        with pytest.raises(ValueError, match=pattern):
+            model.sample_actions(params, jax.random.key(0), obs, bad)
+    no_cam = Observation(
+        images={k: v for k, v in obs.images.items() if k != "base_0_rgb"},
+        image_masks=obs.image_masks,
+        state=obs.state,
+        tokenized_prompt=obs.tokenized_prompt,
+        tokenized_prompt_mask=obs.tokenized_prompt_mask,
+    )
+    with pytest.raises(ValueError, match="missing cameras \\['base_0_rgb'\\]"):
+        model.stage2_loss(params, jax.random.key(0), no_cam, sensors, actions)
+    with pytest.raises(ValueError, match="future_mask"):
+        model.stage1_loss(params, obs, sensors, {k: v for k, v in targets.items() if k != "future_mask"})
