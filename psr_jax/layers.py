@@ -71,6 +71,7 @@ class Attention(nn.Module):
         logits = jnp.where(kv_mask[:, None, None, :], logits, _MASKED_LOGIT)
         probs = jax.nn.softmax(logits, axis=-1)
         probs = probs * jnp.any(kv_mask, axis=-1)[:, None, None, None]
+        val = jnp.where(kv_mask[:, :, None, None], val, 0.0)  # 0 * NaN would leak from a masked key
         out = jnp.einsum("bnst,btnh->bsnh", probs.astype(dt), val)
         return jnp.einsum("bsnh,nhd->bsd", out, wo)
 

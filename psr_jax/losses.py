@@ -106,8 +106,9 @@ def stage1_loss(
 
 
 @typecheck
-def last_observed(values: Float[Array, "b h c"], history_mask: Bool[Array, "b h"]) -> Float[Array, "b c"]:
+def last_observed(values: Float[ArrayLike, "b h c"], history_mask: Bool[ArrayLike, "b h"]) -> Float[Array, "b c"]:
     """The last frame with history_mask True (zeros for an example with no valid frame)."""
+    values, history_mask = jnp.asarray(values), jnp.asarray(history_mask)
     h = history_mask.shape[1]
     last = h - 1 - jnp.argmax(history_mask[:, ::-1], axis=1)  # index of the last True
     picked = jnp.take_along_axis(values, last[:, None, None], axis=1)[:, 0]

@@ -1,0 +1,81 @@
+"""Prediction decoder on the tiny preset: shapes, every level is read, level identity, masks, errors."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from psr_jax.config import get_config
+from psr_jax.decoder import PredictionDecoder
+
+B = 2
+
+
+@pytest.fixture(scope="module")
+def decoder():
+    cfg = get_config("tiny")
+    dec = PredictionDecoder(cfg)
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(cfg.num_layers, B, cfg.num_tokens, cfg.width)).astype(np.float32)
+    z_mask = np.ones((B, cfg.num_tokens), bool)
+    z_mask[1, cfg.num_visual_slots : cfg.num_visual_slots + 2] = False  # two masked F/T frames
+    params = jax.jit(dec.init)(jax.random.key(0), z, z_mask)
+    apply = jax.jit(lambda p, z, m: dec.apply(p, z, m))
+    return cfg, apply, params, z, z_mask
+
+
+def _flat(pred):
+    return np.concatenate([np.asarray(x).reshape(B, -1) for x in (pred.future_ft, pred.future_effort, pred.displacement)], 1)
+
+
+def test_output_shapes_and_dtypes(decoder):
+    cfg, apply, params, z, z_mask = decoder
+    pred = apply(params, z, z_mask)
+    assert pred.future_ft.shape == (B, cfg.horizon, cfg.ft_channels)
+    assert pred.future_effort.shape == (B, cfg.horizon, cfg.effort_channels)
+    assert pred.displacement.shape == (B, cfg.action_dim)
+    assert {x.dtype for x in (pred.future_ft, pred.future_effort, pred.displacement)} == {jnp.dtype(jnp.float32)}
+    # target-specific queries: p + p + A learned queries of the decoder width
+    p = params["params"]
+    assert p["ft_queries"].shape == (cfg.horizon, cfg.decoder.width)
+    assert p["effort_queries"].shape == (cfg.horizon, cfg.decoder.width)
+    assert p["displacement_queries"].shape == (cfg.action_dim, cfg.decoder.width)
+    assert p["level_embedding"].shape == (cfg.num_layers, cfg.decoder.width)
+
+
+def test_every_level_of_z_reaches_every_head(decoder):
+    _, apply, params, z, z_mask = decoder
+    base = _flat(apply(params, z, z_mask))
+    for level in range(z.shape[0]):
+        z2 = z.copy()
+        z2[level, 0, 0] += 1.0
+        out = _flat(apply(params, z2, z_mask))
+        assert np.all(out[0] != base[0]), level  # every output of example 0 moves
+        np.testing.assert_array_equal(out[1], base[1])  # example 1 untouched
+
+
+def test_level_embeddings_distinguish_levels(decoder):
+    _, apply, params, z, z_mask = decoder
+    swapped = z[[1, 0, 2, 3, 4, 5]]
+    assert not np.allclose(_flat(apply(params, swapped, z_mask)), _flat(apply(params, z, z_mask)))
+    # with equal level embeddings, the decoder cannot tell levels apart: swapping is invisible
+    same = jax.tree_util.tree_map(lambda a: a, params)
+    same["params"]["level_embedding"] = jnp.zeros_like(params["params"]["level_embedding"])
+    np.testing.assert_allclose(_flat(apply(same, swapped, z_mask)), _flat(apply(same, z, z_mask)), rtol=1e-5, atol=1e-6)
+
+
+def test_masked_z_tokens_change_nothing(decoder):
+    cfg, apply, params, z, z_mask = decoder
+    base = _flat(apply(params, z, z_mask))
+    z2 = z.copy()
+    z2[:, 1, cfg.num_visual_slots : cfg.num_visual_slots + 2] = np.nan  # masked keys, at every level
+    np.testing.assert_array_equal(_flat(apply(params, z2, z_mask)), base)
+
+
+def test_wrong_z_shape_names_key():
+    cfg = get_config("tiny")
+    z = jnp.zeros((5, B, cfg.num_tokens, cfg.width))
+    with pytest.raises(ValueError, match=r"z: expected float\[L=6, B=2, N=16, D=32\], got float32\[5, 2, 16, 32\]"):
+        PredictionDecoder(cfg).init(jax.random.key(0), z, jnp.ones((B, cfg.num_tokens), bool))
