@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from psr_jax.moe import MoEFeedForward, expert_capacity, moe_stats, route
+from psr_jax.moe import MoEFeedForward, expert_capacity, expert_ffn, moe_stats, route
 
 E, K, D, F = 4, 2, 8, 16
 
@@ -157,3 +157,27 @@ def test_bad_mask_shape_names_expected_and_actual():
     layer = MoEFeedForward(num_experts=E, top_k=K, hidden=F, capacity_factor=1.0)
     with pytest.raises(ValueError, match=r"token_mask bool\[g, s\].*token_mask bool\[2, 5\]"):
         layer.init(jax.random.key(0), jnp.zeros((2, 4, D)), jnp.ones((2, 5), bool))
+
+
+def test_compiled_flops_of_top2_are_at_most_0_6_of_all_four_experts():
+    # XLA's cost analysis of the forward pass at capacity factor 1.0, dispatch and combine included,
+    # against every expert evaluated on every token (bench/moe.py measures the same at width >= 512).
+    d, f, g, s = 128, 512, 2, 64
+    layer = MoEFeedForward(num_experts=E, top_k=K, hidden=f, capacity_factor=1.0)
+    x = jax.random.normal(jax.random.key(5), (g, s, d))
+    mask = jnp.ones((g, s), bool)
+    params = jax.jit(layer.init)(jax.random.key(6), x, mask)
+
+    def all_experts(p, x):
+        p = p["params"]
+        probs = jax.nn.softmax(jnp.einsum("gsd,de->gse", x, p["router"]), axis=-1)
+        y = expert_ffn(jnp.broadcast_to(x[:, None], (g, E, s, d)), p["gate"], p["up"], p["down"])
+        return jnp.einsum("gesd,gse->gsd", y, probs)
+
+    def flops(fn, *args):
+        cost = jax.jit(fn).lower(*args).compile().cost_analysis()
+        return float((cost[0] if isinstance(cost, list | tuple) else cost)["flops"])
+
+    ratio = flops(lambda p, x, m: layer.apply(p, x, m)[0], params, x, mask) / flops(all_experts, params, x)
+    assert ratio <= 0.6, ratio
+    assert ratio >= 0.45, ratio  # the two chosen experts' work is really done
