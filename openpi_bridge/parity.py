@@ -310,7 +310,13 @@ def run_parity(fixture_dir: str | pathlib.Path) -> ParityReport:
 
 
 def _main(args: argparse.Namespace) -> int:
-    report = run_parity(args.fixture_dir)
+    if args.model == "psr_vla":
+        # PSR-VLA's identity-at-init check lives with PSR (this package knows nothing of it).
+        from psr_jax.vla_parity import run_vla_parity
+
+        report = run_vla_parity(args.fixture_dir)
+    else:
+        report = run_parity(args.fixture_dir)
     print(report.format_table())
     if args.json:
         path = pathlib.Path(args.json)
@@ -326,6 +332,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=__doc__.split("\n\n")[0],
     )
     parser.add_argument("fixture_dir", help="fixture directory with meta.json, params/, params_bf16/, reference.npz")
+    parser.add_argument(
+        "--model",
+        choices=("pi05", "psr_vla"),
+        default="pi05",
+        help="pi05: every pi0.5 output; psr_vla: a fresh PSR-VLA on these weights equals pi0.5, and moves when its injections do",
+    )
     parser.add_argument("--json", metavar="FILE", help="also write {outputs: {name: {max_abs, max_rel}}, worst_rel, passed}")
     parser.set_defaults(func=_main)
 

@@ -42,9 +42,10 @@ class InjectionConfig:
     #   reversed     z_i at site L+1-i (layers 18, 15, ..., 3 for z_1..z_6).
     #   output_level one module after the last expert layer, attending to all levels at once.
     alignment: Alignment = "default"
-    # Cross-attention heads and head dim (our choice: the paper gives no sizes).
-    num_heads: int = 4
-    head_dim: int = 64
+    # Cross-attention heads and head dim (our choice: the paper gives no sizes). Default: the action
+    # expert's head count with a 128-wide head, i.e. a 1024-wide attention for the 1024-wide gemma_300m.
+    num_heads: int = 8
+    head_dim: int = 128
     # Initial value of the gate logit eta_j. Our choice: 0 gives sigma(eta) = 0.5, so the zero-initialised
     # output projection receives a useful gradient from the first step while the block is still identity.
     eta_init: float = 0.0

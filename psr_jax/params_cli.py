@@ -31,10 +31,27 @@ def _pi05_groups(preset: str) -> GroupFn:
     return groups
 
 
+def _psr_vla_groups(preset: str) -> GroupFn:
+    """pi0.5's groups followed by the PSR parts `psr_encoder`, `psr_injection`, `psr_decoder`."""
+
+    def groups() -> dict[str, Any]:
+        from psr_jax.psr_vla import PSRVLA, vla_preset  # lazy: only PSR presets need the PSR model
+
+        params = PSRVLA(vla_preset(preset)).abstract_params()
+        pi05 = {k: v for k, v in params.items() if not k.startswith("psr_")}
+        return {**param_groups(pi05), **{k: params[k] for k in ("psr_encoder", "psr_injection", "psr_decoder")}}
+
+    return groups
+
+
 PRESETS: Mapping[str, GroupFn] = {
     "pi05_base": _pi05_groups("pi05_base"),
     "pi05_mid": _pi05_groups("pi05_mid"),
     "pi05_dummy": _pi05_groups("pi05_dummy"),
+    # PSR-VLA presets (psr_jax/psr_vla.py); `paper` = pi0.5 base + the paper-sized PSR encoder.
+    "paper": _psr_vla_groups("paper"),
+    "psr_vla_mid": _psr_vla_groups("mid"),
+    "psr_vla_dummy": _psr_vla_groups("dummy"),
 }
 
 
@@ -63,6 +80,9 @@ def _main(args: argparse.Namespace) -> int:
     for name, n in counts.items():
         print(f"  {name:<{width}}  {n:>15,}  {n / total:7.2%}")
     print(f"  {'total':<{width}}  {total:>15,}")
+    if "psr_decoder" in counts:
+        # The decoder is training-only (Stage 1); the served policy is everything else.
+        print(f"  {'served policy (total - psr_decoder)'}  {total - counts['psr_decoder']:>15,}")
     if args.json:
         print(json.dumps({"groups": counts, "total": total}))
     return 0

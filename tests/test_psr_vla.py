@@ -3,6 +3,8 @@ Z computed once per `sample_actions`, and named errors for bad observations."""
 
 from __future__ import annotations
 
+import json
+
 import jax
 import jax.extend
 import jax.numpy as jnp
@@ -10,13 +12,14 @@ import numpy as np
 import optax
 import pytest
 from conftest import FIXTURES
+from psr_eval import cli
 
 from openpi_bridge.config import GemmaConfig, Pi05Config, SiglipConfig
 from openpi_bridge.observation import Observation
 from psr_jax import partition
 from psr_jax.injection import ALIGNMENTS
 from psr_jax.psr_vla import PSRVLA, SensorHistory, tiny_config_for
-from psr_jax.vla_parity import perturb_injection, random_sensors, run_vla_parity
+from psr_jax.vla_parity import perturb_injection, random_sensors
 
 B = 2
 
@@ -71,13 +74,16 @@ def small():
     return model, params, *make_inputs(model)
 
 
-def test_identity_at_init_on_openpi_fixture():
-    report = run_vla_parity(FIXTURES / "openpi_pi05_tiny_a")
-    print(report.format_table())
-    assert report.identity.passed, report.format_table()
-    assert {r.name for r in report.identity.rows} == {"v_t", "sample_actions", "sample_actions_num_steps_1"}
-    assert report.identity.worst_rel <= 1e-5
-    assert all(r.passed for r in report.changes), report.format_table()
+def test_identity_at_init_on_openpi_fixture(tmp_path, capsys):
+    """`psr parity FIXTURE --model psr_vla`: identity to 1e-5 relative, then perturbed injections move it."""
+    out = tmp_path / "parity.json"
+    rc = cli.main(["parity", str(FIXTURES / "openpi_pi05_tiny_a"), "--model", "psr_vla", "--json", str(out)])
+    table = capsys.readouterr().out
+    assert rc == 0, table
+    report = json.loads(out.read_text())
+    assert set(report["outputs"]) == {"v_t", "sample_actions", "sample_actions_num_steps_1"}
+    assert report["passed"] is True and report["worst_rel"] <= 1e-5
+    assert all(r["changed"] and r["max_rel"] >= 1e-3 for r in report["perturbed"].values())
 
 
 def test_parameter_partition(small):
