@@ -1,4 +1,4 @@
-"""Shape-only parameter counts of the PSR encoder and prediction decoder (`jax.eval_shape`: nothing allocated).
+"""Parameter shapes and counts of the PSR encoder and decoder (`jax.eval_shape`: nothing allocated), and init.
 
     >>> from psr_jax.config import get_config
     >>> count_encoder_params(get_config("paper"))   # ~1.17e9, the paper's encoder size (pi0.5 excluded)
@@ -53,6 +53,26 @@ def decoder_param_shapes(config: PSRConfig) -> Any:
     """The decoder's parameter tree as ShapeDtypeStructs."""
     model = PredictionDecoder(config)
     return jax.eval_shape(lambda *a: model.init(jax.random.key(0), *a), *decoder_input_specs(config))["params"]
+
+
+def _zeros(specs: tuple[jax.ShapeDtypeStruct, ...]) -> list[jax.Array]:
+    return [jnp.zeros(s.shape, s.dtype) for s in specs]
+
+
+def init_encoder_params(config: PSRConfig, key: jax.Array) -> Any:
+    """Initialised encoder variables ({"params": ...}); parameters depend on the config only, not on B.
+
+    Traced on batch-1 placeholder inputs inside one jit, so every caller with the same config compiles
+    the same program (and hits the persistent compilation cache).
+    """
+    model = PSREncoder(config)
+    return jax.jit(lambda k: model.init(k, *_zeros(encoder_input_specs(config))))(key)
+
+
+def init_decoder_params(config: PSRConfig, key: jax.Array) -> Any:
+    """Initialised decoder variables ({"params": ...}), like `init_encoder_params`."""
+    model = PredictionDecoder(config)
+    return jax.jit(lambda k: model.init(k, *_zeros(decoder_input_specs(config))))(key)
 
 
 def count_params(tree: Any) -> int:

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from psr_jax import losses
+from psr_jax import params as params_lib
 from psr_jax.config import get_config
 from psr_jax.decoder import PredictionDecoder
 from psr_jax.encoder import STREAMS, PSREncoder
@@ -61,11 +62,10 @@ def make_batch(cfg, seed=0):
 def init_params():
     """Encoder + decoder parameters of the tiny preset (parameters do not depend on the compute dtype)."""
     cfg = get_config("tiny")
-    inputs, _ = make_batch(cfg)
-    enc_params = jax.jit(PSREncoder(cfg).init)(jax.random.key(0), *[inputs[k] for k in INPUT_KEYS])
-    z = jnp.zeros((cfg.num_layers, B, cfg.num_tokens, cfg.width))
-    dec_params = jax.jit(PredictionDecoder(cfg).init)(jax.random.key(1), z, jnp.ones((B, cfg.num_tokens), bool))
-    return {"encoder": enc_params, "decoder": dec_params}
+    return {
+        "encoder": params_lib.init_encoder_params(cfg, jax.random.key(0)),
+        "decoder": params_lib.init_decoder_params(cfg, jax.random.key(1)),
+    }
 
 
 def _build(dtype, params):

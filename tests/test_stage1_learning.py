@@ -12,18 +12,18 @@ from __future__ import annotations
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import optax
 
 from psr_jax import losses
+from psr_jax import params as params_lib
 from psr_jax.config import get_config
 from psr_jax.decoder import PredictionDecoder
 from psr_jax.encoder import PSREncoder
 
 JOINTS = 7
-STEPS = 250
-BATCH = 32
+STEPS = 200
+BATCH = 16
 
 
 def spring_batch(rng: np.random.Generator, cfg, batch: int, readout: dict[str, np.ndarray]):
@@ -49,7 +49,7 @@ def spring_batch(rng: np.random.Generator, cfg, batch: int, readout: dict[str, n
     joint_mask[:, :JOINTS] = True
     f32 = lambda z: z.astype(np.float32)  # noqa: E731
     inputs = {
-        "image_tokens": f32(rng.normal(size=(batch, cfg.num_cameras, cfg.image_tokens_per_camera, cfg.image_token_width))),
+        "image_tokens": readout["images"][:batch],
         "image_masks": np.ones((batch, cfg.num_cameras), bool),
         "ft_history": f32(ft[:, :h]),
         "joint_state_history": f32(state[:, :h]),
@@ -68,9 +68,7 @@ def spring_batch(rng: np.random.Generator, cfg, batch: int, readout: dict[str, n
 
 
 def test_tiny_psr_beats_persistence_on_damped_springs():
-    # The images are noise here (the springs are not visible), so 16 image tokens per camera stand in for
-    # pi0.5's 256: same model, less irrelevant compute.
-    cfg = get_config("tiny", image_tokens_per_camera=16)
+    cfg = get_config("tiny")
     enc, dec = PSREncoder(cfg), PredictionDecoder(cfg)
     keys = ("image_tokens", "image_masks", "ft_history", "joint_state_history", "joint_effort_history",
             "history_mask", "joint_mask")  # fmt: skip
@@ -80,15 +78,13 @@ def test_tiny_psr_beats_persistence_on_damped_springs():
         "effort": readout_rng.normal(size=(2, cfg.effort_channels)) * 0.7,
         "joints": readout_rng.uniform(0.3, 1.0, JOINTS),
         "offsets": readout_rng.normal(size=JOINTS) * 0.2,
+        # The springs are not visible: every batch reuses the same noise images (drawn once, cheaply).
+        "images": readout_rng.normal(
+            size=(128, cfg.num_cameras, cfg.image_tokens_per_camera, cfg.image_token_width)
+        ).astype(np.float32),
     }
     data_rng = np.random.default_rng(0)
     eval_inputs, eval_targets = spring_batch(np.random.default_rng(999), cfg, 128, readout)
-
-    def init(key, inputs):
-        enc_params = enc.init(key, *[inputs[k] for k in keys])
-        z = jnp.zeros((cfg.num_layers, BATCH, cfg.num_tokens, cfg.width))
-        dec_params = dec.init(jax.random.fold_in(key, 1), z, jnp.ones((BATCH, cfg.num_tokens), bool))
-        return {"encoder": enc_params, "decoder": dec_params}
 
     def predict(params, inputs):
         out = enc.apply(params["encoder"], *[inputs[k] for k in keys])
@@ -113,13 +109,16 @@ def test_tiny_psr_beats_persistence_on_damped_springs():
         return losses.prediction_mse(pred, targets)
 
     inputs, targets = spring_batch(data_rng, cfg, BATCH, readout)
-    params = jax.jit(init)(jax.random.key(0), inputs)
+    params = {
+        "encoder": params_lib.init_encoder_params(cfg, jax.random.key(0)),
+        "decoder": params_lib.init_decoder_params(cfg, jax.random.key(1)),
+    }
     opt_state = tx.init(params)
-    start = time.perf_counter()
     first_loss = None
     for step in range(STEPS):
         params, opt_state, metrics, grads = train_step(params, opt_state, inputs, targets)
         if step == 0:
+            start = time.perf_counter()  # after the compile
             first_loss = float(metrics["loss"])
             # every parameter leaf of encoder and decoder receives a gradient
             dead = [
@@ -137,7 +136,7 @@ def test_tiny_psr_beats_persistence_on_damped_springs():
         cfg.horizon, cfg.action_dim,
     )  # fmt: skip
     base = {k: float(v) for k, v in losses.prediction_mse(base_pred, eval_targets).items()}
-    print(f"\nfirst loss {first_loss:.4f} -> last {float(metrics['loss']):.4f} in {elapsed:.1f}s; "
+    print(f"\nfirst loss {first_loss:.4f} -> last {float(metrics['loss']):.4f} in {elapsed:.1f}s ({STEPS - 1} steps after the first); "
           f"model {model} vs persistence {base}")  # fmt: skip
     assert float(metrics["loss"]) < 0.5 * first_loss
     # A clear margin on every target: under 30% of persistence's error (observed: ~2-4%).
