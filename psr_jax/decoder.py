@@ -24,7 +24,7 @@ import flax.linen as nn
 import flax.struct
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Bool, Float
 
 from psr_jax.checks import check_array
 from psr_jax.config import PSRConfig
@@ -48,11 +48,14 @@ class PredictionDecoder(nn.Module):
     config: PSRConfig
 
     @nn.compact
-    def __call__(self, z: jax.Array, z_mask: jax.Array, *, deterministic: bool = True) -> Predictions:
+    def __call__(
+        self, z: Float[ArrayLike, "L B N D"], z_mask: Bool[ArrayLike, "B N"], *, deterministic: bool = True
+    ) -> Predictions:
         cfg, dec, dt = self.config, self.config.decoder, self.config.compute_dtype
         b = getattr(z, "shape", (None, None))[1]
         check_array("z", z, {"L": cfg.num_layers, "B": b, "N": cfg.num_tokens, "D": cfg.width}, "float")
         check_array("z_mask", z_mask, {"B": b, "N": cfg.num_tokens}, "bool")
+        z, z_mask = jnp.asarray(z), jnp.asarray(z_mask)
         levels, _, n, _ = z.shape
         e = dec.width
 

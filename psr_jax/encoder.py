@@ -35,7 +35,7 @@ import flax.linen as nn
 import flax.struct
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, ArrayLike, Bool, Float
 
 from psr_jax.checks import check_array
 from psr_jax.config import PSRConfig
@@ -134,16 +134,17 @@ class PSREncoder(nn.Module):
     @nn.compact
     def __call__(
         self,
-        image_tokens: jax.Array,
-        image_masks: jax.Array,
-        ft_history: jax.Array,
-        joint_state_history: jax.Array,
-        joint_effort_history: jax.Array,
-        history_mask: jax.Array,
-        joint_mask: jax.Array,
+        image_tokens: Float[ArrayLike, "B N_cam T_img W_img"],
+        image_masks: Bool[ArrayLike, "B N_cam"],
+        ft_history: Float[ArrayLike, "B h C_ft"],
+        joint_state_history: Float[ArrayLike, "B h A"],
+        joint_effort_history: Float[ArrayLike, "B h C_eff"],
+        history_mask: Bool[ArrayLike, "B h"],
+        joint_mask: Bool[ArrayLike, "B A"] | Bool[ArrayLike, " A"],
         *,
         deterministic: bool = True,
     ) -> EncoderOutput:
+        """Shapes are checked against the config (`check_encoder_inputs`) before anything is traced."""
         cfg, dt = self.config, self.config.compute_dtype
         check_encoder_inputs(
             cfg, image_tokens, image_masks, ft_history, joint_state_history, joint_effort_history,

@@ -202,6 +202,13 @@ def test_masked_camera_changes_nothing_unmasked_camera_changes_outputs(f32):
     nan_inputs["image_tokens"][2, 1] = np.nan
     _same(base, _run(f32, nan_inputs))
     assert _differs(base, _run(f32, _perturbed(inputs, "image_tokens", (2, 0))))
+    # every camera of example 0 masked: its slots are the learned queries, whatever the images hold
+    blind = {k: np.array(v) for k, v in inputs.items()}
+    blind["image_masks"][0] = False
+    blind_out = _run(f32, blind)
+    assert np.isfinite(blind_out[0]).all()
+    blind["image_tokens"][0] = np.nan
+    _same(blind_out, _run(f32, blind))
 
 
 @pytest.mark.parametrize("key", ["ft_history", "joint_state_history", "joint_effort_history"])
