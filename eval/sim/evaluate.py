@@ -4,7 +4,9 @@ A policy is anything with an openpi-style `infer(observation) -> {"actions": chu
 array (k, J) of joint-position targets (k >= 1 steps, J = `env.action_dim`); an optional
 `reset(episode: EpisodeInfo)` is called at the start of every episode (scripted policies read their
 camera-level estimate from it; a learned policy may ignore it). The observation it gets is the env's
-(see `env.py`) plus `prompt`, the episode's language instruction (openpi's key).
+(see `env.py`) plus `prompt`, the episode's language instruction (openpi's key). An optional
+`observe(observation)` is called with every observation that is not passed to `infer` (the steps run
+from a queued chunk), so a policy that keeps a sensor history sees every frame.
 
 Replanning: the first `min(replan_interval, k)` actions of each chunk are executed, then the policy is
 asked again (openpi's "action chunking with a replan interval"; replan_interval = 1 is fully closed
@@ -162,6 +164,8 @@ def rollout(
             rec.terminated = result.terminated
         obs, info, steps = result.observation, result.info, steps + 1
         done = result.terminated or result.truncated
+        if queue and not done and hasattr(policy, "observe"):
+            policy.observe({**obs, "prompt": env.episode.instruction})
         if on_step is not None:
             on_step(env)
     failure = info["failure"] if info["failure"] is not None or info["success"] else "timeout"
