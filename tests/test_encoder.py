@@ -283,3 +283,11 @@ def test_bad_inputs_name_key_expected_and_actual(key, shape, dtype, message):
     inputs[key] = np.zeros(shape, dtype)
     with pytest.raises(ValueError, match=message):
         PSREncoder(cfg).init(jax.random.key(0), *[inputs[k] for k in INPUT_KEYS])
+
+
+def test_joint_mask_may_be_shared_across_the_batch():
+    cfg = get_config("tiny")
+    specs = list(params_lib.encoder_input_specs(cfg, B))
+    specs[-1] = jax.ShapeDtypeStruct((cfg.action_dim,), jnp.bool_)
+    out = jax.eval_shape(lambda *a: PSREncoder(cfg).init_with_output(jax.random.key(0), *a)[0], *specs)
+    assert out.z.shape == (cfg.num_layers, B, cfg.num_tokens, cfg.width)
