@@ -256,11 +256,15 @@ class GemmaMixture:
             v = jnp.concatenate([cache_v.astype(dtype), v], axis=1)
 
         b, t, n, h = q.shape
-        q = q.reshape(b, t, cfg0.num_kv_heads, n // cfg0.num_kv_heads, h)  # B T K G H
-        logits = jnp.einsum("BTKGH,BSKH->BKGTS", q, k, preferred_element_type=jnp.float32)
+        # Heads are moved in front of the tokens before the two attention matmuls: the same products
+        # as openpi's "BTKGH,BSKH->BKGTS", but XLA on CPU runs these batch-leading layouts faster.
+        q = q.reshape(b, t, cfg0.num_kv_heads, n // cfg0.num_kv_heads, h).transpose(0, 2, 3, 1, 4)  # B K G T H
+        k, v = k.transpose(0, 2, 1, 3), v.transpose(0, 2, 1, 3)  # B K S H
+        logits = jnp.einsum("BKGTH,BKSH->BKGTS", q, k, preferred_element_type=jnp.float32)
         masked = jnp.where(mask[:, None, None, :, :], logits, MASKED_LOGIT)
         probs = jax.nn.softmax(masked, axis=-1).astype(dtype)
-        encoded = jnp.einsum("BKGTS,BSKH->BTKGH", probs, v).reshape(b, t, n, h)
+        encoded = jnp.einsum("BKGTS,BKSH->BKGTH", probs, v)
+        encoded = encoded.transpose(0, 3, 1, 2, 4).reshape(b, t, n, h)  # B T N H
 
         outs, start = [], 0
         for i, x in enumerate(xs):
