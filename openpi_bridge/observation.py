@@ -9,7 +9,8 @@ Fields (batch B; `Pi05Config` fixes the rest):
 
 `validate_observation` checks all of this before anything is compiled and names the offending field;
 `preprocess_observation` is openpi's `preprocess_observation(train=False)`: cameras taken in the
-configured order, resized with padding to the model resolution when needed, missing masks filled True.
+configured order, resized with padding to the model resolution when needed, missing masks filled True,
+and with `train=True` openpi's image augmentation (`augment_image`, via the augmax library).
 """
 
 from __future__ import annotations
@@ -133,16 +134,42 @@ def resize_with_pad(images: Float[Array, "B h w 3"], height: int, width: int) ->
     return jnp.pad(resized, pad, constant_values=-1.0)
 
 
-def preprocess_observation(obs: Observation, config: Pi05Config) -> Observation:
-    """openpi's evaluation-time preprocessing: the configured cameras in order, at the model resolution,
-    each with a mask (True where none was given)."""
+def augment_image(rng: jax.Array, key: str, image: Float[Array, "B h w 3"]) -> Float[Array, "B h w 3"]:
+    """openpi's training augmentation (augmax): for cameras whose name has no "wrist", a 95% random crop
+    resized back and a rotation in ±5°; colour jitter (brightness 0.3, contrast 0.4, saturation 0.5) for
+    all. Every example gets `jax.random.split(rng, B)[i]`; openpi passes the same `rng` for each camera."""
+    import augmax  # imported here: only training with augmentation needs it
+
+    height, width = image.shape[1:3]
+    transforms = []
+    if "wrist" not in key:
+        transforms += [
+            augmax.RandomCrop(int(width * 0.95), int(height * 0.95)),
+            augmax.Resize(width, height),
+            augmax.Rotate((-5, 5)),
+        ]
+    transforms.append(augmax.ColorJitter(brightness=0.3, contrast=0.4, saturation=0.5))
+    unit = image / 2.0 + 0.5  # augmax works on [0, 1]
+    out = jax.vmap(augmax.Chain(*transforms))(jax.random.split(rng, image.shape[0]), unit)
+    return out * 2.0 - 1.0
+
+
+def preprocess_observation(
+    obs: Observation, config: Pi05Config, *, rng: jax.Array | None = None, train: bool = False
+) -> Observation:
+    """openpi's `preprocess_observation`: the configured cameras in order, at the model resolution,
+    each with a mask (True where none was given); with `train=True` also `augment_image` (needs `rng`)."""
     validate_observation(obs, config)
+    if train and rng is None:
+        raise ValueError("preprocess_observation(train=True) needs an rng for the image augmentation")
     b = obs.state.shape[0]
     images, masks = {}, {}
     for key in config.image_keys:
         image = obs.images[key]
         if tuple(image.shape[1:3]) != config.image_resolution:
             image = resize_with_pad(image, *config.image_resolution)
+        if train:
+            image = augment_image(rng, key, image)
         images[key] = image
         masks[key] = jnp.asarray(obs.image_masks[key]) if key in obs.image_masks else jnp.ones((b,), jnp.bool_)
     return Observation(

@@ -305,8 +305,8 @@ class Pi05:
     # ---------------------------------------------------------------------------------------------
     # Public model functions (observations are validated and preprocessed here)
 
-    def _prefix_and_hook(self, params, obs, hook_factory):
-        obs = preprocess_observation(obs, self.config)
+    def _prefix_and_hook(self, params, obs, hook_factory, *, rng=None, train=False):
+        obs = preprocess_observation(obs, self.config, rng=rng, train=train)
         prefix = self.embed_prefix(params, obs)
         hook = None if hook_factory is None else hook_factory(prefix)
         return prefix, hook
@@ -335,21 +335,27 @@ class Pi05:
         *,
         hook_factory: HookFactory | None = None,
         hook_layers: tuple[int, ...] = (),
+        train: bool = False,
+        preprocess_rng: jax.Array | None = None,
     ) -> Float[Array, "B S"]:
-        """Flow-matching loss for given noise and time: mean over A of (v(x_t, t) - (noise - actions))²."""
+        """Flow-matching loss for given noise and time: mean over A of (v(x_t, t) - (noise - actions))².
+
+        `train=True` augments the images as openpi does, drawing from `preprocess_rng`.
+        """
         self._check_actions("actions", actions)
         self._check_actions("noise", noise)
         t = time[:, None, None]
         x_t = t * noise + (1 - t) * actions
         u_t = noise - actions
-        v_t = self.velocity(params, obs, x_t, time, hook_factory=hook_factory, hook_layers=hook_layers)
+        prefix, hook = self._prefix_and_hook(params, obs, hook_factory, rng=preprocess_rng, train=train)
+        v_t = self.joint_forward(params, prefix, x_t, time, expert_hook=hook, hook_layers=hook_layers).v_t
         return jnp.mean(jnp.square(v_t - u_t), axis=-1)
 
     def draw_noise_and_time(
         self, rng: jax.Array, actions: Float[Array, "B S A"]
     ) -> tuple[Float[Array, "B S A"], Float[Array, " B"]]:
         """The noise and time `compute_loss(rng, ...)` uses, drawn exactly as openpi draws them."""
-        _preprocess_rng, noise_rng, time_rng = jax.random.split(rng, 3)
+        _, noise_rng, time_rng = jax.random.split(rng, 3)
         noise = jax.random.normal(noise_rng, actions.shape)
         time = jax.random.beta(time_rng, *TIME_BETA, actions.shape[:-2]) * TIME_SCALE + TIME_OFFSET
         return noise, time
@@ -363,15 +369,19 @@ class Pi05:
         *,
         hook_factory: HookFactory | None = None,
         hook_layers: tuple[int, ...] = (),
+        train: bool = False,
     ) -> Float[Array, "B S"]:
-        """openpi's `compute_loss(rng, obs, actions, train=False)`: the key is split into (preprocess,
+        """openpi's `compute_loss(rng, obs, actions, train=...)`: the key is split into (preprocess,
         noise, time); noise ~ N(0, 1), t ~ Beta(1.5, 1)·0.999 + 0.001 per example; loss per (B, S).
-
-        Image augmentation (openpi's train=True) is not applied here.
+        With `train=True` the images are augmented from the preprocess key, as openpi does.
         """
         self._check_actions("actions", actions)
+        preprocess_rng = jax.random.split(rng, 3)[0]
         noise, time = self.draw_noise_and_time(rng, actions)
-        return self.loss_from_noise(params, obs, actions, noise, time, hook_factory=hook_factory, hook_layers=hook_layers)
+        return self.loss_from_noise(
+            params, obs, actions, noise, time, hook_factory=hook_factory, hook_layers=hook_layers,
+            train=train, preprocess_rng=preprocess_rng,
+        )
 
     def sample_actions(
         self,

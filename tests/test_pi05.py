@@ -420,3 +420,28 @@ def test_fresh_init_matches_openpi_zero_inits():
         assert not np.any(np.asarray(flat[path])), path
     w = np.asarray(flat["PaliGemma/llm/layers/mlp/gating_einsum"])
     assert w.shape == (2, 2, 32, 64) and not np.array_equal(w[0], w[1])  # layers drawn independently
+
+
+def test_training_augmentation():
+    """compute_loss(train=True) augments images from the preprocess key as openpi does (augmax)."""
+    import augmax
+
+    cfg = dataclasses.replace(_tiny_config(num_kv_heads=1, dtype="float32"), image_resolution=(56, 56))
+    obs = _tiny_obs(cfg, jax.random.key(4))
+    rng = jax.random.key(5)
+    out = jax.jit(lambda o, r: preprocess_observation(o, cfg, rng=r, train=True))(obs, rng)
+    # Wrist cameras: colour jitter only, one key per example from split(rng, B) (the same for every camera).
+    jitter = augmax.Chain(augmax.ColorJitter(brightness=0.3, contrast=0.4, saturation=0.5))
+    wrist = obs.images["left_wrist_0_rgb"]
+    expected = jax.jit(jax.vmap(jitter))(jax.random.split(rng, 2), wrist / 2.0 + 0.5) * 2.0 - 1.0
+    np.testing.assert_allclose(out.images["left_wrist_0_rgb"], expected, atol=1e-6)
+    base = np.asarray(out.images["base_0_rgb"])
+    assert base.shape == (2, 56, 56, 3) and np.abs(base - np.asarray(obs.images["base_0_rgb"])).max() > 0.1
+    with pytest.raises(ValueError, match="needs an rng"):
+        preprocess_observation(obs, cfg, train=True)
+    model = Pi05(cfg)
+    params = _random_params(model.abstract_params(), seed=3)
+    actions = jax.random.normal(jax.random.key(6), (2, cfg.action_horizon, cfg.action_dim))
+    losses = jax.jit(lambda p, o, a: (model.compute_loss(p, rng, o, a, train=True), model.compute_loss(p, rng, o, a)))
+    train_loss, eval_loss = losses(params, obs, actions)
+    assert np.all(np.isfinite(train_loss)) and np.abs(np.asarray(train_loss) - np.asarray(eval_loss)).max() > 1e-4
