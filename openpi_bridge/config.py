@@ -217,16 +217,16 @@ class Pi05Config:
             pi0 = cfg["pi0_config"]
             if not pi0.get("pi05", False):
                 raise ValueError("meta.json config.pi0_config.pi05 is not true: this fixture is not pi0.5")
-            siglip_fields = dict(cfg["siglip_decode_variant_override"])
+            siglip = SiglipConfig(**cfg["siglip_decode_variant_override"])
             image_keys = tuple(meta["image_key_order"])
             shapes = {tuple(meta["npz_keys"][f"obs/images/{k}"]["shape"][1:3]) for k in image_keys}
             if len(shapes) != 1:
                 raise ValueError(f"cameras have different image sizes in npz_keys: {sorted(shapes)}")
-            resolution = shapes.pop()
+            resolution = _model_resolution(shapes.pop(), siglip, cfg.get("num_image_tokens_per_camera"))
             return cls(
                 paligemma=GemmaConfig(**cfg["paligemma"]),
                 action_expert=GemmaConfig(**cfg["action_expert"]),
-                siglip=SiglipConfig(**siglip_fields),
+                siglip=siglip,
                 action_dim=int(pi0["action_dim"]),
                 action_horizon=int(pi0["action_horizon"]),
                 max_token_len=int(pi0["max_token_len"]),
@@ -237,6 +237,21 @@ class Pi05Config:
             )
         except KeyError as err:
             raise ValueError(f"fixture meta.json lacks key {err}; cannot build the model config") from err
+
+
+def _model_resolution(input_hw: tuple[int, int], siglip: SiglipConfig, tokens: int | None) -> tuple[int, int]:
+    """The resolution the fixture's SigLIP ran at: its input size, unless the recorded token count says
+    the images were resized to openpi's fixed IMAGE_RESOLUTION first (as openpi's preprocessing does)."""
+    input_hw = (int(input_hw[0]), int(input_hw[1]))
+    if tokens is None:
+        return input_hw
+    for candidate in (input_hw, IMAGE_RESOLUTION):
+        if siglip.num_patches(candidate) == int(tokens):
+            return candidate
+    raise ValueError(
+        f"num_image_tokens_per_camera = {tokens} fits neither the images' {input_hw} nor {IMAGE_RESOLUTION} "
+        f"with patch {siglip.patch_size}"
+    )
 
 
 def _pi05_base() -> Pi05Config:

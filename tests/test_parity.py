@@ -85,3 +85,87 @@ def test_compare_scores_mismatches():
 def test_not_a_fixture_directory(tmp_path):
     with pytest.raises(FileNotFoundError, match="meta.json"):
         parity.run_parity(tmp_path)
+
+
+# --------------------------------------------------------------------------------------------------
+# The tool reads everything from the fixture: a fixture of another size (full multi-head attention,
+# other widths, depths, horizon, prompt length, vocabulary, image size and batch) goes through it too.
+# Its reference values are this model's own outputs, so this checks the plumbing, not openpi parity.
+
+
+def _write_fixture(root: pathlib.Path, perturb: str | None = None) -> None:
+    import jax
+    import jax.numpy as jnp
+
+    from openpi_bridge.checkpoint import flatten_params, save_params
+    from openpi_bridge.config import GemmaConfig, Pi05Config, SiglipConfig
+    from openpi_bridge.observation import Observation
+    from openpi_bridge.pi05 import Pi05
+
+    pg = {"width": 32, "depth": 2, "mlp_dim": 40, "num_heads": 2, "num_kv_heads": 2, "head_dim": 8}
+    ae = {"width": 16, "depth": 2, "mlp_dim": 24, "num_heads": 2, "num_kv_heads": 2, "head_dim": 8}
+    sig = {"width": 16, "depth": 1, "mlp_dim": 32, "num_heads": 2, "patch_size": [14, 14]}
+    cfg = Pi05Config(paligemma=GemmaConfig(**pg), action_expert=GemmaConfig(**ae), siglip=SiglipConfig(**sig),
+                     action_dim=8, action_horizon=4, max_token_len=6, vocab_size=50, dtype="float32",
+                     image_resolution=(28, 28))
+    model = Pi05(cfg)
+    rng = np.random.RandomState(0)
+    params = jax.tree.map(lambda a: (0.2 * rng.standard_normal(a.shape)).astype(np.float32), model.abstract_params())
+    save_params(root / "params", params)
+    params_bf16 = jax.tree.map(lambda a: jnp.asarray(a, jnp.bfloat16), params)
+    save_params(root / "params_bf16", params_bf16)
+
+    b = 3
+    inputs = {f"obs/images/{c}": rng.uniform(-1, 1, (b, 28, 28, 3)).astype(np.float32) for c in cfg.image_keys}
+    inputs.update({f"obs/image_masks/{c}": np.array([True, c != "base_0_rgb", True]) for c in cfg.image_keys})
+    inputs["obs/state"] = rng.standard_normal((b, 8)).astype(np.float32)
+    inputs["obs/tokenized_prompt"] = rng.randint(0, 50, (b, 6)).astype(np.int32)
+    inputs["obs/tokenized_prompt_mask"] = np.arange(6)[None] < np.array([[6], [2], [4]])
+    for name in ("x_t", "noise", "actions", "loss_explicit/noise"):
+        inputs[name] = rng.standard_normal((b, 4, 8)).astype(np.float32)
+    inputs["time"] = np.array([0.2, 0.5, 0.9], np.float32)
+    obs = Observation(
+        images={c: inputs[f"obs/images/{c}"] for c in cfg.image_keys},
+        image_masks={c: inputs[f"obs/image_masks/{c}"] for c in cfg.image_keys},
+        state=inputs["obs/state"], tokenized_prompt=inputs["obs/tokenized_prompt"],
+        tokenized_prompt_mask=inputs["obs/tokenized_prompt_mask"],
+    )
+    fn = parity.make_output_fn(model, num_steps=10)
+    args = (obs, inputs["x_t"], inputs["time"], inputs["noise"], inputs["actions"], inputs["loss_explicit/noise"],
+            jax.random.key(7))
+    out = jax.device_get(fn(params, *args))
+    out_bf16 = jax.device_get(fn(jax.tree.map(lambda a: a.astype(jnp.float32), params_bf16), *args))
+    reference = dict(inputs)
+    reference.update({n: np.asarray(out[n]) for n in parity.OUTPUT_NAMES if n != "joint/positions"})
+    reference.update({parity.GRAD_PREFIX + p: np.asarray(g) for p, g in flatten_params(out["grads"]).items()})
+    reference.update({parity.BF16_PREFIX + n: np.asarray(out_bf16[n]) for n in parity.BF16_NAMES})
+    if perturb:
+        reference[perturb] = reference[perturb] * 1.001
+    np.savez(root / "reference.npz", **reference)
+    meta = {
+        "config": {"pi0_config": {"pi05": True, "action_dim": 8, "action_horizon": 4, "max_token_len": 6, "dtype": "float32"},
+                   "paligemma": pg, "action_expert": ae, "siglip_decode_variant_override": sig, "vocab_size": 50,
+                   "num_image_tokens_per_camera": 4},
+        "image_key_order": list(cfg.image_keys),
+        "npz_keys": {k: {"shape": list(v.shape), "dtype": str(v.dtype)} for k, v in reference.items()},
+        "outputs": {"loss": "model.compute_loss(jax.random.key(7), obs, actions)", "sample_actions": "num_steps=10"},
+    }
+    (root / "meta.json").write_text(json.dumps(meta))
+
+
+def test_another_fixture_shape(tmp_path):
+    _write_fixture(tmp_path)
+    report = parity.run_parity(tmp_path)
+    assert report.passed, report.format_table()
+    assert report.skipped == ("joint/positions",)
+    assert report.worst_rel < 1e-6
+    names = {r.name for r in report.rows}
+    assert "grads_loss_explicit_mean/PaliGemma/llm/layers/attn/qkv_einsum_1/w" in names
+    assert {"bf16params/v_t", "bf16params/sample_actions"} <= names
+
+
+def test_off_output_fails_the_run(tmp_path, capsys):
+    _write_fixture(tmp_path, perturb="sample_actions")
+    assert cli.main(["parity", str(tmp_path)]) == 1
+    table = capsys.readouterr().out
+    assert "sample_actions " in table and "FAIL" in table and "FAILED" in table
