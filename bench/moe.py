@@ -12,7 +12,8 @@ FLOPs come from XLA's cost analysis of the compiled functions (`jax.jit(f).lower
 Ratio = top2 / dense; with capacity factor c the expert matmuls shrink to ~ 2c/4 of dense.
 
 Step times: median wall time of a jitted Stage-1 step (value_and_grad of Eq. 2 through encoder and
-decoder) on synthetic inputs, after one warm-up call, for the `tiny` and `mid` presets.
+decoder) and of the encoder forward alone, on synthetic inputs, after one warm-up call, for the `tiny`
+and `mid` presets.
 """
 
 from __future__ import annotations
@@ -109,17 +110,27 @@ def step_time(preset: str, batch: int, repeats: int) -> dict[str, float]:
         pred = dec.apply(params["decoder"], out.z, out.z_mask)
         return losses.stage1_loss(pred, targets, out.route_loss, cfg)[0]
 
+    def median_time(fn, arg) -> float:
+        jax.block_until_ready(fn(arg))
+        times = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            jax.block_until_ready(fn(arg))
+            times.append(time.perf_counter() - t)
+        return statistics.median(times)
+
     params = jax.jit(init)(jax.random.key(0))
     t0 = time.perf_counter()
     step = jax.jit(jax.value_and_grad(loss)).lower(params).compile()
     compile_s = time.perf_counter() - t0
-    jax.block_until_ready(step(params))
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(step(params))
-        times.append(time.perf_counter() - t)
-    return {"batch": batch, "compile_s": compile_s, "step_s_median": statistics.median(times), "repeats": repeats}
+    encode = jax.jit(lambda ep: enc.apply(ep, *inputs).z)
+    return {
+        "batch": batch,
+        "compile_s": compile_s,
+        "step_s_median": median_time(step, params),
+        "encoder_forward_s_median": median_time(encode, params["encoder"]),
+        "repeats": repeats,
+    }
 
 
 def main() -> None:
@@ -157,7 +168,8 @@ def main() -> None:
         }
         for name, s in steps.items():
             print(f"Stage-1 step ({name}, batch {s['batch']}): {s['step_s_median'] * 1e3:.1f} ms median "
-                  f"of {s['repeats']} (compile {s['compile_s']:.1f} s)")  # fmt: skip
+                  f"of {s['repeats']} (compile {s['compile_s']:.1f} s); encoder forward "
+                  f"{s['encoder_forward_s_median'] * 1e3:.1f} ms")  # fmt: skip
         result["encoder_step_times"] = steps
     if args.out:
         with open(args.out, "w") as f:
