@@ -213,6 +213,9 @@ class Pi05:
 
     def embed_suffix(self, params: Params, x_t: Float[Array, "B S A"], time: Float[Array, " B"]) -> Suffix:
         """Action tokens from x_t, and the adaRMS time condition: sincos(t) -> MLP -> swish, twice."""
+        self._check_actions("x_t", x_t)
+        if time.shape != (x_t.shape[0],):
+            raise ValueError(f"time: expected shape ({x_t.shape[0]},) (one flow time per example), got {tuple(time.shape)}")
         e = self.config.action_expert.width
         action_tokens = _linear(params["action_in_proj"], x_t)
         cond = posemb_sincos(time, e, TIME_MIN_PERIOD, TIME_MAX_PERIOD)
