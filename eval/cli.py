@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 # (subcommand name, module that defines `register(subparsers)`).
@@ -16,6 +17,7 @@ _SUBCOMMANDS: tuple[tuple[str, str], ...] = (
     ("params", "psr_jax.params_cli"),
     ("data", "psr_jax.data.stats_cli"),
     ("sim", "psr_eval.sim.cli"),
+    ("demo", "psr_train.demo"),
 )
 
 
@@ -28,6 +30,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # MuJoCo picks its OpenGL backend when first imported, and building the parser imports it (the sim
+    # subcommands' task list): render offscreen with EGL unless the user chose a backend.
+    os.environ.setdefault("MUJOCO_GL", "egl")
     args = build_parser().parse_args(argv)
     return int(args.func(args) or 0)
 

@@ -1,0 +1,245 @@
+"""psr_train.loop, psr_train.policy and the pieces of `psr demo`.
+
+Fast tests: the generic train step on a least-squares problem (frozen part untouched, no optimizer state
+for it, deterministic, fails fast on NaN), the policy on a small PSR-VLA against a real simulator
+episode (its live history, prompt and images equal the training pipeline's window at the same step;
+actions are the model's sample unnormalized; under the evaluator with a replan interval it sees every
+frame), the held-out metric arithmetic, the tokenizer trained at run time, the CLI wiring.
+Slow: the whole `psr demo` (smoke preset) end to end.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import FIXTURES
+from psr_train import demo
+from psr_train.loop import OptimizerConfig, init_state, make_train_step, train_loop
+from psr_train.policy import PSRPolicy, make_sample_fn, model_inputs
+
+from openpi_bridge.config import GemmaConfig, Pi05Config, SiglipConfig
+from openpi_bridge.norm_stats import compute_norm_stats, quantile_unnormalize
+from openpi_bridge.tokenizer import PaligemmaTokenizer
+from psr_jax.data.episode import Episode
+from psr_jax.data.normalization import NORM_KEYS, TaskNormalizer
+from psr_jax.data.windowing import WindowConfig, make_window
+from psr_jax.psr_vla import PSRVLA, tiny_config_for
+
+TASK = "plug_insertion"
+H = 3  # history frames of the small policy
+
+
+# ------------------------------------------------------------------------------------------ loop
+
+
+def _lsq_problem():
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((16, 3)).astype(np.float32)
+    w_true = np.array([1.0, -2.0, 0.5], np.float32)
+    y = x @ w_true + 0.3
+    params = {"w": jnp.zeros(3), "bias": jnp.asarray(0.3)}  # bias frozen at its true value
+
+    def loss_fn(p, rng, batch):
+        noise = 1e-3 * jax.random.normal(rng, (batch["x"].shape[0],))  # exercises the per-step key
+        err = batch["x"] @ p["w"] + p["bias"] - batch["y"] + noise
+        loss = jnp.mean(err**2)
+        return loss, {"mse": loss, "per_example": err}
+
+    return params, loss_fn, {"x": x, "y": y}, w_true
+
+
+def test_train_loop_trains_only_the_trainable_part_and_is_deterministic():
+    params, loss_fn, batch, w_true = _lsq_problem()
+    opt = OptimizerConfig(peak_lr=0.1, end_lr=1e-3, warmup_steps=2, decay_steps=200, clip_global_norm=None)
+    trainable, frozen = {"w": params["w"]}, {"bias": params["bias"]}
+    runs = [train_loop(loss_fn, trainable, frozen, opt.make(), iter([batch] * 200), num_steps=200,
+                       rng=jax.random.key(3), schedule=opt.schedule(), log=None) for _ in range(2)]
+    first, second = runs
+    np.testing.assert_array_equal(first.params["w"], second.params["w"])  # same key, same batches: same run
+    np.testing.assert_allclose(first.params["w"], w_true, atol=0.01)
+    assert float(first.params["bias"]) == pytest.approx(0.3)  # frozen: exactly the input
+    assert first.final["loss"] < 1e-3 * first.history[0]["loss"]
+    assert [r["learning_rate"] for r in first.history[:3]] == pytest.approx([0.0, 0.05, 0.1])
+    assert "per_example" not in first.final  # vectors stay out of the log
+    assert {"loss", "mse", "grad_norm", "param_norm"} <= set(first.final)
+    np.testing.assert_array_equal(np.asarray(trainable["w"]), np.zeros(3))  # donation did not eat the input
+
+
+def test_train_step_keeps_no_state_for_frozen_leaves_and_fails_on_nan():
+    params, loss_fn, batch, _ = _lsq_problem()
+    opt = OptimizerConfig(peak_lr=0.1, warmup_steps=1, decay_steps=10).make()
+    state = init_state({"w": params["w"]}, opt)
+    paths = {jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(state.opt_state)}
+    assert paths and all("bias" not in p for p in paths)
+    step = make_train_step(loss_fn, opt, jax.random.key(0))
+    state, metrics = step(state, {"bias": params["bias"]}, batch)
+    assert int(state.step) == 1 and float(metrics["grad_norm"]) > 0
+
+    bad = {"x": batch["x"], "y": np.full_like(batch["y"], np.nan)}
+    with pytest.raises(RuntimeError, match="loss became nan at step 1"):
+        train_loop(loss_fn, {"w": params["w"]}, {"bias": params["bias"]}, opt, iter([bad]), num_steps=1,
+                   rng=jax.random.key(0), log=None)
+    with pytest.raises(RuntimeError, match="ended after 1 of 2 steps"):
+        train_loop(loss_fn, {"w": params["w"]}, {"bias": params["bias"]}, opt, iter([batch]), num_steps=2,
+                   rng=jax.random.key(0), log=None)
+
+
+# ------------------------------------------------------------------------------------------ policy
+
+
+def _small_pi05(vocab: int) -> Pi05Config:
+    """6 layers (one per PSR level), 28 px images (4 tokens per camera), action dim 16 (>= the robot's 14 joints), horizon 4."""
+    return Pi05Config(
+        paligemma=GemmaConfig(width=32, depth=6, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=8),
+        action_expert=GemmaConfig(width=16, depth=6, mlp_dim=32, num_heads=2, num_kv_heads=1, head_dim=8),
+        siglip=SiglipConfig(width=16, depth=1, mlp_dim=32, num_heads=2, patch_size=(14, 14)),
+        action_dim=16, action_horizon=4, max_token_len=48, vocab_size=vocab, dtype="float32",
+        image_resolution=(28, 28),
+    )
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    """A small PSR-VLA, one real expert episode (32 px), its norm stats, a run-time tokenizer, a policy."""
+    from psr_eval.sim.generate import expert_episodes
+
+    episode = Episode.from_dict(next(expert_episodes(TASK, episodes=1, seed=0, image_size=32)), name="ep0")
+    fields = {"ft": episode.ft, "joint_state": episode.joint_state, "joint_effort": episode.joint_effort,
+              "action": episode.action}
+    normalizer = TaskNormalizer({TASK: {NORM_KEYS[f]: compute_norm_stats(x, key=f) for f, x in fields.items()}})
+    sentences = demo.prompt_sentences([episode], normalizer)
+    tok_path = demo.train_tokenizer(sentences, tmp_path_factory.mktemp("tok") / "spm", 512)
+    base = tiny_config_for(_small_pi05(vocab=512))
+    model = PSRVLA(base.replace(psr=base.psr.replace(history=H, effort_channels=14)), remat=False)
+    tokenizer = PaligemmaTokenizer(tok_path, max_len=48)
+    assert max(len(tokenizer.encode(s, add_bos=True)) for s in sentences) <= 48
+    params = jax.jit(model.init)(jax.random.key(0, impl="rbg"))
+    window_config = WindowConfig.from_psr(model.config.psr, image_size=(28, 28))
+    sample = make_sample_fn(model, num_steps=2)
+    policy = PSRPolicy(model, params, normalizer=normalizer, task=TASK, tokenizer=tokenizer.tokenize,
+                       window_config=window_config, sample_fn=sample, rng=jax.random.key(5, impl="rbg"))
+    return dict(episode=episode, normalizer=normalizer, tokenizer=tokenizer, model=model, params=params,
+                window_config=window_config, sample=sample, policy=policy)
+
+
+def _raw_observation(episode: Episode, t: int) -> dict:
+    obs = {cam: episode.images[cam][t] for cam in episode.images}
+    obs |= {"ft": episode.ft[t], "joint_state": episode.joint_state[t], "joint_effort": episode.joint_effort[t],
+            "prompt": episode.language_instruction}
+    return obs
+
+
+def test_policy_input_equals_the_training_window(served):
+    """Serving builds, frame by frame, exactly the window the loader cuts from the recorded episode."""
+    ep, policy = served["episode"], served["policy"]
+    policy.reset()
+    for t in range(H + 3):
+        batch = policy.model_batch(_raw_observation(ep, t))
+        want = make_window(ep, t, served["normalizer"], served["window_config"],
+                           tokenizer=served["tokenizer"].tokenize)
+        for key in ("ft_history", "joint_state_history", "joint_effort_history", "history_mask", "joint_mask",
+                    "state", "tokenized_prompt", "tokenized_prompt_mask"):
+            np.testing.assert_allclose(batch[key][0], want[key], rtol=1e-6, atol=1e-6, err_msg=f"t={t} {key}")
+        for cam in ep.images:
+            np.testing.assert_array_equal(batch["images"][cam][0], want["images"][cam], err_msg=f"t={t} {cam}")
+    assert batch["history_mask"][0].all() and not make_window(ep, 0, served["normalizer"],
+                                                             served["window_config"])["history_mask"][:-1].any()
+    assert policy.frames_seen == H + 3
+    policy.reset()
+    assert policy.frames_seen == H + 3 and len(policy._history.frames) == 0
+
+
+def test_policy_actions_are_the_models_sample_unnormalized(served):
+    ep, policy = served["episode"], served["policy"]
+    policy.reset()
+    policy.calls = 0
+    obs = _raw_observation(ep, 0)
+    batch = policy.model_batch(obs)  # what infer will see (pushes frame 0)
+    policy.reset()
+    chunk = policy.infer(obs)["actions"]
+    assert chunk.shape == (4, 14) and np.isfinite(chunk).all()
+    o, s = model_inputs(batch)
+    normalized = np.asarray(served["sample"](policy.params, jax.random.fold_in(jax.random.key(5, impl="rbg"), 0), o, s))
+    assert normalized.shape == (1, 4, 16)
+    want = quantile_unnormalize(normalized[0, :, :14], served["normalizer"].stats[TASK]["actions"], key="actions")
+    np.testing.assert_allclose(chunk, want, rtol=1e-5, atol=1e-6)
+    assert "psr_decoder" not in policy.params  # the served policy has no training-only decoder
+    with pytest.raises(KeyError, match="'prompt'"):
+        policy.infer({k: v for k, v in obs.items() if k != "prompt"})
+    bad = {**obs, "ft": np.full(12, np.nan, np.float32)}
+    with pytest.raises(ValueError, match=r"observation\['ft'\]: expected finite"):
+        policy.infer(bad)
+
+
+def test_policy_under_the_evaluator_sees_every_frame(served):
+    from psr_eval.sim.env import SimConfig, SimEnv
+    from psr_eval.sim.evaluate import evaluate
+
+    policy = served["policy"]
+    before = policy.frames_seen
+    with SimEnv(TASK, SimConfig(image_size=32, max_steps=7)) as env:
+        result = evaluate(env, policy, episodes=1, seed=3, replan_interval=3)
+    n = result.trials[0].steps  # 7 unless the untrained policy broke the force limit earlier
+    assert n >= 4 and result.trials[0].infer_calls == math.ceil(n / 3)  # a chunk at steps 0, 3, 6
+    assert policy.frames_seen - before == n  # observations 0..n-1: at infer calls and through observe
+    assert result.policy == "psr_vla"
+
+
+def test_policy_rejects_a_mismatched_window_config(served):
+    with pytest.raises(ValueError, match="window_config.history is 5, the model needs 3"):
+        PSRPolicy(served["model"], served["params"], normalizer=served["normalizer"], task=TASK,
+                  tokenizer=served["tokenizer"].tokenize, window_config=served["window_config"].replace(history=5))
+    with pytest.raises(Exception, match="no norm stats for task 'board_wiping'"):
+        PSRPolicy(served["model"], served["params"], normalizer=served["normalizer"], task="board_wiping",
+                  tokenizer=served["tokenizer"].tokenize, window_config=served["window_config"])
+
+
+# ------------------------------------------------------------------------------------------ demo pieces
+
+
+def test_action_errors_by_hand():
+    batch = {
+        "actions": np.array([[[1.0, 2.0, 9.0], [3.0, 4.0, 9.0]]]),  # [B=1, k=2, A=3]; dim 2 is padding
+        "action_mask": np.array([[True, True, False]]),
+        "action_pad_mask": np.array([[True, False]]),  # step 1 is past the episode end
+    }
+    pred = np.array([[[0.0, 4.0, 0.0], [0.0, 0.0, 0.0]]])
+    # valid: step 0, dims 0-1 -> errors -1, 2: SE 5, AE 3, count 2
+    assert demo.action_errors(pred, batch) == {"se": 5.0, "ae": 3.0, "count": 2.0}
+
+
+def test_demo_config_and_cli_wiring():
+    from psr_eval import cli
+
+    args = cli.build_parser().parse_args(["demo", "--out", "x", "--steps-stage1", "3", "--preset", "smoke"])
+    assert args.func is demo._run and args.steps_stage1 == 3 and args.steps_stage2 is None and args.out == "x"
+    cfg = demo.demo_preset("smoke", steps_stage1=3)
+    assert cfg.steps_stage1 == 3 and cfg.episodes == 4
+    with pytest.raises(ValueError, match="Did you mean 'smoke'"):
+        demo.demo_preset("smok")
+    with pytest.raises(ValueError, match="need at least 1 held-out"):
+        demo.DemoConfig(episodes=2, heldout_fraction=0.1)
+    assert (FIXTURES / "openpi_pi05_tiny_a").resolve() == demo.DEFAULT_FIXTURE.resolve()
+
+
+@pytest.mark.slow
+def test_psr_demo_smoke_end_to_end(tmp_path):
+    summary = demo.run_demo(demo.demo_preset("smoke"), tmp_path / "demo", log=lambda s: None)
+    on_disk = json.loads((tmp_path / "demo" / "summary.json").read_text())
+    assert set(on_disk["stages"]) == {"data", "pi05", "psr_vla", "stage1", "stage2", "closed_loop"}
+    assert on_disk["data"]["episodes"] == {"train": 3, "heldout": 1}
+    assert on_disk["pi05"]["sample_actions"]["shape"] == [1, 10, 32]
+    assert on_disk["psr_vla"]["identity_max_abs"] <= 1e-5
+    for stage in ("stage1", "stage2"):
+        assert all(math.isfinite(x) for x in on_disk[stage]["loss"])
+    for target in ("ft", "effort", "displacement"):
+        assert on_disk["stage1"]["heldout"][target]["count"] > 0
+    assert on_disk["stage2"]["heldout_actions"]["model"]["count"] > 0
+    lo, hi = on_disk["closed_loop"]["psr_vla"]["wilson95"]
+    assert 0.0 <= lo <= hi <= 1.0
+    assert summary["total_wall_s"] == pytest.approx(on_disk["total_wall_s"])
