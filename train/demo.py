@@ -695,8 +695,7 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=_run)
 
 
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(prog="python -m psr_train.demo")
-    register(parser.add_subparsers(dest="command", required=True))
-    ns = parser.parse_args(["demo", *sys.argv[1:]])
-    sys.exit(ns.func(ns))
+if __name__ == "__main__":  # python -m psr_train.demo [flags] == psr demo [flags]
+    from psr_eval.cli import main
+
+    sys.exit(main(["demo", *sys.argv[1:]]))
