@@ -417,7 +417,12 @@ class Pi05:
 
         def step(carry):
             x_t, time = carry
-            step_hook = hook_factory(prefix) if (hook_per_step and hook_factory is not None) else hook
+            step_hook = hook
+            if hook_per_step and hook_factory is not None:
+                # Tie the prefix to the loop carry: otherwise XLA hoists the loop-invariant factory
+                # work out of the while loop and "per step" silently becomes "once".
+                step_prefix, _ = jax.lax.optimization_barrier((prefix, x_t))
+                step_hook = hook_factory(step_prefix)
             v_t = self.velocity_cached(
                 params,
                 prefix.input_mask,

@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import functools
+import typing
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -78,8 +79,18 @@ def _paper() -> PSRVLAConfig:
 
 
 def _mid() -> PSRVLAConfig:
+    # pi05_mid (35.7 M) with a PSR encoder in the paper's proportion to its pi0.5 (1.17 B / 3.35 B = 0.35):
+    # width 160, 4 x 40 heads -> 12.9 M encoder parameters (0.36 x pi05_mid). The PSR `mid` preset on its
+    # own (131 M, 3.7 x pi05_mid) is an encoder benchmark size, not a policy proportion.
     pi05 = pi05_preset("pi05_mid")
-    psr = get_config("mid", horizon=pi05.action_horizon, image_token_width=pi05.paligemma.width)
+    psr = get_config(
+        "mid",
+        horizon=pi05.action_horizon,
+        image_token_width=pi05.paligemma.width,
+        width=160,
+        num_heads=4,
+        head_dim=40,
+    )
     return PSRVLAConfig(pi05=pi05, psr=psr, injection=InjectionConfig(num_heads=4, head_dim=64))
 
 
@@ -116,6 +127,68 @@ def tiny_config_for(pi05: Pi05Config, **injection: Any) -> PSRVLAConfig:
         image_tokens_per_camera=pi05.num_image_tokens,
     )
     return PSRVLAConfig(pi05=pi05, psr=psr, injection=InjectionConfig(**{"num_heads": 2, "head_dim": 16, **injection}))
+
+
+# -------------------------------------------------------------------------------------------------
+# JSON form of a config (a saved policy's `policy.json` holds it)
+
+_CONFIG_PARTS: Mapping[str, type] = {"pi05": Pi05Config, "psr": PSRConfig, "injection": InjectionConfig}
+
+
+def _jsonable(x: Any, where: str) -> Any:
+    """Tuples become lists; every leaf must be a JSON scalar (a config holds nothing else)."""
+    if isinstance(x, Mapping):
+        return {str(k): _jsonable(v, f"{where}.{k}") for k, v in x.items()}
+    if isinstance(x, (tuple, list)):
+        return [_jsonable(v, f"{where}[{i}]") for i, v in enumerate(x)]
+    if x is None or isinstance(x, (bool, int, float, str)):
+        return x
+    raise TypeError(f"config_to_dict: {where} is a {type(x).__name__}, which has no JSON form")
+
+
+def config_to_dict(cfg: PSRVLAConfig) -> dict[str, Any]:
+    """{"pi05": ..., "psr": ..., "injection": ...} of plain JSON values; `config_from_dict` inverts it."""
+    parts = {"pi05": dataclasses.asdict(cfg.pi05), "psr": cfg.psr.to_dict(), "injection": dataclasses.asdict(cfg.injection)}
+    return _jsonable(parts, "config")
+
+
+def _check_keys(cls: type, d: Any, where: str) -> None:
+    """Unknown keys anywhere in the nested dict of dataclass `cls` are an error naming them."""
+    if not isinstance(d, Mapping):
+        raise TypeError(f"config_from_dict: {where} must be a mapping for {cls.__name__}, got {type(d).__name__}")
+    hints = typing.get_type_hints(cls)
+    unknown = sorted(set(d) - set(hints))
+    if unknown:
+        raise ValueError(f"config_from_dict: {where} has unknown keys {unknown}; {cls.__name__} has {sorted(hints)}")
+    for name, value in d.items():
+        if dataclasses.is_dataclass(hints[name]):
+            _check_keys(hints[name], value, f"{where}.{name}")
+
+
+def _build(cls: type, d: Mapping[str, Any]) -> Any:
+    """`cls(**d)` with nested dataclasses built and JSON lists turned back into the declared tuples."""
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for name, value in d.items():
+        if dataclasses.is_dataclass(hints[name]):
+            value = _build(hints[name], value)
+        elif typing.get_origin(hints[name]) is tuple:
+            value = tuple(value)
+        kwargs[name] = value
+    return cls(**kwargs)
+
+
+def config_from_dict(d: Mapping[str, Any]) -> PSRVLAConfig:
+    """Inverse of `config_to_dict`; unknown keys (at any depth) are an error naming them."""
+    _check_keys(PSRVLAConfig, d, "config")
+    missing = sorted(set(_CONFIG_PARTS) - set(d) - {"injection"})  # injection has a default, pi05/psr do not
+    if missing:
+        raise ValueError(f"config_from_dict: config lacks {missing}; has {sorted(d)}")
+    return PSRVLAConfig(
+        pi05=_build(Pi05Config, d["pi05"]),
+        psr=PSRConfig.from_dict(d["psr"]),
+        injection=_build(InjectionConfig, d.get("injection", {})),
+    )
 
 
 # -------------------------------------------------------------------------------------------------
