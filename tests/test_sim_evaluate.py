@@ -120,10 +120,13 @@ def test_cli_eval_writes_the_result_file(tmp_path, capsys):
     assert "2/2 = 1.000" in capsys.readouterr().out
 
 
-def test_cli_eval_checkpoint_path_is_not_supported_yet(tmp_path, capsys):
+def test_cli_eval_bad_policy_path_is_a_named_error(tmp_path, capsys):
     rc = cli.main(["sim", "eval", "--task", "board_wiping", "--policy", str(tmp_path), "--episodes", "1"])
+    assert rc == 2  # a directory without policy.json, rejected before the scene is built
+    assert f"{tmp_path} is not a policy directory: {tmp_path / 'policy.json'} is missing" in capsys.readouterr().err
+    rc = cli.main(["sim", "eval", "--task", "board_wiping", "--policy", str(tmp_path / "nope"), "--episodes", "1"])
     assert rc == 2
-    assert "not supported yet: policy checkpoints arrive with the training issue" in capsys.readouterr().err
+    assert f"policy directory {tmp_path / 'nope'} does not exist" in capsys.readouterr().err
 
 
 def test_cli_eval_video(tmp_path):

@@ -21,6 +21,10 @@ Stages (each prints real numbers; all of them land in DIR/summary.json):
               interval; success rate with its 95% Wilson interval (and the scripted expert on the same
               seeds for reference). After tens of steps the learned policy fails: that is reported as is.
 
+After Stage 2 the trained policy is saved to DIR/policy (`psr_train.policy.save_policy`, with the noise key
+the closed loop uses); the summary records the `psr sim eval ... --policy DIR/policy` command that repeats
+the closed-loop trials of stage 6 from disk.
+
 Compiled programs (fixed batch shapes, each compiled once): PSR init, pi0.5 sample (B=1), Stage-1 step,
 Stage-1 evaluation, PSR-VLA sample (B=1, shared by the identity check, the held-out action metrics and the
 closed-loop policy), Stage-2 step. XLA compiles dominate on a CPU: the persistent compilation cache
@@ -40,6 +44,7 @@ import math
 import os
 import pathlib
 import platform
+import shlex
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
@@ -389,7 +394,7 @@ def run_demo(
     from psr_eval.sim.experts import make_scripted_policy
     from psr_eval.sim.generate import expert_episodes
     from psr_train.loop import OptimizerConfig, train_loop
-    from psr_train.policy import PSRPolicy, make_sample_fn, model_inputs
+    from psr_train.policy import PSRPolicy, make_sample_fn, model_inputs, save_policy
 
     from openpi_bridge.checkpoint import load_params
     from openpi_bridge.config import Pi05Config
@@ -415,6 +420,7 @@ def run_demo(
     # hash (measured: the PSR init 29 s -> 14 s); the demo needs reproducible draws, not threefry's values.
     key = jax.random.key(c.seed, impl="rbg")
     k_init, k_s1, k_s2 = jax.random.split(key, 3)
+    k_policy = jax.random.fold_in(key, 13)  # the closed-loop flow noise (saved with the policy)
 
     # ---------------------------------------------------------------- 1. demonstrations -> RLDS
     with _stage(records, "data", f"data: {c.episodes} expert demonstrations of {c.task} ({c.image_size} px)", log):
@@ -571,6 +577,18 @@ def run_demo(
             "loss": [r["loss"] for r in result2.history], "first_step_s": result2.first_step_s,
             "step_s": result2.step_s, "heldout_actions_before": before2, "heldout_actions": after2,
         }
+        t0 = time.perf_counter()
+        policy_dir = save_policy(out / "policy", model=model, params=params, task=c.task,
+                                 norm_stats_dir_or_stats=normalizer.task_stats(c.task), tokenizer_model_path=tok_path,
+                                 window_config=window_config, num_steps=c.flow_steps, rng=k_policy, overwrite=True)
+        eval_argv = ["psr", "sim", "eval", "--task", c.task, "--policy", str(policy_dir), "--episodes",
+                     str(c.eval_episodes), "--seed", str(c.eval_seed), "--replan-interval", str(c.replan_interval),
+                     "--image-size", str(c.image_size)]
+        if c.eval_max_steps is not None:
+            eval_argv += ["--max-steps", str(c.eval_max_steps)]
+        summary["policy"] = {"dir": str(policy_dir), "eval_command": shlex.join(eval_argv),
+                             "save_s": time.perf_counter() - t0}
+        log(f"    saved the trained policy to {policy_dir} in {summary['policy']['save_s']:.1f} s")
     train_loader.close()
 
     # ---------------------------------------------------------------- 6. closed loop
@@ -579,7 +597,7 @@ def run_demo(
         closed: dict[str, Any] = {}
         with SimEnv(c.task, SimConfig(image_size=c.image_size, max_steps=c.eval_max_steps)) as env:
             policy = PSRPolicy(model, params, normalizer=normalizer, task=c.task, tokenizer=tokenizer.tokenize,
-                               window_config=window_config, sample_fn=vla_sample, rng=jax.random.fold_in(key, 13))
+                               window_config=window_config, sample_fn=vla_sample, rng=k_policy)
             contenders = [("psr_vla", policy)]
             if c.reference_expert:
                 contenders.append(("scripted", make_scripted_policy(c.task, "scripted", env.kinematics)))
@@ -601,6 +619,7 @@ def run_demo(
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=_json_default) + "\n")
     log("\n" + format_table(summary))
     log(f"\nwrote {out / 'summary.json'}")
+    log(f"closed loop again from the saved policy: {summary['policy']['eval_command']}")
     return summary
 
 

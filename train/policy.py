@@ -23,6 +23,24 @@ consecutive 30 Hz frames as in training.
 `model_inputs` / `training_targets` convert a loader batch (`psr_jax.data.schema`) into the model's
 `Observation`, `SensorHistory` and Stage-1 targets; the training programs use the same functions.
 
+A trained policy on disk (`save_policy` writes it, `load_policy` reads it back as a `PSRPolicy`,
+`psr sim eval --policy DIR` evaluates it):
+
+    DIR/policy.json                          {"format": "psr_vla_policy", "format_version": 1,
+                                              "config": psr_vla.config_to_dict(config), "task": T,
+                                              "window_config": {WindowConfig fields}, "num_steps": flow steps,
+                                              "tokenizer": {"max_len": L, "vocab_size": V},
+                                              "rng": {"impl": ..., "key_data": [...]} | null}
+    DIR/params/                              openpi_bridge.checkpoint.save_params of the served parameters
+                                              (no psr_decoder); the pi0.5 keys keep openpi's layout, so
+                                              openpi's restore_params reads that part
+    DIR/norm_stats/T/norm_stats.json         the task's openpi norm stats (openpi_bridge.norm_stats)
+    DIR/tokenizer.model                      the SentencePiece model the prompts were tokenized with
+
+The directory is assembled under a temporary sibling and renamed into place, so an interrupted save
+leaves no half policy at DIR. `rng` is the key of the flow-matching noise (call n draws from
+fold_in(rng, n)): with it an evaluation of the loaded policy repeats the saving run's draws exactly.
+
 Shape letters: B batch, h history, k action horizon, A model action dim, J robot joints.
 """
 
@@ -30,19 +48,28 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import json
+import os
+import pathlib
+import shutil
+import uuid
 from collections.abc import Callable, Mapping
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Float
 
+from openpi_bridge.checkpoint import CheckpointMismatchError, flatten_params, load_params, save_params
+from openpi_bridge.norm_stats import NormStats, load_norm_stats, save_norm_stats
 from openpi_bridge.observation import Observation
+from openpi_bridge.tokenizer import PaligemmaTokenizer
 from psr_jax.data.loader import stack_windows
-from psr_jax.data.normalization import TaskNormalizer
+from psr_jax.data.normalization import NORM_KEYS, TaskNormalizer
 from psr_jax.data.schema import TARGET_KEYS
 from psr_jax.data.windowing import EpisodeStreams, WindowConfig, image_window, sensor_window, tokenize
-from psr_jax.psr_vla import PSRVLA, SensorHistory, validate_inputs
+from psr_jax.psr_vla import PSRVLA, SensorHistory, config_from_dict, config_to_dict, validate_inputs
 
 Params = dict[str, Any]
 Tokenizer = Callable[[str, np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -217,3 +244,205 @@ class PSRPolicy:
         self.calls += 1
         normalized = np.asarray(jax.device_get(self._sample(self.params, rng, obs, sensors)))[0]  # k A
         return {"actions": self.normalizer.unnormalize_actions(self.task, normalized)}
+
+
+# -------------------------------------------------------------------------------------------------
+# A policy directory (layout in the module docstring)
+
+POLICY_FORMAT = "psr_vla_policy"
+POLICY_FORMAT_VERSION = 1
+POLICY_FILE = "policy.json"
+PARAMS_DIR = "params"
+NORM_STATS_DIR = "norm_stats"
+TOKENIZER_FILE = "tokenizer.model"
+_MANIFEST_KEYS = ("format", "format_version", "config", "task", "window_config", "num_steps", "tokenizer", "rng")
+
+
+class PolicyFormatError(ValueError):
+    """A policy directory whose policy.json is unreadable or not this format."""
+
+
+def _served_abstract(model: PSRVLA) -> Params:
+    return served_params(model.abstract_params())
+
+
+def _check_params(where: str, params: Params, model: PSRVLA) -> None:
+    """The served tree must be exactly the model's (minus the decoder): every offending path at once."""
+    want = {p: (tuple(x.shape), np.dtype(x.dtype)) for p, x in flatten_params(_served_abstract(model)).items()}
+    got = {p: (tuple(np.shape(x)), np.dtype(x.dtype)) for p, x in flatten_params(params).items()}
+    mismatched = [(p, f"{want[p][0]} {want[p][1].name}", f"{got[p][0]} {got[p][1].name}")
+                  for p in sorted(set(want) & set(got)) if want[p] != got[p]]
+    missing, unexpected = sorted(set(want) - set(got)), sorted(set(got) - set(want))
+    if missing or unexpected or mismatched:
+        raise CheckpointMismatchError(where, missing=missing, unexpected=unexpected, mismatched=mismatched)
+
+
+def _task_stats(norm_stats_dir_or_stats: Any) -> dict[str, NormStats]:
+    if isinstance(norm_stats_dir_or_stats, Mapping):
+        stats = dict(norm_stats_dir_or_stats)
+    else:
+        stats = load_norm_stats(norm_stats_dir_or_stats)  # a directory holding norm_stats.json, or the file
+    missing = [k for k in NORM_KEYS.values() if k not in stats]
+    if missing:
+        raise ValueError(f"norm stats lack keys {missing} (the policy normalizes {sorted(NORM_KEYS.values())}); "
+                         f"have {sorted(stats)}")
+    for key in NORM_KEYS.values():
+        if not isinstance(stats[key], NormStats) or not stats[key].has_quantiles:
+            raise ValueError(f"norm stats {key!r}: expected NormStats with q01/q99, got {stats[key]!r}")
+    return stats
+
+
+def _key_to_json(rng: jax.Array | None) -> dict[str, Any] | None:
+    if rng is None:
+        return None
+    return {"impl": str(jax.random.key_impl(rng)), "key_data": np.asarray(jax.random.key_data(rng)).tolist()}
+
+
+def _key_from_json(d: Mapping[str, Any] | None) -> jax.Array | None:
+    if d is None:
+        return None
+    return jax.random.wrap_key_data(np.asarray(d["key_data"], np.uint32), impl=str(d["impl"]))
+
+
+def _window_config_to_json(cfg: WindowConfig) -> dict[str, Any]:
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()}
+
+
+def _window_config_from_json(d: Mapping[str, Any], where: str) -> WindowConfig:
+    known = {f.name for f in dataclasses.fields(WindowConfig)}
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise PolicyFormatError(f"{where}: window_config has unknown keys {unknown}; WindowConfig has {sorted(known)}")
+    fields = dict(d)
+    for name in ("image_size", "cameras"):  # JSON lists back to the declared tuples
+        if name in fields:
+            fields[name] = tuple(fields[name])
+    return WindowConfig(**fields)
+
+
+def save_policy(
+    directory: str | os.PathLike,
+    *,
+    model: PSRVLA,
+    params: Params,
+    task: str,
+    norm_stats_dir_or_stats: str | os.PathLike | Mapping[str, NormStats],
+    tokenizer_model_path: str | os.PathLike,
+    window_config: WindowConfig,
+    num_steps: int,
+    rng: jax.Array | None = None,
+    overwrite: bool = False,
+) -> pathlib.Path:
+    """Write a trained policy to `directory` (layout in the module docstring); returns its absolute path.
+
+    `params` may hold the prediction decoder (it is dropped); the rest must be exactly the model's tree.
+    `norm_stats_dir_or_stats` is the task's stats: a directory holding openpi's norm_stats.json (e.g. a
+    dataset's `norm_stats/<task>`), the file, or the {key: NormStats} mapping. Everything is checked
+    (as `PSRPolicy` checks it) before anything is written.
+    """
+    root = pathlib.Path(directory).expanduser().resolve()
+    if root.exists() and not overwrite:
+        raise FileExistsError(f"save_policy: {root} already exists; pass overwrite=True to replace it")
+    if not isinstance(num_steps, int) or num_steps < 1:
+        raise ValueError(f"save_policy: num_steps must be a positive int, got {num_steps!r}")
+    served = served_params(params)
+    _check_params(f"save_policy params for {root}", served, model)
+    stats = _task_stats(norm_stats_dir_or_stats)
+    tokenizer = PaligemmaTokenizer(tokenizer_model_path, max_len=model.config.pi05.max_token_len)
+    if tokenizer.vocab_size > model.config.pi05.vocab_size:
+        raise ValueError(f"save_policy: tokenizer {tokenizer.model_path} has {tokenizer.vocab_size} pieces, the model "
+                         f"embeds {model.config.pi05.vocab_size}")
+    # The serving checks (window vs model sizes, stats for the task), without compiling anything.
+    PSRPolicy(model, served, normalizer=TaskNormalizer({task: stats}), task=task, tokenizer=tokenizer.tokenize,
+              window_config=window_config)
+    manifest = {
+        "format": POLICY_FORMAT, "format_version": POLICY_FORMAT_VERSION, "config": config_to_dict(model.config),
+        "task": task, "window_config": _window_config_to_json(window_config), "num_steps": num_steps,
+        "tokenizer": {"max_len": tokenizer.max_len, "vocab_size": tokenizer.vocab_size}, "rng": _key_to_json(rng),
+    }
+    root.parent.mkdir(parents=True, exist_ok=True)
+    tmp = root.with_name(f".{root.name}.tmp-{uuid.uuid4().hex[:12]}")
+    tmp.mkdir()
+    try:
+        save_params(tmp / PARAMS_DIR, served)
+        save_norm_stats(tmp / NORM_STATS_DIR / task, stats)
+        shutil.copyfile(tokenizer.model_path, tmp / TOKENIZER_FILE)
+        (tmp / POLICY_FILE).write_text(json.dumps(manifest, indent=2) + "\n")  # last: its presence means complete
+        if root.exists():
+            old = root.with_name(f".{root.name}.old-{uuid.uuid4().hex[:12]}")
+            os.replace(root, old)
+            os.replace(tmp, root)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, root)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return root
+
+
+def read_policy_manifest(directory: str | os.PathLike) -> dict[str, Any]:
+    """The parsed, checked policy.json of a policy directory (no arrays read, nothing compiled).
+
+    Raises FileNotFoundError (naming the path) for a missing directory or policy.json, and
+    PolicyFormatError for a policy.json that is not this format."""
+    root = pathlib.Path(directory).expanduser()
+    if not root.is_dir():
+        what = "is not a directory" if root.exists() else "does not exist"
+        raise FileNotFoundError(f"policy directory {root} {what}")
+    file = root / POLICY_FILE
+    if not file.is_file():
+        raise FileNotFoundError(f"{root} is not a policy directory: {file} is missing (psr demo and "
+                                "psr_train.policy.save_policy write one)")
+    try:
+        manifest = json.loads(file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise PolicyFormatError(f"{file}: not valid JSON ({e})") from e
+    if not isinstance(manifest, dict) or manifest.get("format") != POLICY_FORMAT:
+        found = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
+        raise PolicyFormatError(f"{file}: expected format {POLICY_FORMAT!r}, found {found!r}")
+    if manifest.get("format_version") != POLICY_FORMAT_VERSION:
+        raise PolicyFormatError(f"{file}: format_version {manifest.get('format_version')!r}, this reader knows "
+                                f"{POLICY_FORMAT_VERSION}")
+    missing = sorted(set(_MANIFEST_KEYS) - set(manifest))
+    unknown = sorted(set(manifest) - set(_MANIFEST_KEYS))
+    if missing or unknown:
+        raise PolicyFormatError(f"{file}: missing keys {missing}, unknown keys {unknown}; expected {list(_MANIFEST_KEYS)}")
+    return manifest
+
+
+def load_policy(
+    directory: str | os.PathLike,
+    *,
+    num_steps: int | None = None,
+    rng: jax.Array | None = None,
+    sample_fn: SampleFn | None = None,
+    name: str = "psr_vla",
+    remat: bool = False,
+) -> PSRPolicy:
+    """A `PSRPolicy` from a `save_policy` directory. The keywords override what the directory holds
+    (`num_steps`, `rng`: the saved flow steps and noise key) or pass through to `PSRPolicy`.
+
+    The parameters are checked against `PSRVLA(config).abstract_params()` minus the decoder before any
+    array is read (`openpi_bridge.checkpoint.load_params`: every missing / unexpected / mis-shaped path)."""
+    manifest = read_policy_manifest(directory)
+    root = pathlib.Path(directory).expanduser()
+    where = str(root / POLICY_FILE)
+    try:
+        config = config_from_dict(manifest["config"])
+    except (TypeError, ValueError) as e:
+        raise PolicyFormatError(f"{where}: {e}") from e
+    window_config = _window_config_from_json(manifest["window_config"], where)
+    for path in (root / PARAMS_DIR, root / NORM_STATS_DIR / manifest["task"], root / TOKENIZER_FILE):
+        if not path.exists():
+            raise FileNotFoundError(f"policy directory {root} is incomplete: {path} is missing")
+    model = PSRVLA(config, remat=remat)
+    params = load_params(root / PARAMS_DIR, _served_abstract(model), dtype=jnp.dtype(config.pi05.param_dtype))
+    stats = load_norm_stats(root / NORM_STATS_DIR / manifest["task"])
+    tokenizer = PaligemmaTokenizer(root / TOKENIZER_FILE, max_len=int(manifest["tokenizer"]["max_len"]))
+    return PSRPolicy(
+        model, params, normalizer=TaskNormalizer({manifest["task"]: stats}), task=manifest["task"],
+        tokenizer=tokenizer.tokenize, window_config=window_config, sample_fn=sample_fn,
+        num_steps=int(manifest["num_steps"]) if num_steps is None else num_steps,
+        rng=_key_from_json(manifest["rng"]) if rng is None else rng, name=name,
+    )

@@ -5,8 +5,11 @@
         an RLDS dataset with its per-task norm stats through `psr_jax.data.rlds.write_dataset`
         (atomic: an interrupted run leaves nothing at DIR).
     psr sim eval --task T --policy scripted|blind|PATH --episodes N [--seed S] [--video DIR] [--out FILE]
+                 [--max-steps N]
         Success rate with a 95% Wilson interval; `--out` writes
-        {"task", "policy", "success_rate", "wilson95": [lo, hi], "trials": [...]}.
+        {"task", "policy", "success_rate", "wilson95": [lo, hi], "trials": [...]}. PATH is a trained PSR-VLA
+        policy directory (`psr_train.policy.save_policy`, e.g. `psr demo`'s OUT/policy); it must have been
+        trained for --task.
     psr sim snapshot --task T --out DIR [--seed S] [--step N] [--image-size P]
         One PNG per camera after N expert steps (the docs' pictures).
 """
@@ -21,8 +24,6 @@ import time
 from typing import Any
 
 from psr_eval.sim.tasks import TASK_NAMES
-
-CHECKPOINT_NOT_SUPPORTED = "not supported yet: policy checkpoints arrive with the training issue"
 
 
 def _generate(args: argparse.Namespace) -> int:
@@ -61,13 +62,26 @@ def _generate(args: argparse.Namespace) -> int:
     return 0
 
 
+def load_checkpoint_policy(path: str, task: str) -> Any:
+    """A trained PSR-VLA policy directory -> its `PSRPolicy`, checked to be trained for `task`.
+
+    FileNotFoundError names a missing directory / policy.json / part, ValueError a policy of another task
+    or an unreadable directory; the policy.json is read (and the task compared) before any array."""
+    from psr_train import policy as trained
+
+    trained_for = trained.read_policy_manifest(path)["task"]
+    if trained_for != task:
+        raise ValueError(f"policy {path} was trained for task {trained_for!r}, not for --task {task!r}")
+    return trained.load_policy(path)
+
+
 def load_policy(spec: str, env: Any) -> Any:
-    """`scripted` / `blind` -> the task's scripted policy; anything else is a checkpoint path."""
+    """`scripted` / `blind` -> the task's scripted policy; anything else is a policy directory."""
     from psr_eval.sim.experts import POLICY_KINDS, make_scripted_policy
 
     if spec in POLICY_KINDS:
         return make_scripted_policy(env.task.name, spec, env.kinematics)
-    raise NotImplementedError(f"--policy {spec}: {CHECKPOINT_NOT_SUPPORTED} (use scripted or blind for now)")
+    return load_checkpoint_policy(spec, env.task.name)
 
 
 def _eval(args: argparse.Namespace) -> int:
@@ -76,13 +90,19 @@ def _eval(args: argparse.Namespace) -> int:
     from psr_eval.sim.experts import POLICY_KINDS
     from tqdm import tqdm
 
-    if args.policy not in POLICY_KINDS:  # fail before building the scene
-        sys.stderr.write(f"psr sim eval: --policy {args.policy}: {CHECKPOINT_NOT_SUPPORTED}\n")
-        return 2
-    # Scripted policies do not look at images: render only for videos.
-    config = SimConfig(image_size=args.image_size, render=args.video is not None)
+    policy = None
+    if args.policy not in POLICY_KINDS:  # a policy directory: load (or fail) before building the scene
+        try:
+            policy = load_checkpoint_policy(args.policy, args.task)
+        except (FileNotFoundError, ValueError) as e:
+            sys.stderr.write(f"psr sim eval: --policy {args.policy}: {e}\n")
+            return 2
+    # Scripted policies do not look at images: render only for videos and for learned policies.
+    config = SimConfig(image_size=args.image_size, render=args.video is not None or policy is not None,
+                       max_steps=args.max_steps)
     with SimEnv(args.task, config) as env:
-        policy = load_policy(args.policy, env)
+        if policy is None:
+            policy = load_policy(args.policy, env)
         bar = tqdm(total=args.episodes, desc=f"eval {args.task} [{args.policy}]", unit="ep", file=sys.stderr)
         wins = [0]
 
@@ -142,13 +162,14 @@ def register(subparsers: Any) -> None:
 
     ev = sub.add_parser("eval", help="closed-loop success rate with a 95%% Wilson interval")
     ev.add_argument("--task", required=True, choices=TASK_NAMES)
-    ev.add_argument("--policy", required=True, help="scripted | blind | PATH (a policy checkpoint directory)")
+    ev.add_argument("--policy", required=True, help="scripted | blind | PATH (a trained policy directory)")
     ev.add_argument("--episodes", required=True, type=_positive)
     ev.add_argument("--seed", type=int, default=0, help="first seed (episode i uses seed + i)")
     ev.add_argument("--replan-interval", type=_positive, default=1, help="actions executed per chunk")
     ev.add_argument("--image-size", type=_positive, default=128)
     ev.add_argument("--video", default=None, help="directory for one video per episode")
     ev.add_argument("--out", default=None, help="JSON file for the result")
+    ev.add_argument("--max-steps", type=_positive, default=None, help="episode step limit (default: the task's)")
     ev.set_defaults(func=_eval)
 
     snap = sub.add_parser("snapshot", help="one PNG per camera of a task mid-episode (expert acting)")

@@ -1,0 +1,251 @@
+"""Saved PSR-VLA policies: `psr_vla.config_to_dict` / `config_from_dict`, `psr_train.policy.save_policy` /
+`load_policy`, and `psr sim eval --policy DIR`.
+
+Fast: the config's JSON round trip for the presets and a fixture-fitted config; save -> load of a small
+policy (real expert episode for the norm stats and the tokenizer, non-zero injections) gives bit-identical
+parameters, the same config and window, the same `infer` chunk on the same observation, no decoder on disk;
+bad directories are errors naming the path; the CLI evaluates a saved policy for one short episode.
+Slow: `psr demo` (smoke) writes OUT/policy and `psr sim eval` on it repeats the demo's closed-loop trials.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shlex
+import shutil
+
+import jax
+import numpy as np
+import pytest
+from psr_eval import cli
+from psr_train import demo
+from psr_train.policy import PolicyFormatError, PSRPolicy, load_policy, make_sample_fn, save_policy
+
+from openpi_bridge.checkpoint import CheckpointMismatchError, flatten_params, read_param_metadata
+from openpi_bridge.config import GemmaConfig, Pi05Config, SiglipConfig
+from openpi_bridge.norm_stats import compute_norm_stats, load_norm_stats
+from openpi_bridge.tokenizer import PaligemmaTokenizer
+from psr_jax import partition
+from psr_jax.data.episode import Episode
+from psr_jax.data.normalization import NORM_KEYS, TaskNormalizer
+from psr_jax.data.windowing import WindowConfig
+from psr_jax.psr_vla import PRESETS, PSRVLA, config_from_dict, config_to_dict, tiny_config_for, vla_preset
+from psr_jax.vla_parity import perturb_injection
+
+TASK = "plug_insertion"
+H = 3  # history frames of the small policy
+FLOW_STEPS = 2
+
+
+# ------------------------------------------------------------------------------------------ config JSON
+
+
+def _json_round_trip(cfg):
+    return config_from_dict(json.loads(json.dumps(config_to_dict(cfg))))
+
+
+@pytest.mark.parametrize("name", [
+    "paper", "mid",
+    pytest.param("dummy", marks=pytest.mark.xfail(
+        strict=True, raises=ValueError,
+        reason="vla_preset('dummy') does not build: pi05_dummy has 4 expert layers, the tiny PSR 6 levels")),
+])
+def test_preset_configs_round_trip_through_json(name):
+    assert set(PRESETS) == {"paper", "mid", "dummy"}
+    cfg = vla_preset(name)
+    back = _json_round_trip(cfg)
+    assert back == cfg  # dataclass equality: every field, tuples restored (a list would differ)
+    assert isinstance(back.pi05.image_keys, tuple) and isinstance(back.pi05.siglip.patch_size, tuple)
+
+
+def _small_pi05(vocab: int = 512) -> Pi05Config:
+    """The policy size of tests/test_demo.py (so the persistent compilation cache serves both)."""
+    return Pi05Config(
+        paligemma=GemmaConfig(width=32, depth=6, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=8),
+        action_expert=GemmaConfig(width=16, depth=6, mlp_dim=32, num_heads=2, num_kv_heads=1, head_dim=8),
+        siglip=SiglipConfig(width=16, depth=1, mlp_dim=32, num_heads=2, patch_size=(14, 14)),
+        action_dim=16, action_horizon=4, max_token_len=48, vocab_size=vocab, dtype="float32",
+        image_resolution=(28, 28),
+    )
+
+
+def test_tiny_config_round_trips_and_unknown_keys_are_named():
+    cfg = tiny_config_for(_small_pi05().replace(image_keys=("base_0_rgb", "left_wrist_0_rgb")), alignment="reversed",
+                          eta_init=0.5)
+    cfg = cfg.replace(psr=cfg.psr.replace(history=H, effort_channels=14, moe=dataclasses.replace(cfg.psr.moe, top_k=1)))
+    assert _json_round_trip(cfg) == cfg
+    d = config_to_dict(cfg)
+    assert d["pi05"]["image_resolution"] == [28, 28] and d["injection"]["alignment"] == "reversed"
+    assert d["pi05"]["image_keys"] == ["base_0_rgb", "left_wrist_0_rgb"] and d["psr"]["num_cameras"] == 2
+    assert d["psr"]["moe"]["top_k"] == 1
+    for where, key in ((("pi05", "siglip"), "patch"), (("psr", "moe"), "experts"), (("injection",), "heads"), ((), "extra")):
+        bad = config_to_dict(cfg)
+        node = bad
+        for k in where:
+            node = node[k]
+        node[key] = 1
+        with pytest.raises(ValueError, match=rf"{'.'.join(('config', *where))} has unknown keys \['{key}'\]"):
+            config_from_dict(bad)
+    with pytest.raises(ValueError, match=r"config lacks \['psr'\]"):
+        config_from_dict({"pi05": d["pi05"]})
+
+
+# ------------------------------------------------------------------------------------------ save / load
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A small PSR-VLA with non-zero injections, a real expert episode's norm stats, a run-time tokenizer,
+    the in-memory policy, and that policy saved to disk."""
+    from psr_eval.sim.generate import expert_episodes
+
+    episode = Episode.from_dict(next(expert_episodes(TASK, episodes=1, seed=0, image_size=32)), name="ep0")
+    fields = {"ft": episode.ft, "joint_state": episode.joint_state, "joint_effort": episode.joint_effort,
+              "action": episode.action}
+    stats = {NORM_KEYS[f]: compute_norm_stats(x, key=f) for f, x in fields.items()}
+    normalizer = TaskNormalizer({TASK: stats})
+    tok_path = demo.train_tokenizer(demo.prompt_sentences([episode], normalizer),
+                                    tmp_path_factory.mktemp("tok") / "spm", 512)
+    base = tiny_config_for(_small_pi05())
+    model = PSRVLA(base.replace(psr=base.psr.replace(history=H, effort_channels=14)), remat=False)
+    params = perturb_injection(jax.jit(model.init)(jax.random.key(0, impl="rbg")), seed=3, scale=0.5)
+    window_config = WindowConfig.from_psr(model.config.psr, image_size=(28, 28))
+    rng = jax.random.key(5, impl="rbg")
+    policy = PSRPolicy(model, params, normalizer=normalizer, task=TASK,
+                       tokenizer=PaligemmaTokenizer(tok_path, max_len=48).tokenize, window_config=window_config,
+                       sample_fn=make_sample_fn(model, FLOW_STEPS), rng=rng)
+    root = tmp_path_factory.mktemp("saved") / "policy"
+    saved = save_policy(root, model=model, params=params, task=TASK, norm_stats_dir_or_stats=stats,
+                        tokenizer_model_path=tok_path, window_config=window_config, num_steps=FLOW_STEPS, rng=rng)
+    return dict(episode=episode, stats=stats, tok_path=tok_path, model=model, params=params,
+                window_config=window_config, policy=policy, root=saved)
+
+
+def _raw_observation(episode: Episode, t: int) -> dict:
+    obs = {cam: episode.images[cam][t] for cam in episode.images}
+    obs |= {"ft": episode.ft[t], "joint_state": episode.joint_state[t], "joint_effort": episode.joint_effort[t],
+            "prompt": episode.language_instruction}
+    return obs
+
+
+def test_save_then_load_is_bit_identical_and_infers_the_same(trained):
+    root = trained["root"]
+    assert sorted(p.name for p in root.parent.iterdir()) == ["policy"]  # no temporary left beside it
+    assert sorted(p.name for p in root.iterdir()) == ["norm_stats", "params", "policy.json", "tokenizer.model"]
+    manifest = json.loads((root / "policy.json").read_text())
+    assert manifest["format_version"] == 1 and manifest["task"] == TASK and manifest["num_steps"] == FLOW_STEPS
+    assert manifest["tokenizer"]["max_len"] == 48 and manifest["window_config"]["image_size"] == [28, 28]
+
+    # The params on disk: served parameters only, pi0.5's part under openpi's own paths.
+    on_disk = read_param_metadata(root / "params")
+    assert not [p for p in on_disk if p.startswith("psr_decoder")]
+    assert {p.split("/")[0] for p in on_disk} == set(partition.PI05_KEYS) | {"psr_encoder", "psr_injection"}
+    assert "PaliGemma/llm/layers/attn/q_einsum/w" in on_disk
+    assert load_norm_stats(root / "norm_stats" / TASK / "norm_stats.json")["ft"].allclose(trained["stats"]["ft"], rtol=0, atol=0)
+    assert (root / "tokenizer.model").read_bytes() == trained["tok_path"].read_bytes()
+
+    loaded = load_policy(root)
+    assert loaded.model.config == trained["model"].config
+    assert loaded.window_config == trained["window_config"] and loaded.task == TASK
+    want, got = flatten_params(trained["policy"].params), flatten_params(loaded.params)
+    assert sorted(got) == sorted(want) and len(got) > 50
+    for path, x in want.items():
+        assert got[path].dtype == x.dtype and got[path].shape == x.shape, path
+        np.testing.assert_array_equal(np.asarray(got[path]), np.asarray(x), err_msg=path)
+    assert np.abs(np.asarray(loaded.params["psr_injection"]["out_proj"])).max() > 0.1  # not a zero init
+
+    ep, original = trained["episode"], trained["policy"]
+    original.reset()
+    loaded.reset()
+    original.calls = 0
+    for t in range(2):  # two calls: the saved rng gives the same noise at every call index
+        a, b = original.infer(_raw_observation(ep, t))["actions"], loaded.infer(_raw_observation(ep, t))["actions"]
+        assert a.shape == (4, 14) and np.isfinite(a).all()
+        np.testing.assert_array_equal(b, a)
+    assert not np.array_equal(a, original.infer(_raw_observation(ep, 2))["actions"])  # inputs matter
+
+
+def test_bad_policy_directories_are_named_errors(trained, tmp_path):
+    with pytest.raises(FileNotFoundError, match=f"policy directory {tmp_path / 'nope'} does not exist"):
+        load_policy(tmp_path / "nope")
+    with pytest.raises(FileNotFoundError, match=f"{tmp_path / 'policy.json'} is missing"):
+        load_policy(tmp_path)
+
+    copy = tmp_path / "copy"
+    shutil.copytree(trained["root"], copy)
+    shutil.rmtree(copy / "params")
+    with pytest.raises(FileNotFoundError, match=f"incomplete: {copy / 'params'} is missing"):
+        load_policy(copy)
+    manifest = json.loads((copy / "policy.json").read_text())
+    (copy / "policy.json").write_text(json.dumps({**manifest, "config": {**manifest["config"], "extra": 1}}))
+    with pytest.raises(PolicyFormatError, match=r"config has unknown keys \['extra'\]"):
+        load_policy(copy)
+    (copy / "policy.json").write_text(json.dumps({**manifest, "format_version": 7}))
+    with pytest.raises(PolicyFormatError, match="format_version 7"):
+        load_policy(copy)
+    (copy / "policy.json").write_text("{not json")
+    with pytest.raises(PolicyFormatError, match="not valid JSON"):
+        load_policy(copy)
+
+    model, params = trained["model"], trained["params"]
+    kwargs = dict(model=model, task=TASK, norm_stats_dir_or_stats=trained["stats"],
+                  tokenizer_model_path=trained["tok_path"], window_config=trained["window_config"], num_steps=2)
+    with pytest.raises(FileExistsError, match="already exists"):
+        save_policy(trained["root"], params=params, **kwargs)
+    broken = {**params, "psr_injection": {k: v for k, v in params["psr_injection"].items() if k != "out_proj"}}
+    with pytest.raises(CheckpointMismatchError, match="missing in checkpoint: psr_injection/out_proj"):
+        save_policy(tmp_path / "broken", params=broken, **kwargs)
+    with pytest.raises(ValueError, match=r"norm stats lack keys \['joint_effort'\]"):
+        save_policy(tmp_path / "broken", params=params,
+                    **{**kwargs, "norm_stats_dir_or_stats": {k: v for k, v in trained["stats"].items() if k != "joint_effort"}})
+    with pytest.raises(ValueError, match="window_config.history is 5, the model needs 3"):
+        save_policy(tmp_path / "broken", params=params, **{**kwargs, "window_config": trained["window_config"].replace(history=5)})
+    assert not (tmp_path / "broken").exists() and not list(tmp_path.glob(".broken*"))  # nothing half-written
+
+    # Overwriting swaps the whole directory in: the params on disk are the new ones.
+    target = tmp_path / "over"
+    shutil.copytree(trained["root"], target)
+    changed = perturb_injection(params, seed=9, scale=0.5)
+    save_policy(target, params=changed, overwrite=True, **kwargs)
+    np.testing.assert_array_equal(load_policy(target).params["psr_injection"]["out_proj"],
+                                  np.asarray(changed["psr_injection"]["out_proj"]))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["copy", "over"]
+
+
+def test_cli_eval_runs_a_saved_policy(trained, tmp_path, capsys):
+    out = tmp_path / "res.json"
+    rc = cli.main(["sim", "eval", "--task", TASK, "--policy", str(trained["root"]), "--episodes", "1",
+                   "--image-size", "32", "--max-steps", "6", "--replan-interval", "2", "--seed", "3",
+                   "--out", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    assert list(res) == ["task", "policy", "success_rate", "wilson95", "trials"]
+    assert res["task"] == TASK and res["policy"] == str(trained["root"])
+    (trial,) = res["trials"]
+    assert trial["seed"] == 3 and 1 <= trial["steps"] <= 6 and trial["infer_calls"] == -(-trial["steps"] // 2)
+    assert res["success_rate"] == float(trial["success"])
+    lo, hi = res["wilson95"]
+    assert 0.0 <= lo <= res["success_rate"] <= hi <= 1.0
+    assert f"{TASK} [{trained['root']}]" in capsys.readouterr().out
+
+    rc = cli.main(["sim", "eval", "--task", "board_wiping", "--policy", str(trained["root"]), "--episodes", "1"])
+    assert rc == 2
+    assert f"was trained for task '{TASK}', not for --task 'board_wiping'" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_demo_policy_reproduces_its_closed_loop_trials(tmp_path, capsys):
+    summary = demo.run_demo(demo.demo_preset("smoke"), tmp_path / "demo", log=lambda s: None)
+    policy_dir = tmp_path / "demo" / "policy"
+    assert summary["policy"]["dir"] == str(policy_dir.resolve())
+    command = summary["policy"]["eval_command"]
+    assert f"--policy {policy_dir.resolve()}" in command
+    out = tmp_path / "again.json"
+    args = shlex.split(command)[1:] + ["--out", str(out)]  # "psr sim eval ..." -> the CLI's argv
+    assert cli.main(args) == 0
+    again = json.loads(out.read_text())
+    ours = summary["closed_loop"]["psr_vla"]
+    assert [{k: t[k] for k in ("seed", "success", "steps", "failure", "infer_calls")} for t in again["trials"]] == \
+        [{k: t[k] for k in ("seed", "success", "steps", "failure", "infer_calls")} for t in ours["trials"]]
+    assert again["success_rate"] == ours["success_rate"]
