@@ -142,6 +142,9 @@ def test_save_then_load_is_bit_identical_and_infers_the_same(trained):
     assert not [p for p in on_disk if p.startswith("psr_decoder")]
     assert {p.split("/")[0] for p in on_disk} == set(partition.PI05_KEYS) | {"psr_encoder", "psr_injection"}
     assert "PaliGemma/llm/layers/attn/q_einsum/w" in on_disk
+    pi05_abstract = flatten_params(trained["model"].pi05.abstract_params())  # the tree openpi checkpoints load into
+    assert {p: m for p, m in on_disk.items() if p.split("/")[0] in partition.PI05_KEYS} == \
+        {p: (tuple(x.shape), np.dtype(x.dtype)) for p, x in pi05_abstract.items()}
     assert load_norm_stats(root / "norm_stats" / TASK / "norm_stats.json")["ft"].allclose(trained["stats"]["ft"], rtol=0, atol=0)
     assert (root / "tokenizer.model").read_bytes() == trained["tok_path"].read_bytes()
 
