@@ -95,12 +95,17 @@ def _mid() -> PSRVLAConfig:
 
 
 def _dummy() -> PSRVLAConfig:
+    # openpi's debug-sized pi0.5 has a 4-layer action expert, so this debug encoder has 4 levels
+    # (1 modality-independent + 2 fusion + 1 refinement) to give one z per expert layer.
     pi05 = pi05_preset("pi05_dummy")
     psr = get_config(
         "tiny",
         horizon=pi05.action_horizon,
         image_token_width=pi05.paligemma.width,
         image_tokens_per_camera=pi05.num_image_tokens,
+        num_modality_layers=1,
+        num_fusion_layers=2,
+        num_refinement_layers=1,
     )
     return PSRVLAConfig(pi05=pi05, psr=psr, injection=InjectionConfig(num_heads=2, head_dim=16))
 

@@ -45,12 +45,7 @@ def _json_round_trip(cfg):
     return config_from_dict(json.loads(json.dumps(config_to_dict(cfg))))
 
 
-@pytest.mark.parametrize("name", [
-    "paper", "mid",
-    pytest.param("dummy", marks=pytest.mark.xfail(
-        strict=True, raises=ValueError,
-        reason="vla_preset('dummy') does not build: pi05_dummy has 4 expert layers, the tiny PSR 6 levels")),
-])
+@pytest.mark.parametrize("name", ["paper", "mid", "dummy"])
 def test_preset_configs_round_trip_through_json(name):
     assert set(PRESETS) == {"paper", "mid", "dummy"}
     cfg = vla_preset(name)
