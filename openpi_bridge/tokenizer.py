@@ -139,3 +139,34 @@ class PaligemmaTokenizer:
             return np.zeros((0, self.max_len), np.int32), np.zeros((0, self.max_len), bool)
         tokens, masks = zip(*rows, strict=True)
         return np.stack(tokens), np.stack(masks)
+
+
+def train_sentencepiece(
+    sentences: Sequence[str], model_prefix: str | os.PathLike, vocab_size: int, *, hard_vocab_limit: bool = True
+) -> pathlib.Path:
+    """Train a small BPE SentencePiece model with PaliGemma's special ids (pad 0, eos 1, bos 2, unk 3),
+    no text normalization, whitespace kept and byte fallback; returns the `.model` path.
+
+    For tests and demos only: the real PaliGemma tokenizer cannot be downloaded here. With
+    `hard_vocab_limit=False`, `vocab_size` is an upper bound (the trainer stops early on little text),
+    so every id fits an embedding table of `vocab_size` rows.
+    """
+    prefix = pathlib.Path(model_prefix)
+    prefix.parent.mkdir(parents=True, exist_ok=True)
+    sentencepiece.SentencePieceTrainer.train(
+        sentence_iterator=iter(sentences),
+        model_prefix=str(prefix),
+        vocab_size=vocab_size,
+        hard_vocab_limit=hard_vocab_limit,
+        model_type="bpe",
+        byte_fallback=True,
+        character_coverage=1.0,
+        normalization_rule_name="identity",
+        remove_extra_whitespaces=False,
+        pad_id=0,
+        eos_id=1,
+        bos_id=2,
+        unk_id=3,
+        minloglevel=2,
+    )
+    return prefix.with_suffix(".model")

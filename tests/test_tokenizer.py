@@ -30,22 +30,7 @@ def model_path(tmp_path_factory):
         for _ in range(400)
     ]
     prefix = tmp_path_factory.mktemp("spm") / "tiny"
-    sentencepiece.SentencePieceTrainer.train(
-        sentence_iterator=iter(sentences),
-        model_prefix=str(prefix),
-        vocab_size=400,
-        model_type="bpe",
-        byte_fallback=True,
-        character_coverage=1.0,
-        normalization_rule_name="identity",
-        remove_extra_whitespaces=False,
-        pad_id=0,
-        eos_id=1,
-        bos_id=2,
-        unk_id=3,
-        minloglevel=2,
-    )
-    return prefix.with_suffix(".model")
+    return tok.train_sentencepiece(sentences, prefix, 400)
 
 
 @pytest.fixture(scope="module")

@@ -201,31 +201,11 @@ def _timed(fn: Callable[[], Any]) -> tuple[Any, float]:
 
 
 def train_tokenizer(sentences: list[str], out_prefix: pathlib.Path, vocab_size: int) -> pathlib.Path:
-    """A BPE SentencePiece model with PaliGemma's special ids (pad 0, eos 1, bos 2, unk 3), no text
-    normalization, whitespace kept and byte fallback, trained on `sentences`; returns the .model path.
+    """A small SentencePiece model trained on `sentences` (`vocab_size` is an upper bound, so every id
+    fits an embedding table of `vocab_size` rows); returns the .model path."""
+    from openpi_bridge.tokenizer import train_sentencepiece
 
-    `vocab_size` is an upper bound (the trainer stops early on little text), so every id fits an
-    embedding table of `vocab_size` rows."""
-    import sentencepiece
-
-    out_prefix.parent.mkdir(parents=True, exist_ok=True)
-    sentencepiece.SentencePieceTrainer.train(
-        sentence_iterator=iter(sentences),
-        model_prefix=str(out_prefix),
-        vocab_size=vocab_size,
-        hard_vocab_limit=False,
-        model_type="bpe",
-        byte_fallback=True,
-        character_coverage=1.0,
-        normalization_rule_name="identity",
-        remove_extra_whitespaces=False,
-        pad_id=0,
-        eos_id=1,
-        bos_id=2,
-        unk_id=3,
-        minloglevel=2,
-    )
-    return out_prefix.with_suffix(".model")
+    return train_sentencepiece(sentences, out_prefix, vocab_size, hard_vocab_limit=False)
 
 
 def prompt_sentences(episodes: Iterable[Any], normalizer: Any) -> list[str]:
