@@ -33,6 +33,9 @@ from psr_eval.sim.tasks.base import TOOL_DOWN
 
 # IK seed for the initial pose: elbow up, forearm down, tool down (a solution near the work area).
 _IK_SEED = np.array([0.0, -0.7, 1.8, 0.5, 0.0, 0.0])
+# Physics steps (1/600 s each) that settle the closed grip at reset: the finger-pad contacts sink
+# ~30 um into the handle under the ~18 N grip, which takes ~40 steps; 120 leaves the fingers still.
+_GRIP_SETTLE_STEPS = 120
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,6 +94,10 @@ class SimEnv:
                 dadr.append(m.jnt_dofadr[jid])
         self._qadr, self._dadr = np.array(qadr), np.array(dadr)
         self._finger_b = np.array([m.jnt_qposadr[m.joint(f"{s}_finger_b").id] for s in SIDES])
+        finger_q = [m.jnt_qposadr[m.joint(f"{s}_finger_{f}").id] for s in SIDES for f in ("a", "b")]
+        finger_v = [m.jnt_dofadr[m.joint(f"{s}_finger_{f}").id] for s in SIDES for f in ("a", "b")]
+        self._still_q = np.setdiff1d(np.arange(m.nq), finger_q)  # everything but the fingers
+        self._still_v = np.setdiff1d(np.arange(m.nv), finger_v)
         self._ft = np.concatenate(
             [np.arange(m.sensor(f"{s}_{k}").adr[0], m.sensor(f"{s}_{k}").adr[0] + 3) for s in SIDES for k in ("force", "torque")]
         )
@@ -129,12 +136,30 @@ class SimEnv:
             d.qpos[self._finger_b[i]] = grip
             d.ctrl[arm] = q
             d.ctrl[arm.stop] = 0.0  # grippers hold their tools closed
+        self._settle_grip()
         mujoco.mj_forward(m, d)
         self._monitor = self.task.monitor(m, self.params)
         self._filtered = None
         self.steps = 0
         self.episode = EpisodeInfo(self.task.name, int(seed), self.task.instruction(self.params), perception)
         return self.observation()
+
+    def _settle_grip(self) -> None:
+        """Let the fingers come to rest on the handles with everything else held still.
+
+        The grip starts with the pads just touching the handle (opening = `handle_half_width`) and the
+        gripper commanded closed, which is not an equilibrium: the pads must sink into the handle until
+        the contact force balances the actuator. Settling here, with the arms, tools and task objects
+        pinned at their start state, makes step 0 read the same steady grip (opening and effort) as
+        every later step instead of a reset transient. The clock restarts at 0 afterwards.
+        """
+        m, d = self.model, self.data
+        q0 = d.qpos[self._still_q].copy()
+        for _ in range(_GRIP_SETTLE_STEPS):
+            mujoco.mj_step(m, d)
+            d.qpos[self._still_q] = q0
+            d.qvel[self._still_v] = 0.0
+        d.time = 0.0
 
     def step(self, action: np.ndarray) -> StepResult:
         if self._monitor is None:

@@ -152,13 +152,15 @@ def _arm_xml(cfg: RobotConfig, side: str, tool: ToolSpec | None) -> str:
                     <body name="{side}_finger_a" gravcomp="1">
                       <joint name="{side}_finger_a" type="slide" axis="0 1 0" range="0 {cfg.gripper_max_opening:g}"
                              armature="0.01" damping="2" actuatorgravcomp="true"/>
-                      <geom class="finger" type="box" pos="0.075 {finger_w:g} 0" size="0.025 {finger_w:g} 0.012"
+                      <geom name="{side}_finger_a_pad" class="finger" type="box" pos="0.075 {finger_w:g} 0"
+                            size="0.025 {finger_w:g} 0.012"
                             mass="{cfg.finger_mass:g}"/>
                     </body>
                     <body name="{side}_finger_b" gravcomp="1">
                       <joint name="{side}_finger_b" type="slide" axis="0 -1 0" range="0 {cfg.gripper_max_opening:g}"
                              armature="0.01" damping="2" actuatorgravcomp="true"/>
-                      <geom class="finger" type="box" pos="0.075 {-finger_w:g} 0" size="0.025 {finger_w:g} 0.012"
+                      <geom name="{side}_finger_b_pad" class="finger" type="box" pos="0.075 {-finger_w:g} 0"
+                            size="0.025 {finger_w:g} 0.012"
                             mass="{cfg.finger_mass:g}"/>
                     </body>
                     {_handle_xml(side, handle_w) if tool is not None else ""}
@@ -228,6 +230,23 @@ def robot_actuator_xml(cfg: RobotConfig) -> str:
 def robot_sensor_xml() -> str:
     """Wrist F/T (force then torque, left then right): the 12 F/T channels."""
     return "\n    ".join(f'<force name="{s}_force" site="{s}_ft"/>\n    <torque name="{s}_torque" site="{s}_ft"/>' for s in SIDES)
+
+
+def robot_contact_xml(tools: dict[str, ToolSpec | None]) -> str:
+    """Explicit finger-pad/handle contact pairs, one per finger of each hand that holds a tool.
+
+    Why explicit: the finger bodies are children of the hand body that carries the handle, and
+    MuJoCo's parent filter drops every dynamic contact between a body and its parent, so without
+    these pairs the fingers would close to 0 through the handle and the gripper effort would read
+    nothing. A `<pair>` bypasses that filter; its solver parameters match the scene's stiff contacts.
+    """
+    return "\n    ".join(
+        f'<pair geom1="{side}_finger_{f}_pad" geom2="{side}_handle" condim="3" friction="1 1 0.01 0.001 0.001" '
+        f'solref="0.004 1" solimp="0.95 0.99 0.001 0.5 2"/>'
+        for side in SIDES
+        if tools.get(side) is not None
+        for f in ("a", "b")
+    )
 
 
 def robot_equality_xml() -> str:

@@ -13,8 +13,9 @@ Collision bits (a pair collides when `contype_a & conaffinity_b` or `contype_b &
     scene        1        1       tools (static objects never collide with each other)
     tool         2        1       scene, moving parts
     moving      16        2       tools only (e.g. a press-fit bushing sliding in its housing)
-    finger       4        8       handles only (the grip on the held tool)
-    handle       8        4       fingers only
+    finger       4        8       handles only (the grip on the held tool) ...
+    handle       8        4       fingers only (... via explicit `<pair>`s, `robot_contact_xml`: the
+                                  parent filter drops the dynamic finger-handle contacts)
     link         0        0       nothing (arm links are visual)
 Contacts are stiff (`solref` 4 ms, `solimp` up to 0.99) so that sub-millimetre clearances are
 resolved: at 30 N a contact penetrates ~0.2 mm instead of the several millimetres of the defaults.
@@ -29,6 +30,7 @@ from psr_eval.sim.robot import (
     RobotConfig,
     ToolSpec,
     robot_actuator_xml,
+    robot_contact_xml,
     robot_defaults_xml,
     robot_equality_xml,
     robot_sensor_xml,
@@ -78,6 +80,9 @@ def build_mjcf(robot: RobotConfig, scene: TaskScene, *, offscreen_size: int = 64
     {robot_worldbody_xml(robot, scene.tools)}
     {scene.worldbody}
   </worldbody>
+  <contact>
+    {robot_contact_xml(scene.tools)}
+  </contact>
   <equality>
     {robot_equality_xml()}
     {scene.equality}
