@@ -254,3 +254,23 @@ def test_contact_sensor_convention_force_on_the_hand():
     d = mujoco.MjData(m)
     mujoco.mj_step(m, d, nstep=500)
     np.testing.assert_allclose(d.sensordata, [0.0, 0.0, 2 * 9.81], atol=1e-3)
+
+
+def test_grippers_hold_their_tools_from_the_first_frame(blind_envs):
+    """The fingers close on the tool handle (explicit contact pairs) and the reset starts at that grip:
+    no first-step transient in the gripper's state or effort (it used to read -18 N, then 0)."""
+    env = blind_envs["plug_insertion"]
+    obs = env.reset(3)
+    policy = make_scripted_policy("plug_insertion", "scripted", env.kinematics)
+    policy.reset(env.episode)
+    right_gripper = NUM_JOINTS - 1
+    readings = [env.true_readings()]
+    for _ in range(3):
+        obs = env.step(policy.infer(obs)["actions"][0]).observation
+        readings.append(env.true_readings())
+    state = np.array([r["joint_state"][right_gripper] for r in readings])
+    effort = np.array([r["joint_effort"][right_gripper] for r in readings])
+    handle = get_task("plug_insertion").scene().tools["right"].handle_half_width
+    np.testing.assert_allclose(state, handle, atol=1e-4)  # held open at the handle's half-width
+    assert np.all(effort < -15.0)  # a steady grip force, not a collapse to zero
+    assert np.ptp(effort) < 0.05
