@@ -127,19 +127,12 @@ def served(tmp_path_factory):
                 window_config=window_config, sample=sample, policy=policy)
 
 
-def _raw_observation(episode: Episode, t: int) -> dict:
-    obs = {cam: episode.images[cam][t] for cam in episode.images}
-    obs |= {"ft": episode.ft[t], "joint_state": episode.joint_state[t], "joint_effort": episode.joint_effort[t],
-            "prompt": episode.language_instruction}
-    return obs
-
-
 def test_policy_input_equals_the_training_window(served):
     """Serving builds, frame by frame, exactly the window the loader cuts from the recorded episode."""
     ep, policy = served["episode"], served["policy"]
     policy.reset()
     for t in range(H + 3):
-        batch = policy.model_batch(_raw_observation(ep, t))
+        batch = policy.model_batch(ep.observation_at(t))
         want = make_window(ep, t, served["normalizer"], served["window_config"],
                            tokenizer=served["tokenizer"].tokenize)
         for key in ("ft_history", "joint_state_history", "joint_effort_history", "history_mask", "joint_mask",
@@ -158,7 +151,7 @@ def test_policy_actions_are_the_models_sample_unnormalized(served):
     ep, policy = served["episode"], served["policy"]
     policy.reset()
     policy.calls = 0
-    obs = _raw_observation(ep, 0)
+    obs = ep.observation_at(0)
     batch = policy.model_batch(obs)  # what infer will see (pushes frame 0)
     policy.reset()
     chunk = policy.infer(obs)["actions"]

@@ -117,13 +117,6 @@ def trained(tmp_path_factory):
                 window_config=window_config, policy=policy, root=saved)
 
 
-def _raw_observation(episode: Episode, t: int) -> dict:
-    obs = {cam: episode.images[cam][t] for cam in episode.images}
-    obs |= {"ft": episode.ft[t], "joint_state": episode.joint_state[t], "joint_effort": episode.joint_effort[t],
-            "prompt": episode.language_instruction}
-    return obs
-
-
 def test_save_then_load_is_bit_identical_and_infers_the_same(trained):
     root = trained["root"]
     assert sorted(p.name for p in root.parent.iterdir()) == ["policy"]  # no temporary left beside it
@@ -158,10 +151,10 @@ def test_save_then_load_is_bit_identical_and_infers_the_same(trained):
     loaded.reset()
     original.calls = 0
     for t in range(2):  # two calls: the saved rng gives the same noise at every call index
-        a, b = original.infer(_raw_observation(ep, t))["actions"], loaded.infer(_raw_observation(ep, t))["actions"]
+        a, b = original.infer(ep.observation_at(t))["actions"], loaded.infer(ep.observation_at(t))["actions"]
         assert a.shape == (4, 14) and np.isfinite(a).all()
         np.testing.assert_array_equal(b, a)
-    assert not np.array_equal(a, original.infer(_raw_observation(ep, 2))["actions"])  # inputs matter
+    assert not np.array_equal(a, original.infer(ep.observation_at(2))["actions"])  # inputs matter
 
 
 def test_bad_policy_directories_are_named_errors(trained, tmp_path):

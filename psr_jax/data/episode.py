@@ -95,6 +95,15 @@ class Episode:
     def num_steps(self) -> int:
         return int(self.ft.shape[0])
 
+    def observation_at(self, t: int) -> dict[str, Any]:
+        """The raw robot observation of step t, as a live robot (or the sim) hands it to a policy:
+        every camera, `ft`, `joint_state`, `joint_effort` and the `prompt`."""
+        if not 0 <= t < self.num_steps:
+            raise IndexError(f"episode {self.name!r}: step {t} outside [0, {self.num_steps})")
+        obs: dict[str, Any] = {cam: self.images[cam][t] for cam in self.images}
+        obs |= {"ft": self.ft[t], "joint_state": self.joint_state[t], "joint_effort": self.joint_effort[t]}
+        return obs | {"prompt": self.language_instruction}
+
     # ------------------------------------------------------------------ conversion
 
     @classmethod
