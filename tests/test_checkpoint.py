@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import re
 import shutil
 import subprocess
 import sys
@@ -293,11 +294,13 @@ def test_deleted_or_truncated_data_file_names_the_directory_and_parameter(tmp_pa
     ):
         ck.load_params(params)
     largest.unlink()
-    with pytest.raises(
-        ck.CheckpointFormatError, match=r"truncated or corrupt.*\(parameter PaliGemma/"
-    ) as info:
+    with pytest.raises(ck.CheckpointFormatError, match=r"truncated or corrupt.*\(parameter ([\w/]+)\)") as info:
         ck.load_params(params)
     assert str(params) in str(info.value)
+    # orbax reads arrays concurrently, so which of the file's arrays fails first varies from run to run;
+    # whichever it is, the error names a real parameter path of this checkpoint.
+    named = re.search(r"\(parameter ([\w/]+)\)", str(info.value)).group(1)
+    assert named in ck.read_param_metadata(params)
 
 
 @pytest.mark.parametrize("victim", ["_METADATA", "manifest.ocdbt", "d"])
