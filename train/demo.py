@@ -507,17 +507,22 @@ def run_demo(
     stage1_loss, stage2_loss = make_loss_fns(model)
 
     # ---------------------------------------------------------------- 4. Stage 1
+    def train_stage(stage, loss_fn, lr, steps, rng):
+        """One training stage: the stage's trainable/frozen split, warmup + cosine AdamW, the shared loop."""
+        opt = OptimizerConfig(peak_lr=lr, end_lr=lr / 10, warmup_steps=c.warmup_steps,
+                              decay_steps=max(steps, c.warmup_steps + 1))
+        trainable, frozen = partition.split(params, stage)
+        log(f"    trainable {count_params(trainable):,} parameters ({', '.join(sorted(trainable))}); frozen "
+            f"{count_params(frozen):,} ({', '.join(sorted(frozen))})")
+        result = train_loop(loss_fn, trainable, frozen, opt.make(), train_loader, num_steps=steps, rng=rng,
+                            schedule=opt.schedule(), log=log)
+        return trainable, result
+
     with _stage(records, "stage1", f"Stage 1: encoder + decoder, pi0.5 frozen, {c.steps_stage1} steps of batch "
                 f"{c.batch_size}", log):
         eval1 = make_stage1_eval(model)
         before1 = stage1_heldout(eval1, params, held_batches)
-        opt1 = OptimizerConfig(peak_lr=c.lr_stage1, end_lr=c.lr_stage1 / 10, warmup_steps=c.warmup_steps,
-                               decay_steps=max(c.steps_stage1, c.warmup_steps + 1))
-        trainable, frozen = partition.split(params, "stage1")
-        log(f"    trainable {count_params(trainable):,} parameters ({', '.join(sorted(trainable))}); frozen "
-            f"{count_params(frozen):,}")
-        result1 = train_loop(stage1_loss, trainable, frozen, opt1.make(), train_loader, num_steps=c.steps_stage1,
-                             rng=k_s1, schedule=opt1.schedule(), log=log)
+        trainable, result1 = train_stage("stage1", stage1_loss, c.lr_stage1, c.steps_stage1, k_s1)
         params = result1.params
         after1 = stage1_heldout(eval1, params, held_batches)
         log(f"    held-out ({c.heldout_batches * c.batch_size} windows), MSE in normalized space:")
@@ -537,13 +542,7 @@ def run_demo(
                 log):
         k_actions = jax.random.fold_in(key, 11)  # the same noise before and after Stage 2
         before2 = action_metrics(vla_sample, params, held_windows, k_actions)
-        opt2 = OptimizerConfig(peak_lr=c.lr_stage2, end_lr=c.lr_stage2 / 10, warmup_steps=c.warmup_steps,
-                               decay_steps=max(c.steps_stage2, c.warmup_steps + 1))
-        trainable, frozen = partition.split(params, "stage2")
-        log(f"    trainable {count_params(trainable):,} parameters ({', '.join(sorted(trainable))}); frozen "
-            f"{count_params(frozen):,} ({', '.join(sorted(frozen))})")
-        result2 = train_loop(stage2_loss, trainable, frozen, opt2.make(), train_loader, num_steps=c.steps_stage2,
-                             rng=k_s2, schedule=opt2.schedule(), log=log)
+        trainable, result2 = train_stage("stage2", stage2_loss, c.lr_stage2, c.steps_stage2, k_s2)
         params = result2.params
         after2 = action_metrics(vla_sample, params, held_windows, k_actions)
         log(f"    held-out actions ({len(held_windows)} windows, normalized space, action-mask dims):")
