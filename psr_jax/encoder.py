@@ -13,7 +13,8 @@ bottleneck, each later fusion layer from the previous one's b~ (see `fusion.py`)
 
 `z_mask` bool[B, N] is the key mask for attending into z: slots are always True (with every camera
 masked they are the learned queries), F/T and proprio tokens of frames before the episode start are
-False. `route_loss` is the mean over the MoE layers (2 per fusion layer) of load-balance + z-loss
+False, and so is every F/T token of an example without any real F/T channel (`ft_mask` all False: the
+whole F/T stream is missing, e.g. a dataset without wrist sensors). `route_loss` is the mean over the MoE layers (2 per fusion layer) of load-balance + z-loss
 (Sec. III-C). `metrics` holds, per MoE layer `moe/<layer>/<stream>/...`: `expert_load` [E],
 `dropped_fraction`, `router_entropy`, `load_balance_loss`, `router_z_loss`.
 
@@ -25,6 +26,11 @@ Inputs (checked before tracing; B = batch, M = cameras, T = image tokens per cam
     joint_effort_history  float[B, h, C_eff]
     history_mask          bool[B, h]
     joint_mask            bool[B, A] or bool[A]
+    ft_mask               bool[B, C_ft] or bool[C_ft]     optional (None: every channel real)
+    effort_mask           bool[B, C_eff] or bool[C_eff]   optional (None: every channel real)
+
+Padded or missing channels (False in `ft_mask` / `effort_mask`) cannot change any output, whatever they
+hold (see `tokenizers.py`).
 
 Einsum legend: none (composition only); streams concatenate along the token axis.
 """
@@ -66,6 +72,8 @@ def check_encoder_inputs(
     joint_effort_history: jax.Array,
     history_mask: jax.Array,
     joint_mask: jax.Array,
+    ft_mask: jax.Array | None = None,
+    effort_mask: jax.Array | None = None,
 ) -> None:
     """Validate every encoder input against the config; errors name the key, expected and actual."""
     c = config
@@ -87,6 +95,17 @@ def check_encoder_inputs(
         check_array("joint_mask", joint_mask, {"A": c.action_dim}, "bool")
     else:
         check_array("joint_mask", joint_mask, {"B": b, "A": c.action_dim}, "bool")
+    for name, mask, dim, size in (("ft_mask", ft_mask, "C_ft", c.ft_channels), ("effort_mask", effort_mask, "C_eff", c.effort_channels)):
+        if mask is None:
+            continue
+        check_array(name, mask, {dim: size} if getattr(mask, "ndim", None) == 1 else {"B": b, dim: size}, "bool")
+
+
+def channel_mask(mask: jax.Array | None, batch: int, channels: int) -> jax.Array:
+    """A channel mask as bool[B, C] (None: every channel real)."""
+    if mask is None:
+        return jnp.ones((batch, channels), jnp.bool_)
+    return jnp.broadcast_to(jnp.asarray(mask), (batch, channels))
 
 
 def _split(x: jax.Array, sizes: tuple[int, ...]) -> list[jax.Array]:
@@ -143,26 +162,31 @@ class PSREncoder(nn.Module):
         joint_mask: Bool[ArrayLike, "B A"] | Bool[ArrayLike, " A"],
         *,
         deterministic: bool = True,
+        ft_mask: Bool[ArrayLike, "B C_ft"] | Bool[ArrayLike, " C_ft"] | None = None,
+        effort_mask: Bool[ArrayLike, "B C_eff"] | Bool[ArrayLike, " C_eff"] | None = None,
     ) -> EncoderOutput:
         """Shapes are checked against the config (`check_encoder_inputs`) before anything is traced."""
         cfg, dt = self.config, self.config.compute_dtype
         check_encoder_inputs(
             cfg, image_tokens, image_masks, ft_history, joint_state_history, joint_effort_history,
-            history_mask, joint_mask,
+            history_mask, joint_mask, ft_mask, effort_mask,
         )  # fmt: skip
         image_tokens, image_masks, ft_history, joint_state_history, joint_effort_history, history_mask = map(
             jnp.asarray, (image_tokens, image_masks, ft_history, joint_state_history, joint_effort_history, history_mask)
         )
         b = image_tokens.shape[0]
         joint_mask = jnp.broadcast_to(jnp.asarray(joint_mask), (b, cfg.action_dim))
+        ft_mask = channel_mask(ft_mask, b, cfg.ft_channels)
+        effort_mask = channel_mask(effort_mask, b, cfg.effort_channels)
 
         visual = VisualSlots(cfg, name="visual_slots")(image_tokens, image_masks)
-        ft = FTTokens(cfg, name="ft_tokens")(ft_history, history_mask)
+        ft = FTTokens(cfg, name="ft_tokens")(ft_history, history_mask, ft_mask)
         proprio = ProprioTokens(cfg, name="proprio_tokens")(
-            joint_state_history, joint_effort_history, history_mask, joint_mask
+            joint_state_history, joint_effort_history, history_mask, joint_mask, effort_mask
         )
         streams = list(SensorimotorEmbeddings(cfg, name="embeddings")(visual, ft, proprio))
-        masks = [jnp.ones((b, cfg.num_visual_slots), jnp.bool_), history_mask, history_mask]
+        ft_tokens_mask = history_mask & jnp.any(ft_mask, axis=-1)[:, None]  # no F/T channel: no F/T stream
+        masks = [jnp.ones((b, cfg.num_visual_slots), jnp.bool_), ft_tokens_mask, history_mask]
         z_mask = jnp.concatenate(masks, axis=1)
 
         zs: list[jax.Array] = []

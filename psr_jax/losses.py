@@ -4,8 +4,10 @@
 
 Each L_* is the mean squared error over the *valid* elements in the normalized space (Implementation
 Details): future steps past the episode end (`future_mask` False) and displacement dims outside the
-action mask (`displacement_mask` False) are excluded from numerator and count. A batch with no valid
-element contributes 0 for that target.
+action mask (`displacement_mask` False) are excluded from numerator and count, and so are padded or
+missing F/T and effort channels when the targets carry the optional channel masks `ft_mask` bool[b, C_ft]
+/ `effort_mask` bool[b, C_eff] (schema.py; absent = every channel real). A batch with no valid element
+contributes 0 for that target.
 
 For evaluation over many batches, sum `prediction_sse`'s (sum, count) pairs and divide at the end
 (averaging per-batch MSEs would weight batches with fewer valid elements too much).
@@ -68,6 +70,17 @@ def check_targets(targets: Mapping[str, jax.Array], batch: int, horizon: int, ft
     check_array("future_mask", targets["future_mask"], {"B": batch, "p": horizon}, "bool")
     check_array("displacement", targets["displacement"], {"B": batch, "A": a}, "float")
     check_array("displacement_mask", targets["displacement_mask"], {"B": batch, "A": a}, "bool")
+    for key, dim, size in (("ft_mask", "C_ft", ft), ("effort_mask", "C_eff", eff)):
+        if targets.get(key) is not None:
+            check_array(key, targets[key], {"B": batch, dim: size}, "bool")
+
+
+def _future_mask(targets: Mapping[str, jax.Array], channel_key: str) -> jax.Array:
+    """future_mask bool[b, p], and with a channel mask bool[b, c] in the targets their product bool[b, p, c]."""
+    mask = jnp.asarray(targets["future_mask"])
+    if targets.get(channel_key) is None:
+        return mask
+    return mask[:, :, None] & jnp.asarray(targets[channel_key])[:, None, :]
 
 
 def _check_against(pred: Predictions, targets: Mapping[str, jax.Array]) -> None:
@@ -79,8 +92,8 @@ def prediction_sse(pred: Predictions, targets: Mapping[str, jax.Array]) -> dict[
     """Per target: (sum of squared errors, valid count), for aggregation over an evaluation set."""
     _check_against(pred, targets)
     return {
-        "ft": masked_sse(pred.future_ft, targets["future_ft"], targets["future_mask"]),
-        "effort": masked_sse(pred.future_effort, targets["future_effort"], targets["future_mask"]),
+        "ft": masked_sse(pred.future_ft, targets["future_ft"], _future_mask(targets, "ft_mask")),
+        "effort": masked_sse(pred.future_effort, targets["future_effort"], _future_mask(targets, "effort_mask")),
         "displacement": masked_sse(pred.displacement, targets["displacement"], targets["displacement_mask"]),
     }
 

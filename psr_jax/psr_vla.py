@@ -209,6 +209,9 @@ class SensorHistory:
     joint_effort_history: Float[Array, "B h C_eff"]
     history_mask: Bool[Array, "B h"]
     joint_mask: Bool[Array, "B A"]
+    # Channel masks (schema.py): True on real F/T / effort channels; None = every channel real.
+    ft_mask: Bool[Array, "B C_ft"] | None = None
+    effort_mask: Bool[Array, "B C_eff"] | None = None
 
     @classmethod
     def from_batch(cls, batch: Mapping[str, Any]) -> SensorHistory:
@@ -225,7 +228,12 @@ class SensorHistory:
             joint_effort_history=batch["joint_effort_history"],
             history_mask=batch["history_mask"],
             joint_mask=jm,
+            **{k: _batched(batch[k], b) for k in ("ft_mask", "effort_mask") if batch.get(k) is not None},
         )
+
+
+def _batched(mask: Any, b: int) -> Any:
+    return jnp.broadcast_to(mask, (b, mask.shape[0])) if getattr(mask, "ndim", 0) == 1 else mask
 
 
 def validate_sensors(sensors: SensorHistory, config: PSRConfig, batch_size: int) -> None:
@@ -238,6 +246,10 @@ def validate_sensors(sensors: SensorHistory, config: PSRConfig, batch_size: int)
     check_array("joint_effort_history", sensors.joint_effort_history, {"B": b, "h": c.history, "C_eff": c.effort_channels}, "float")
     check_array("history_mask", sensors.history_mask, {"B": b, "h": c.history}, "bool")
     check_array("joint_mask", sensors.joint_mask, {"B": b, "A": c.action_dim}, "bool")
+    if sensors.ft_mask is not None:
+        check_array("ft_mask", sensors.ft_mask, {"B": b, "C_ft": c.ft_channels}, "bool")
+    if sensors.effort_mask is not None:
+        check_array("effort_mask", sensors.effort_mask, {"B": b, "C_eff": c.effort_channels}, "bool")
     for name in ("ft_history", "joint_state_history", "joint_effort_history"):
         x = getattr(sensors, name)
         if isinstance(x, jax.core.Tracer):
@@ -355,6 +367,8 @@ class PSRVLA:
                 sensors.history_mask,
                 sensors.joint_mask,
                 deterministic=deterministic,
+                ft_mask=sensors.ft_mask,
+                effort_mask=sensors.effort_mask,
             )
 
         return jax.jit(psr_encoder)(params["psr_encoder"], image_tokens, image_masks, sensors)

@@ -7,6 +7,9 @@
 * F/T tokens: one token per history frame, a linear map of that frame's C_ft channels.
 * Proprio tokens: one token per history frame from the time-aligned joint state (padded to A, with the
   joint mask as extra input so the model knows which dims are real) and joint effort.
+* Channel masks (`ft_mask` bool[b, C_ft], `effort_mask` bool[b, C_eff]; None = every channel real): a
+  padded or missing channel (a one-arm robot's absent second wrist sensor, the 6 effort channels the
+  sim's 14 lack under the paper's 20) is zeroed like a masked frame, so its values cannot reach a token.
 * `SensorimotorEmbeddings`: the temporal embedding (one per history frame, shared by all streams so that
   F/T frame i and proprio frame i carry the same time code; visual slots get the current frame's) and
   one modality embedding per stream.
@@ -56,14 +59,15 @@ class VisualSlots(nn.Module):
 
 
 class FTTokens(nn.Module):
-    """ft_history f[b, t, C_ft], history_mask bool[b, t] -> F/T tokens [b, t, d] (one per frame)."""
+    """ft_history f[b, t, C_ft], history_mask bool[b, t] (, ft_mask bool[b, C_ft]) -> F/T tokens [b, t, d]."""
 
     config: PSRConfig
 
     @nn.compact
-    def __call__(self, ft_history: jax.Array, history_mask: jax.Array) -> jax.Array:
+    def __call__(self, ft_history: jax.Array, history_mask: jax.Array, ft_mask: jax.Array | None = None) -> jax.Array:
         cfg = self.config
-        ft = jnp.where(history_mask[..., None], ft_history, 0.0)
+        valid = history_mask[..., None] if ft_mask is None else history_mask[..., None] & ft_mask[:, None, :]
+        ft = jnp.where(valid, ft_history, 0.0)
         return nn.Dense(cfg.width, dtype=cfg.compute_dtype, param_dtype=jnp.float32, kernel_init=dense_init,
                         name="frame_proj")(ft)  # fmt: skip
 
@@ -80,11 +84,12 @@ class ProprioTokens(nn.Module):
         joint_effort_history: jax.Array,
         history_mask: jax.Array,
         joint_mask: jax.Array,
+        effort_mask: jax.Array | None = None,
     ) -> jax.Array:
         cfg = self.config
         frame = history_mask[..., None]
         state = jnp.where(frame & joint_mask[:, None, :], joint_state_history, 0.0)
-        effort = jnp.where(frame, joint_effort_history, 0.0)
+        effort = jnp.where(frame if effort_mask is None else frame & effort_mask[:, None, :], joint_effort_history, 0.0)
         joints = jnp.broadcast_to(joint_mask[:, None, :], state.shape).astype(state.dtype)
         features = jnp.concatenate([state, joints, effort], axis=-1)
         return nn.Dense(cfg.width, dtype=cfg.compute_dtype, param_dtype=jnp.float32, kernel_init=dense_init,

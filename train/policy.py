@@ -67,7 +67,7 @@ from openpi_bridge.observation import Observation
 from openpi_bridge.tokenizer import PaligemmaTokenizer
 from psr_jax.data.loader import stack_windows
 from psr_jax.data.normalization import NORM_KEYS, TaskNormalizer
-from psr_jax.data.schema import TARGET_KEYS
+from psr_jax.data.schema import CHANNEL_MASK_KEYS, TARGET_KEYS
 from psr_jax.data.windowing import EpisodeStreams, WindowConfig, image_window, sensor_window, tokenize
 from psr_jax.psr_vla import PSRVLA, SensorHistory, config_from_dict, config_to_dict, validate_inputs
 
@@ -98,7 +98,7 @@ def training_targets(batch: Mapping[str, Any]) -> dict[str, Any]:
     missing = [k for k in TARGET_KEYS if k not in batch]
     if missing:
         raise ValueError(f"batch lacks target keys {missing}; has {sorted(batch)}")
-    return {k: batch[k] for k in TARGET_KEYS}
+    return {k: batch[k] for k in TARGET_KEYS} | {k: batch[k] for k in CHANNEL_MASK_KEYS if k in batch}
 
 
 def make_sample_fn(model: PSRVLA, num_steps: int = 10) -> SampleFn:

@@ -27,6 +27,14 @@ Targets:
     future_mask             bool[p]             True where t+1+i is inside the episode
     displacement            float32[A]          s_{t+p} - s_t in normalized space, padded to A
     displacement_mask       bool[A]             joint_mask, and False everywhere if t+p is past the end
+
+Channel masks (per episode; encoder inputs and Stage-1 loss masks alike):
+    ft_mask                 bool[C_ft]          True on real F/T channels (False: padded, e.g. a one-arm
+                                                dataset's absent second wrist sensor; all False: no F/T)
+    effort_mask             bool[C_eff]         True on real effort channels (sim: 14 of the paper's 20;
+                                                all False: the dataset has no efforts)
+A whole missing stream is its channel mask all False (the encoder then masks every F/T token); a missing
+camera is `image_masks/<cam>` False. Masked channels are ignored bit for bit, whatever they hold.
 """
 
 from __future__ import annotations
@@ -43,3 +51,4 @@ TARGET_KEYS: tuple[str, ...] = (
     "displacement_mask",
 )
 ACTION_KEYS: tuple[str, ...] = ("actions", "action_mask", "action_pad_mask")
+CHANNEL_MASK_KEYS: tuple[str, ...] = ("ft_mask", "effort_mask")

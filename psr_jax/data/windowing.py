@@ -13,7 +13,10 @@ Edges are never filled silently: every padded time step is False in its mask. Wh
 is `WindowConfig.pad`: "edge" repeats the nearest frame inside the episode (octo's and LeRobot's choice;
 harmless for a loss that ignores the mask), "zero" writes zeros. Joint-state, action and displacement
 vectors are padded from J (A_raw) to A with zeros; `joint_mask` / `action_mask` are True on the real dims.
-Effort is padded with zeros to `effort_dim` when that is set.
+Effort is padded with zeros to `effort_dim` and F/T to `ft_dim` when those are set; `effort_mask` /
+`ft_mask` are True on the real channels (the sim's 14 efforts under the paper's 20: 14 True, 6 False; a
+dataset without efforts: all False, the whole stream masked), so the Stage-1 loss and the encoder ignore
+the padded ones.
 
 Normalization happens once per episode (`normalization.TaskNormalizer`) before any window is cut, so the
 history, targets and actions of a window share the very same per-task q01/q99.
@@ -53,6 +56,7 @@ class WindowConfig:
     prediction_horizon: int = 30  # p; paper: p = 30
     action_dim: int = 32  # A; pi0.5's action dimension, joints and actions are zero-padded to it
     effort_dim: int | None = None  # C_eff of the model; None: the episode's own effort channel count
+    ft_dim: int | None = None  # C_ft of the model; None: the episode's own F/T channel count
     image_size: tuple[int, int] = (224, 224)  # pi0.5's SigLIP resolution (H, W)
     cameras: tuple[str, ...] = CAMERAS  # pi0.5's camera order
     pad: Literal["edge", "zero"] = "edge"  # what masked time steps hold (see the module docstring)
@@ -68,8 +72,9 @@ class WindowConfig:
             raise ValueError(f"WindowConfig.pad must be 'edge' or 'zero', got {self.pad!r}")
         if len(self.image_size) != 2 or min(self.image_size) < 1:
             raise ValueError(f"WindowConfig.image_size must be (H, W) >= 1, got {self.image_size}")
-        if self.effort_dim is not None and self.effort_dim < 1:
-            raise ValueError(f"WindowConfig.effort_dim must be >= 1 or None, got {self.effort_dim}")
+        for name in ("effort_dim", "ft_dim"):
+            if getattr(self, name) is not None and getattr(self, name) < 1:
+                raise ValueError(f"WindowConfig.{name} must be >= 1 or None, got {getattr(self, name)}")
 
     @property
     def required_steps(self) -> int:
@@ -82,7 +87,7 @@ class WindowConfig:
         """The window a `psr_jax.config.PSRConfig` consumes (history, p = k = horizon, A, C_eff)."""
         fields = dict(history=psr_config.history, action_horizon=psr_config.horizon,
                       prediction_horizon=psr_config.horizon, action_dim=psr_config.action_dim,
-                      effort_dim=psr_config.effort_channels)
+                      effort_dim=psr_config.effort_channels, ft_dim=psr_config.ft_channels)
         return cls(**{**fields, **overrides})
 
     def replace(self, **changes: Any) -> WindowConfig:
@@ -118,6 +123,8 @@ class EpisodeStreams:
     actions: Float[np.ndarray, "t a"]  # padded A_raw -> A with zeros
     joint_mask: Bool[np.ndarray, " a"]
     action_mask: Bool[np.ndarray, " a"]
+    ft_mask: Bool[np.ndarray, " c_ft"] | None = None  # True on real F/T channels; None: all real
+    effort_mask: Bool[np.ndarray, " c_eff"] | None = None  # True on real effort channels; None: all real
 
     @property
     def num_steps(self) -> int:
@@ -139,20 +146,24 @@ def prepare_episode(episode: Episode, normalizer: TaskNormalizer, config: Window
                            f"(k={config.action_horizon}, p={config.prediction_horizon})")
     norm = normalizer.normalize_episode(episode)
     a = config.action_dim
-    effort = norm["joint_effort"]
+    effort, ft = norm["joint_effort"], norm["ft"]
     if config.effort_dim is not None:
         effort = _pad_dim(effort, config.effort_dim, "steps/observation/joint_effort", episode.name, "effort_dim")
+    if config.ft_dim is not None:
+        ft = _pad_dim(ft, config.ft_dim, "steps/observation/ft", episode.name, "ft_dim")
     j, a_raw = episode.joint_state.shape[1], episode.action.shape[1]
     return EpisodeStreams(
         name=episode.name,
         task=episode.task,
         language_instruction=episode.language_instruction,
-        ft=norm["ft"],
+        ft=ft,
         joint_state=_pad_dim(norm["joint_state"], a, "steps/observation/joint_state", episode.name, "action_dim"),
         joint_effort=effort,
         actions=_pad_dim(norm["action"], a, "steps/action", episode.name, "action_dim"),
         joint_mask=np.arange(a) < j,
         action_mask=np.arange(a) < a_raw,
+        ft_mask=np.arange(ft.shape[1]) < episode.ft.shape[1],
+        effort_mask=np.arange(effort.shape[1]) < episode.joint_effort.shape[1],
     )
 
 
@@ -193,7 +204,13 @@ def sensor_window(streams: EpisodeStreams, t: int, config: WindowConfig) -> Wind
         "future_mask": fut_ok,
         "displacement": (s_end - s_t).astype(np.float32),
         "displacement_mask": streams.joint_mask & disp_ok,
+        "ft_mask": _all_real(streams.ft_mask, streams.ft),
+        "effort_mask": _all_real(streams.effort_mask, streams.joint_effort),
     }
+
+
+def _all_real(mask: np.ndarray | None, x: np.ndarray) -> np.ndarray:
+    return np.ones(x.shape[1], bool) if mask is None else mask
 
 
 def image_window(frames: Mapping[str, UInt8[np.ndarray, "h w 3"]], config: WindowConfig) -> Window:
