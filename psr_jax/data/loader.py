@@ -95,6 +95,8 @@ class WindowLoader:
         self.dataset, self.window_config, self.config = dataset, window_config, config
         self.normalizer = normalizer or TaskNormalizer({t: dataset.norm_stats(t) for t in dataset.tasks})
         self._tokenizer = tokenizer
+        # cameras the model takes but the dataset lacks (an import without a wrist camera): masked in every window
+        self._absent_cameras = frozenset(window_config.cameras) - frozenset(dataset.spec.cameras)
         self.process_index = jax.process_index() if process_index is None else process_index
         self.process_count = jax.process_count() if process_count is None else process_count
         if config.batch_size % self.process_count:
@@ -173,7 +175,7 @@ class WindowLoader:
         win = sensor_window(streams, t, self.window_config)
         if self.config.with_images:
             obs = self._record(e)["steps"][t]["observation"]  # one step at a time: slicing steps breaks
-            win |= image_window(obs, self.window_config)
+            win |= image_window(obs, self.window_config, self._absent_cameras)
         if self._tokenizer is not None:
             win |= tokenize(streams, win["state"], self._tokenizer)
         return win

@@ -34,7 +34,7 @@ import pathlib
 import re
 import shutil
 import uuid
-from collections.abc import Collection, Iterable, Iterator, Mapping
+from collections.abc import Callable, Collection, Iterable, Iterator, Mapping
 from typing import Any
 
 import numpy as np
@@ -42,6 +42,7 @@ import numpy as np
 from openpi_bridge.norm_stats import NormStats, compute_norm_stats, load_norm_stats, save_norm_stats
 from psr_jax.data.episode import Episode, EpisodeError, EpisodeSpec
 from psr_jax.data.normalization import NORM_KEYS
+from psr_jax.data.quantiles import TaskSketches
 
 MANIFEST = "psr_dataset.json"
 NORM_STATS_DIR = "norm_stats"
@@ -122,7 +123,7 @@ class _Stream:
     """
 
     def __init__(self, episodes: Iterable[Any], spec: EpisodeSpec | None, fraction: float,
-                 heldout_seeds: Collection[int] | None, spool: pathlib.Path):
+                 heldout_seeds: Collection[int] | None, spool: pathlib.Path, sketches: TaskSketches | None = None):
         self._it = iter(episodes)
         self.spec = spec
         self._fraction, self._seeds = fraction, None if heldout_seeds is None else {int(s) for s in heldout_seeds}
@@ -131,6 +132,7 @@ class _Stream:
         self._heldout_files: list[pathlib.Path] = []
         self.entries: list[dict[str, Any]] = []  # manifest rows, in arrival order
         self.train_values: dict[str, dict[str, list[np.ndarray]]] = {}  # task -> stats key -> arrays
+        self.sketches = sketches  # streaming norm stats instead of train_values (bounded memory)
         self._per_task: dict[str, int] = {}
         self._n_split = {TRAIN: 0, HELDOUT: 0}
 
@@ -175,6 +177,11 @@ class _Stream:
                 f = self._spool / f"{len(self._heldout_files):06d}.npz"
                 np.savez(f, **_flatten(ep.to_dict()))
                 self._heldout_files.append(f)
+                continue
+            if self.sketches is not None:
+                for field, key in NORM_KEYS.items():
+                    self.sketches.add(ep.task, key, getattr(ep, field))
+                yield self._n_split[TRAIN] - 1, _record(ep)
                 continue
             values = self.train_values.setdefault(ep.task, {k: [] for k in NORM_KEYS.values()})
             for field, key in NORM_KEYS.items():
@@ -284,6 +291,8 @@ def write_dataset(
     image_encoding: str = "zlib",
     file_format: str = "array_record",
     overwrite: bool = False,
+    quantile_sketch_k: int | None = None,
+    manifest_extra: Callable[[], Mapping[str, Any]] | None = None,
 ) -> pathlib.Path:
     """Writes `episodes` (Episodes or their RLDS dicts, any iterable, consumed once) as an RLDS dataset.
 
@@ -295,6 +304,10 @@ def write_dataset(
       spec: what every episode must agree on; by default the first episode's shapes (and 12 F/T channels).
       image_encoding: "zlib" (default), "bytes" or "none" (tfds Tensor encodings).
       file_format: "array_record" (default, no TensorFlow needed) or "tfrecord" (needs TensorFlow).
+      quantile_sketch_k: None (default): exact q01/q99, the training split's streams kept in memory; an
+        integer k: one streaming pass through `quantiles.QuantileSketch` (k values per level; memory
+        bounded, exact while a task has at most k frames), as `psr data import` does.
+      manifest_extra: called after the last episode; its entries are added to the manifest (import report).
     Returns:
       The dataset directory. Norm stats per task (training split) are in `out_dir/norm_stats/<task>/`.
     """
@@ -315,7 +328,8 @@ def write_dataset(
     try:
         spool = tmp / "spool"
         spool.mkdir()
-        stream = _Stream(episodes, spec, heldout_fraction, heldout_seeds, spool)
+        sketches = None if quantile_sketch_k is None else TaskSketches(quantile_sketch_k)
+        stream = _Stream(episodes, spec, heldout_fraction, heldout_seeds, spool, sketches)
         builder = _builder_class(name)(stream=stream, image_encoding=image_encoding, data_dir=str(tmp / "tfds"), file_format=file_format)
         # tfds prints "Downloading and preparing ..." with the temporary path on stdout; progress is the
         # caller's to report (wrap the episode iterator in tqdm), so both are kept off the console.
@@ -323,8 +337,10 @@ def write_dataset(
             builder.download_and_prepare(download_config=tfds.download.DownloadConfig(try_download_gcs=False))
         built = pathlib.Path(builder.data_dir)
         stats_paths = {}
-        for task, values in sorted(stream.train_values.items()):
-            stats = {key: compute_norm_stats(np.concatenate(v), key=f"{task}/{key}") for key, v in values.items()}
+        sketched = {} if sketches is None else sketches.norm_stats()
+        for task in sorted({**stream.train_values, **sketched}):
+            stats = sketched.get(task) or {key: compute_norm_stats(np.concatenate(v), key=f"{task}/{key}")
+                                           for key, v in stream.train_values[task].items()}
             rel = pathlib.Path(NORM_STATS_DIR) / task
             save_norm_stats(built / rel, stats)
             stats_paths[task] = str(rel / "norm_stats.json")
@@ -338,6 +354,8 @@ def write_dataset(
                            "heldout_seeds": None if heldout_seeds is None else sorted(int(s) for s in heldout_seeds)},
             "norm_stats": stats_paths, "episodes": stream.entries,
         }
+        if manifest_extra is not None:
+            manifest |= dict(manifest_extra())
         (built / MANIFEST).write_text(json.dumps(manifest, indent=2))
         if out.exists():  # overwrite: swap in, then delete the old one
             old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"

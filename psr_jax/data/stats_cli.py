@@ -2,6 +2,9 @@
 
     psr data stats /data/plug            # tables on stdout
     psr data stats /data/plug --json     # the same as one JSON object
+    psr data stats /data/plug --recompute   # first recompute the norm stats (one streaming pass, training split)
+
+`psr data import` (import_cli.py) is registered here too.
 """
 
 from __future__ import annotations
@@ -66,16 +69,56 @@ def format_stats(s: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def recompute_norm_stats(path: str, *, k: int | None = None) -> dict[str, str]:
+    """Recomputes every task's norm stats from the training split in one streaming pass (the quantile
+    sketch of `quantiles.py`, one episode in memory at a time), rewrites norm_stats/<task>/norm_stats.json
+    and the manifest's `norm_stats` entry (each file atomically). Returns {task: stats file}."""
+    import pathlib
+
+    from openpi_bridge.norm_stats import save_norm_stats
+    from psr_jax.data.quantiles import DEFAULT_K, TaskSketches
+    from psr_jax.data.rlds import MANIFEST, NORM_STATS_DIR, TRAIN
+
+    ds = RLDSDataset(path)
+    sketches = TaskSketches(k or DEFAULT_K)
+    for ep in ds.episodes(TRAIN):
+        for field, key in NORM_KEYS.items():
+            sketches.add(ep.task, key, getattr(ep, field))
+    paths = {}
+    for task, stats in sorted(sketches.norm_stats().items()):
+        rel = pathlib.Path(NORM_STATS_DIR) / task / "norm_stats.json"
+        save_norm_stats(ds.path / rel, stats)
+        paths[task] = str(rel)
+    manifest = dict(ds.manifest, norm_stats=paths)
+    tmp = ds.path / f".{MANIFEST}.tmp"
+    tmp.write_text(json.dumps(manifest, indent=2))
+    tmp.replace(ds.path / MANIFEST)
+    return paths
+
+
 def _run(args: argparse.Namespace) -> int:
-    s = dataset_stats(args.dir)
+    from psr_jax.data.rlds import DatasetError
+
+    try:
+        if args.recompute:
+            recompute_norm_stats(args.dir)
+        s = dataset_stats(args.dir)
+    except (DatasetError, ValueError, FileNotFoundError) as e:
+        sys.stderr.write(f"psr data stats: {e}\n")
+        return 2
     sys.stdout.write((json.dumps(s, indent=2) if args.json else format_stats(s)) + "\n")
     return 0
 
 
 def register(subparsers: Any) -> None:
-    data = subparsers.add_parser("data", help="inspect RLDS datasets")
+    from psr_jax.data import import_cli
+
+    data = subparsers.add_parser("data", help="inspect and import RLDS datasets")
     sub = data.add_subparsers(dest="data_command", required=True)
     stats = sub.add_parser("stats", help="episode counts per split/task, channel ranges, q01/q99")
     stats.add_argument("dir", help="dataset directory (written by write_dataset / psr sim generate)")
     stats.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
+    stats.add_argument("--recompute", action="store_true",
+                       help="recompute the norm stats from the training split first (one streaming pass) and rewrite them")
     stats.set_defaults(func=_run)
+    import_cli.register(sub)

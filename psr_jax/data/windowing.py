@@ -32,7 +32,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import types
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Collection, Mapping
 from typing import Any, Literal
 
 import numpy as np
@@ -213,11 +213,20 @@ def _all_real(mask: np.ndarray | None, x: np.ndarray) -> np.ndarray:
     return np.ones(x.shape[1], bool) if mask is None else mask
 
 
-def image_window(frames: Mapping[str, UInt8[np.ndarray, "h w 3"]], config: WindowConfig) -> Window:
-    """{"images": {cam: float32[H, W, 3] in [-1, 1]}, "image_masks": {cam: bool}} for the configured cameras."""
+def image_window(frames: Mapping[str, UInt8[np.ndarray, "h w 3"]], config: WindowConfig,
+                 absent: Collection[str] = ()) -> Window:
+    """{"images": {cam: float32[H, W, 3] in [-1, 1]}, "image_masks": {cam: bool}} for the configured cameras.
+
+    A camera in `absent` (one the dataset does not have, e.g. a one-arm robot's second wrist) gets a
+    black image with its mask False, as openpi does for a missing camera; any other missing camera is an error.
+    """
     height, width = config.image_size
     images, masks = {}, {}
     for cam in config.cameras:
+        if cam in absent:
+            images[cam] = to_model_range(np.zeros((height, width, 3), np.uint8))
+            masks[cam] = np.False_
+            continue
         if cam not in frames:
             raise KeyError(f"image_window: camera {cam!r} missing; got {sorted(frames)}")
         images[cam] = to_model_range(resize_with_pad(frames[cam], height, width))

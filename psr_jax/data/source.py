@@ -1,0 +1,32 @@
+"""What a foreign-format reader (`lerobot.py`, `rlds_source.py`) hands the importer: one episode's raw keys.
+
+Values are fetched lazily, key by key (`get`), so that a reader decodes only the videos and columns the
+mapping names, and an episode's arrays are dropped once the importer has built our `Episode` from them:
+memory stays bounded by one episode.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Collection
+
+import numpy as np
+
+
+@dataclasses.dataclass
+class SourceEpisode:
+    index: int  # position in the source (LeRobot episode_index, or the RLDS record index)
+    name: str  # how errors name it ("episode 3", "train[17]")
+    num_steps: int
+    keys: Collection[str]  # every key `get` can return
+    fetch: Callable[[str], np.ndarray]  # key -> per-step values [T, ...] (or one per-episode value)
+    timestamps: np.ndarray | None = None  # float64[T] seconds; None: step / fps
+    task_text: str | None = None  # LeRobot: the episode's task from meta/tasks (its language instruction)
+    _cache: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+
+    def get(self, key: str) -> np.ndarray:
+        if key not in self.keys:
+            raise KeyError(key)
+        if key not in self._cache:
+            self._cache[key] = self.fetch(key)
+        return self._cache[key]
