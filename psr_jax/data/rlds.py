@@ -82,6 +82,9 @@ def _features(spec: EpisodeSpec, image_encoding: str) -> Any:
         "joint_state": tensor(shape=(spec.joint_dim,), dtype=np.float32),
         "joint_effort": tensor(shape=(spec.effort_channels,), dtype=np.float32),
     }
+    # A stream the dataset lacks (an import without efforts) has 0 channels and is not stored: tfds cannot
+    # parse zero-width tensors; `episode_from_record` puts the empty [T, 0] stream back.
+    observation = {k: v for k, v in observation.items() if v.shape != (0,)}
     return tfds.features.FeaturesDict(
         {
             "steps": tfds.features.Dataset(
@@ -108,7 +111,8 @@ def _record(ep: Episode) -> dict[str, Any]:
     """An Episode as the tfds example of one RLDS episode (per-step values stacked on the time axis)."""
     d = ep.to_dict()
     steps = dict(d["steps"])
-    steps["observation"] = {k: np.ascontiguousarray(v, np.uint8 if v.dtype == np.uint8 else np.float32) for k, v in steps["observation"].items()}
+    steps["observation"] = {k: np.ascontiguousarray(v, np.uint8 if v.dtype == np.uint8 else np.float32)
+                            for k, v in steps["observation"].items() if v.shape[1:] != (0,)}
     for k in ("action", "reward"):
         steps[k] = np.asarray(steps[k], np.float32)
     steps["language_instruction"] = [ep.language_instruction] * ep.num_steps
@@ -410,6 +414,13 @@ def episode_from_record(record: Mapping[str, Any], *, name: str, spec: EpisodeSp
         if not rows:
             raise EpisodeError(name, "steps", "episode has no steps")
         stacked = _stack_rows(rows)
+    if spec is not None:  # streams of 0 channels are not stored (see `_features`)
+        empty = {k: c for k, c in (("ft", spec.ft_channels), ("joint_state", spec.joint_dim),
+                                   ("joint_effort", spec.effort_channels)) if c == 0}
+        if empty:
+            n = len(np.asarray(stacked["action"]))
+            stacked = {**stacked, "observation": {**stacked["observation"],
+                                                  **{k: np.zeros((n, 0), np.float32) for k in empty if k not in stacked["observation"]}}}
     d = {"steps": stacked, "episode_metadata": dict(record["episode_metadata"])}
     return Episode.from_dict(d, name=name, spec=spec)
 
