@@ -1,0 +1,179 @@
+"""`psr data import --format rlds`: an Open-X-style tfrecord RLDS dataset (written here through tfds, the
+`tf` extra) with forces [T, 50, 6] at 20 Hz, one camera, no efforts and a 4-dim action imports through a
+mapping file: forces reduced (mean over the 50 sub-samples), resampled to 30 Hz, efforts masked; its
+windows load through `WindowLoader` and run through PSR-VLA's Stage-1 loss (Eq. 2), which ignores the
+masked channels bit for bit.
+
+Source values (episode e, step k at 20 Hz, sub-sample s, channel c), chosen linear in k so that linear
+interpolation is exact and the expected values are computed here by hand:
+
+    force[k, s, c] = e + k + 0.01 s + c  -> mean over s: e + k + 0.245 + c
+    state[k, c]    = 0.1 k + c + e       action[k] = (k, -k, 2k, e)       image[k] = flat gray 5 k
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+tf = pytest.importorskip("tensorflow")
+
+import tensorflow_datasets as tfds  # noqa: E402
+from psr_eval.cli import main  # noqa: E402
+
+from psr_jax.data.importer import import_dataset  # noqa: E402
+from psr_jax.data.mapping import ImportMapping  # noqa: E402
+from psr_jax.data.rlds import RLDSDataset  # noqa: E402
+
+STEPS, EPISODES, HZ = 30, 4, 20
+MAPPING = {
+    "task": "openx_insert",
+    "fps": HZ,
+    "language": {"key": "language_instruction"},
+    "cameras": {"base_0_rgb": "observation/image"},
+    "ft": [{"key": "observation/force", "reduce": "mean", "axis": 0}],
+    "joint_state": ["observation/state"],
+    "action": ["action"],
+}
+
+
+def _openx_dataset(root):
+    class OpenXLike(tfds.core.GeneratorBasedBuilder, skip_registration=True):
+        VERSION = tfds.core.Version("1.0.0")
+        code_path = None
+
+        def _info(self):
+            return tfds.core.DatasetInfo(builder=self, features=tfds.features.FeaturesDict({
+                "steps": tfds.features.Dataset({
+                    "observation": {
+                        "image": tfds.features.Image(shape=(16, 16, 3)),
+                        "force": tfds.features.Tensor(shape=(50, 6), dtype=np.float32),
+                        "state": tfds.features.Tensor(shape=(7,), dtype=np.float32),
+                    },
+                    "action": tfds.features.Tensor(shape=(4,), dtype=np.float32),
+                    "language_instruction": tfds.features.Text(),
+                    "is_first": np.bool_, "is_last": np.bool_, "is_terminal": np.bool_,
+                    "reward": np.float32,
+                }),
+                "episode_metadata": {"file_path": tfds.features.Text()},
+            }), disable_shuffling=True)
+
+        def _split_generators(self, dl_manager):
+            return {"train": self._generate_examples()}
+
+        def _generate_examples(self):
+            for e in range(EPISODES):
+                k = np.arange(STEPS)
+                force = (e + k[:, None, None] + 0.01 * np.arange(50)[None, :, None] + np.arange(6)).astype(np.float32)
+                state = (0.1 * k[:, None] + np.arange(7) + e).astype(np.float32)
+                action = np.stack([k, -k, 2 * k, np.full(STEPS, e)], 1).astype(np.float32)
+                steps = [{"observation": {"image": np.full((16, 16, 3), 5 * i, np.uint8), "force": force[i], "state": state[i]},
+                          "action": action[i], "language_instruction": "insert the plug",
+                          "is_first": i == 0, "is_last": i == STEPS - 1, "is_terminal": i == STEPS - 1, "reward": 0.0}
+                         for i in range(STEPS)]
+                yield e, {"steps": steps, "episode_metadata": {"file_path": f"ep{e}"}}
+
+    OpenXLike.name = "openx_like"
+    builder = OpenXLike(data_dir=str(root), file_format="tfrecord")
+    builder.download_and_prepare(download_config=tfds.download.DownloadConfig(try_download_gcs=False))
+    return builder.data_dir
+
+
+@pytest.fixture(scope="module")
+def imported(tmp_path_factory):
+    root = tmp_path_factory.mktemp("openx")
+    src = _openx_dataset(root / "tfds")
+    out = root / "imported"
+    report = import_dataset(src, out, fmt="rlds", mapping=ImportMapping.from_dict(MAPPING), heldout_fraction=0.25)
+    return src, out, report
+
+
+def test_forces_reduced_resampled_to_30hz_efforts_absent(imported):
+    _, out, report = imported
+    n = int(np.floor((STEPS - 1) / HZ * 30 + 1e-6)) + 1  # 44 frames at 30 Hz from 30 steps at 20 Hz
+    assert (report.episodes_written, report.frames, report.source_fps) == (EPISODES, EPISODES * n, HZ)
+    ds = RLDSDataset(out)
+    assert (ds.spec.ft_channels, ds.spec.effort_channels, ds.spec.action_dim, ds.spec.cameras) == (6, 0, 4, ("base_0_rgb",))
+    for split, i in (("train", 0), ("train", 2), ("heldout", 0)):
+        ep = ds.episode(split, i)
+        e = ep.seed
+        pos = np.arange(n) * HZ / 30  # source position of each 30 Hz frame
+        prev = np.floor(pos + 1e-6).astype(int)
+        np.testing.assert_allclose(ep.ft, e + pos[:, None] + 0.245 + np.arange(6), rtol=1e-5)
+        np.testing.assert_allclose(ep.joint_state, 0.1 * pos[:, None] + np.arange(7) + e, rtol=1e-5, atol=1e-5)
+        np.testing.assert_array_equal(ep.action, np.stack([prev, -prev, 2 * prev, np.full(n, e)], 1))
+        np.testing.assert_array_equal(ep.images["base_0_rgb"][:, 0, 0, 0], 5 * prev)
+        assert ep.joint_effort.shape == (n, 0) and ep.language_instruction == "insert the plug"
+
+
+def test_cli_reports_speed_and_bad_mapping_is_one_line(imported, tmp_path, capsys):
+    src, _, _ = imported
+    m = tmp_path / "map.json"
+    m.write_text(json.dumps(MAPPING))
+    assert main(["data", "import", "--format", "rlds", "--map", str(m), src, str(tmp_path / "out")]) == 0
+    line = capsys.readouterr().out
+    assert f"imported {EPISODES} of {EPISODES} episodes" in line and "source frames/s" in line
+    m.write_text(json.dumps({**MAPPING, "ft": [{"key": "observation/force"}]}))  # [50, 6] per step, no reduction
+    assert main(["data", "import", "--format", "rlds", "--map", str(m), src, str(tmp_path / "out2")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("psr data import: episode 'train[0]', key 'observation/force': shape does not fit the mapping")
+    assert "needs a 'reduce'" in err and not (tmp_path / "out2").exists()
+    m.write_text(json.dumps({k: v for k, v in MAPPING.items() if k != "fps"}))
+    assert main(["data", "import", "--format", "rlds", "--map", str(m), src, str(tmp_path / "out3")]) == 2
+    assert "need \"fps\" in the mapping file" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def small_vla():
+    from openpi_bridge.config import GemmaConfig, Pi05Config, SiglipConfig
+    from psr_jax.psr_vla import PSRVLA, tiny_config_for
+
+    pi05 = Pi05Config(
+        paligemma=GemmaConfig(width=32, depth=6, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=8),
+        action_expert=GemmaConfig(width=16, depth=6, mlp_dim=32, num_heads=2, num_kv_heads=1, head_dim=8),
+        siglip=SiglipConfig(width=16, depth=1, mlp_dim=32, num_heads=2, patch_size=(14, 14)),
+        action_dim=16, action_horizon=4, max_token_len=48, vocab_size=512, dtype="float32", image_resolution=(28, 28),
+    )
+    base = tiny_config_for(pi05)
+    return PSRVLA(base.replace(psr=base.psr.replace(history=3)), remat=False)  # C_ft 12, C_eff 20 (the paper's)
+
+
+def test_windows_load_and_run_through_the_stage1_loss_with_masked_channels(imported, small_vla, tmp_path):
+    import jax
+    from psr_train import demo
+
+    from openpi_bridge.tokenizer import PaligemmaTokenizer
+    from psr_jax.data.loader import LoaderConfig, WindowLoader
+    from psr_jax.data.windowing import WindowConfig
+
+    _, out, _ = imported
+    ds = RLDSDataset(out)
+    model = small_vla
+    window_config = WindowConfig.from_psr(model.config.psr, image_size=(28, 28))
+    assert (window_config.ft_dim, window_config.effort_dim) == (12, 20)
+    loader = WindowLoader(ds, window_config, LoaderConfig(batch_size=4, shuffle=False, prefetch=0))
+    sentences = demo.prompt_sentences(ds.episodes("train"), loader.normalizer)
+    tokenizer = PaligemmaTokenizer(demo.train_tokenizer(sentences, tmp_path / "spm", 512), max_len=48)
+    loader.close()
+    with WindowLoader(ds, window_config, LoaderConfig(batch_size=4, seed=1), tokenizer=tokenizer.tokenize) as loader:
+        batch = next(iter(loader))
+    np.testing.assert_array_equal(batch["ft_mask"], np.broadcast_to(np.arange(12) < 6, (4, 12)))
+    np.testing.assert_array_equal(batch["effort_mask"], np.zeros((4, 20), bool))  # no efforts
+    assert batch["image_masks"]["base_0_rgb"].all() and not batch["image_masks"]["left_wrist_0_rgb"].any()
+
+    params = jax.jit(model.init)(jax.random.key(0, impl="rbg"))
+    stage1 = jax.jit(demo.make_loss_fns(model)[0])
+    loss, metrics = stage1(params, jax.random.key(1, impl="rbg"), batch)
+    assert np.isfinite(float(loss)) and float(metrics["mse/ft"]) > 0
+    assert float(metrics["mse/effort"]) == 0.0  # every effort channel masked: no valid element (Eq. 2 term is 0)
+    garbage = dict(batch)
+    for key, index in (("ft_history", (..., slice(6, None))), ("future_ft", (..., slice(6, None))),
+                       ("joint_effort_history", ...), ("future_effort", ...)):
+        x = np.array(batch[key])
+        x[index] = 1e3 * np.random.default_rng(0).normal(size=x[index].shape)
+        garbage[key] = x
+    loss2, metrics2 = stage1(params, jax.random.key(1, impl="rbg"), garbage)
+    assert float(loss2) == float(loss)
+    assert all(np.array_equal(np.asarray(metrics2[k]), np.asarray(metrics[k])) for k in metrics)
