@@ -39,7 +39,9 @@ MAPPING = {
 }
 
 
-def _openx_dataset(root):
+def openx_dataset(root, episodes=EPISODES, steps_per_episode=STEPS, image=16):
+    """Writes the Open-X-like tfrecord dataset (the module docstring's values); returns its directory."""
+
     class OpenXLike(tfds.core.GeneratorBasedBuilder, skip_registration=True):
         VERSION = tfds.core.Version("1.0.0")
         code_path = None
@@ -48,7 +50,7 @@ def _openx_dataset(root):
             return tfds.core.DatasetInfo(builder=self, features=tfds.features.FeaturesDict({
                 "steps": tfds.features.Dataset({
                     "observation": {
-                        "image": tfds.features.Image(shape=(16, 16, 3)),
+                        "image": tfds.features.Image(shape=(image, image, 3)),
                         "force": tfds.features.Tensor(shape=(50, 6), dtype=np.float32),
                         "state": tfds.features.Tensor(shape=(7,), dtype=np.float32),
                     },
@@ -64,15 +66,16 @@ def _openx_dataset(root):
             return {"train": self._generate_examples()}
 
         def _generate_examples(self):
-            for e in range(EPISODES):
-                k = np.arange(STEPS)
+            for e in range(episodes):
+                k = np.arange(steps_per_episode)
                 force = (e + k[:, None, None] + 0.01 * np.arange(50)[None, :, None] + np.arange(6)).astype(np.float32)
                 state = (0.1 * k[:, None] + np.arange(7) + e).astype(np.float32)
-                action = np.stack([k, -k, 2 * k, np.full(STEPS, e)], 1).astype(np.float32)
-                steps = [{"observation": {"image": np.full((16, 16, 3), 5 * i, np.uint8), "force": force[i], "state": state[i]},
+                action = np.stack([k, -k, 2 * k, np.full(steps_per_episode, e)], 1).astype(np.float32)
+                steps = [{"observation": {"image": np.full((image, image, 3), 5 * i % 256, np.uint8), "force": force[i], "state": state[i]},
                           "action": action[i], "language_instruction": "insert the plug",
-                          "is_first": i == 0, "is_last": i == STEPS - 1, "is_terminal": i == STEPS - 1, "reward": 0.0}
-                         for i in range(STEPS)]
+                          "is_first": i == 0, "is_last": i == steps_per_episode - 1,
+                          "is_terminal": i == steps_per_episode - 1, "reward": 0.0}
+                         for i in range(steps_per_episode)]
                 yield e, {"steps": steps, "episode_metadata": {"file_path": f"ep{e}"}}
 
     OpenXLike.name = "openx_like"
@@ -84,7 +87,7 @@ def _openx_dataset(root):
 @pytest.fixture(scope="module")
 def imported(tmp_path_factory):
     root = tmp_path_factory.mktemp("openx")
-    src = _openx_dataset(root / "tfds")
+    src = openx_dataset(root / "tfds")
     out = root / "imported"
     report = import_dataset(src, out, fmt="rlds", mapping=ImportMapping.from_dict(MAPPING), heldout_fraction=0.25)
     return src, out, report

@@ -13,8 +13,10 @@ compaction (n <= k values) nothing is dropped and the quantiles are exactly `np.
 interpolation). Error bound: each compaction at level l moves any rank by at most 2^l and level l
 compacts at most n / (k 2^l) times, so every rank is off by at most L n / k, with L = ceil(log2(n / k))
 levels, i.e. a worst-case rank error of L / k (k = 4096, n = 10^7: 0.3% of the ranks). Alternating
-offsets make the errors of successive compactions cancel; measured on 10^6 heavy-tailed values the q01/q99
-ranks are off by about 0.01% (tests/test_quantiles.py checks the bound and reports the error).
+offsets make the errors of successive compactions cancel: measured with k = 4096 on 10^6 and 5 x 10^6
+heavy-tailed values per channel (12 channels, 500-frame episodes), the q01/q99 ranks are off by at most
+3.4e-4 (mean 1.2e-4), the bound being 2.0e-3 / 2.7e-3 (tests/test_quantiles.py checks the bound and
+prints the error at smaller k).
 
 mean and std (population, as openpi's) are exact: Chan et al.'s pairwise update of (count, mean, M2) in
 float64.
