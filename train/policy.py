@@ -191,7 +191,9 @@ class PSRPolicy:
                 raise ValueError(f"observation[{field!r}]: expected finite float[C], got shape {x.shape} "
                                  f"with {int(np.sum(~np.isfinite(x)))} non-finite values")
             frame[field] = self.normalizer.normalize(self.task, field, x)
-        width = {"joint_state": cfg.action_dim, "joint_effort": cfg.effort_dim or frame["joint_effort"].shape[0]}
+        frame["num_channels"] = {f: frame[f].shape[0] for f in ("ft", "joint_effort")}  # real ones: the masks
+        width = {"joint_state": cfg.action_dim, "joint_effort": cfg.effort_dim or frame["joint_effort"].shape[0],
+                 "ft": cfg.ft_dim or frame["ft"].shape[0]}
         for field, dim in width.items():
             if frame[field].shape[0] > dim:
                 raise ValueError(f"observation[{field!r}] has {frame[field].shape[0]} channels, the model takes {dim}")
@@ -219,6 +221,8 @@ class PSRPolicy:
             actions=np.zeros((n, a), np.float32),  # unknown at serving time; the window's action keys are unused
             joint_mask=np.arange(a) < j,
             action_mask=np.arange(a) < self.normalizer.task_stats(self.task)["actions"].num_channels,
+            ft_mask=np.arange(frames[-1]["ft"].shape[0]) < frames[-1]["num_channels"]["ft"],
+            effort_mask=np.arange(frames[-1]["joint_effort"].shape[0]) < frames[-1]["num_channels"]["joint_effort"],
         )
         # The buffer holds at most h frames, so at its newest frame the window's history is exactly the
         # buffer, and frames before the episode start (a buffer shorter than h) are masked.
