@@ -225,3 +225,36 @@ def test_mapping_file_errors(tmp_path):
     p.write_text("{")
     with pytest.raises(MappingError, match="not valid JSON"):
         load_mapping(p)
+
+
+def test_image_features_stored_in_parquet(tmp_path):
+    """LeRobot "image" features (PNG bytes in the parquet rows, as lerobot writes with use_videos=False)."""
+    import io
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from PIL import Image
+
+    src = _copy(tmp_path)
+    info = json.loads((src / "meta" / "info.json").read_text())
+    for key in ("observation.images.top", "observation.images.wrist"):
+        info["features"][key]["dtype"] = "image"
+        info["features"][key].pop("info", None)
+    (src / "meta" / "info.json").write_text(json.dumps(info))
+    shutil.rmtree(src / "videos")
+    for e, n in enumerate(LENGTHS):
+        f = src / "data" / "chunk-000" / f"episode_{e:06d}.parquet"
+        t = pq.read_table(f)
+        for key, gray in (("observation.images.top", 10 + 7 * np.arange(n)), ("observation.images.wrist", 250 - 7 * np.arange(n))):
+            pngs = []
+            for g in gray:
+                buf = io.BytesIO()
+                Image.fromarray(np.full((24, 32, 3), g, np.uint8)).save(buf, format="PNG")
+                pngs.append({"bytes": buf.getvalue(), "path": None})
+            t = t.append_column(key, pa.array(pngs, type=pa.struct([("bytes", pa.binary()), ("path", pa.string())])))
+        pq.write_table(t, f)
+    report = import_dataset(src, tmp_path / "out", fmt="lerobot", mapping=load_mapping(MAP), heldout_fraction=0.0)
+    assert report.episodes_written == 3
+    ep = RLDSDataset(tmp_path / "out").episode("train", 2)
+    np.testing.assert_array_equal(ep.images["base_0_rgb"][:, 0, 0, 0], expected(2)["top"])
+    np.testing.assert_array_equal(ep.images["left_wrist_0_rgb"][:, 0, 0, 0], expected(2)["wrist"])
