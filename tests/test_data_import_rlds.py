@@ -143,23 +143,32 @@ def small_vla():
     return PSRVLA(base.replace(psr=base.psr.replace(history=3)), remat=False)  # C_ft 12, C_eff 20 (the paper's)
 
 
-def test_windows_load_and_run_through_the_stage1_loss_with_masked_channels(imported, small_vla, tmp_path):
-    import jax
+@pytest.fixture(scope="module")
+def training_inputs(imported, small_vla, tmp_path_factory):
+    """The imported dataset, the model's window config and a tokenizer trained on its prompts."""
     from psr_train import demo
 
     from openpi_bridge.tokenizer import PaligemmaTokenizer
     from psr_jax.data.loader import LoaderConfig, WindowLoader
     from psr_jax.data.windowing import WindowConfig
 
-    _, out, _ = imported
-    ds = RLDSDataset(out)
+    ds = RLDSDataset(imported[1])
+    window_config = WindowConfig.from_psr(small_vla.config.psr, image_size=(28, 28))
+    with WindowLoader(ds, window_config, LoaderConfig(batch_size=4, shuffle=False, prefetch=0)) as loader:
+        sentences = demo.prompt_sentences(ds.episodes("train"), loader.normalizer)
+    tokenizer = PaligemmaTokenizer(demo.train_tokenizer(sentences, tmp_path_factory.mktemp("tok") / "spm", 512), max_len=48)
+    return ds, window_config, tokenizer
+
+
+def test_windows_load_and_run_through_the_stage1_loss_with_masked_channels(training_inputs, small_vla):
+    import jax
+    from psr_train import demo
+
+    from psr_jax.data.loader import LoaderConfig, WindowLoader
+
+    ds, window_config, tokenizer = training_inputs
     model = small_vla
-    window_config = WindowConfig.from_psr(model.config.psr, image_size=(28, 28))
     assert (window_config.ft_dim, window_config.effort_dim) == (12, 20)
-    loader = WindowLoader(ds, window_config, LoaderConfig(batch_size=4, shuffle=False, prefetch=0))
-    sentences = demo.prompt_sentences(ds.episodes("train"), loader.normalizer)
-    tokenizer = PaligemmaTokenizer(demo.train_tokenizer(sentences, tmp_path / "spm", 512), max_len=48)
-    loader.close()
     with WindowLoader(ds, window_config, LoaderConfig(batch_size=4, seed=1), tokenizer=tokenizer.tokenize) as loader:
         batch = next(iter(loader))
     np.testing.assert_array_equal(batch["ft_mask"], np.broadcast_to(np.arange(12) < 6, (4, 12)))
@@ -180,3 +189,25 @@ def test_windows_load_and_run_through_the_stage1_loss_with_masked_channels(impor
     loss2, metrics2 = stage1(params, jax.random.key(1, impl="rbg"), garbage)
     assert float(loss2) == float(loss)
     assert all(np.array_equal(np.asarray(metrics2[k]), np.asarray(metrics[k])) for k in metrics)
+
+
+@pytest.mark.slow
+def test_stage1_trains_a_few_steps_on_the_imported_dataset(training_inputs, small_vla):
+    """A few Stage-1 steps (pi0.5 frozen) through psr_train's loop on the imported windows: finite, decreasing."""
+    import jax
+    from psr_train import demo
+    from psr_train.loop import OptimizerConfig, train_loop
+
+    from psr_jax import partition
+    from psr_jax.data.loader import LoaderConfig, WindowLoader
+
+    ds, window_config, tokenizer = training_inputs
+    params = jax.jit(small_vla.init)(jax.random.key(0, impl="rbg"))
+    trainable, frozen = partition.split(params, "stage1")
+    opt = OptimizerConfig(peak_lr=3e-3, end_lr=3e-4, warmup_steps=1, decay_steps=8)
+    with WindowLoader(ds, window_config, LoaderConfig(batch_size=4, seed=2), tokenizer=tokenizer.tokenize) as loader:
+        result = train_loop(demo.make_loss_fns(small_vla)[0], trainable, frozen, opt.make(), loader, num_steps=8,
+                            rng=jax.random.key(3, impl="rbg"), log=None)
+    losses = [r["loss"] for r in result.history]
+    assert all(np.isfinite(losses)) and all(r["mse/effort"] == 0.0 for r in result.history)
+    assert np.mean(losses[-3:]) < np.mean(losses[:3]), losses
