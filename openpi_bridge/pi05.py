@@ -19,6 +19,12 @@ once per call with the `Prefix` (which carries the SigLIP image tokens per camer
 them without a second SigLIP pass) and its hook then runs after those action-expert layers in every
 forward (once per flow step in sampling, reusing whatever the factory precomputed).
 
+Action-expert output hook. The same functions also take `output_hook_factory(prefix, prefix_out) ->
+output_hook`, where `prefix_out` is PaliGemma's final-normed output over the prefix tokens: the hook maps
+the action expert's final-normed output (B, S, E) to a same-shaped one right before `action_out_proj`.
+The factory is called once per call (in sampling on the prefix pass that fills the KV cache, so its work
+is shared by every flow step); the hook runs in every forward.
+
 Einsum/shape legend:
     B batch      P prefix tokens    S suffix (action) tokens = H_a    C cameras    N image tokens/camera
     W PaliGemma width   E action-expert width   A action dim   L layers
@@ -50,6 +56,9 @@ TIME_BETA = (1.5, 1.0)
 TIME_SCALE, TIME_OFFSET = 0.999, 0.001
 
 HookFactory = Callable[["Prefix"], ExpertHook]
+# output_hook(action-expert final output (B, S, E)) -> same shape and dtype, applied before action_out_proj.
+OutputHook = Callable[[Array], Array]
+OutputHookFactory = Callable[["Prefix", Array], OutputHook]
 
 
 @struct.dataclass
@@ -234,7 +243,14 @@ class Pi05:
         if x.ndim != 3 or x.shape[1:] != (c.action_horizon, c.action_dim):
             raise ValueError(f"{name}: expected shape (B, {c.action_horizon}, {c.action_dim}), got {tuple(x.shape)}")
 
-    def _velocity_head(self, params: Params, suffix_out: Array) -> Array:
+    def _velocity_head(self, params: Params, suffix_out: Array, output_hook: OutputHook | None = None) -> Array:
+        if output_hook is not None:
+            out = output_hook(suffix_out)
+            if out.shape != suffix_out.shape or out.dtype != suffix_out.dtype:
+                raise ValueError(
+                    f"output_hook returned {out.shape} {out.dtype}; expected the input's {suffix_out.shape} {suffix_out.dtype}"
+                )
+            suffix_out = out
         return _linear(params["action_out_proj"], suffix_out[:, -self.config.action_horizon :])
 
     def joint_forward(
@@ -246,6 +262,7 @@ class Pi05:
         *,
         expert_hook: ExpertHook | None = None,
         hook_layers: tuple[int, ...] = (),
+        output_hook_factory: OutputHookFactory | None = None,
     ) -> JointOutput:
         """One pass over prefix and suffix together, no KV cache (openpi's training forward)."""
         self._check_actions("x_t", x_t)
@@ -263,17 +280,22 @@ class Pi05:
             expert_hook=expert_hook,
             hook_layers=hook_layers,
         )
-        v_t = self._velocity_head(params, suffix_out)
+        output_hook = None if output_hook_factory is None else output_hook_factory(prefix, prefix_out)
+        v_t = self._velocity_head(params, suffix_out, output_hook)
         return JointOutput(
             prefix_out=prefix_out, suffix_out=suffix_out, v_t=v_t, suffix=suffix, attn_mask=attn_mask, positions=positions
         )
 
-    def prefix_kv_cache(self, params: Params, prefix: Prefix) -> KVCache:
-        """(k, v) of every prefix token at every layer: (L, B, P, K, H) each, k after RoPE."""
+    def prefix_forward(self, params: Params, prefix: Prefix) -> tuple[Float[Array, "B P W"], KVCache]:
+        """PaliGemma's final-normed output over the prefix, and the KV cache of the same pass."""
         attn_mask = make_attn_mask(prefix.input_mask, prefix.ar_mask)
         positions = jnp.cumsum(prefix.input_mask, axis=1) - 1
-        _, kv_cache = self.llm(params["PaliGemma"]["llm"], [prefix.tokens, None], positions, attn_mask)
-        return kv_cache
+        (prefix_out, _), kv_cache = self.llm(params["PaliGemma"]["llm"], [prefix.tokens, None], positions, attn_mask)
+        return prefix_out, kv_cache
+
+    def prefix_kv_cache(self, params: Params, prefix: Prefix) -> KVCache:
+        """(k, v) of every prefix token at every layer: (L, B, P, K, H) each, k after RoPE."""
+        return self.prefix_forward(params, prefix)[1]
 
     def velocity_cached(
         self,
@@ -285,6 +307,7 @@ class Pi05:
         *,
         expert_hook: ExpertHook | None = None,
         hook_layers: tuple[int, ...] = (),
+        output_hook: OutputHook | None = None,
     ) -> Float[Array, "B S A"]:
         """v(x_t, t) from the suffix alone, attending to the cached prefix keys/values."""
         suffix = self.embed_suffix(params, x_t, time)
@@ -303,7 +326,7 @@ class Pi05:
             expert_hook=expert_hook,
             hook_layers=hook_layers,
         )
-        return self._velocity_head(params, suffix_out)
+        return self._velocity_head(params, suffix_out, output_hook)
 
     # ---------------------------------------------------------------------------------------------
     # Public model functions (observations are validated and preprocessed here)
@@ -323,10 +346,13 @@ class Pi05:
         *,
         hook_factory: HookFactory | None = None,
         hook_layers: tuple[int, ...] = (),
+        output_hook_factory: OutputHookFactory | None = None,
     ) -> Float[Array, "B S A"]:
         """v(x_t, t | obs) from one joint forward."""
         prefix, hook = self._prefix_and_hook(params, obs, hook_factory)
-        return self.joint_forward(params, prefix, x_t, time, expert_hook=hook, hook_layers=hook_layers).v_t
+        return self.joint_forward(
+            params, prefix, x_t, time, expert_hook=hook, hook_layers=hook_layers, output_hook_factory=output_hook_factory
+        ).v_t
 
     def loss_from_noise(
         self,
@@ -340,6 +366,7 @@ class Pi05:
         hook_layers: tuple[int, ...] = (),
         train: bool = False,
         preprocess_rng: jax.Array | None = None,
+        output_hook_factory: OutputHookFactory | None = None,
     ) -> Float[Array, "B S"]:
         """Flow-matching loss for given noise and time: mean over A of (v(x_t, t) - (noise - actions))².
 
@@ -351,7 +378,9 @@ class Pi05:
         x_t = t * noise + (1 - t) * actions
         u_t = noise - actions
         prefix, hook = self._prefix_and_hook(params, obs, hook_factory, rng=preprocess_rng, train=train)
-        v_t = self.joint_forward(params, prefix, x_t, time, expert_hook=hook, hook_layers=hook_layers).v_t
+        v_t = self.joint_forward(
+            params, prefix, x_t, time, expert_hook=hook, hook_layers=hook_layers, output_hook_factory=output_hook_factory
+        ).v_t
         return jnp.mean(jnp.square(v_t - u_t), axis=-1)
 
     def draw_noise_and_time(
@@ -373,6 +402,7 @@ class Pi05:
         hook_factory: HookFactory | None = None,
         hook_layers: tuple[int, ...] = (),
         train: bool = False,
+        output_hook_factory: OutputHookFactory | None = None,
     ) -> Float[Array, "B S"]:
         """openpi's `compute_loss(rng, obs, actions, train=...)`: the key is split into (preprocess,
         noise, time); noise ~ N(0, 1), t ~ Beta(1.5, 1)·0.999 + 0.001 per example; loss per (B, S).
@@ -383,7 +413,7 @@ class Pi05:
         noise, time = self.draw_noise_and_time(rng, actions)
         return self.loss_from_noise(
             params, obs, actions, noise, time, hook_factory=hook_factory, hook_layers=hook_layers,
-            train=train, preprocess_rng=preprocess_rng,
+            train=train, preprocess_rng=preprocess_rng, output_hook_factory=output_hook_factory,
         )
 
     def sample_actions(
@@ -397,6 +427,7 @@ class Pi05:
         hook_factory: HookFactory | None = None,
         hook_layers: tuple[int, ...] = (),
         hook_per_step: bool = False,
+        output_hook_factory: OutputHookFactory | None = None,
     ) -> Float[Array, "B S A"]:
         """Euler integration of the flow from t = 1 (noise) to t = 0 with the prefix KV cache.
 
@@ -412,7 +443,12 @@ class Pi05:
             noise = jax.random.normal(rng, (b, c.action_horizon, c.action_dim))
         self._check_actions("noise", noise)
         prefix, hook = self._prefix_and_hook(params, obs, None if hook_per_step else hook_factory)
-        kv_cache = self.prefix_kv_cache(params, prefix)
+        if output_hook_factory is None:
+            kv_cache = self.prefix_kv_cache(params, prefix)
+            output_hook = None
+        else:
+            prefix_out, kv_cache = self.prefix_forward(params, prefix)
+            output_hook = output_hook_factory(prefix, prefix_out)
         dt = -1.0 / num_steps
 
         def step(carry):
@@ -431,6 +467,7 @@ class Pi05:
                 jnp.broadcast_to(time, (b,)),
                 expert_hook=step_hook,
                 hook_layers=hook_layers,
+                output_hook=output_hook,
             )
             return x_t + dt * v_t, time + dt
 

@@ -92,18 +92,37 @@ class MoEStats:
 
 @typecheck
 def route(
-    logits: Float[Array, "g s e"], token_mask: Bool[Array, "g s"], top_k: int, capacity: int
+    logits: Float[Array, "g s e"],
+    token_mask: Bool[Array, "g s"],
+    top_k: int,
+    capacity: int,
+    *,
+    renormalize: bool = True,
+    confidence_priority: bool = False,
 ) -> Routing:
-    """Top-k routing with renormalised gates and GShard capacity priority (see module docstring)."""
+    """Top-k routing with GShard capacity priority (see module docstring).
+
+    `renormalize=False` keeps the raw top-k router probabilities as gates (Switch / V-MoE: with top-1 the
+    gate is the chosen expert's probability, so the router gets a gradient from the task loss).
+    `confidence_priority=True` is V-MoE's batch-prioritized routing: within a group, tokens claim capacity
+    in decreasing order of their 1st-choice probability instead of token order (choices stay choice-major).
+    """
     g, s, e = logits.shape
     probs = jax.nn.softmax(logits.astype(jnp.float32), axis=-1)
     top_p, expert_index = jax.lax.top_k(probs, top_k)
-    gate = top_p / jnp.sum(top_p, axis=-1, keepdims=True)
+    gate = top_p / jnp.sum(top_p, axis=-1, keepdims=True) if renormalize else top_p
     choice = jax.nn.one_hot(expert_index, e, dtype=jnp.int32) * token_mask[:, :, None, None]  # [g,s,k,e]
-    # Priority order [all 1st choices in token order; all 2nd choices; ...]: flatten choice-major.
+    if confidence_priority:
+        # Stable sort, so equally confident tokens keep token order; padding never claims capacity anyway.
+        perm = jnp.argsort(-top_p[..., 0], axis=-1, stable=True)  # [g, s]: rank -> token
+        choice = jnp.take_along_axis(choice, perm[:, :, None, None], axis=1)
+    # Priority order [all 1st choices in (priority) token order; all 2nd choices; ...]: flatten choice-major.
     order = jnp.transpose(choice, (0, 2, 1, 3)).reshape(g, top_k * s, e)
     running = jnp.cumsum(order, axis=1) - 1
     position = jnp.sum(running * order, axis=-1).reshape(g, top_k, s).transpose(0, 2, 1)
+    if confidence_priority:
+        inverse = jnp.argsort(perm, axis=-1)  # token -> rank
+        position = jnp.take_along_axis(position, inverse[:, :, None], axis=1)
     kept = token_mask[:, :, None] & (position < capacity)
     return Routing(expert_index=expert_index, gate=gate, position=position, kept=kept, probs=probs)
 

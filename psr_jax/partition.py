@@ -10,6 +10,12 @@ openpi stores them, plus three new ones.
     psr_injection  psr_injection                                              unused    trained
     psr_decoder    psr_decoder                                                trained   frozen
 
+The baselines beside PSR-VLA (`psr_jax.methods`) add one top-level key each, trained in Stage 2 (they
+have no Stage 1; plain pi0.5 adds none):
+
+    forcevla       forcevla       (ForceVLA's force token + FVLMoE head)      unused    trained
+    forcevla2      forcevla2      (adapted ForceVLA2 pathway)                 unused    trained
+
 Paper Sec. III-D: Stage 1 optimizes only the PSR encoder and the training-only prediction decoder;
 Stage 2 fine-tunes everything except the decoder, which is not even part of the served policy.
 Frozen leaves get no gradient and no optimizer state (contract 4): `split` hands the optimizer only the
@@ -23,12 +29,13 @@ from typing import Any, Literal
 
 PI05_KEYS: tuple[str, ...] = ("PaliGemma", "action_in_proj", "time_mlp_in", "time_mlp_out", "action_out_proj")
 PSR_KEYS: tuple[str, ...] = ("psr_encoder", "psr_injection", "psr_decoder")
-GROUPS: tuple[str, ...] = ("pi05", "psr_encoder", "psr_injection", "psr_decoder")
+BASELINE_KEYS: tuple[str, ...] = ("forcevla", "forcevla2")
+GROUPS: tuple[str, ...] = ("pi05", "psr_encoder", "psr_injection", "psr_decoder", *BASELINE_KEYS)
 
 Stage = Literal["stage1", "stage2"]
 TRAINABLE: Mapping[str, frozenset[str]] = {
     "stage1": frozenset({"psr_encoder", "psr_decoder"}),
-    "stage2": frozenset({"pi05", "psr_encoder", "psr_injection"}),
+    "stage2": frozenset({"pi05", "psr_encoder", "psr_injection", *BASELINE_KEYS}),
 }
 
 
@@ -36,9 +43,10 @@ def group_of(top_key: str) -> str:
     """The part a top-level key belongs to; an unknown key is an error naming it."""
     if top_key in PI05_KEYS:
         return "pi05"
-    if top_key in PSR_KEYS:
+    if top_key in PSR_KEYS or top_key in BASELINE_KEYS:
         return top_key
-    raise KeyError(f"parameter key {top_key!r} belongs to no PSR-VLA part; known: {PI05_KEYS + PSR_KEYS}")
+    known = PI05_KEYS + PSR_KEYS + BASELINE_KEYS
+    raise KeyError(f"parameter key {top_key!r} belongs to no PSR-VLA part; known: {known}")
 
 
 def groups(params: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
