@@ -1,0 +1,230 @@
+"""The baselines beside PSR-VLA (issue 9): identity at init on the openpi fixture, parameter groups before
+and after an optimizer step, gradients reaching the new parameters, ForceVLA's top-1-of-4 and ForceVLA2's
+top-1-of-3 routing, the head computed once per `sample_actions`, and named errors for bad inputs."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from conftest import FIXTURES
+from test_psr_vla import _count_calls, make_inputs, small_pi05
+
+from openpi_bridge.checkpoint import load_params
+from openpi_bridge.parity import TOLERANCE, compare, load_fixture
+from psr_jax import moe, partition
+from psr_jax.methods import METHODS, get_method, stage2_loss_and_metrics
+from psr_jax.methods.forcevla import FVLMoEConfig, expert_capacity, num_groups
+from psr_jax.methods.forcevla2 import CrossScaleConfig
+from psr_jax.psr_vla import PSRVLA, SensorHistory, tiny_config_for
+from psr_jax.vla_parity import random_sensors
+
+BASELINES = ("pi05", "forcevla", "forcevla2")
+NEW_KEYS = {"pi05": set(), "forcevla": {"forcevla"}, "forcevla2": {"forcevla2"}}
+
+
+@pytest.fixture(scope="module")
+def vla():
+    return tiny_config_for(small_pi05())
+
+
+@pytest.fixture(scope="module")
+def inputs(vla):
+    return make_inputs(PSRVLA(vla, remat=False))
+
+
+def test_registry(vla):
+    assert METHODS == ("pi05", "forcevla", "forcevla2", "psr_vla")
+    assert isinstance(get_method("psr_vla", vla), PSRVLA)
+    with pytest.raises(ValueError, match="unknown method 'forcvla'.*Did you mean 'forcevla'"):
+        get_method("forcvla", vla)
+    # ForceVLA's constants exactly as its code sets them; ForceVLA2's Top-1 of three from the paper.
+    fv = get_method("forcevla", vla).config.head
+    assert (fv.num_experts, fv.top_k, fv.max_group_size, fv.capacity_factor, fv.min_expert_capacity) == (4, 1, 16, 1.0, 4)
+    fv2 = get_method("forcevla2", vla).config.head
+    assert (fv2.num_experts, fv2.top_k) == (3, 1)
+    assert get_method("forcevla2", vla).config.scales == (1, 2, 6)  # h = 6: now, last third, all
+
+
+def test_forcevla_groups_and_capacity():
+    """flaxformer's group rule at ForceVLA's pi0 prefix (816 tokens + the force token)."""
+    assert num_groups(32 * 817, 16, 4) == 3268  # groups of 8 tokens
+    assert num_groups(2 * 817, 16, 4) == 2 * 817  # no multiple of 4 divides 1634: one token per group
+    assert num_groups(64, 16, 4) == 4
+    cfg = FVLMoEConfig()
+    assert expert_capacity(8, cfg) == 4 and expert_capacity(16, cfg) == 4 and expert_capacity(40, cfg) == 10
+
+
+def test_route_options_hand_example():
+    """Top-1 of 2 experts, capacity 1, one group of 3 tokens: token order vs batch-prioritized routing."""
+    probs = np.array([[[0.6, 0.4], [0.9, 0.1], [0.3, 0.7]]], np.float32)
+    logits = jnp.log(probs)
+    mask = jnp.ones((1, 3), bool)
+    plain = moe.route(logits, mask, 1, 1)
+    np.testing.assert_array_equal(np.asarray(plain.kept[0, :, 0]), [True, False, True])  # t0 first to e0
+    np.testing.assert_allclose(np.asarray(plain.gate[0, :, 0]), [1.0, 1.0, 1.0])  # renormalised top-1
+    bpr = moe.route(logits, mask, 1, 1, renormalize=False, confidence_priority=True)
+    np.testing.assert_array_equal(np.asarray(bpr.kept[0, :, 0]), [False, True, True])  # t1 (0.9) claims e0
+    np.testing.assert_array_equal(np.asarray(bpr.position[0, :, 0]), [1, 0, 0])
+    np.testing.assert_allclose(np.asarray(bpr.gate[0, :, 0]), [0.6, 0.9, 0.7], rtol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def fixture_outputs():
+    """Velocity and sampled actions of each baseline at init on the fixture's pi0.5 weights."""
+    fx = load_fixture(FIXTURES / "openpi_pi05_tiny_a")
+    vla = tiny_config_for(fx.config)
+    obs, ref = fx.observation(), fx.reference
+    sensors = random_sensors(PSRVLA(vla), obs.batch_size)
+    out = {}
+    for name, head in (("pi05", {}), ("forcevla", {"out_init": "zeros"}), ("forcevla2", {})):
+        model = get_method(name, vla, **head)
+        pi05_params = load_params(fx.root / "params", model.pi05.abstract_params(), dtype=jnp.float32)
+        params = model.init(jax.random.key(0), pi05_params)
+
+        @jax.jit
+        def run(params, model=model):
+            v = model.velocity(params, obs, sensors, ref["x_t"], ref["time"])
+            a = model.sample_actions(params, jax.random.key(0), obs, sensors, num_steps=fx.num_steps, noise=ref["noise"])
+            return v, a
+
+        out[name] = jax.device_get(run(params))
+    return out, ref
+
+
+@pytest.mark.parametrize("name", BASELINES)
+def test_identity_at_init_on_openpi_fixture(name, fixture_outputs):
+    """Zero-initialised output paths: a fresh baseline is pi0.5 (ForceVLA with `out_init="zeros"`)."""
+    out, ref = fixture_outputs
+    v, a = out[name]
+    for row in (compare("v_t", v, ref["v_t"], TOLERANCE), compare("sample_actions", a, ref["sample_actions"], TOLERANCE)):
+        assert row.passed, (name, row)
+
+
+@pytest.fixture(scope="module")
+def trained(vla, inputs):
+    """Each baseline at init and after two AdamW steps on one batch (one compiled step per method)."""
+    obs, sensors, _, actions = inputs
+    runs = {}
+    for name in BASELINES:
+        model = get_method(name, vla, remat=False)
+        params = model.init(jax.random.key(0))
+        trainable, frozen = partition.split(params, "stage2")
+        tx = optax.adamw(1e-2)
+        opt = tx.init(trainable)
+
+        @jax.jit
+        def step(trainable, opt, model=model, frozen=frozen):
+            def loss_fn(t):
+                per_step, metrics = stage2_loss_and_metrics(
+                    model, partition.merge(t, frozen), jax.random.key(1), obs, sensors, actions, train=True
+                )
+                return jnp.mean(per_step), metrics
+
+            (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(trainable)
+            updates, opt = tx.update(grads, opt, trainable)
+            return optax.apply_updates(trainable, updates), opt, grads, metrics
+
+        t1, opt1, g1, m1 = step(trainable, opt)
+        t2, _, g2, m2 = step(t1, opt1)
+        runs[name] = dict(model=model, params=params, frozen=frozen, after=t2, grads=(g1, g2), metrics=(m1, m2))
+    return runs
+
+
+@pytest.mark.parametrize("name", BASELINES)
+def test_parameter_groups_before_and_after_a_step(name, trained):
+    run = trained[name]
+    params, after = run["params"], run["after"]
+    assert set(partition.groups(params)) == {"pi05"} | NEW_KEYS[name]
+    assert run["frozen"] == {}, "Stage 2 trains everything a baseline has"
+    shapes = lambda t: jax.tree.map(lambda x: (x.shape, x.dtype), t)  # noqa: E731
+    assert shapes(after) == shapes(params)
+    assert shapes(params) == shapes(run["model"].abstract_params())
+    counts = run["model"].num_params()
+    assert counts["total"] == sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))
+    assert counts["pi05"] == sum(int(np.prod(x.shape)) for k in partition.PI05_KEYS for x in jax.tree.leaves(params[k]))
+
+
+def _norm(tree) -> float:
+    return float(optax.tree.norm(tree))
+
+
+def test_stage2_gradients_reach_new_parameters(trained):
+    g1, _ = trained["pi05"]["grads"]
+    assert _norm(g1["PaliGemma"]) > 0 and _norm(g1["action_out_proj"]) > 0
+
+    g1, _ = trained["forcevla"]["grads"]
+    head = g1["forcevla"]
+    for part in ("force_in_proj", "encoder_in_norm", "attention", "mlp_in", "out_proj"):
+        assert _norm(head[part]) > 0, part
+    assert _norm(head["moe"]["router_kernel"]) > 0  # raw top-1 gates: the router learns from the flow loss
+    assert _norm(g1["PaliGemma"]["llm"]) > 0
+
+    # ForceVLA2 starts at identity (zero down projections and bypass): step 1 moves those, and from step 2
+    # on every one of its parameters gets a gradient, the router and the cross-modal interaction included.
+    g1, g2 = trained["forcevla2"]["grads"]
+    assert _norm(g1["forcevla2"]["cross_scale_moe"]["down"]) > 0 and _norm(g1["forcevla2"]["cross_scale_moe"]["bypass"]) > 0
+    for path, leaf in jax.tree_util.tree_leaves_with_path(g2["forcevla2"]):
+        assert np.any(np.asarray(leaf) != 0), jax.tree_util.keystr(path)
+
+
+def test_router_diagnostics(trained):
+    m = trained["forcevla"]["metrics"][0]
+    assert m["forcevla/moe/expert_load"].shape == (4,)  # top-1 of ForceVLA's 4 experts
+    np.testing.assert_allclose(float(jnp.sum(m["forcevla/moe/expert_load"])), 1.0, rtol=1e-6)
+    assert 0.0 <= float(m["forcevla/moe/dropped_fraction"]) <= 1.0
+    assert "route_loss" not in m  # ForceVLA never adds its auxiliary losses
+
+    m = trained["forcevla2"]["metrics"][1]
+    assert m["forcevla2/moe/expert_load"].shape == (3,)  # top-1 of three
+    np.testing.assert_allclose(float(jnp.sum(m["forcevla2/moe/expert_load"])), 1.0, rtol=1e-6)
+    assert float(m["forcevla2/moe/dropped_fraction"]) == 0.0  # no capacity limit
+    assert float(m["route_loss"]) > 0
+    assert set(trained["pi05"]["metrics"][0]) == {"flow_mse"}
+
+
+def test_xavier_forcevla_is_not_identity(trained, inputs):
+    """ForceVLA's own out_proj init (xavier) perturbs pi0.5 from the start; the zero option does not."""
+    m_fv, m_pi = trained["forcevla"]["metrics"][0], trained["pi05"]["metrics"][0]
+    m_fv2 = trained["forcevla2"]["metrics"][0]
+    assert abs(float(m_fv["flow_mse"]) - float(m_pi["flow_mse"])) > 1e-3
+    np.testing.assert_allclose(float(m_fv2["flow_mse"]), float(m_pi["flow_mse"]), rtol=1e-6)
+
+
+@pytest.mark.parametrize("name, once", [("forcevla", "forcevla_head"), ("forcevla2", "forcevla2_context")])
+def test_head_runs_once_per_sample_actions(name, once, trained, inputs):
+    """The request-only part of the head is one call outside the flow loop, none inside it."""
+    model, params = trained[name]["model"], trained[name]["params"]
+    obs, sensors, *_ = inputs
+    jaxpr = jax.make_jaxpr(lambda p: model.sample_actions(p, jax.random.key(0), obs, sensors, num_steps=5))(params).jaxpr
+    assert _count_calls(jaxpr, once) == (1, 0)
+
+
+def test_bad_inputs_raise_named_errors(trained, inputs, vla):
+    obs, sensors, _, actions = inputs
+    model, params = trained["forcevla"]["model"], trained["forcevla"]["params"]
+
+    def replace(**kw):
+        return SensorHistory(**{**{f: getattr(sensors, f) for f in sensors.__dataclass_fields__}, **kw})
+
+    nan_ft = np.array(sensors.ft_history)
+    nan_ft[0, 1, 2] = np.nan
+    with pytest.raises(ValueError, match="ft_history: expected float\\[B=2, h=6, C_ft=12\\], got float32\\[2, 6, 6\\]"):
+        model.sample_actions(params, jax.random.key(0), obs, replace(ft_history=np.zeros((2, 6, 6), np.float32)))
+    with pytest.raises(ValueError, match="ft_history: non-finite value nan at index \\(0, 1, 2\\)"):
+        trained["forcevla2"]["model"].stage2_loss(trained["forcevla2"]["params"], jax.random.key(0), obs, replace(ft_history=nan_ft), actions)
+    with pytest.raises(ValueError, match="actions: expected shape \\(B, 4, 8\\)"):
+        model.stage2_loss(params, jax.random.key(0), obs, sensors, actions[:, :2])
+    # pi0.5 reads no sensors at all: None is fine.
+    a = trained["pi05"]["model"].sample_actions(trained["pi05"]["params"], jax.random.key(0), obs, None, num_steps=1)
+    assert a.shape == actions.shape
+    with pytest.raises(ValueError, match="forcevla2.top_k: the paper's Cross-Scale MoE is Top-1"):
+        CrossScaleConfig(top_k=2)
+    with pytest.raises(ValueError, match="forcevla2.scales: windows must be in \\[1, h=6\\]"):
+        get_method("forcevla2", vla, scales=(1, 3, 12))
+    with pytest.raises(ValueError, match="forcevla.top_k must be in \\[1, num_experts=4\\]"):
+        get_method("forcevla", vla, top_k=5)
+    with pytest.raises(ValueError, match="pi0.5's"):
+        model.init(jax.random.key(0), {**params})
