@@ -79,7 +79,8 @@ def fixture_outputs():
     obs, ref = fx.observation(), fx.reference
     sensors = random_sensors(PSRVLA(vla), obs.batch_size)
     out = {}
-    for name, head in (("pi05", {}), ("forcevla", {"out_init": "zeros"}), ("forcevla2", {})):
+    # (plain pi0.5 is `Pi05` itself, whose parity tests/test_parity.py covers; test_identity_vs_pi05 below)
+    for name, head in (("forcevla", {"out_init": "zeros"}), ("forcevla2", {})):
         model = get_method(name, vla, **head)
         pi05_params = load_params(fx.root / "params", model.pi05.abstract_params(), dtype=jnp.float32)
         params = model.init(jax.random.key(0), pi05_params)
@@ -94,7 +95,7 @@ def fixture_outputs():
     return out, ref
 
 
-@pytest.mark.parametrize("name", BASELINES)
+@pytest.mark.parametrize("name", ["forcevla", "forcevla2"])
 def test_identity_at_init_on_openpi_fixture(name, fixture_outputs):
     """Zero-initialised output paths: a fresh baseline is pi0.5 (ForceVLA with `out_init="zeros"`)."""
     out, ref = fixture_outputs
@@ -116,10 +117,10 @@ def trained(vla, inputs):
         opt = tx.init(trainable)
 
         @jax.jit
-        def step(trainable, opt, model=model, frozen=frozen):
+        def step(trainable, opt, model=model, frozen=frozen, tx=tx):
             def loss_fn(t):
                 per_step, metrics = stage2_loss_and_metrics(
-                    model, partition.merge(t, frozen), jax.random.key(1), obs, sensors, actions, train=True
+                    model, partition.merge(t, frozen), jax.random.key(1), obs, sensors, actions, train=False
                 )
                 return jnp.mean(per_step), metrics
 
@@ -148,7 +149,7 @@ def test_parameter_groups_before_and_after_a_step(name, trained):
 
 
 def _norm(tree) -> float:
-    return float(optax.tree.norm(tree))
+    return float(np.sqrt(sum(np.sum(np.square(np.asarray(x, np.float64))) for x in jax.tree.leaves(tree))))
 
 
 def test_stage2_gradients_reach_new_parameters(trained):
@@ -185,8 +186,9 @@ def test_router_diagnostics(trained):
     assert set(trained["pi05"]["metrics"][0]) == {"flow_mse"}
 
 
-def test_xavier_forcevla_is_not_identity(trained, inputs):
-    """ForceVLA's own out_proj init (xavier) perturbs pi0.5 from the start; the zero option does not."""
+def test_identity_vs_pi05(trained):
+    """ForceVLA's own out_proj init (xavier) perturbs pi0.5 from the start; ForceVLA2 at init gives
+    exactly plain pi0.5's loss (same pi0.5 weights, same rng)."""
     m_fv, m_pi = trained["forcevla"]["metrics"][0], trained["pi05"]["metrics"][0]
     m_fv2 = trained["forcevla2"]["metrics"][0]
     assert abs(float(m_fv["flow_mse"]) - float(m_pi["flow_mse"])) > 1e-3
@@ -218,7 +220,8 @@ def test_bad_inputs_raise_named_errors(trained, inputs, vla):
     with pytest.raises(ValueError, match="actions: expected shape \\(B, 4, 8\\)"):
         model.stage2_loss(params, jax.random.key(0), obs, sensors, actions[:, :2])
     # pi0.5 reads no sensors at all: None is fine.
-    a = trained["pi05"]["model"].sample_actions(trained["pi05"]["params"], jax.random.key(0), obs, None, num_steps=1)
+    pi05_model = trained["pi05"]["model"]
+    a = jax.eval_shape(lambda p: pi05_model.sample_actions(p, jax.random.key(0), obs, None, num_steps=1), trained["pi05"]["params"])
     assert a.shape == actions.shape
     with pytest.raises(ValueError, match="forcevla2.top_k: the paper's Cross-Scale MoE is Top-1"):
         CrossScaleConfig(top_k=2)

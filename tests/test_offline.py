@@ -1,0 +1,136 @@
+"""Offline metrics (issue 9): action MSE/L1 with masks, Stage-1 error vs persistence, Wilson intervals
+against published values, success tables, and the PNG plots."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import numpy as np
+import pytest
+from psr_eval import offline, plots
+from test_psr_vla import make_inputs, small_pi05
+
+from psr_jax.decoder import Predictions
+from psr_jax.methods import get_method
+from psr_jax.psr_vla import PSRVLA, tiny_config_for
+
+
+def _action_example():
+    """B=2, k=3, A=2; only dim 0 is in the action mask; example 0 has 2 valid steps, example 1 one."""
+    actions = np.array([[[1, 2], [3, 4], [5, 6]], [[-1, 0], [2, -2], [7, np.nan]]], np.float32)
+    action_mask = np.array([True, False])
+    pad = np.array([[True, True, False], [True, False, False]])
+    return actions, action_mask, pad
+
+
+def test_action_errors_hand_computed():
+    actions, action_mask, pad = _action_example()
+    # Valid targets: 1, 3 (example 0) and -1 (example 1); the NaN sits in an invalid entry.
+    s = offline.action_error_sums(np.full(actions.shape, 0.5, np.float32), actions, action_mask, pad)
+    # errors 0.5-1, 0.5-3, 0.5+1 = -0.5, -2.5, 1.5
+    assert (s.se, s.ae, s.count) == (0.25 + 6.25 + 2.25, 0.5 + 2.5 + 1.5, 3.0)
+    assert s.mse == pytest.approx(8.75 / 3) and s.l1 == pytest.approx(4.5 / 3)
+    # A per-example action mask [B, A] selects per example.
+    per_example = np.array([[True, False], [False, True]])
+    s2 = offline.action_error_sums(np.zeros_like(actions), actions, per_example, pad)
+    assert (s2.se, s2.ae, s2.count) == (1.0 + 9.0 + 0.0, 4.0, 3.0)  # 1, 3 and dim 1 of example 1: 0
+    # Batches are summed, then divided once (not a mean of per-batch MSEs).
+    total = s + offline.ErrorSums(se=4.0, ae=2.0, count=1.0)
+    assert total.mse == pytest.approx((8.75 + 4.0) / 4) and total.l1 == pytest.approx((4.5 + 2.0) / 4)
+    assert math.isnan(offline.ErrorSums().mse)
+    with pytest.raises(ValueError, match="action_pad_mask: expected shape \\[2, 3\\], got \\[2, 2\\]"):
+        offline.action_error_sums(actions, actions, action_mask, pad[:, :2])
+
+
+def test_stage1_against_persistence_hand_computed():
+    """B=1, p=2, one F/T and one effort channel, A=2; step 1 and displacement dim 1 are masked out."""
+    history = {
+        "ft_history": np.array([[[0.0], [2.0]]], np.float32),  # last observed F/T = 2
+        "joint_effort_history": np.array([[[1.0], [1.0]]], np.float32),  # last observed effort = 1
+        "history_mask": np.array([[True, True]]),
+    }
+    targets = {
+        "future_ft": np.array([[[3.0], [5.0]]], np.float32),
+        "future_effort": np.array([[[2.0], [9.0]]], np.float32),
+        "future_mask": np.array([[True, False]]),
+        "displacement": np.array([[1.0, 7.0]], np.float32),
+        "displacement_mask": np.array([[True, False]]),
+    }
+    pred = Predictions(
+        future_ft=np.array([[[2.5], [100.0]]], np.float32),
+        future_effort=np.zeros((1, 2, 1), np.float32),
+        displacement=np.array([[0.5, 0.0]], np.float32),
+    )
+    table = offline.stage1_error_sums(pred, targets, history).table()
+    assert table["ft"] == {"mse": 0.25, "persistence_mse": 1.0, "relative_reduction": 0.75, "count": 1.0}
+    assert table["effort"] == {"mse": 4.0, "persistence_mse": 1.0, "relative_reduction": -3.0, "count": 1.0}
+    assert table["displacement"] == {"mse": 0.25, "persistence_mse": 1.0, "relative_reduction": 0.75, "count": 1.0}
+    # Two batches pool their sums.
+    both = (offline.stage1_error_sums(pred, targets, history) + offline.stage1_error_sums(pred, targets, history)).table()
+    assert both["ft"]["count"] == 2.0 and both["ft"]["mse"] == 0.25
+
+
+@pytest.mark.parametrize(
+    "successes, trials, lo, hi",
+    [
+        # n = 20 (score interval, z = 1.96): 0/20 -> [0, 3.8416/23.8416]; 10/20 -> 0.5 -/+ 0.2007.
+        (0, 20, 0.0, 0.1611),
+        (10, 20, 0.2993, 0.7007),
+        (20, 20, 0.8389, 1.0),
+        # The paper's pooled 120-trial intervals (Results): pi0.5, ForceVLA-, ForceVLA2-pi0.5, PSR-VLA.
+        (74, 120, 0.527, 0.699),
+        (83, 120, 0.604, 0.767),
+        (87, 120, 0.639, 0.797),
+        (110, 120, 0.853, 0.954),
+    ],
+)
+def test_wilson_known_values(successes, trials, lo, hi):
+    cell = offline.success_cell(successes, trials)
+    digits = 4 if trials == 20 else 3
+    assert [round(x, digits) for x in cell["wilson95"]] == [lo, hi]
+    assert cell["success_rate"] == successes / trials
+
+
+def test_success_table_and_separation():
+    table = offline.success_table({"pi05": {"a": (2, 20), "b": (4, 20)}, "psr_vla": {"a": (19, 20), "b": (18, 20)}})
+    assert table["pi05"]["overall"]["successes"] == 6 and table["pi05"]["overall"]["trials"] == 40
+    assert not offline.intervals_overlap(table["pi05"]["overall"], table["psr_vla"]["overall"])
+    assert offline.intervals_overlap(offline.success_cell(10, 20), offline.success_cell(12, 20))
+
+
+def test_plots_written(tmp_path):
+    rng = np.random.default_rng(0)
+    measured, predicted = rng.normal(size=(10, 6)), rng.normal(size=(10, 6))
+    valid = np.arange(10) < 8
+    paths = [
+        plots.plot_forecast(tmp_path / "ft.png", measured, predicted, fps=30, unit="N", title="F/T", valid=valid),
+        plots.plot_success_rates(tmp_path / "success.png", offline.success_table(
+            {"pi05": {"plug_insertion": (10, 20)}, "psr_vla": {"plug_insertion": (17, 20)}})),
+        plots.plot_ablations(tmp_path / "ablations.png", {
+            "psr_vla": {"plug_insertion": {"mse": 0.1, "l1": 0.2}}, "no_stage1": {"plug_insertion": {"mse": 0.2, "l1": 0.3}}}),
+    ]
+    for p in paths:
+        data = p.read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 1000, p
+    with pytest.raises(ValueError, match="must both be \\[p, C\\]"):
+        plots.plot_forecast(tmp_path / "bad.png", measured, predicted[:, :2], fps=30, unit="N", title="x")
+
+
+def test_evaluate_actions_is_reproducible():
+    """Two runs with the same seed agree exactly; the zero action's error is the masked target energy."""
+    vla = tiny_config_for(small_pi05())
+    obs, sensors, _, actions = make_inputs(PSRVLA(vla, remat=False))
+    model = get_method("pi05", vla, remat=False)
+    params = jax.jit(model.init)(jax.random.key(0))
+    pad = np.array([[True, True, True, False], [True, True, False, False]])
+    mask = np.array([True] * 5 + [False] * 3)
+    batch = {"actions": actions, "action_mask": mask, "action_pad_mask": pad, "obs": obs, "sensors": sensors}
+    run = lambda seed: offline.evaluate_actions(model, params, [batch, batch], seed=seed, num_steps=2,  # noqa: E731
+                                                inputs=lambda b: (b["obs"], b["sensors"]))
+    a, b = run(0), run(0)
+    assert a == b and a["batches"] == 2
+    valid = mask[None, None, :] & pad[:, :, None]
+    assert a["zero_action"]["count"] == 2 * valid.sum()
+    assert a["zero_action"]["mse"] == pytest.approx(float(np.sum(np.where(valid, actions, 0.0) ** 2) / valid.sum()), rel=1e-6)
+    assert a["model"]["mse"] != run(1)["model"]["mse"]  # the seed is the flow noise
