@@ -15,7 +15,7 @@ from test_psr_vla import _count_calls, make_inputs, small_pi05
 from openpi_bridge.checkpoint import load_params
 from openpi_bridge.parity import TOLERANCE, compare, load_fixture
 from psr_jax import moe, partition
-from psr_jax.methods import METHODS, get_method, stage2_loss_and_metrics
+from psr_jax.methods import METHODS, get_method, method_from_dict, method_to_dict, stage2_loss_and_metrics
 from psr_jax.methods.forcevla import FVLMoEConfig, expert_capacity, num_groups
 from psr_jax.methods.forcevla2 import CrossScaleConfig
 from psr_jax.psr_vla import PSRVLA, SensorHistory, tiny_config_for
@@ -46,6 +46,22 @@ def test_registry(vla):
     fv2 = get_method("forcevla2", vla).config.head
     assert (fv2.num_experts, fv2.top_k) == (3, 1)
     assert get_method("forcevla2", vla).config.scales == (1, 2, 6)  # h = 6: now, last third, all
+
+
+def test_config_json_roundtrip(vla):
+    """A saved policy's manifest names its method and config; loading rebuilds the same model."""
+    import json
+
+    for name in METHODS:
+        head = {"forcevla": {"out_init": "zeros"}, "forcevla2": {"scales": (1, 3, 6)}}.get(name, {})
+        model = get_method(name, vla, **head)
+        back = method_from_dict(json.loads(json.dumps(method_to_dict(model))))
+        assert type(back) is type(model) and back.config == model.config, name
+    d = method_to_dict(get_method("forcevla", vla))
+    with pytest.raises(ValueError, match="unknown keys \\['expert_count'\\]"):
+        method_from_dict({**d, "config": {**d["config"], "head": {**d["config"]["head"], "expert_count": 4}}})
+    with pytest.raises(ValueError, match="unknown method 'force'"):
+        method_from_dict({**d, "method": "force"})
 
 
 def test_forcevla_groups_and_capacity():

@@ -23,7 +23,7 @@ METHODS: tuple[str, ...] = ("pi05", "forcevla", "forcevla2", "psr_vla")
 DEFAULT_METHOD = "psr_vla"
 
 __all__ = ["DEFAULT_METHOD", "METHODS", "OutputHeadMethod", "SensorSpec", "count_params", "get_method",
-           "method_config", "stage2_loss_and_metrics"]
+           "method_config", "method_from_dict", "method_to_dict", "stage2_loss_and_metrics"]
 
 
 def check_method(name: str) -> str:
@@ -75,3 +75,46 @@ def get_method(name: str, vla_config: Any, *, remat: bool = True, **head: Any) -
     from psr_jax.methods.forcevla2 import ForceVLA2
 
     return ForceVLA2(cfg, remat=remat)
+
+
+def _config_class(name: str) -> type:
+    if name == "pi05":
+        from psr_jax.methods.pi05_method import Pi05MethodConfig as cls
+    elif name == "forcevla":
+        from psr_jax.methods.forcevla import ForceVLAConfig as cls
+    else:
+        from psr_jax.methods.forcevla2 import ForceVLA2Config as cls
+    return cls
+
+
+def method_to_dict(model: Any) -> dict[str, Any]:
+    """{"method": name, "config": plain JSON values} of any method (a saved policy's manifest holds it)."""
+    import dataclasses
+
+    from psr_jax.psr_vla import PSRVLA, _jsonable, config_to_dict
+
+    if isinstance(model, PSRVLA):
+        return {"method": "psr_vla", "config": config_to_dict(model.config)}
+    name = check_method(getattr(model, "name", ""))
+    return {"method": name, "config": _jsonable(dataclasses.asdict(model.config), "config")}
+
+
+def method_from_dict(d: Any, *, remat: bool = True) -> Any:
+    """Inverse of `method_to_dict`; unknown methods and unknown config keys (at any depth) are errors."""
+    from psr_jax.psr_vla import PSRVLA, _build, _check_keys, config_from_dict
+
+    if not isinstance(d, dict) or set(d) != {"method", "config"}:
+        raise ValueError(f"method_from_dict: expected {{'method', 'config'}}, got {sorted(d) if isinstance(d, dict) else d!r}")
+    name = check_method(d["method"])
+    if name == "psr_vla":
+        return PSRVLA(config_from_dict(d["config"]), remat=remat)
+    cls = _config_class(name)
+    _check_keys(cls, d["config"], "config")
+    config = _build(cls, d["config"])
+    if name == "pi05":
+        from psr_jax.methods.pi05_method import Pi05Method as model_cls
+    elif name == "forcevla":
+        from psr_jax.methods.forcevla import ForceVLA as model_cls
+    else:
+        from psr_jax.methods.forcevla2 import ForceVLA2 as model_cls
+    return model_cls(config, remat=remat)

@@ -67,6 +67,8 @@ class CrossScaleConfig:
     def __post_init__(self):
         if self.top_k != 1:
             raise ValueError(f"forcevla2.top_k: the paper's Cross-Scale MoE is Top-1, got {self.top_k}")
+        if self.scales is not None:
+            object.__setattr__(self, "scales", tuple(int(w) for w in self.scales))  # JSON gives a list
         if self.scales is not None and len(self.scales) != self.num_experts:
             raise ValueError(f"forcevla2.scales: one window per expert ({self.num_experts}), got {self.scales}")
 
