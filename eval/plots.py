@@ -131,3 +131,42 @@ def plot_ablations(
     if title:
         fig.suptitle(title, fontsize=10)
     return _save(fig, path)
+
+
+# Units of the Stage-1 streams in the sim suite and on the paper's robot.
+FT_UNIT = "N, N·m"  # forces then torques of each 6-axis wrist sensor
+EFFORT_UNIT = "N·m"
+
+
+def plot_stage1_windows(
+    out_dir: str | pathlib.Path,
+    examples: Sequence[tuple[Mapping[str, Any], Any]],
+    norm_stats: Mapping[str, Any],
+    *,
+    fps: float,
+    max_windows: int = 3,
+) -> list[pathlib.Path]:
+    """Predicted vs measured future F/T and joint effort over the horizon in physical units for the first
+    `max_windows` windows of `examples` ((batch, Predictions) pairs, e.g. `offline.evaluate_stage1(keep=)`),
+    with the task's openpi stats `norm_stats["ft"]` / `norm_stats["joint_effort"]`. Files:
+    OUT/stage1_window{i}_ft.png and OUT/stage1_window{i}_effort.png."""
+    out_dir = pathlib.Path(out_dir)
+    paths: list[pathlib.Path] = []
+    i = 0
+    for batch, pred in examples:
+        for b in range(np.shape(batch["future_ft"])[0]):
+            if i >= max_windows:
+                return paths
+            valid = np.asarray(batch["future_mask"])[b]
+            for stream, target, predicted, unit in (
+                ("ft", batch["future_ft"], pred.future_ft, FT_UNIT),
+                ("joint_effort", batch["future_effort"], pred.future_effort, EFFORT_UNIT),
+            ):
+                stats = norm_stats[stream]
+                measured = unnormalize(np.asarray(target)[b], stats, stream)
+                forecast = unnormalize(np.asarray(predicted)[b], stats, stream)
+                name = "ft" if stream == "ft" else "effort"
+                paths.append(plot_forecast(out_dir / f"stage1_window{i}_{name}.png", measured, forecast, fps=fps,
+                                           unit=unit, title=f"held-out window {i}: {name}", valid=valid))
+            i += 1
+    return paths

@@ -117,6 +117,28 @@ def test_plots_written(tmp_path):
         plots.plot_forecast(tmp_path / "bad.png", measured, predicted[:, :2], fps=30, unit="N", title="x")
 
 
+def test_stage1_window_plots(tmp_path):
+    """Physical units through the task's openpi stats: two files per window, `max_windows` windows."""
+    from openpi_bridge.norm_stats import NormStats
+
+    p, c_ft, c_eff = 5, 12, 20
+    rng = np.random.default_rng(1)
+    batch = {"future_ft": rng.uniform(-1, 1, (2, p, c_ft)).astype(np.float32),
+             "future_effort": rng.uniform(-1, 1, (2, p, c_eff)).astype(np.float32),
+             "future_mask": np.array([[True] * p, [True] * 3 + [False] * 2])}
+    pred = Predictions(future_ft=np.zeros((2, p, c_ft), np.float32), future_effort=np.zeros((2, p, c_eff), np.float32),
+                       displacement=np.zeros((2, 4), np.float32))
+    stats = {k: NormStats(mean=np.zeros(c), std=np.ones(c), q01=-np.full(c, 10.0), q99=np.full(c, 10.0))
+             for k, c in (("ft", c_ft), ("joint_effort", c_eff))}
+    paths = plots.plot_stage1_windows(tmp_path, [(batch, pred)], stats, fps=30, max_windows=3)
+    assert [q.name for q in paths] == ["stage1_window0_ft.png", "stage1_window0_effort.png",
+                                       "stage1_window1_ft.png", "stage1_window1_effort.png"]
+    assert all(q.stat().st_size > 1000 for q in paths)
+    # openpi's inverse quantile map: -1 -> q01, 1 -> q99 (+1e-6 of the range).
+    two = NormStats(mean=np.zeros(2), std=np.ones(2), q01=np.array([-10.0, 0.0]), q99=np.array([10.0, 4.0]))
+    np.testing.assert_allclose(plots.unnormalize(np.array([-1.0, 1.0]), two, "ft"), [-10.0, 4.0], atol=1e-4)
+
+
 def test_evaluate_actions_is_reproducible():
     """Two runs with the same seed agree exactly; the zero action's error is the masked target energy."""
     vla = tiny_config_for(small_pi05())
