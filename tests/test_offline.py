@@ -156,3 +156,20 @@ def test_evaluate_actions_is_reproducible():
     assert a["zero_action"]["count"] == 2 * valid.sum()
     assert a["zero_action"]["mse"] == pytest.approx(float(np.sum(np.where(valid, actions, 0.0) ** 2) / valid.sum()), rel=1e-6)
     assert a["model"]["mse"] != run(1)["model"]["mse"]  # the seed is the flow noise
+
+
+def test_report_tables():
+    from psr_eval import report
+
+    table = offline.success_table({"pi05": {"plug_insertion": (10, 20)}, "psr_vla": {"plug_insertion": (20, 20)}})
+    md = report.table_i(table)
+    assert md.splitlines()[0] == "| method | plug_insertion | overall |"
+    assert "| pi05 | 10/20 (50.0%, 29.9–70.1) | 10/20 (50.0%, 29.9–70.1) |" in md
+    assert "20/20 (100.0%, 83.9–100.0)" in md
+    assert report.separations(table) == [
+        "pi05 vs psr_vla (overall): 10/20 (50.0%, 29.9–70.1) vs 20/20 (100.0%, 83.9–100.0): intervals do not overlap (separated)"
+    ]
+    md2 = report.table_ii({"psr_vla": {"t": {"mse": 0.1, "l1": 0.25}}, "no_stage1": {"t": {"mse": 0.2, "l1": 0.3}}})
+    assert md2.splitlines()[0] == "| ablation | t MSE | t L1 |" and "| no_stage1 | 0.2000 | 0.3000 |" in md2
+    s1 = {t: {"mse": 0.25, "persistence_mse": 1.0, "relative_reduction": 0.75} for t in offline.TARGETS}
+    assert "| t | ft | 0.2500 | 1.0000 | +75.0% |" in report.stage1_table({"t": s1})
