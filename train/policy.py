@@ -47,6 +47,7 @@ Shape letters: B batch, h history, k action horizon, A model action dim, J robot
 from __future__ import annotations
 
 import collections
+import copy
 import dataclasses
 import json
 import os
@@ -74,6 +75,7 @@ from psr_jax.psr_vla import PSRVLA, SensorHistory, config_from_dict, config_to_d
 Params = dict[str, Any]
 Tokenizer = Callable[[str, np.ndarray], tuple[np.ndarray, np.ndarray]]
 SampleFn = Callable[[Params, jax.Array, Observation, SensorHistory], jax.Array]
+BatchSampleFn = Callable[[Params, list[jax.Array], Observation, SensorHistory], jax.Array]
 SENSOR_FIELDS: tuple[str, str, str] = ("ft", "joint_state", "joint_effort")
 
 
@@ -106,6 +108,19 @@ def make_sample_fn(model: PSRVLA, num_steps: int = 10) -> SampleFn:
 
     def sample(params: Params, rng: jax.Array, obs: Observation, sensors: SensorHistory) -> jax.Array:
         return model.sample_actions(params, rng, obs, sensors, num_steps=num_steps)
+
+    return jax.jit(sample)
+
+
+def make_batch_sample_fn(model: PSRVLA, num_steps: int = 10) -> BatchSampleFn:
+    """`sample(params, keys, obs, sensors) -> float32[B, k, A]` for B = len(keys) requests stacked in one
+    batch, jitted (one compile per B). Row b's flow noise is drawn from keys[b] exactly as a batch-of-1
+    `make_sample_fn` call with that key draws it, so row b is the chunk of a lone call with keys[b]."""
+    c = model.config.pi05
+
+    def sample(params: Params, keys: list[jax.Array], obs: Observation, sensors: SensorHistory) -> jax.Array:
+        noise = jnp.concatenate([jax.random.normal(key, (1, c.action_horizon, c.action_dim)) for key in keys])
+        return model.sample_actions(params, keys[0], obs, sensors, num_steps=num_steps, noise=noise)
 
     return jax.jit(sample)
 
@@ -165,6 +180,7 @@ class PSRPolicy:
         self.normalizer, self.task, self.tokenizer, self.window_config = normalizer, task, tokenizer, window_config
         self.name = name
         self._sample = sample_fn if sample_fn is not None else make_sample_fn(model, num_steps)
+        self._batch_sample = make_batch_sample_fn(model, num_steps)  # `sample_batch` for B > 1
         self._rng = jax.random.key(0) if rng is None else rng
         self.calls = 0  # infer calls (the noise index)
         self.frames_seen = 0  # observations pushed into the history (infer and observe)
@@ -178,6 +194,19 @@ class PSRPolicy:
             self.normalizer.task_stats(episode.task)
             self.task = episode.task
         self._history = _History(collections.deque(maxlen=self.window_config.history))
+
+    def fork(self) -> PSRPolicy:
+        """This policy with an empty history and its own call counter (noise index 0), sharing the model,
+        parameters, stats, tokenizer and compiled programs: a server keeps one per connection."""
+        twin = copy.copy(self)
+        twin.calls = twin.frames_seen = 0
+        twin._history = _History(collections.deque(maxlen=self.window_config.history))
+        return twin
+
+    @property
+    def history_frames(self) -> int:
+        """Frames in the sensor history now (at most h)."""
+        return len(self._history.frames)
 
     def _frame(self, observation: Mapping[str, Any]) -> dict[str, np.ndarray]:
         """One normalized frame, joint state padded to A and effort to C_eff (as `prepare_episode`)."""
@@ -236,14 +265,35 @@ class PSRPolicy:
         window |= image_window(observation, self.window_config)
         return stack_windows([window])
 
-    def infer(self, observation: Mapping[str, Any]) -> dict[str, Float[np.ndarray, "k J"]]:
+    def prepare(self, observation: Mapping[str, Any]) -> tuple[dict[str, Any], jax.Array]:
+        """`infer` up to the model call: pushes `observation`, builds and checks the batch-of-1 model
+        input, and takes this call's noise key (call n draws from fold_in(rng, n))."""
         batch = self.model_batch(observation)
         obs, sensors = model_inputs(batch)
         validate_inputs(self.model.config, obs, sensors)  # shapes, dtypes and finite values, before the call
         rng = jax.random.fold_in(self._rng, self.calls)
         self.calls += 1
-        normalized = np.asarray(jax.device_get(self._sample(self.params, rng, obs, sensors)))[0]  # k A
+        return batch, rng
+
+    def sample_batch(self, batches: list[Mapping[str, Any]], keys: list[jax.Array]) -> Float[np.ndarray, "B k A"]:
+        """The model call for B prepared requests (`prepare` results, of this policy or its forks) in one
+        batch: normalized chunks float32[B, k, A]. B = 1 runs `infer`'s own program; B > 1 draws row b's
+        noise from keys[b] as B = 1 does (`make_batch_sample_fn`)."""
+        if len(batches) != len(keys) or not batches:
+            raise ValueError(f"sample_batch: {len(batches)} batches and {len(keys)} keys (need the same, >= 1)")
+        if len(batches) == 1:
+            obs, sensors = model_inputs(batches[0])
+            return np.asarray(jax.device_get(self._sample(self.params, keys[0], obs, sensors)))
+        obs, sensors = model_inputs(jax.tree.map(lambda *xs: np.concatenate(xs), *batches))
+        return np.asarray(jax.device_get(self._batch_sample(self.params, list(keys), obs, sensors)))
+
+    def finish(self, normalized: Float[np.ndarray, "k A"]) -> dict[str, Float[np.ndarray, "k J"]]:
+        """One normalized chunk back to raw joint targets: `infer`'s reply."""
         return {"actions": self.normalizer.unnormalize_actions(self.task, normalized)}
+
+    def infer(self, observation: Mapping[str, Any]) -> dict[str, Float[np.ndarray, "k J"]]:
+        batch, rng = self.prepare(observation)
+        return self.finish(self.sample_batch([batch], [rng])[0])  # k A
 
 
 # -------------------------------------------------------------------------------------------------

@@ -1,0 +1,302 @@
+"""`psr serve`: a saved PSR-VLA policy behind openpi's websocket protocol, for robots running `openpi-client`.
+
+    psr serve --policy POLICY_DIR [--host 127.0.0.1] [--port 8000] [--api-key KEY] [--max-batch N]
+              [--batching measured|greedy] [--max-message-mb M]
+
+The protocol is openpi's (`openpi_client.WebsocketClientPolicy` speaks it unchanged):
+
+  connect     the server sends the policy metadata (one msgpack map: action shape, the observation keys
+              and shapes, the history length and both history modes, the batch sizes, the size limit)
+  request     one binary msgpack frame, arrays as `openpi_client.msgpack_numpy` encodes them
+              (`psr_train.serve_wire`); the keys are `psr_train.serve_requests`'
+  reply       {"actions": float32[k, J] in raw joint units, "server_timing": {"infer_ms", "prev_total_ms"
+              (from the second request on, as openpi has it: the previous request's time from waiting
+              for it to having sent its reply), "queue_ms", "model_ms", "batch_size"}};
+              an `observe_only` frame gets {"history_frames": n, "server_timing": ...} and a bare reset
+              {"reset": True, "history_frames": 0, "server_timing": ...}
+  error       a text frame (the client raises it as a server error) naming the field, what was
+              expected and what came; the connection stays open and so do the others
+  GET /healthz  "OK" on the same port (no API key needed)
+
+Sensor history, per connection: each connection holds its own `PSRPolicy.fork()` (an empty history and a
+noise counter starting at 0; call n of a connection draws its flow noise from fold_in(rng, n), the saved
+policy's key, so a connection's n-th chunk is what the saved policy's own n-th `infer` returns). A request
+sends either the whole history (sensor keys float[n, C]; it replaces the connection's buffer) or one
+frame (float[C]; pushed into the ring buffer of the last h frames, `observe_only` frames without
+inference). A new connection or `{"reset": true}` starts an episode; its first frames are masked.
+
+Concurrency: the event loop only decodes, checks and answers; observation preprocessing (image resize,
+tokenization) runs in a small thread pool and every model call in the one inference thread of
+`psr_train.serve_batcher.Batcher`, which batches the requests of all connections waiting together (up to
+`--max-batch`, compiled and timed for every size it will use before the port opens; `--batching
+measured` forms only the batches those timings say are faster than separate calls).
+
+Security: binds loopback unless told otherwise; with `--api-key` (or PSR_SERVE_API_KEY) a websocket
+handshake without the header `Authorization: Api-Key KEY` is refused (HTTP 401). msgpack only, no pickle;
+frames over `--max-message-mb` are answered with an error (frames over twice that close the connection,
+code 1009, before they are read).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import concurrent.futures
+import hmac
+import http
+import ipaddress
+import logging
+import os
+import signal
+import sys
+import time
+import traceback
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger("psr.serve")
+API_KEY_ENV = "PSR_SERVE_API_KEY"
+DEFAULT_MAX_MESSAGE_MB = 8.0
+
+
+class PolicyServer:
+    """One loaded policy served on one port (see the module docstring)."""
+
+    def __init__(self, policy: Any, *, policy_dir: str, max_batch: int, api_key: str | None,
+                 max_message_bytes: int, batching: str = "measured"):
+        from psr_train.serve_batcher import Batcher
+        from psr_train.serve_requests import RequestSpec
+
+        from psr_jax.data.normalization import NORM_KEYS
+
+        if max_message_bytes < 1:
+            raise ValueError(f"max_message_bytes must be >= 1, got {max_message_bytes}")
+        self.policy, self.api_key, self.max_message_bytes = policy, api_key, max_message_bytes
+        self.spec = RequestSpec.for_policy(policy)
+        self.batcher = Batcher(policy, max_batch, batching)
+        self._prep = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="psr-serve-prep")
+        k = policy.window_config.action_horizon
+        joints = policy.normalizer.task_stats(policy.task)[NORM_KEYS["action"]].num_channels
+        self.metadata = {
+            "server": "psr serve", "protocol": "openpi websocket (msgpack, openpi_client.msgpack_numpy arrays)",
+            "policy": {"name": policy.name, "dir": policy_dir, "task": policy.task},
+            "action_horizon": k, "action_dim": joints,
+            "actions": {"dtype": "float32", "shape": [k, joints], "units": "raw joint targets"},
+            **self.spec.metadata(),
+            "max_batch": max_batch, "batch_sizes": list(self.batcher.sizes), "batching": batching,
+            "max_message_bytes": max_message_bytes, "api_key_required": api_key is not None,
+        }
+
+    # ------------------------------------------------------------------ start-up
+
+    def warm_up(self, log_line: Callable[[str], None] = print) -> None:
+        """Compiles and runs every batch size on a synthetic observation, then starts the inference thread."""
+        h, w = self.policy.window_config.image_size
+        obs: dict[str, Any] = {cam: np.zeros((h, w, 3), np.uint8) for cam in self.spec.cameras}
+        obs |= {f: np.zeros(c, np.float32) for f, c in self.spec.channels.items()}
+        batch, key = self.policy.fork().prepare(obs | {"prompt": "warm up"})
+        log_line(f"compiling sample_actions for batch sizes {list(self.batcher.sizes)} (a long compile: "
+                 "XLA takes tens of seconds per size on a CPU; the persistent cache makes restarts fast)")
+        self.batcher.warm_up(batch, key, log=log_line)
+        self.metadata["batch_call_ms"] = {str(size): ms for size, ms in self.batcher.cost_ms.items()}
+        self.batcher.start()
+
+    def close(self) -> None:
+        self.batcher.close()
+        self._prep.shutdown(wait=False, cancel_futures=True)
+
+    # ------------------------------------------------------------------ HTTP: health check, API key
+
+    def process_request(self, connection: Any, request: Any) -> Any:
+        if request.path == "/healthz":
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        if self.api_key is not None:
+            got = request.headers.get("Authorization") or ""
+            if not hmac.compare_digest(got.encode(), f"Api-Key {self.api_key}".encode()):
+                what = "missing" if not got else "wrong"
+                log.warning("refused %s: Authorization header %s", connection.remote_address, what)
+                return connection.respond(http.HTTPStatus.UNAUTHORIZED,
+                                          f"Authorization: Api-Key header {what} (this server needs --api-key's key)\n")
+        return None
+
+    # ------------------------------------------------------------------ websocket
+
+    async def handler(self, websocket: Any) -> None:
+        import websockets
+        from psr_train.serve_wire import packb
+
+        peer = websocket.remote_address
+        log.info("connection from %s opened", peer)
+        conn = self.policy.fork()  # this connection's history and noise counter
+        await websocket.send(packb(self.metadata))
+        prev_total: float | None = None
+        while True:
+            start = time.monotonic()
+            try:
+                message = await websocket.recv()
+            except websockets.ConnectionClosed:
+                break
+            reply = await self._answer(conn, message, peer)
+            if isinstance(reply, dict):
+                if prev_total is not None:
+                    reply["server_timing"]["prev_total_ms"] = prev_total * 1e3
+                reply = packb(reply)
+            try:
+                await websocket.send(reply)
+            except websockets.ConnectionClosed:
+                break
+            prev_total = time.monotonic() - start
+        log.info("connection from %s closed", peer)
+
+    async def _answer(self, conn: Any, message: Any, peer: Any) -> dict[str, Any] | str:
+        """The reply to one frame: a dict (packed by the caller) or an error string."""
+        from psr_train.serve_requests import BadRequest, check_request
+        from psr_train.serve_wire import WireError, unpackb
+
+        try:
+            if isinstance(message, str):
+                raise BadRequest(f"expected a binary msgpack frame, got a text frame of {len(message)} chars")
+            if len(message) > self.max_message_bytes:
+                raise BadRequest(f"message of {len(message)} bytes exceeds the limit of "
+                                 f"{self.max_message_bytes} bytes (--max-message-mb)")
+            try:
+                raw = unpackb(message)
+            except WireError as e:
+                raise BadRequest(f"{e}") from e
+            req = check_request(self.spec, raw)
+            if req.reset:
+                conn.reset()
+            if req.kind == "reset":
+                return {"reset": True, "history_frames": 0, "server_timing": {}}
+            if req.kind == "observe":
+                conn.observe(req.observation)
+                return {"history_frames": conn.history_frames, "server_timing": {}}
+            t0 = time.monotonic()
+            loop = asyncio.get_running_loop()
+            batch, key = await loop.run_in_executor(self._prep, _prepare, conn, req)
+            normalized, timing = await asyncio.wrap_future(self.batcher.submit(batch, key))
+            actions = conn.finish(normalized)["actions"]
+            return {"actions": np.asarray(actions, np.float32),
+                    "server_timing": {"infer_ms": (time.monotonic() - t0) * 1e3, **timing}}
+        except BadRequest as e:
+            log.info("bad request from %s: %s", peer, e)
+            return f"bad request: {e}"
+        except Exception as e:  # the server's own failure: say so, keep serving
+            log.error("error answering %s:\n%s", peer, traceback.format_exc())
+            return f"internal server error: {type(e).__name__}: {e}"
+
+    async def serve(self, host: str, port: int, on_ready: Callable[[int], None]) -> None:
+        """Serves until SIGINT / SIGTERM; `on_ready(port)` once listening (port 0 picks a free one)."""
+        from websockets.asyncio.server import serve
+
+        loop = asyncio.get_running_loop()
+        stop = asyncio.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        async with serve(self.handler, host, port, compression=None, max_size=2 * self.max_message_bytes,
+                         process_request=self.process_request) as server:
+            on_ready(server.sockets[0].getsockname()[1])
+            await stop.wait()
+
+
+def _prepare(conn: Any, req: Any) -> tuple[Any, Any]:
+    """A checked inference request -> `conn.prepare` (batch-of-1 input, noise key); whole-history
+    requests first replace the connection's buffer with the history sent."""
+    from psr_train.policy import SENSOR_FIELDS
+
+    obs = req.observation
+    if req.history == "whole":
+        conn.reset()
+        for i in range(obs["ft"].shape[0] - 1):
+            conn.observe({f: obs[f][i] for f in SENSOR_FIELDS})
+        obs = obs | {f: obs[f][-1] for f in SENSOR_FIELDS}
+    return conn.prepare(obs)
+
+
+# -------------------------------------------------------------------------------------------------
+# CLI
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _positive(value: str) -> int:
+    n = int(value)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
+    return n
+
+
+def _port(value: str) -> int:
+    n = int(value)
+    if not 0 <= n <= 65535:
+        raise argparse.ArgumentTypeError(f"must be in 0..65535, got {n}")
+    return n
+
+
+def _megabytes(value: str) -> float:
+    x = float(value)
+    if not x > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return x
+
+
+def _run(args: argparse.Namespace) -> int:
+    from psr_train.policy import PolicyFormatError, load_policy
+
+    from openpi_bridge.checkpoint import CheckpointMismatchError
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s", stream=sys.stderr)
+    logging.getLogger("websockets").setLevel(logging.WARNING)
+    api_key = args.api_key if args.api_key is not None else os.environ.get(API_KEY_ENV) or None
+    print(f"psr serve: loading policy {args.policy}", flush=True)
+    try:
+        policy = load_policy(args.policy)
+    except (FileNotFoundError, PolicyFormatError, CheckpointMismatchError) as e:
+        print(f"psr serve: {e}", file=sys.stderr)
+        return 2
+    server = PolicyServer(policy, policy_dir=str(args.policy), max_batch=args.max_batch, api_key=api_key,
+                          max_message_bytes=int(args.max_message_mb * 2**20), batching=args.batching)
+    server.warm_up(lambda s: print(f"psr serve: {s}", flush=True))
+    if not _is_loopback(args.host) and api_key is None:
+        print(f"psr serve: warning: listening on {args.host}, beyond this machine, without --api-key", flush=True)
+
+    def ready(port: int) -> None:
+        print(f"psr serve: serving {policy.task} policy on ws://{args.host}:{port} (health check "
+              f"http://{args.host}:{port}/healthz); max batch {args.max_batch}"
+              f"{', API key required' if api_key else ''}", flush=True)
+
+    try:
+        asyncio.run(server.serve(args.host, args.port, ready))
+    except OSError as e:  # e.g. the port is taken
+        print(f"psr serve: cannot listen on {args.host}:{args.port}: {e}", file=sys.stderr)
+        return 2
+    finally:
+        server.close()
+    print(f"psr serve: stopped after {server.batcher.stats.requests} inference requests in "
+          f"{server.batcher.stats.calls} model calls", flush=True)
+    return 0
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser("serve", help="serve a saved policy over openpi's websocket protocol",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--policy", required=True, metavar="POLICY_DIR", help="a saved policy (psr demo writes OUT/policy)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback only)")
+    p.add_argument("--port", type=_port, default=8000, help="port (0: any free port, printed when ready)")
+    p.add_argument("--api-key", default=None, help=f"require 'Authorization: Api-Key KEY' (default ${API_KEY_ENV})")
+    p.add_argument("--max-batch", type=_positive, default=8, help="most requests batched into one model call")
+    p.add_argument("--batching", choices=("measured", "greedy"), default="measured",
+                   help="measured: batch only where the warm-up timings say it is faster; greedy: every "
+                        "request waiting (see psr_train.serve_batcher)")
+    p.add_argument("--max-message-mb", type=_megabytes, default=DEFAULT_MAX_MESSAGE_MB,
+                   help="largest request frame answered (MiB); frames over twice this close the connection")
+    p.set_defaults(func=_run)
