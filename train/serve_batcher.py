@@ -51,9 +51,9 @@ def plan(waiting: int, cost_ms: Mapping[int, float]) -> int:
     sizes = sorted(cost_ms)
     best, first = [0.0] * (waiting + 1), [0] * (waiting + 1)
     for n in range(1, waiting + 1):
-        options = [(cost_ms[s] + best[max(n - s, 0)], s) for s in sizes]
-        best[n], size = min(options)
-        first[n] = min(size, n)
+        options = [(cost_ms[s] + best[max(n - s, 0)], -s) for s in sizes]  # a tie: the larger group
+        best[n], neg_size = min(options)
+        first[n] = min(-neg_size, n)
     return first[waiting]
 
 

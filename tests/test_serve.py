@@ -1,0 +1,342 @@
+"""`psr serve`, driven by the REAL `openpi-client` package (PyPI, pinned below) from its own virtualenv.
+
+openpi-client pins numpy<2, so it cannot live in this interpreter: a session fixture creates a virtualenv
+under the user cache (keyed by the client version; reused when present) and the tests run
+`tests/openpi_client_driver.py` in it as a subprocess against ONE `psr serve` subprocess (a sim_tiny
+policy: the embedded openpi checkpoint + the tiny PSR preset, h = 4, 2 flow steps) on a free loopback
+port, with an API key, max batch 2 and greedy batching (so that simultaneous requests really share a
+model call). Each chunk is compared with the same saved policy's own `infer` on the same observations
+(each connection's call n uses the policy's noise of call n).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import queue
+import shutil
+import subprocess
+import sys
+import threading
+import time
+import urllib.error
+import urllib.request
+
+import msgpack
+import numpy as np
+import pytest
+from psr_eval import cli
+from psr_train import serve_wire
+from psr_train.policy import load_policy
+from psr_train.serve_batcher import batch_sizes, plan
+from psr_train.tiny_policy import build_tiny_policy
+
+OPENPI_CLIENT = "openpi-client==0.1.2"
+CLIENT_EXTRA = "typing_extensions>=4.0"  # openpi-client 0.1.2 imports it without declaring it
+DRIVER = pathlib.Path(__file__).resolve().parent / "openpi_client_driver.py"
+API_KEY = "test-key-7f3a"
+MAX_MESSAGE_MB = 0.5
+H, K, J = 4, 10, 14  # history, action horizon, robot joints of the tiny policy
+SENSORS = ("ft", "joint_state", "joint_effort")
+
+
+# ------------------------------------------------------------------------------------------ fixtures
+
+
+def _client_env() -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV")}
+    return env | {"PYTHONNOUSERSITE": "1"}
+
+
+@pytest.fixture(scope="session")
+def client_python() -> pathlib.Path:
+    """The virtualenv's python with openpi-client installed (created once per client version)."""
+    cache = pathlib.Path(os.environ.get("XDG_CACHE_HOME") or pathlib.Path.home() / ".cache") / "psr-jax"
+    venv = cache / OPENPI_CLIENT.replace("==", "-")
+    python = venv / "bin" / "python"
+    probe = [str(python), "-c", "import openpi_client.websocket_client_policy, openpi_client.action_chunk_broker"]
+    if python.exists() and subprocess.run(probe, env=_client_env(), capture_output=True, timeout=60).returncode == 0:
+        return python
+    tmp = cache / f".{venv.name}.tmp-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    cache.mkdir(parents=True, exist_ok=True)
+    subprocess.run([sys.executable, "-m", "venv", str(tmp)], check=True, timeout=300)
+    pip = subprocess.run([str(tmp / "bin" / "python"), "-m", "pip", "install", "-q", "--disable-pip-version-check",
+                          OPENPI_CLIENT, CLIENT_EXTRA], env=_client_env(), capture_output=True, text=True, timeout=600)
+    if pip.returncode != 0:
+        shutil.rmtree(tmp, ignore_errors=True)
+        pytest.fail(f"could not install {OPENPI_CLIENT} into a virtualenv:\n{pip.stderr[-3000:]}")
+    shutil.rmtree(venv, ignore_errors=True)
+    os.replace(tmp, venv)  # bin/python is a link, so the moved environment works (its scripts' shebangs do not)
+    subprocess.run(probe, env=_client_env(), check=True, timeout=60)
+    return python
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    """The saved tiny policy, an episode to send, and `psr serve` running on it (stopped at the end)."""
+    root, episode = build_tiny_policy(tmp_path_factory.mktemp("serve") / "policy", history=H, flow_steps=2)
+    cmd = [sys.executable, "-m", "psr_eval.cli", "serve", "--policy", str(root), "--port", "0", "--max-batch", "2",
+           "--batching", "greedy", "--api-key", API_KEY, "--max-message-mb", str(MAX_MESSAGE_MB)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: queue.Queue[str] = queue.Queue()
+    log: list[str] = []
+
+    def pump():
+        for line in proc.stdout:
+            log.append(line)
+            lines.put(line)
+
+    threading.Thread(target=pump, daemon=True).start()
+    port, deadline = None, time.monotonic() + 600
+    while port is None and time.monotonic() < deadline and proc.poll() is None:
+        try:
+            line = lines.get(timeout=1)
+        except queue.Empty:
+            continue
+        if "serving" in line and "ws://127.0.0.1:" in line:
+            port = int(line.split("ws://127.0.0.1:")[1].split()[0])
+    if port is None:
+        proc.kill()
+        pytest.fail("psr serve did not come up:\n" + "".join(log[-40:]))
+    yield dict(root=root, episode=episode, port=port, proc=proc, log=log)
+    proc.terminate()
+    try:
+        proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+    assert proc.returncode == 0, "".join(log[-40:])
+
+
+@pytest.fixture(scope="module")
+def reference(served):
+    """The saved policy loaded in this process (its forks are the per-connection references)."""
+    return load_policy(served["root"])
+
+
+def drive(client_python, served, tmp_path, plans, *, api_key=API_KEY, broker=None, name="run"):
+    """Runs the driver: `plans[j]` is client j's list of request dicts; returns (metadata, replies)."""
+    arrays = {}
+    for j, plan_j in enumerate(plans):
+        for i, req in enumerate(plan_j):
+            for key, value in req.items():
+                arrays[f"c{j}/r{i}/{key}"] = np.frombuffer(value, np.uint8) if isinstance(value, bytes) else np.asarray(value)
+    requests, out = tmp_path / f"{name}.npz", tmp_path / f"{name}.json"
+    np.savez(requests, **arrays)
+    cmd = [str(client_python), str(DRIVER), "--port", str(served["port"]), "--requests", str(requests),
+           "--out", str(out)]
+    cmd += ["--api-key", api_key] if api_key else []
+    cmd += ["--broker", str(broker)] if broker else []
+    run = subprocess.run(cmd, env=_client_env(), capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    result = json.loads(out.read_text())
+    assert served["proc"].poll() is None, "the server died:\n" + "".join(served["log"][-40:])
+    return result["metadata"], result["replies"]
+
+
+def sensors_only(obs):
+    return {k: obs[k] for k in SENSORS}
+
+
+def whole_history(episode, t, n):
+    """The observation of step t with the sensor keys holding frames t-n+1 .. t."""
+    obs = episode.observation_at(t)
+    return obs | {k: np.stack([episode.observation_at(s)[k] for s in range(t - n + 1, t + 1)]) for k in SENSORS}
+
+
+def actions(reply):
+    assert "actions" in reply, reply
+    return np.asarray(reply["actions"], np.float32)
+
+
+# ------------------------------------------------------------------------------------------ no server
+
+
+def test_wire_codec_is_openpis_encoding_and_refuses_unsafe_frames():
+    x = np.arange(6, dtype=np.float32).reshape(2, 3)
+    frame = serve_wire.packb({"a": x, "s": np.float32(2.5), "p": "hi"})
+    raw = msgpack.unpackb(frame)  # the layout openpi_client.msgpack_numpy writes
+    assert raw["a"] == {b"__ndarray__": True, b"data": x.tobytes(), b"dtype": "<f4", b"shape": [2, 3]}
+    assert raw["s"] == {b"__npgeneric__": True, b"data": 2.5, b"dtype": "<f4"}
+    back = serve_wire.unpackb(frame)
+    np.testing.assert_array_equal(back["a"], x)
+    assert back["a"].dtype == np.float32 and back["s"] == np.float32(2.5) and back["s"].dtype == np.float32 and back["p"] == "hi"
+    for arr, match in (({b"__ndarray__": True, b"data": b"\0" * 8, b"dtype": "|O", b"shape": [1]}, "not allowed"),
+                       ({b"__ndarray__": True, b"data": b"\0" * 7, b"dtype": "<f4", b"shape": [2]}, "needs 8 bytes, got 7"),
+                       ({b"__ndarray__": True, b"data": b"", b"dtype": "<V4", b"shape": [0]}, "not allowed"),
+                       ({b"__ndarray__": True, b"data": b"", b"dtype": "<f4", b"shape": [-1]}, "non-negative")):
+        with pytest.raises(serve_wire.WireError, match=match):
+            serve_wire.unpackb(msgpack.packb({"ft": arr}))
+    with pytest.raises(serve_wire.WireError, match="not a msgpack frame"):
+        serve_wire.unpackb(b"\xc1 not msgpack")
+    with pytest.raises(TypeError, match="cannot send dtype object"):
+        serve_wire.packb(np.array([None], dtype=object))
+
+
+def test_batch_plan_batches_only_where_it_pays():
+    assert batch_sizes(1) == (1,) and batch_sizes(2) == (1, 2) and batch_sizes(6) == (1, 2, 4, 6)
+    assert batch_sizes(16) == (1, 2, 4, 8, 16)
+    cpu = {1: 60.0, 2: 300.0, 4: 900.0}  # batched calls slower than separate ones (XLA CPU, measured)
+    assert [plan(n, cpu) for n in (1, 2, 3, 4)] == [1, 1, 1, 1]
+    accel = {1: 10.0, 2: 11.0, 4: 12.0}
+    assert [plan(n, accel) for n in (1, 2, 3, 4)] == [1, 2, 3, 4]  # 3 waiting: one padded call of 4
+    assert plan(5, accel) == 4  # 4 + 1 beats 2 + 2 + 1 (and ties 1 + 4: the larger group goes first)
+
+
+def test_cli_refuses_a_missing_policy_directory(tmp_path, capsys):
+    assert cli.main(["serve", "--policy", str(tmp_path / "nope")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"psr serve: policy directory {tmp_path / 'nope'} does not exist"]
+
+
+# ------------------------------------------------------------------------------------------ served
+
+
+def test_metadata_and_chunks_equal_the_policys_own_infer(client_python, served, reference, tmp_path):
+    ep = served["episode"]
+    plan_ = [ep.observation_at(t) for t in range(3)]
+    (meta,), (replies,) = drive(client_python, served, tmp_path, [plan_])
+    assert meta["action_horizon"] == K and meta["action_dim"] == J and meta["history"] == H
+    assert meta["actions"] == {"dtype": "float32", "shape": [K, J], "units": "raw joint targets"}
+    assert meta["observation"]["ft"] == {"dtype": "float32", "shape": [12], "history_shape": [H, 12]}
+    assert meta["observation"]["base_0_rgb"]["dtype"] == "uint8" and meta["observation"]["prompt"] == {"dtype": "str"}
+    assert meta["batch_sizes"] == [1, 2] and meta["api_key_required"] is True
+    assert set(meta["history_modes"]) == {"whole", "ring_buffer"} and meta["control_keys"] == ["observe_only", "reset"]
+    assert meta["max_message_bytes"] == int(MAX_MESSAGE_MB * 2**20)
+
+    own = reference.fork()
+    for t, reply in enumerate(replies):
+        got = actions(reply)
+        assert got.shape == (K, J) and np.isfinite(got).all()
+        np.testing.assert_array_equal(got, own.infer(ep.observation_at(t))["actions"])  # batch 1: infer's program
+        timing = reply["server_timing"]
+        assert timing["infer_ms"] > 0 and timing["batch_size"] == 1
+        assert ("prev_total_ms" in timing) == (t > 0)
+    assert not np.array_equal(actions(replies[0]), actions(replies[1]))  # the inputs (and noise) matter
+
+
+def test_both_history_modes_and_reset(client_python, served, reference, tmp_path):
+    ep = served["episode"]
+    o = [ep.observation_at(t) for t in range(8)]
+    ring = [sensors_only(o[0]) | {"observe_only": True}, sensors_only(o[1]) | {"observe_only": True}, o[2],
+            {"reset": True}, o[3],  # a new episode: only frame 3 in the history
+            o[4] | {"reset": True},  # reset + infer in one message
+            *[sensors_only(o[t]) | {"observe_only": True} for t in (5, 6)], o[7]]  # the buffer holds the last h
+    whole = [whole_history(ep, 2, 3), whole_history(ep, 7, H), whole_history(ep, 3, 1)]
+    # One client at a time: a lone request runs `infer`'s own batch-1 program, so chunks are bit-equal.
+    (_,), (ring_r,) = drive(client_python, served, tmp_path, [ring], name="ring")
+    (_,), (whole_r,) = drive(client_python, served, tmp_path, [whole], name="whole")
+    assert [r.get("history_frames") for r in ring_r[:2]] == [1, 2]
+    assert ring_r[3]["reset"] is True and ring_r[3]["history_frames"] == 0
+    assert [r.get("history_frames") for r in ring_r[6:8]] == [2, 3]
+
+    own = reference.fork()  # the ring-buffer connection, call by call
+    own.observe(o[0])
+    own.observe(o[1])
+    np.testing.assert_array_equal(actions(ring_r[2]), own.infer(o[2])["actions"])
+    own.reset()
+    np.testing.assert_array_equal(actions(ring_r[4]), own.infer(o[3])["actions"])
+    own.reset()
+    np.testing.assert_array_equal(actions(ring_r[5]), own.infer(o[4])["actions"])
+    own.observe(o[5])
+    own.observe(o[6])
+    np.testing.assert_array_equal(actions(ring_r[8]), own.infer(o[7])["actions"])
+
+    # The whole history in the request: the same chunk as the same frames streamed into a fresh buffer
+    # (call 0 of its connection), and h frames at step 7 as the ring buffer's call 3 would have seen them.
+    np.testing.assert_array_equal(actions(whole_r[0]), actions(ring_r[2]))
+    own = reference.fork()
+    own.observe(o[0])
+    own.observe(o[1])
+    np.testing.assert_array_equal(actions(whole_r[0]), own.infer(o[2])["actions"])
+    for t in range(4, 7):
+        own.observe(o[t])
+    np.testing.assert_array_equal(actions(whole_r[1]), own.infer(o[7])["actions"])
+    own.reset()
+    np.testing.assert_array_equal(actions(whole_r[2]), own.infer(o[3])["actions"])
+
+
+def test_action_chunk_broker_over_the_connection(client_python, served, reference, tmp_path):
+    ep = served["episode"]
+    steps = [ep.observation_at(t) for t in range(K + 2)]
+    (_,), (rows,) = drive(client_python, served, tmp_path, [steps], broker=K)
+    assert len(rows) == K + 2
+    own = reference.fork()
+    first, second = own.infer(steps[0])["actions"], own.infer(steps[K])["actions"]  # the broker's two calls
+    for t, reply in enumerate(rows):
+        row = np.asarray(reply["actions"], np.float32)
+        assert row.shape == (J,)
+        np.testing.assert_array_equal(row, first[t] if t < K else second[t - K])
+        assert "infer_ms" in reply["server_timing"]
+
+
+def test_four_clients_at_once_are_batched_and_each_gets_its_own_chunk(client_python, served, reference, tmp_path):
+    ep = served["episode"]
+    plans = [[ep.observation_at(j), ep.observation_at(j + 4), ep.observation_at(j + 8)] for j in range(4)]
+    metas, replies = drive(client_python, served, tmp_path, plans)
+    assert len(metas) == 4 and all(m == metas[0] for m in metas)
+    sizes = []
+    for j, plan_j in enumerate(plans):
+        own = reference.fork()
+        for obs, reply in zip(plan_j, replies[j], strict=True):
+            # Batched rows equal the lone call up to float reassociation in the batched matmuls.
+            np.testing.assert_allclose(actions(reply), own.infer(obs)["actions"], rtol=0, atol=1e-5)
+            sizes.append(reply["server_timing"]["batch_size"])
+    assert max(sizes) == 2, sizes  # requests sent together shared a model call (greedy batching, max batch 2)
+
+
+def test_api_key_is_checked_and_health_check_answers(client_python, served, tmp_path):
+    ep = served["episode"]
+    for key, what in ((None, "missing"), ("wrong-key", "wrong")):
+        (meta,), (replies,) = drive(client_python, served, tmp_path, [[ep.observation_at(0)]], api_key=key, name=what)
+        assert meta is None and len(replies) == 1
+        assert "401" in replies[0]["connect_error"], replies
+    with urllib.request.urlopen(f"http://127.0.0.1:{served['port']}/healthz", timeout=10) as r:
+        assert r.status == 200 and r.read() == b"OK\n"
+    with pytest.raises(urllib.error.HTTPError, match="401"):
+        urllib.request.urlopen(f"http://127.0.0.1:{served['port']}/", timeout=10)
+
+
+def test_every_bad_input_is_answered_and_the_server_keeps_serving(client_python, served, reference, tmp_path):
+    ep = served["episode"]
+    good = ep.observation_at(0)
+    nan_ft = good["ft"].copy()
+    nan_ft[3] = np.nan
+    inf_hist = whole_history(ep, 2, 3)
+    inf_hist["joint_effort"] = inf_hist["joint_effort"].copy()
+    inf_hist["joint_effort"][1, 0] = np.inf
+    big = np.zeros((450, 450, 3), np.uint8)  # ~600 KB > the 0.5 MiB limit (< twice it, so answered)
+    object_array = {b"__ndarray__": True, b"data": b"\0" * 8, b"dtype": "|O", b"shape": [1]}
+    cases = [
+        (good | {"base_0_rgb": big}, "exceeds the limit of 524288 bytes"),
+        (good | {"extra": np.zeros(2, np.float32)}, "unknown keys ['extra']"),
+        (good | {"ft": good["ft"][:11]}, "observation['ft']: expected float32[12] (one frame) or float32[n, 12] "
+                                         "with 1 <= n <= 4 (whole history), got float32[11]"),
+        (good | {"joint_state": good["joint_state"].astype(np.int64)}, "observation['joint_state']: expected "
+                                                                        "float32[14]"),
+        (good | {"joint_state": good["joint_state"].astype(np.int64)}, "got int64[14]"),
+        (good | {"ft": nan_ft}, "observation['ft']: expected finite values, got 1 NaN/Inf of 12 (first at index (3,))"),
+        (inf_hist, "observation['joint_effort']: expected finite values, got 1 NaN/Inf"),
+        ({k: v for k, v in good.items() if k != "left_wrist_0_rgb"}, "missing keys ['left_wrist_0_rgb']"),
+        ({k: v for k, v in good.items() if k != "prompt"}, "missing keys ['prompt']"),
+        (good | {"base_0_rgb": good["base_0_rgb"].astype(np.float32)}, "observation['base_0_rgb']: expected "
+                                                                        "uint8[H, W, 3], got float32[32, 32, 3]"),
+        (good | {"prompt": np.int64(3)}, "observation['prompt']: expected a non-empty str, got int64[]"),
+        (good | {"ft": np.stack([good["ft"]] * (H + 1))}, "got float32[5, 12]"),
+        (good | {"ft": np.stack([good["ft"]] * 2)}, "must all be one frame float[C] or all the same n frames"),
+        (sensors_only(good) | {"observe_only": np.int64(1)}, "'observe_only': expected bool, got int64[]"),
+        ({"__raw__": b"\xc1 not msgpack"}, "not a msgpack frame"),
+        ({"__raw__": msgpack.packb(good | {"ft": object_array}, default=lambda a: a.tolist())}, "'|O' is not allowed"),
+    ]
+    plan_bad = [req for req, _ in cases] + [good]
+    plan_other = [good] * len(plan_bad)  # another connection, served all along
+    (_, _), (bad_r, other_r) = drive(client_python, served, tmp_path, [plan_bad, plan_other])
+    for (_, expected), reply in zip(cases, bad_r, strict=False):
+        assert "error" in reply, (expected, reply)
+        assert reply["error"].startswith("Error in inference server:\nbad request: "), reply["error"]
+        assert expected in reply["error"], (expected, reply["error"])
+    # Still serving: this connection's next request, and the other connection's every request.
+    want = reference.fork().infer(good)["actions"]  # call 0 of a connection: no earlier call succeeded
+    np.testing.assert_allclose(actions(bad_r[-1]), want, rtol=0, atol=1e-5)
+    assert all("actions" in r for r in other_r)
