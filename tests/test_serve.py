@@ -12,10 +12,8 @@ model call). Each chunk is compared with the same saved policy's own `infer` on 
 from __future__ import annotations
 
 import json
-import os
 import pathlib
 import queue
-import shutil
 import subprocess
 import sys
 import threading
@@ -32,8 +30,9 @@ from psr_train.policy import load_policy
 from psr_train.serve_batcher import batch_sizes, plan
 from psr_train.tiny_policy import build_tiny_policy
 
-OPENPI_CLIENT = "openpi-client==0.1.2"
-CLIENT_EXTRA = "typing_extensions>=4.0"  # openpi-client 0.1.2 imports it without declaring it
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+from openpi_client_driver import client_env, ensure_client_venv  # noqa: E402  (stdlib only in this interpreter)
+
 DRIVER = pathlib.Path(__file__).resolve().parent / "openpi_client_driver.py"
 API_KEY = "test-key-7f3a"
 MAX_MESSAGE_MB = 0.5
@@ -44,33 +43,13 @@ SENSORS = ("ft", "joint_state", "joint_effort")
 # ------------------------------------------------------------------------------------------ fixtures
 
 
-def _client_env() -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV")}
-    return env | {"PYTHONNOUSERSITE": "1"}
-
-
 @pytest.fixture(scope="session")
 def client_python() -> pathlib.Path:
     """The virtualenv's python with openpi-client installed (created once per client version)."""
-    cache = pathlib.Path(os.environ.get("XDG_CACHE_HOME") or pathlib.Path.home() / ".cache") / "psr-jax"
-    venv = cache / OPENPI_CLIENT.replace("==", "-")
-    python = venv / "bin" / "python"
-    probe = [str(python), "-c", "import openpi_client.websocket_client_policy, openpi_client.action_chunk_broker"]
-    if python.exists() and subprocess.run(probe, env=_client_env(), capture_output=True, timeout=60).returncode == 0:
-        return python
-    tmp = cache / f".{venv.name}.tmp-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    cache.mkdir(parents=True, exist_ok=True)
-    subprocess.run([sys.executable, "-m", "venv", str(tmp)], check=True, timeout=300)
-    pip = subprocess.run([str(tmp / "bin" / "python"), "-m", "pip", "install", "-q", "--disable-pip-version-check",
-                          OPENPI_CLIENT, CLIENT_EXTRA], env=_client_env(), capture_output=True, text=True, timeout=600)
-    if pip.returncode != 0:
-        shutil.rmtree(tmp, ignore_errors=True)
-        pytest.fail(f"could not install {OPENPI_CLIENT} into a virtualenv:\n{pip.stderr[-3000:]}")
-    shutil.rmtree(venv, ignore_errors=True)
-    os.replace(tmp, venv)  # bin/python is a link, so the moved environment works (its scripts' shebangs do not)
-    subprocess.run(probe, env=_client_env(), check=True, timeout=60)
-    return python
+    try:
+        return ensure_client_venv()
+    except (RuntimeError, subprocess.SubprocessError) as e:
+        pytest.fail(str(e))
 
 
 @pytest.fixture(scope="module")
@@ -128,7 +107,7 @@ def drive(client_python, served, tmp_path, plans, *, api_key=API_KEY, broker=Non
            "--out", str(out)]
     cmd += ["--api-key", api_key] if api_key else []
     cmd += ["--broker", str(broker)] if broker else []
-    run = subprocess.run(cmd, env=_client_env(), capture_output=True, text=True, timeout=300)
+    run = subprocess.run(cmd, env=client_env(), capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-3000:]
     result = json.loads(out.read_text())
     assert served["proc"].poll() is None, "the server died:\n" + "".join(served["log"][-40:])

@@ -1,0 +1,190 @@
+"""`psr serve` latency and throughput with the real openpi-client, next to the bare model call, in one run.
+
+    python bench/serve.py [--out FILE] [--policy DIR] [--requests 24] [--max-batch 16]
+
+The policy (default: a sim_tiny policy built on the spot, `psr_train.tiny_policy`: the embedded openpi
+pi0.5 + the tiny PSR preset, h = 12, 10 flow steps) is served by `psr serve` as a subprocess on a free
+loopback port; `tests/openpi_client_driver.py` drives it from the openpi-client virtualenv with 1, 4 and
+16 concurrent clients, each a closed loop (next request when the reply came) of `--requests` requests
+of one frame with three 32 px cameras. The bare latency is `PSRPolicy.sample_batch` at batch 1 (the very
+program the server runs for a lone request) on a prepared request in this process, timed before and
+after the served runs. Then the 16-client run is repeated against a server with `--batching greedy`.
+
+Keys: latency_p50_ms_c1, latency_p99_ms_c4 (client-side `infer` time), overhead_ratio_c1 (p50 served /
+bare), throughput_rps_c16 (requests / wall second, 16 clients), bare_latency_ms, bare_rps (1 / bare:
+a server running one request at a time at best), per client count p50/p99/rps and the batch sizes the
+server formed, the server's measured call time per batch size, greedy's c16 numbers, and the host's
+load average before and after (the machine may be shared: compare only ratios measured in one run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import os
+import pathlib
+import queue
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+from openpi_client_driver import client_env, ensure_client_venv  # noqa: E402  (stdlib only here)
+
+DRIVER = ROOT / "tests" / "openpi_client_driver.py"
+
+
+def start_server(policy: pathlib.Path, max_batch: int, batching: str) -> tuple[subprocess.Popen, int, list[str]]:
+    cmd = [sys.executable, "-m", "psr_eval.cli", "serve", "--policy", str(policy), "--port", "0",
+           "--max-batch", str(max_batch), "--batching", batching]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: queue.Queue[str] = queue.Queue()
+    log: list[str] = []
+
+    def pump():
+        for line in proc.stdout:
+            log.append(line)
+            lines.put(line)
+
+    threading.Thread(target=pump, daemon=True).start()
+    deadline = time.monotonic() + 1200
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            line = lines.get(timeout=1)
+        except queue.Empty:
+            continue
+        if line.startswith("psr serve:"):
+            print("   ", line.rstrip(), flush=True)
+        if "serving" in line and "ws://127.0.0.1:" in line:
+            return proc, int(line.split("ws://127.0.0.1:")[1].split()[0]), log
+    proc.kill()
+    raise RuntimeError("psr serve did not come up:\n" + "".join(log[-40:]))
+
+
+def stop_server(proc: subprocess.Popen) -> None:
+    proc.terminate()
+    try:
+        proc.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+def drive(python: pathlib.Path, port: int, observations: list[dict], clients: int, requests: int,
+          tmp: pathlib.Path) -> dict:
+    arrays = {}
+    for j in range(clients):
+        for i in range(requests):
+            for key, value in observations[(j + i) % len(observations)].items():
+                arrays[f"c{j}/r{i}/{key}"] = np.asarray(value)
+    path, out = tmp / f"c{clients}.npz", tmp / f"c{clients}.json"
+    np.savez(path, **arrays)
+    run = subprocess.run([str(python), str(DRIVER), "--port", str(port), "--requests", str(path), "--out", str(out),
+                          "--no-barrier"], env=client_env(), capture_output=True, text=True, timeout=1800)
+    if run.returncode != 0:
+        raise RuntimeError(run.stderr[-3000:])
+    result = json.loads(out.read_text())
+    replies = [r for per in result["replies"] for r in per]
+    bad = [r for r in replies if "actions" not in r]
+    if bad:
+        raise RuntimeError(f"{len(bad)} requests failed, e.g. {bad[0]}")
+    # The first request of each client warms its connection; keep the rest.
+    lat = [r["client_ms"] for per in result["replies"] for r in per[1:]]
+    sizes = collections.Counter(r["server_timing"]["batch_size"] for r in replies)
+    return {"p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)),
+            "rps": len(replies) / result["wall_s"], "requests": len(replies),
+            "batch_sizes": {str(k): v for k, v in sorted(sizes.items())}}
+
+
+def bare_latency(policy, batch, key, repeats: int) -> list[float]:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        policy.sample_batch([batch], [key])
+        times.append((time.perf_counter() - t0) * 1e3)
+    return times
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", help="write the results as JSON to this file")
+    parser.add_argument("--policy", help="a saved policy directory (default: build the sim_tiny policy)")
+    parser.add_argument("--requests", type=int, default=24, help="requests per client")
+    parser.add_argument("--max-batch", type=int, default=16)
+    args = parser.parse_args()
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".jax_cache"))
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from psr_train.policy import load_policy
+    from psr_train.tiny_policy import build_tiny_policy
+
+    load_before = os.getloadavg()
+    python = ensure_client_venv()
+    with tempfile.TemporaryDirectory(prefix="psr-bench-serve-") as tmp_name:
+        tmp = pathlib.Path(tmp_name)
+        if args.policy:
+            from psr_eval.sim.generate import expert_episodes
+
+            from psr_jax.data.episode import Episode
+
+            root = pathlib.Path(args.policy)
+            episode = Episode.from_dict(next(expert_episodes("plug_insertion", episodes=1, seed=0, image_size=32)))
+        else:
+            print("building the sim_tiny policy (h 12, 10 flow steps)", flush=True)
+            root, episode = build_tiny_policy(tmp / "policy", history=12, flow_steps=10)
+        observations = [episode.observation_at(t) for t in range(min(episode.num_steps, 40))]
+        policy = load_policy(root)
+        batch, key = policy.fork().prepare(observations[0])
+        bare_latency(policy, batch, key, 2)  # compile (or load from the cache) and warm
+        proc, port, log = start_server(root, args.max_batch, "measured")
+        try:
+            bare = bare_latency(policy, batch, key, 20)
+            runs = {}
+            for clients in (1, 4, 16):
+                print(f"  {clients} client(s) x {args.requests} requests", flush=True)
+                runs[clients] = drive(python, port, observations, clients, args.requests, tmp)
+                print(f"    {json.dumps(runs[clients])}", flush=True)
+            bare += bare_latency(policy, batch, key, 20)
+            call_ms = json.loads(subprocess.run(
+                [str(python), "-c", "import json; from openpi_client.websocket_client_policy import "
+                 f"WebsocketClientPolicy as W; print(json.dumps(W(host='127.0.0.1', port={port})"
+                 ".get_server_metadata()['batch_call_ms']))"],
+                env=client_env(), capture_output=True, text=True, timeout=120, check=True).stdout)
+        finally:
+            stop_server(proc)
+        proc, port, _ = start_server(root, args.max_batch, "greedy")
+        try:
+            print(f"  16 clients x {args.requests} requests, greedy batching", flush=True)
+            greedy = drive(python, port, observations, 16, args.requests, tmp)
+            print(f"    {json.dumps(greedy)}", flush=True)
+        finally:
+            stop_server(proc)
+    bare_ms = statistics.median(bare)
+    result = {
+        "latency_p50_ms_c1": runs[1]["p50_ms"],
+        "latency_p99_ms_c4": runs[4]["p99_ms"],
+        "overhead_ratio_c1": runs[1]["p50_ms"] / bare_ms,
+        "throughput_rps_c16": runs[16]["rps"],
+        "bare_latency_ms": bare_ms,
+        "bare_rps": 1e3 / bare_ms,
+        "runs": {f"c{c}": r for c, r in runs.items()},
+        "server_batch_call_ms": call_ms,
+        "greedy_c16": greedy,
+        "policy": {"dir": str(args.policy) if args.policy else "sim_tiny (built)", "history": policy.window_config.history,
+                   "action_horizon": policy.window_config.action_horizon, "max_batch": args.max_batch,
+                   "requests_per_client": args.requests},
+        "host": {"cpu_count": os.cpu_count(), "load_avg_before": load_before, "load_avg_after": os.getloadavg()},
+    }
+    print(json.dumps({k: v for k, v in result.items() if not isinstance(v, dict)}, indent=1))
+    if args.out:
+        pathlib.Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
