@@ -5,13 +5,13 @@
 The policy (default: a sim_tiny policy built on the spot, `psr_train.tiny_policy`: the embedded openpi
 pi0.5 + the tiny PSR preset, h = 12, 10 flow steps) is served by `psr serve` as a subprocess on a free
 loopback port; `tests/openpi_client_driver.py` drives it from the openpi-client virtualenv with 1, 4 and
-16 concurrent clients, each a closed loop (next request when the reply came) of `--requests` requests
-of one frame with three 32 px cameras. The bare latency is `PSRPolicy.sample_batch` at batch 1 (the very
-program the server runs for a lone request) on a prepared request in this process, timed before and
-after the served runs. Then the 16-client run is repeated against a server with `--batching greedy`.
+16 concurrent clients, each a closed loop (next request when the reply came) of one-frame requests with
+three 32 px cameras. The bare latency is `PSRPolicy.sample_batch` at batch 1 (the very program the
+server runs for a lone request) on a prepared request in this process, timed in rounds interleaved with
+the 1-client run. Then the 16-client run is repeated against a server with `--batching greedy`.
 
 Keys: latency_p50_ms_c1, latency_p99_ms_c4 (client-side `infer` time), overhead_ratio_c1 (p50 served /
-bare), throughput_rps_c16 (requests / wall second, 16 clients), bare_latency_ms, bare_rps (1 / bare:
+bare; `_vs_server_model_ms`: over the model call the server timed for the same requests), throughput_rps_c16 (requests / wall second, 16 clients), bare_latency_ms, bare_rps (1 / bare:
 a server running one request at a time at best), per client count p50/p99/rps and the batch sizes the
 server formed, the server's measured call time per batch size, greedy's c16 numbers, and the host's
 load average before and after (the machine may be shared: compare only ratios measured in one run).
@@ -96,10 +96,11 @@ def drive(python: pathlib.Path, port: int, observations: list[dict], clients: in
         raise RuntimeError(f"{len(bad)} requests failed, e.g. {bad[0]}")
     # The first request of each client warms its connection; keep the rest.
     lat = [r["client_ms"] for per in result["replies"] for r in per[1:]]
-    sizes = collections.Counter(r["server_timing"]["batch_size"] for r in replies)
+    sizes = collections.Counter(str(r["server_timing"]["batch_size"]) for r in replies)
     return {"p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)),
             "rps": len(replies) / result["wall_s"], "requests": len(replies),
-            "batch_sizes": {str(k): v for k, v in sorted(sizes.items())}}
+            "batch_sizes": dict(sorted(sizes.items())), "latencies": lat,
+            "model_ms": [r["server_timing"]["model_ms"] for per in result["replies"] for r in per[1:]]}
 
 
 def bare_latency(policy, batch, key, repeats: int) -> list[float]:
@@ -115,7 +116,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", help="write the results as JSON to this file")
     parser.add_argument("--policy", help="a saved policy directory (default: build the sim_tiny policy)")
-    parser.add_argument("--requests", type=int, default=24, help="requests per client")
+    parser.add_argument("--requests", type=int, default=24, help="requests per client at 4 clients (16: half, "
+                        "greedy 16: a third)")
+    parser.add_argument("--rounds", type=int, default=8, help="interleaved rounds of the 1-client run")
     parser.add_argument("--max-batch", type=int, default=16)
     args = parser.parse_args()
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".jax_cache"))
@@ -144,13 +147,26 @@ def main() -> None:
         bare_latency(policy, batch, key, 2)  # compile (or load from the cache) and warm
         proc, port, log = start_server(root, args.max_batch, "measured")
         try:
-            bare = bare_latency(policy, batch, key, 20)
-            runs = {}
-            for clients in (1, 4, 16):
-                print(f"  {clients} client(s) x {args.requests} requests", flush=True)
-                runs[clients] = drive(python, port, observations, clients, args.requests, tmp)
-                print(f"    {json.dumps(runs[clients])}", flush=True)
-            bare += bare_latency(policy, batch, key, 20)
+            # 1 client, interleaved with the bare call: rounds of (3 bare calls, one client connection
+            # sending 4 requests, its first dropped), so that load changes hit both alike.
+            print(f"  1 client, {args.rounds} rounds interleaved with the bare call", flush=True)
+            bare, c1 = [], []
+            for _ in range(args.rounds):
+                bare += bare_latency(policy, batch, key, 3)
+                c1.append(drive(python, port, observations, 1, 4, tmp))
+            runs = {1: {"p50_ms": float(np.percentile([x for r in c1 for x in r["latencies"]], 50)),
+                        "p99_ms": float(np.percentile([x for r in c1 for x in r["latencies"]], 99)),
+                        "rps": statistics.median(r["rps"] for r in c1), "requests": sum(r["requests"] for r in c1),
+                        "server_model_ms_p50": float(np.percentile([x for r in c1 for x in r["model_ms"]], 50)),
+                        "batch_sizes": dict(sum((collections.Counter(r["batch_sizes"]) for r in c1),
+                                                collections.Counter()))}}
+            print(f"    {json.dumps(runs[1])}", flush=True)
+            for clients in (4, 16):
+                n = args.requests if clients == 4 else max(args.requests // 2, 2)
+                print(f"  {clients} clients x {n} requests", flush=True)
+                runs[clients] = drive(python, port, observations, clients, n, tmp)
+                print(f"    {json.dumps({k: v for k, v in runs[clients].items() if k not in ('latencies', 'model_ms')})}",
+                      flush=True)
             call_ms = json.loads(subprocess.run(
                 [str(python), "-c", "import json; from openpi_client.websocket_client_policy import "
                  f"WebsocketClientPolicy as W; print(json.dumps(W(host='127.0.0.1', port={port})"
@@ -160,16 +176,22 @@ def main() -> None:
             stop_server(proc)
         proc, port, _ = start_server(root, args.max_batch, "greedy")
         try:
-            print(f"  16 clients x {args.requests} requests, greedy batching", flush=True)
-            greedy = drive(python, port, observations, 16, args.requests, tmp)
-            print(f"    {json.dumps(greedy)}", flush=True)
+            n = max(args.requests // 3, 2)
+            print(f"  16 clients x {n} requests, greedy batching", flush=True)
+            greedy = drive(python, port, observations, 16, n, tmp)
+            print(f"    {json.dumps({k: v for k, v in greedy.items() if k not in ('latencies', 'model_ms')})}",
+                  flush=True)
         finally:
             stop_server(proc)
+    for r in (*runs.values(), greedy):
+        r.pop("latencies", None)
+        r.pop("model_ms", None)
     bare_ms = statistics.median(bare)
     result = {
         "latency_p50_ms_c1": runs[1]["p50_ms"],
         "latency_p99_ms_c4": runs[4]["p99_ms"],
         "overhead_ratio_c1": runs[1]["p50_ms"] / bare_ms,
+        "overhead_ratio_c1_vs_server_model_ms": runs[1]["p50_ms"] / runs[1]["server_model_ms_p50"],
         "throughput_rps_c16": runs[16]["rps"],
         "bare_latency_ms": bare_ms,
         "bare_rps": 1e3 / bare_ms,

@@ -21,7 +21,6 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import dataclasses
-import statistics
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -90,20 +89,23 @@ class Batcher:
         self._thread = threading.Thread(target=self._run, name="psr-serve-inference", daemon=True)
 
     def warm_up(self, batch: Mapping[str, Any], key: jax.Array, log: Callable[[str], None] = print,
-                repeats: int = 3) -> None:
-        """Compiles, runs and times every batch size on one prepared request (before `start`)."""
+                rounds: int = 3) -> None:
+        """Compiles every batch size on one prepared request, then times them (before `start`): `rounds`
+        rounds of one call per size, interleaved so that load changes hit every size alike, keeping each
+        size's fastest call (a load spike only ever slows a call down)."""
         for size in self.sizes:
             t0 = time.perf_counter()
             self.policy.sample_batch([batch] * size, [key] * size)
-            compile_s = time.perf_counter() - t0
-            times = []
-            for _ in range(repeats):
+            log(f"    batch size {size}: compiled and run in {time.perf_counter() - t0:.1f} s")
+        times: dict[int, list[float]] = {size: [] for size in self.sizes}
+        for _ in range(rounds):
+            for size in self.sizes:
                 t0 = time.perf_counter()
                 self.policy.sample_batch([batch] * size, [key] * size)
-                times.append((time.perf_counter() - t0) * 1e3)
-            self.cost_ms[size] = statistics.median(times)
-            log(f"    batch size {size}: compiled in {compile_s:.1f} s, then {self.cost_ms[size]:.0f} ms a call "
-                f"({self.cost_ms[size] / size:.0f} ms a request)")
+                times[size].append((time.perf_counter() - t0) * 1e3)
+        self.cost_ms = {size: min(ts) for size, ts in times.items()}
+        log("    call time per batch size (fastest of " + f"{rounds}): " + ", ".join(
+            f"{size}: {ms:.0f} ms ({ms / size:.0f} ms a request)" for size, ms in self.cost_ms.items()))
 
     def start(self) -> None:
         self._thread.start()
