@@ -137,7 +137,9 @@ def main() -> None:
             from psr_jax.data.episode import Episode
 
             root = pathlib.Path(args.policy)
-            episode = Episode.from_dict(next(expert_episodes("plug_insertion", episodes=1, seed=0, image_size=32)))
+            episodes = expert_episodes("plug_insertion", episodes=1, seed=0, image_size=32)
+            episode = Episode.from_dict(next(episodes))
+            episodes.close()
         else:
             print("building the sim_tiny policy (h 12, 10 flow steps)", flush=True)
             root, episode = build_tiny_policy(tmp / "policy", history=12, flow_steps=10)

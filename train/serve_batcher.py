@@ -9,8 +9,9 @@ powers of two below `max_batch`, and `max_batch`; `warm_up` compiles, runs and t
 server accepts a connection, so no request pays a compile.
 
 How many to take (`plan`): with `batching="measured"` (the default) the group that starts the fastest
-way to serve all n waiting requests, by the call times measured at warm-up; with `"greedy"`, all of them
-(up to `max_batch`). The two differ where a batched call costs more than separate ones: XLA's CPU
+way to serve all n waiting requests, by the call times measured at warm-up and then kept up to date by
+every call (a moving average, so a wrong estimate, e.g. from a load spike at start-up, corrects itself
+after a few calls); with `"greedy"`, all of them (up to `max_batch`). The two differ where a batched call costs more than separate ones: XLA's CPU
 backend runs the batched attention matmuls (dot_general with a batch dimension) tens of times slower
 per FLOP than the batch-1 GEMM, so on a CPU "measured" serves one request per call, while on an
 accelerator it batches.
@@ -29,6 +30,8 @@ from typing import Any, Literal
 import jax
 import numpy as np
 from psr_train.policy import PSRPolicy
+
+COST_UPDATE = 0.3  # weight of the newest call in a batch size's moving-average call time
 
 
 def batch_sizes(max_batch: int) -> tuple[int, ...]:
@@ -150,6 +153,8 @@ class Batcher:
                     item.future.set_exception(e)
                 continue
             model_ms = (time.perf_counter() - t0) * 1e3
+            if size in self.cost_ms:
+                self.cost_ms[size] += COST_UPDATE * (model_ms - self.cost_ms[size])
             self.stats.calls += 1
             self.stats.requests += len(items)
             self.stats.largest = max(self.stats.largest, len(items))

@@ -48,7 +48,9 @@ def build_tiny_policy(
 
     root = pathlib.Path(directory)
     fixture = pathlib.Path(fixture)
-    episode = Episode.from_dict(next(expert_episodes(TASK, episodes=1, seed=seed, image_size=image_size)), name="ep0")
+    episodes = expert_episodes(TASK, episodes=1, seed=seed, image_size=image_size)
+    episode = Episode.from_dict(next(episodes), name="ep0")
+    episodes.close()  # closes the simulator and its renderer now
     fields = {"ft": episode.ft, "joint_state": episode.joint_state, "joint_effort": episode.joint_effort,
               "action": episode.action}
     stats = {NORM_KEYS[f]: compute_norm_stats(x, key=f) for f, x in fields.items()}
