@@ -12,7 +12,8 @@ the 1-client run. Then the 16-client run is repeated against a server with `--ba
 
 Keys: latency_p50_ms_c1, latency_p99_ms_c4 (client-side `infer` time), overhead_ratio_c1 (p50 served /
 bare; `_vs_server_model_ms`: over the model call the server timed for the same requests), throughput_rps_c16 (requests / wall second, 16 clients), bare_latency_ms, bare_rps (1 / bare:
-a server running one request at a time at best), per client count p50/p99/rps and the batch sizes the
+a server running one request at a time at best), throughput_ratio_c16 (the 16-client rate over 1 / the
+bare latency timed right before and after that run), per client count p50/p99/rps and the batch sizes the
 server formed, the server's measured call time per batch size, greedy's c16 numbers, and the host's
 load average before and after (the machine may be shared: compare only ratios measured in one run).
 """
@@ -163,10 +164,15 @@ def main() -> None:
                         "batch_sizes": dict(sum((collections.Counter(r["batch_sizes"]) for r in c1),
                                                 collections.Counter()))}}
             print(f"    {json.dumps(runs[1])}", flush=True)
+            bare_c16 = []
             for clients in (4, 16):
                 n = args.requests if clients == 4 else max(args.requests // 2, 2)
                 print(f"  {clients} clients x {n} requests", flush=True)
+                if clients == 16:
+                    bare_c16 += bare_latency(policy, batch, key, 10)
                 runs[clients] = drive(python, port, observations, clients, n, tmp)
+                if clients == 16:
+                    bare_c16 += bare_latency(policy, batch, key, 10)
                 print(f"    {json.dumps({k: v for k, v in runs[clients].items() if k not in ('latencies', 'model_ms')})}",
                       flush=True)
             call_ms = json.loads(subprocess.run(
@@ -197,6 +203,9 @@ def main() -> None:
         "throughput_rps_c16": runs[16]["rps"],
         "bare_latency_ms": bare_ms,
         "bare_rps": 1e3 / bare_ms,
+        # The 16-client run against the bare rate measured right before and after it (load drifts).
+        "bare_latency_ms_around_c16": statistics.median(bare_c16),
+        "throughput_ratio_c16": runs[16]["rps"] * statistics.median(bare_c16) / 1e3,
         "runs": {f"c{c}": r for c, r in runs.items()},
         "server_batch_call_ms": call_ms,
         "greedy_c16": greedy,
