@@ -13,7 +13,7 @@ import sys
 
 # (subcommand name, module that defines `register(subparsers)`).
 _SUBCOMMANDS: tuple[tuple[str, str], ...] = (
-    ("parity", "openpi_bridge.parity"),
+    ("parity", "psr_jax.parity_cli"),
     ("params", "psr_jax.params_cli"),
     ("data", "psr_jax.data.stats_cli"),
     ("sim", "psr_eval.sim.cli"),

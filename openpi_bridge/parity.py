@@ -39,6 +39,7 @@ GRAD_PREFIX = "grads_loss_explicit_mean/"
 BF16_PREFIX = "bf16params/"
 _DEFAULT_LOSS_KEY = 7
 _DEFAULT_NUM_STEPS = 10
+PARITY_HELP = "recompute an openpi pi0.5 fixture's outputs and compare (fails above 1e-5 relative, grads 1e-4)"
 
 # Reference outputs of the float32 checkpoint that `_outputs` recomputes (gradients come on top).
 OUTPUT_NAMES: tuple[str, ...] = (
@@ -309,36 +310,34 @@ def run_parity(fixture_dir: str | pathlib.Path) -> ParityReport:
 # CLI
 
 
-def _main(args: argparse.Namespace) -> int:
-    if args.model == "psr_vla":
-        # PSR-VLA's identity-at-init check lives with PSR (this package knows nothing of it).
-        from psr_jax.vla_parity import run_vla_parity
+def write_report(report: Any, json_path: str | None) -> int:
+    """Print a report's table, write its JSON to `json_path` (if given); 0 if it passed, else 1.
 
-        report = run_vla_parity(args.fixture_dir)
-    else:
-        report = run_parity(args.fixture_dir)
+    Any report with `format_table()`, `to_json()` and `passed` (this module's `ParityReport`, or a model
+    built on pi0.5 that checks itself against the same fixture)."""
     print(report.format_table())
-    if args.json:
-        path = pathlib.Path(args.json)
+    if json_path:
+        path = pathlib.Path(json_path)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(report.to_json(), indent=1) + "\n")
     return 0 if report.passed else 1
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
-        "parity",
-        help="recompute an openpi pi0.5 fixture's outputs and compare (fails above 1e-5 relative, grads 1e-4)",
-        description=__doc__.split("\n\n")[0],
-    )
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The fixture directory and `--json FILE`, shared with commands that check other models on a fixture."""
     parser.add_argument("fixture_dir", help="fixture directory with meta.json, params/, params_bf16/, reference.npz")
-    parser.add_argument(
-        "--model",
-        choices=("pi05", "psr_vla"),
-        default="pi05",
-        help="pi05: every pi0.5 output; psr_vla: a fresh PSR-VLA on these weights equals pi0.5, and moves when its injections do",
-    )
     parser.add_argument("--json", metavar="FILE", help="also write {outputs: {name: {max_abs, max_rel}}, worst_rel, passed}")
+
+
+def _main(args: argparse.Namespace) -> int:
+    return write_report(run_parity(args.fixture_dir), args.json)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """pi0.5 only. `psr parity` itself (which adds `--model psr_vla`) is registered by `psr_jax.parity_cli`:
+    this package sits below psr_jax and knows nothing of it."""
+    parser = subparsers.add_parser("parity", help=PARITY_HELP, description=__doc__.split("\n\n")[0])
+    add_arguments(parser)
     parser.set_defaults(func=_main)
 
 
