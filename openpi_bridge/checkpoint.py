@@ -30,6 +30,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 from etils import epath
 
+from openpi_bridge.errors import ExpectedError
+
 PARAMS_ITEM = "params"  # the item name openpi writes and reads
 _NNX_VALUE_KEY = "value"  # the key nnx.State appends to every leaf path
 
@@ -37,7 +39,7 @@ Path = str | os.PathLike
 FlatMeta = dict[str, tuple[tuple[int, ...], np.dtype]]
 
 
-class CheckpointMismatchError(ValueError):
+class CheckpointMismatchError(ExpectedError, ValueError):
     """The checkpoint's tree differs from the expected one; lists every offending path at once."""
 
     def __init__(
@@ -59,7 +61,7 @@ class CheckpointMismatchError(ValueError):
         super().__init__("\n".join(lines))
 
 
-class CheckpointFormatError(ValueError):
+class CheckpointFormatError(ExpectedError, ValueError):
     """The directory is not a readable openpi ``params`` checkpoint (truncated, corrupt or wrong layout)."""
 
 

@@ -13,6 +13,8 @@ import difflib
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from openpi_bridge.errors import ConfigError
+
 # The real PaliGemma vocabulary (openpi `gemma.PALIGEMMA_VOCAB_SIZE`).
 PALIGEMMA_VOCAB_SIZE = 257_152
 # openpi `model.IMAGE_KEYS`: the cameras pi0.5 expects, in the order their tokens enter the prefix.
@@ -23,16 +25,16 @@ IMAGE_RESOLUTION: tuple[int, int] = (224, 224)
 _DTYPES = ("float32", "bfloat16", "float16")
 
 
-def _unknown(kind: str, name: str, known: Sequence[str]) -> ValueError:
+def _unknown(kind: str, name: str, known: Sequence[str]) -> ConfigError:
     close = difflib.get_close_matches(name, list(known), n=1)
     hint = f" Did you mean {close[0]!r}?" if close else ""
-    return ValueError(f"Unknown {kind} {name!r}; known: {sorted(known)}.{hint}")
+    return ConfigError(f"Unknown {kind} {name!r}; known: {sorted(known)}.{hint}")
 
 
 def _check_positive(owner: str, **fields: int) -> None:
     for name, value in fields.items():
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-            raise ValueError(f"{owner}.{name} must be a positive int, got {value!r}")
+            raise ConfigError(f"{owner}.{name} must be a positive int, got {value!r}")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -61,9 +63,9 @@ class GemmaConfig:
             head_dim=self.head_dim,
         )
         if self.num_heads % self.num_kv_heads:
-            raise ValueError(f"GemmaConfig.num_heads ({self.num_heads}) must be a multiple of num_kv_heads ({self.num_kv_heads})")
+            raise ConfigError(f"GemmaConfig.num_heads ({self.num_heads}) must be a multiple of num_kv_heads ({self.num_kv_heads})")
         if self.head_dim % 2:
-            raise ValueError(f"GemmaConfig.head_dim must be even for RoPE, got {self.head_dim}")
+            raise ConfigError(f"GemmaConfig.head_dim must be even for RoPE, got {self.head_dim}")
 
 
 # openpi `gemma.get_config` (the `*_lora` variants differ only by LoRA adapters, which we do not build).
@@ -119,10 +121,10 @@ class SiglipConfig:
         _check_positive("SiglipConfig", width=self.width, depth=self.depth, mlp_dim=self.mlp_dim, num_heads=self.num_heads)
         patch = tuple(int(p) for p in self.patch_size)
         if len(patch) != 2 or min(patch) < 1:
-            raise ValueError(f"SiglipConfig.patch_size must be two positive ints, got {self.patch_size!r}")
+            raise ConfigError(f"SiglipConfig.patch_size must be two positive ints, got {self.patch_size!r}")
         object.__setattr__(self, "patch_size", patch)
         if self.width % self.num_heads:
-            raise ValueError(f"SiglipConfig.width ({self.width}) must be a multiple of num_heads ({self.num_heads})")
+            raise ConfigError(f"SiglipConfig.width ({self.width}) must be a multiple of num_heads ({self.num_heads})")
 
     @classmethod
     def from_variant(cls, variant: str, **overrides: Any) -> SiglipConfig:
@@ -136,7 +138,7 @@ class SiglipConfig:
             fields["patch_size"] = (int(patch), int(patch))
         unknown = set(overrides) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
-            raise ValueError(f"SiglipConfig overrides {sorted(unknown)} are not fields of SiglipConfig")
+            raise ConfigError(f"SiglipConfig overrides {sorted(unknown)} are not fields of SiglipConfig")
         fields.update(overrides)
         return cls(**fields)
 
@@ -181,16 +183,16 @@ class Pi05Config:
         # One attention runs over both token groups, so they must agree on its geometry (openpi asserts it).
         for field in ("depth", "num_heads", "num_kv_heads", "head_dim"):
             if getattr(pg, field) != getattr(ae, field):
-                raise ValueError(
+                raise ConfigError(
                     f"paligemma.{field} ({getattr(pg, field)}) != action_expert.{field} ({getattr(ae, field)}): "
                     "the two token groups share one attention per layer"
                 )
         object.__setattr__(self, "image_keys", tuple(self.image_keys))
         object.__setattr__(self, "image_resolution", tuple(int(x) for x in self.image_resolution))
         if not self.image_keys or len(set(self.image_keys)) != len(self.image_keys):
-            raise ValueError(f"Pi05Config.image_keys must be non-empty and unique, got {self.image_keys}")
+            raise ConfigError(f"Pi05Config.image_keys must be non-empty and unique, got {self.image_keys}")
         if any(r < p for r, p in zip(self.image_resolution, self.siglip.patch_size, strict=True)):
-            raise ValueError(f"image_resolution {self.image_resolution} is smaller than the patch {self.siglip.patch_size}")
+            raise ConfigError(f"image_resolution {self.image_resolution} is smaller than the patch {self.siglip.patch_size}")
 
     @property
     def num_image_tokens(self) -> int:
@@ -216,12 +218,12 @@ class Pi05Config:
             cfg = meta["config"]
             pi0 = cfg["pi0_config"]
             if not pi0.get("pi05", False):
-                raise ValueError("meta.json config.pi0_config.pi05 is not true: this fixture is not pi0.5")
+                raise ConfigError("meta.json config.pi0_config.pi05 is not true: this fixture is not pi0.5")
             siglip = SiglipConfig(**cfg["siglip_decode_variant_override"])
             image_keys = tuple(meta["image_key_order"])
             shapes = {tuple(meta["npz_keys"][f"obs/images/{k}"]["shape"][1:3]) for k in image_keys}
             if len(shapes) != 1:
-                raise ValueError(f"cameras have different image sizes in npz_keys: {sorted(shapes)}")
+                raise ConfigError(f"cameras have different image sizes in npz_keys: {sorted(shapes)}")
             resolution = _model_resolution(shapes.pop(), siglip, cfg.get("num_image_tokens_per_camera"))
             return cls(
                 paligemma=GemmaConfig(**cfg["paligemma"]),
@@ -236,7 +238,9 @@ class Pi05Config:
                 image_resolution=resolution,
             )
         except KeyError as err:
-            raise ValueError(f"fixture meta.json lacks key {err}; cannot build the model config") from err
+            raise ConfigError(f"fixture meta.json lacks key {err}; cannot build the model config") from err
+        except TypeError as err:  # a config section with unknown or missing fields
+            raise ConfigError(f"fixture meta.json: {err}; cannot build the model config") from err
 
 
 def _model_resolution(input_hw: tuple[int, int], siglip: SiglipConfig, tokens: int | None) -> tuple[int, int]:
@@ -248,7 +252,7 @@ def _model_resolution(input_hw: tuple[int, int], siglip: SiglipConfig, tokens: i
     for candidate in (input_hw, IMAGE_RESOLUTION):
         if siglip.num_patches(candidate) == int(tokens):
             return candidate
-    raise ValueError(
+    raise ConfigError(
         f"num_image_tokens_per_camera = {tokens} fits neither the images' {input_hw} nor {IMAGE_RESOLUTION} "
         f"with patch {siglip.patch_size}"
     )

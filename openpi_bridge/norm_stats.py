@@ -35,12 +35,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from openpi_bridge.errors import ExpectedError
+
 # openpi's epsilon: keeps constant channels (q99 == q01) finite.
 QUANTILE_EPS = 1e-6
 # openpi's file name inside a norm-stats directory (``<assets>/<asset_id>/norm_stats.json``).
 NORM_STATS_FILENAME = "norm_stats.json"
 
 _FIELDS = ("mean", "std", "q01", "q99")
+
+
+class NormStatsFormatError(ExpectedError, ValueError):
+    """A norm_stats.json that is not openpi's format (unparsable, wrong layout, bad entries)."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -139,23 +145,23 @@ def deserialize_norm_stats(text: str, *, source: str = "<string>") -> dict[str, 
     try:
         data = json.loads(text)
     except json.JSONDecodeError as e:
-        raise ValueError(f"{source}: not valid JSON ({e})") from e
+        raise NormStatsFormatError(f"{source}: not valid JSON ({e})") from e
     if not isinstance(data, dict) or not isinstance(data.get("norm_stats"), dict):
         found = sorted(data) if isinstance(data, dict) else type(data).__name__
-        raise ValueError(f'{source}: expected {{"norm_stats": {{key: stats}}}}, found top level {found}')
+        raise NormStatsFormatError(f'{source}: expected {{"norm_stats": {{key: stats}}}}, found top level {found}')
     out = {}
     for key, entry in data["norm_stats"].items():
         if not isinstance(entry, dict):
-            raise ValueError(f"{source}: norm_stats[{key!r}] must be an object, got {type(entry).__name__}")
+            raise NormStatsFormatError(f"{source}: norm_stats[{key!r}] must be an object, got {type(entry).__name__}")
         unknown = sorted(set(entry) - set(_FIELDS))
         if unknown:
-            raise ValueError(
+            raise NormStatsFormatError(
                 f"{source}: norm_stats[{key!r}] has unknown fields {unknown}; expected {_FIELDS}"
             )
         try:
             out[key] = NormStats(**{name: entry.get(name) for name in _FIELDS})
         except (TypeError, ValueError) as e:
-            raise ValueError(f"{source}: norm_stats[{key!r}]: {e}") from e
+            raise NormStatsFormatError(f"{source}: norm_stats[{key!r}]: {e}") from e
     return out
 
 

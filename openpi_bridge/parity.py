@@ -20,6 +20,7 @@ import math
 import pathlib
 import re
 import sys
+import zipfile
 from collections.abc import Mapping
 from typing import Any
 
@@ -29,6 +30,7 @@ import numpy as np
 
 from openpi_bridge.checkpoint import flatten_params, load_params
 from openpi_bridge.config import Pi05Config
+from openpi_bridge.errors import ExpectedError
 from openpi_bridge.observation import Observation, preprocess_observation
 from openpi_bridge.pi05 import Pi05
 
@@ -155,6 +157,10 @@ def compare(name: str, ours: Any, ref: np.ndarray, tolerance: float, *, group_sc
 # Fixture reading
 
 
+class FixtureError(ExpectedError, ValueError):
+    """A directory that is not a readable openpi fixture (unparsable meta.json or reference.npz, missing inputs)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class Fixture:
     root: pathlib.Path
@@ -175,7 +181,7 @@ class Fixture:
         ref, cfg = self.reference, self.config
         missing = [k for k in (f"obs/images/{c}" for c in cfg.image_keys) if k not in ref]
         if missing:
-            raise ValueError(f"{self.root}/reference.npz lacks inputs {missing}")
+            raise FixtureError(f"{self.root}/reference.npz lacks inputs {missing}")
         masks = {c: ref[f"obs/image_masks/{c}"] for c in cfg.image_keys if f"obs/image_masks/{c}" in ref}
         prompt = ref["obs/tokenized_prompt"] if "obs/tokenized_prompt" in ref else None
         prompt_mask = ref["obs/tokenized_prompt_mask"] if "obs/tokenized_prompt_mask" in ref else None
@@ -199,10 +205,16 @@ def load_fixture(fixture_dir: str | pathlib.Path) -> Fixture:
     for part in ("meta.json", "reference.npz", "params"):
         if not (root / part).exists():
             raise FileNotFoundError(f"{root}: not an openpi fixture directory (no {part})")
-    meta = json.loads((root / "meta.json").read_text())
+    try:
+        meta = json.loads((root / "meta.json").read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise FixtureError(f"{root / 'meta.json'}: not valid JSON ({e})") from e
     config = Pi05Config.from_fixture_meta(meta)
-    with np.load(root / "reference.npz") as npz:
-        reference = {k: npz[k] for k in npz.files}
+    try:
+        with np.load(root / "reference.npz") as npz:
+            reference = {k: npz[k] for k in npz.files}
+    except (OSError, ValueError, zipfile.BadZipFile) as e:  # np.load: not a zip / pickled / truncated
+        raise FixtureError(f"{root / 'reference.npz'}: not a readable .npz ({e})") from e
     return Fixture(root=root, meta=meta, config=config, reference=reference)
 
 
@@ -268,7 +280,7 @@ def run_parity(fixture_dir: str | pathlib.Path) -> ParityReport:
     obs = fx.observation()
     for name in ("x_t", "time", "noise", "actions", "loss_explicit/noise"):
         if name not in ref:
-            raise ValueError(f"{fx.root}/reference.npz lacks input {name!r}")
+            raise FixtureError(f"{fx.root}/reference.npz lacks input {name!r}")
     inputs = (obs, ref["x_t"], ref["time"], ref["noise"], ref["actions"], ref["loss_explicit/noise"])
     key = jax.random.key(fx.loss_key)
 

@@ -22,13 +22,15 @@ from typing import Any, Literal
 
 import jax.numpy as jnp
 
+from openpi_bridge.errors import ConfigError
+
 DType = Literal["float32", "bfloat16"]
 _DTYPES: Mapping[str, Any] = types.MappingProxyType({"float32": jnp.float32, "bfloat16": jnp.bfloat16})
 
 
 def _require(cond: bool, msg: str) -> None:
     if not cond:
-        raise ValueError(msg)
+        raise ConfigError(msg)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -179,7 +181,7 @@ class PSRConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
-            raise ValueError(f"PSRConfig.from_dict: unknown keys {unknown}; known keys: {sorted(known)}")
+            raise ConfigError(f"PSRConfig.from_dict: unknown keys {unknown}; known keys: {sorted(known)}")
         kwargs = dict(d)
         for key, sub in nested.items():
             if key in kwargs and isinstance(kwargs[key], Mapping):
@@ -233,6 +235,6 @@ def get_config(name: str, **overrides: Any) -> PSRConfig:
     if name not in PRESETS:
         close = difflib.get_close_matches(name, list(PRESETS), n=1)
         hint = f" Did you mean {close[0]!r}?" if close else ""
-        raise ValueError(f"PSR preset {name!r} not found; available: {sorted(PRESETS)}.{hint}")
+        raise ConfigError(f"PSR preset {name!r} not found; available: {sorted(PRESETS)}.{hint}")
     cfg = PRESETS[name]()
     return cfg.replace(**overrides) if overrides else cfg

@@ -12,13 +12,13 @@ import argparse
 import difflib
 import json
 import math
-import sys
 from collections.abc import Callable, Mapping
 from typing import Any
 
 import jax
 
 from openpi_bridge.config import pi05_preset
+from openpi_bridge.errors import ConfigError
 from openpi_bridge.pi05 import Pi05, param_groups
 
 GroupFn = Callable[[], dict[str, Any]]
@@ -64,16 +64,12 @@ def group_counts(preset: str) -> dict[str, int]:
     if preset not in PRESETS:
         close = difflib.get_close_matches(preset, list(PRESETS), n=1)
         hint = f" Did you mean {close[0]!r}?" if close else ""
-        raise ValueError(f"Unknown preset {preset!r}; known: {sorted(PRESETS)}.{hint}")
+        raise ConfigError(f"Unknown preset {preset!r}; known: {sorted(PRESETS)}.{hint}")
     return {name: count(tree) for name, tree in PRESETS[preset]().items()}
 
 
 def _main(args: argparse.Namespace) -> int:
-    try:
-        counts = group_counts(args.preset)
-    except ValueError as err:
-        print(f"psr params: {err}", file=sys.stderr)
-        return 2
+    counts = group_counts(args.preset)
     total = sum(counts.values())
     width = max(len(n) for n in [*counts, "total"])
     print(f"parameters of preset {args.preset!r} (shape evaluation only)")

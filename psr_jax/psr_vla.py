@@ -32,6 +32,7 @@ from flax import struct
 from jaxtyping import Array, Bool, Float
 
 from openpi_bridge.config import Pi05Config, pi05_preset
+from openpi_bridge.errors import ConfigError
 from openpi_bridge.observation import Observation, preprocess_observation, validate_observation
 from openpi_bridge.pi05 import Pi05, Prefix
 from psr_jax import partition
@@ -64,7 +65,7 @@ class PSRVLAConfig:
         }
         for rule, (a, b) in rules.items():
             if a != b:
-                raise ValueError(f"PSRVLAConfig: {rule} violated ({a} != {b})")
+                raise ConfigError(f"PSRVLAConfig: {rule} violated ({a} != {b})")
         # Validates the alignment against the expert depth now rather than at first trace.
         injection_sites(self.injection.alignment, p.action_expert.depth, s.num_layers)
 
@@ -117,7 +118,7 @@ def vla_preset(name: str) -> PSRVLAConfig:
     if name not in PRESETS:
         close = difflib.get_close_matches(name, list(PRESETS), n=1)
         hint = f" Did you mean {close[0]!r}?" if close else ""
-        raise ValueError(f"PSR-VLA preset {name!r} not found; available: {sorted(PRESETS)}.{hint}")
+        raise ConfigError(f"PSR-VLA preset {name!r} not found; available: {sorted(PRESETS)}.{hint}")
     return PRESETS[name]()
 
 
@@ -164,7 +165,7 @@ def _check_keys(cls: type, d: Any, where: str) -> None:
     hints = typing.get_type_hints(cls)
     unknown = sorted(set(d) - set(hints))
     if unknown:
-        raise ValueError(f"config_from_dict: {where} has unknown keys {unknown}; {cls.__name__} has {sorted(hints)}")
+        raise ConfigError(f"config_from_dict: {where} has unknown keys {unknown}; {cls.__name__} has {sorted(hints)}")
     for name, value in d.items():
         if dataclasses.is_dataclass(hints[name]):
             _check_keys(hints[name], value, f"{where}.{name}")
@@ -188,7 +189,7 @@ def config_from_dict(d: Mapping[str, Any]) -> PSRVLAConfig:
     _check_keys(PSRVLAConfig, d, "config")
     missing = sorted(set(_CONFIG_PARTS) - set(d) - {"injection"})  # injection has a default, pi05/psr do not
     if missing:
-        raise ValueError(f"config_from_dict: config lacks {missing}; has {sorted(d)}")
+        raise ConfigError(f"config_from_dict: config lacks {missing}; has {sorted(d)}")
     return PSRVLAConfig(
         pi05=_build(Pi05Config, d["pi05"]),
         psr=PSRConfig.from_dict(d["psr"]),
@@ -214,7 +215,7 @@ class SensorHistory:
     def from_batch(cls, batch: Mapping[str, Any]) -> SensorHistory:
         missing = [k for k in ("ft_history", "joint_state_history", "joint_effort_history", "history_mask", "joint_mask") if k not in batch]
         if missing:
-            raise ValueError(f"batch lacks sensor keys {missing}; has {sorted(batch)}")
+            raise ConfigError(f"batch lacks sensor keys {missing}; has {sorted(batch)}")
         jm = batch["joint_mask"]
         b = batch["ft_history"].shape[0]
         if getattr(jm, "ndim", 0) == 1:

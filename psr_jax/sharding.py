@@ -28,6 +28,8 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from openpi_bridge.errors import ExpectedError
+
 BATCH_AXIS = "batch"
 FSDP_AXIS = "fsdp"
 MESH_AXES = (BATCH_AXIS, FSDP_AXIS)
@@ -35,7 +37,7 @@ DATA_AXES = (BATCH_AXIS, FSDP_AXIS)  # a batch's leading axis is split over both
 DEFAULT_MIN_SIZE = 2**20  # our choice: leaves under 1 Mi elements are replicated (openpi's rule of thumb: 4 MiB f32)
 
 
-class MeshSpecError(ValueError):
+class MeshSpecError(ExpectedError, ValueError):
     """A `--mesh` string that does not parse, or does not fit the devices at hand."""
 
 

@@ -52,6 +52,8 @@ from typing import Any
 
 import numpy as np
 
+from openpi_bridge.errors import ConfigError
+
 _REPO = pathlib.Path(__file__).resolve().parents[1]
 DEFAULT_FIXTURE = _REPO / "tests" / "fixtures" / "openpi_pi05_tiny_a"
 DEFAULT_OUT = "runs/demo"
@@ -90,13 +92,13 @@ class DemoConfig:
         for name in ("episodes", "image_size", "history", "batch_size", "steps_stage1", "steps_stage2",
                      "heldout_batches", "heldout_action_windows", "flow_steps", "eval_episodes", "replan_interval"):
             if getattr(self, name) < 1:
-                raise ValueError(f"DemoConfig.{name} must be >= 1, got {getattr(self, name)}")
+                raise ConfigError(f"DemoConfig.{name} must be >= 1, got {getattr(self, name)}")
         held = int(np.floor(self.episodes * self.heldout_fraction + 0.5))
         if not 1 <= held < self.episodes:
-            raise ValueError(f"DemoConfig: heldout_fraction {self.heldout_fraction} of {self.episodes} episodes holds "
+            raise ConfigError(f"DemoConfig: heldout_fraction {self.heldout_fraction} of {self.episodes} episodes holds "
                              f"out {held}; need at least 1 held-out and 1 training episode")
         if self.heldout_action_windows > self.heldout_batches * self.batch_size:
-            raise ValueError(f"DemoConfig.heldout_action_windows ({self.heldout_action_windows}) exceeds the held-out "
+            raise ConfigError(f"DemoConfig.heldout_action_windows ({self.heldout_action_windows}) exceeds the held-out "
                              f"windows read ({self.heldout_batches} x {self.batch_size})")
 
     def replace(self, **changes: Any) -> DemoConfig:
@@ -116,7 +118,7 @@ def demo_preset(name: str, **overrides: Any) -> DemoConfig:
     if name not in PRESETS:
         close = difflib.get_close_matches(name, list(PRESETS), n=1)
         hint = f" Did you mean {close[0]!r}?" if close else ""
-        raise ValueError(f"demo preset {name!r} not found; available: {sorted(PRESETS)}.{hint}")
+        raise ConfigError(f"demo preset {name!r} not found; available: {sorted(PRESETS)}.{hint}")
     return PRESETS[name]().replace(**overrides)
 
 
@@ -457,7 +459,7 @@ def run_demo(
                                    LoaderConfig(batch_size=c.batch_size, seed=c.seed + 1, split=HELDOUT, prefetch=0,
                                                 num_epochs=1), normalizer=normalizer, tokenizer=tokenizer.tokenize)
         if held_loader.batches_per_epoch < c.heldout_batches:
-            raise ValueError(f"held-out split has {held_loader.num_windows} windows, fewer than heldout_batches x "
+            raise ConfigError(f"held-out split has {held_loader.num_windows} windows, fewer than heldout_batches x "
                              f"batch_size = {c.heldout_batches * c.batch_size}")
         held_batches = [held_loader.build_batch(0, b) for b in range(c.heldout_batches)]
         held_loader.close()

@@ -62,6 +62,7 @@ import numpy as np
 from jaxtyping import Float
 
 from openpi_bridge.checkpoint import CheckpointMismatchError, flatten_params, load_params, save_params
+from openpi_bridge.errors import ConfigError, ExpectedError
 from openpi_bridge.norm_stats import NormStats, load_norm_stats, save_norm_stats
 from openpi_bridge.observation import Observation
 from openpi_bridge.tokenizer import PaligemmaTokenizer
@@ -81,7 +82,7 @@ def model_inputs(batch: Mapping[str, Any]) -> tuple[Observation, SensorHistory]:
     """A batch of windows (schema keys, leading axis B) -> pi0.5's `Observation` and the sensor history."""
     missing = [k for k in ("images", "image_masks", "state", "tokenized_prompt", "tokenized_prompt_mask") if k not in batch]
     if missing:
-        raise ValueError(f"batch lacks observation keys {missing} (build the loader with images and a tokenizer); "
+        raise ConfigError(f"batch lacks observation keys {missing} (build the loader with images and a tokenizer); "
                          f"has {sorted(batch)}")
     obs = Observation(
         images=dict(batch["images"]),
@@ -97,7 +98,7 @@ def training_targets(batch: Mapping[str, Any]) -> dict[str, Any]:
     """The Stage-1 targets of a batch (Eq. 2: future F/T, future effort, terminal displacement + masks)."""
     missing = [k for k in TARGET_KEYS if k not in batch]
     if missing:
-        raise ValueError(f"batch lacks target keys {missing}; has {sorted(batch)}")
+        raise ConfigError(f"batch lacks target keys {missing}; has {sorted(batch)}")
     return {k: batch[k] for k in TARGET_KEYS}
 
 
@@ -156,9 +157,9 @@ class PSRPolicy:
         expected = {"history": c.history, "action_dim": c.action_dim, "effort_dim": c.effort_channels}
         for key, want in expected.items():
             if getattr(window_config, key) != want:
-                raise ValueError(f"window_config.{key} is {getattr(window_config, key)}, the model needs {want}")
+                raise ConfigError(f"window_config.{key} is {getattr(window_config, key)}, the model needs {want}")
         if tuple(window_config.image_size) != tuple(model.config.pi05.image_resolution):
-            raise ValueError(f"window_config.image_size {window_config.image_size} != the model's image resolution "
+            raise ConfigError(f"window_config.image_size {window_config.image_size} != the model's image resolution "
                              f"{model.config.pi05.image_resolution}")
         normalizer.task_stats(task)  # fails now, naming the task, if the stats lack it
         self.model, self.params = model, served_params(params)
@@ -258,7 +259,7 @@ TOKENIZER_FILE = "tokenizer.model"
 _MANIFEST_KEYS = ("format", "format_version", "config", "task", "window_config", "num_steps", "tokenizer", "rng")
 
 
-class PolicyFormatError(ValueError):
+class PolicyFormatError(ExpectedError, ValueError):
     """A policy directory whose policy.json is unreadable or not this format."""
 
 
@@ -284,11 +285,11 @@ def _task_stats(norm_stats_dir_or_stats: Any) -> dict[str, NormStats]:
         stats = load_norm_stats(norm_stats_dir_or_stats)  # a directory holding norm_stats.json, or the file
     missing = [k for k in NORM_KEYS.values() if k not in stats]
     if missing:
-        raise ValueError(f"norm stats lack keys {missing} (the policy normalizes {sorted(NORM_KEYS.values())}); "
+        raise ConfigError(f"norm stats lack keys {missing} (the policy normalizes {sorted(NORM_KEYS.values())}); "
                          f"have {sorted(stats)}")
     for key in NORM_KEYS.values():
         if not isinstance(stats[key], NormStats) or not stats[key].has_quantiles:
-            raise ValueError(f"norm stats {key!r}: expected NormStats with q01/q99, got {stats[key]!r}")
+            raise ConfigError(f"norm stats {key!r}: expected NormStats with q01/q99, got {stats[key]!r}")
     return stats
 
 

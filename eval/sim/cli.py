@@ -25,6 +25,8 @@ from typing import Any
 
 from psr_eval.sim.tasks import TASK_NAMES
 
+from openpi_bridge.errors import ConfigError
+
 
 def _generate(args: argparse.Namespace) -> int:
     from psr_eval.sim.generate import expert_episodes
@@ -32,6 +34,8 @@ def _generate(args: argparse.Namespace) -> int:
 
     from psr_jax.data.rlds import write_dataset
 
+    if pathlib.Path(args.out).exists() and not args.overwrite:  # fail before minutes of simulation, not after
+        raise FileExistsError(f"{args.out} exists; pass --overwrite to replace it")
     bar = tqdm(total=args.episodes, desc=f"generate {args.task}", unit="ep", file=sys.stderr)
     stats = {"attempts": 0, "failed": 0}
 
@@ -65,13 +69,13 @@ def _generate(args: argparse.Namespace) -> int:
 def load_checkpoint_policy(path: str, task: str) -> Any:
     """A trained PSR-VLA policy directory -> its `PSRPolicy`, checked to be trained for `task`.
 
-    FileNotFoundError names a missing directory / policy.json / part, ValueError a policy of another task
-    or an unreadable directory; the policy.json is read (and the task compared) before any array."""
+    FileNotFoundError names a missing directory / policy.json / part, ConfigError a policy of another task,
+    PolicyFormatError an unreadable directory; the policy.json is read (and the task compared) before any array."""
     from psr_train import policy as trained
 
     trained_for = trained.read_policy_manifest(path)["task"]
     if trained_for != task:
-        raise ValueError(f"policy {path} was trained for task {trained_for!r}, not for --task {task!r}")
+        raise ConfigError(f"policy {path} was trained for task {trained_for!r}, not for --task {task!r}")
     return trained.load_policy(path)
 
 
@@ -92,11 +96,7 @@ def _eval(args: argparse.Namespace) -> int:
 
     policy = None
     if args.policy not in POLICY_KINDS:  # a policy directory: load (or fail) before building the scene
-        try:
-            policy = load_checkpoint_policy(args.policy, args.task)
-        except (FileNotFoundError, ValueError) as e:
-            sys.stderr.write(f"psr sim eval: --policy {args.policy}: {e}\n")
-            return 2
+        policy = load_checkpoint_policy(args.policy, args.task)
     # Scripted policies do not look at images: render only for videos and for learned policies.
     config = SimConfig(image_size=args.image_size, render=args.video is not None or policy is not None,
                        max_steps=args.max_steps)

@@ -31,6 +31,8 @@ from psr_eval.sim.sensors import NoisySensors, SensorNoise
 from psr_eval.sim.tasks import Task, get_task
 from psr_eval.sim.tasks.base import TOOL_DOWN
 
+from openpi_bridge.errors import ConfigError
+
 # IK seed for the initial pose: elbow up, forearm down, tool down (a solution near the work area).
 _IK_SEED = np.array([0.0, -0.7, 1.8, 0.5, 0.0, 0.0])
 # Physics steps (1/600 s each) that settle the closed grip at reset: the finger-pad contacts sink
@@ -51,7 +53,7 @@ class SimConfig:
 
     def __post_init__(self):
         if not 16 <= self.image_size <= 1024:
-            raise ValueError(f"SimConfig.image_size: expected 16..1024 pixels, got {self.image_size}")
+            raise ConfigError(f"SimConfig.image_size: expected 16..1024 pixels, got {self.image_size}")
 
 
 @dataclasses.dataclass(frozen=True)

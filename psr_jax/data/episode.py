@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 from jaxtyping import Bool, Float, UInt8
 
+from openpi_bridge.errors import ExpectedError
 from psr_jax.data.schema import CAMERAS
 
 SENSOR_KEYS: tuple[str, ...] = ("ft", "joint_state", "joint_effort")
@@ -38,7 +39,7 @@ SENSOR_KEYS: tuple[str, ...] = ("ft", "joint_state", "joint_effort")
 FLAG_KEYS: tuple[str, ...] = ("is_first", "is_last", "is_terminal")
 
 
-class EpisodeError(ValueError):
+class EpisodeError(ExpectedError, ValueError):
     """Bad input in an episode; the message names the episode, the step (when one is at fault) and the key."""
 
     def __init__(self, episode: str, key: str, message: str, step: int | None = None):

@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from openpi_bridge.errors import ExpectedError
 from openpi_bridge.norm_stats import NormStats, compute_norm_stats, load_norm_stats, save_norm_stats
 from psr_jax.data.episode import Episode, EpisodeError, EpisodeSpec
 from psr_jax.data.normalization import NORM_KEYS
@@ -50,7 +51,7 @@ TRAIN, HELDOUT = "train", "heldout"
 SPLITS: tuple[str, ...] = (TRAIN, HELDOUT)
 
 
-class DatasetError(ValueError):
+class DatasetError(ExpectedError, ValueError):
     """A dataset directory that cannot be read (missing manifest, unknown split, TensorFlow needed, ...)."""
 
 
@@ -420,13 +421,25 @@ class RLDSDataset:
             if (self.path / "dataset_info.json").is_file():
                 raise DatasetError(f"{self.path} is a tfds dataset without a psr-jax manifest ({MANIFEST}); read it with read_dataset()")
             raise DatasetError(f"{self.path}: not a dataset directory (no {MANIFEST})")
-        self.manifest = json.loads(manifest_file.read_text())
-        if self.manifest.get("format") != "psr-rlds" or self.manifest.get("version") != FORMAT_VERSION:
-            raise DatasetError(f"{manifest_file}: unsupported format {self.manifest.get('format')!r} "
-                               f"version {self.manifest.get('version')!r} (expected 'psr-rlds' {FORMAT_VERSION})")
-        s = self.manifest["spec"]
-        self.spec = EpisodeSpec(cameras=tuple(s["cameras"]), ft_channels=s["ft_channels"], joint_dim=s["joint_dim"],
-                                effort_channels=s["effort_channels"], action_dim=s["action_dim"], image_size=tuple(s["image_size"]))
+        try:
+            self.manifest = json.loads(manifest_file.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise DatasetError(f"{manifest_file}: not valid JSON ({e})") from e
+        if not isinstance(self.manifest, dict) or self.manifest.get("format") != "psr-rlds" \
+                or self.manifest.get("version") != FORMAT_VERSION:
+            got = self.manifest if isinstance(self.manifest, dict) else {}
+            raise DatasetError(f"{manifest_file}: unsupported format {got.get('format')!r} "
+                               f"version {got.get('version')!r} (expected 'psr-rlds' {FORMAT_VERSION})")
+        try:
+            s = self.manifest["spec"]
+            self.spec = EpisodeSpec(cameras=tuple(s["cameras"]), ft_channels=s["ft_channels"], joint_dim=s["joint_dim"],
+                                    effort_channels=s["effort_channels"], action_dim=s["action_dim"],
+                                    image_size=tuple(s["image_size"]))
+        except (KeyError, TypeError) as e:
+            raise DatasetError(f"{manifest_file}: manifest spec lacks {e} (not written by write_dataset?)") from e
+        missing = [k for k in ("file_format", "episodes") if k not in self.manifest]
+        if missing:
+            raise DatasetError(f"{manifest_file}: manifest lacks {missing} (not written by write_dataset?)")
         if self.manifest["file_format"] != "array_record":
             raise DatasetError(f"{self.path} is stored as {self.manifest['file_format']}, which has no random access; "
                                "read it with read_dataset() (needs TensorFlow) or rewrite it as array_record")
