@@ -13,7 +13,10 @@ openpi stores them, plus three new ones.
 Paper Sec. III-D: Stage 1 optimizes only the PSR encoder and the training-only prediction decoder;
 Stage 2 fine-tunes everything except the decoder, which is not even part of the served policy.
 Frozen leaves get no gradient and no optimizer state (contract 4): `split` hands the optimizer only the
-trainable subtree.
+trainable subtree. `frozen_used` narrows the frozen subtree to what the stage's loss reads, so that a step
+is handed (and a device holds) only that: Stage 1 reads pi0.5's SigLIP alone (pi0.5 supplies the image
+tokens, Sec. III-D), not its 2.9 B-parameter language model and action expert; Stage 2 reads nothing
+frozen (the decoder is not part of the policy).
 """
 
 from __future__ import annotations
@@ -65,6 +68,24 @@ def split(params: Mapping[str, Any], stage: Stage) -> tuple[dict[str, Any], dict
     trainable = {k: v for k, v in params.items() if is_trainable(k, stage)}
     frozen = {k: v for k, v in params.items() if not is_trainable(k, stage)}
     return trainable, frozen
+
+
+# (top-level key, second-level key) subtrees of the frozen part that each stage's loss reads.
+FROZEN_READS: Mapping[str, tuple[tuple[str, str], ...]] = {
+    "stage1": (("PaliGemma", "img"),),  # SigLIP: `PSRVLA.stage1_loss` calls only `Pi05.embed_images`
+    "stage2": (),
+}
+
+
+def frozen_used(frozen: Mapping[str, Any], stage: Stage) -> dict[str, Any]:
+    """The part of `frozen` (from `split`) that `stage`'s loss reads; a missing subtree is an error naming it."""
+    _check_stage(stage)
+    out: dict[str, dict[str, Any]] = {}
+    for top, sub in FROZEN_READS[stage]:
+        if top not in frozen or sub not in frozen[top]:
+            raise KeyError(f"{stage} reads frozen {top}/{sub}, which the frozen tree lacks (has {sorted(frozen)})")
+        out.setdefault(top, {})[sub] = frozen[top][sub]
+    return out
 
 
 def merge(trainable: Mapping[str, Any], frozen: Mapping[str, Any]) -> dict[str, Any]:

@@ -392,7 +392,8 @@ class PSRVLA:
         validate_inputs(self.config, obs, sensors)
         c = self.config.psr
         check_targets(targets, obs.batch_size, c.horizon, c.ft_channels, c.effort_channels, c.action_dim)
-        frozen_pi05 = jax.lax.stop_gradient({k: params[k] for k in partition.PI05_KEYS})
+        # pi0.5 parameters present (all of them, or only SigLIP: `partition.frozen_used(frozen, "stage1")`).
+        frozen_pi05 = jax.lax.stop_gradient({k: params[k] for k in partition.PI05_KEYS if k in params})
         obs = preprocess_observation(obs, self.config.pi05)
         tokens, masks = self.pi05.embed_images(frozen_pi05, obs)
         encoded = self.encode(params, jax.lax.stop_gradient(tokens), masks, sensors)

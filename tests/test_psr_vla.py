@@ -103,13 +103,21 @@ def test_stage1_gradients_never_reach_pi05(small):
     model, params, obs, sensors, targets, _ = small
     trainable, frozen = partition.split(params, "stage1")
 
+    used = partition.frozen_used(frozen, "stage1")  # SigLIP only: what Stage 1 reads
+    assert set(used) == {"PaliGemma"} and set(used["PaliGemma"]) == {"img"}
+
     @jax.jit
-    def both_grads(params, trainable, frozen):
+    def both_grads(params, trainable, frozen, used):
         full = jax.grad(lambda p: model.stage1_loss(p, obs, sensors, targets)[0])(params)
         split = jax.grad(lambda t: model.stage1_loss(partition.merge(t, frozen), obs, sensors, targets)[0])(trainable)
-        return full, split
+        narrow = jax.value_and_grad(lambda t: model.stage1_loss(partition.merge(t, used), obs, sensors, targets)[0])
+        return full, split, narrow(trainable), model.stage1_loss(params, obs, sensors, targets)[0]
 
-    grads, split_grads = both_grads(params, trainable, frozen)
+    grads, split_grads, (narrow_loss, narrow_grads), loss = both_grads(params, trainable, frozen, used)
+    assert float(narrow_loss) == float(loss)
+    for a, b in zip(jax.tree.leaves(split_grads), jax.tree.leaves(narrow_grads), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert partition.frozen_used(partition.split(params, "stage2")[1], "stage2") == {}
     for key in partition.PI05_KEYS:
         for leaf in jax.tree.leaves(grads[key]):
             assert not np.any(np.asarray(leaf)), f"pi0.5 leaf under {key} got a Stage-1 gradient"
