@@ -137,7 +137,7 @@ def check_batch_divisible(batch_size: int, mesh: Mesh) -> None:
 def constrain_batch(x: jax.Array) -> jax.Array:
     """Activation constraint: keep the leading axis split over the data axes inside a jitted step.
 
-    Only meaningful under a mesh context (`jax.sharding.use_mesh` / `with mesh:`); a no-op without one.
+    Only meaningful under a mesh context (`jax.set_mesh(mesh)` / `with mesh:`); a no-op without one.
     """
     mesh = jax.sharding.get_abstract_mesh()
     if mesh.empty or not set(DATA_AXES) <= set(mesh.axis_names):

@@ -1,0 +1,344 @@
+"""Per-device memory of the paper's Stage-1 and Stage-2 train steps, from abstract shapes only.
+
+    python bench/memory.py --preset paper --devices 8 --out FILE [--batch 32] [--frozen-dtype bfloat16]
+                           [--compute-dtype bfloat16] [--frozen used|all] [--remat | --no-remat]
+                           [--stages stage1,stage2]
+
+Each stage's whole train step (loss, gradient w.r.t. the stage's trainable subtree only, AdamW update with
+optimizer state for the trainable leaves only; `train_step` below) is lowered and compiled for a simulated
+D-device mesh (`XLA_FLAGS=--xla_force_host_platform_device_count=D`, set here before jax is imported) from
+`jax.ShapeDtypeStruct`s with shardings: nothing is allocated, so the paper's 4.6 B-parameter model compiles
+on a laptop. Mesh, parameter / optimizer-state / batch placement: `psr_jax.sharding` (the project's one rule;
+all devices on fsdp unless --mesh). The state is donated, so XLA reuses its buffers for the new state.
+
+Reported per device, from the compiled step's `memory_analysis()`:
+    bytes_per_device = argument + output + temp - alias
+(arguments = trainable parameters + optimizer state + frozen parameters + batch; outputs = the new state +
+metrics; alias = outputs written into donated argument buffers). Keys `stage1_bytes_per_device` and
+`stage2_bytes_per_device` (ints), with the breakdown under `stage1` / `stage2`.
+
+What each stage holds (paper Sec. III-D; `psr_jax.partition`):
+    Stage 1  trainable PSR encoder + decoder (float32 masters, Adam moments); frozen pi0.5 in --frozen-dtype,
+             `--frozen used` (default) passes only what Stage 1 reads (SigLIP, `partition.frozen_used`),
+             `--frozen all` the whole pi0.5 (the naive split, for the "before" numbers).
+    Stage 2  trainable pi0.5 + encoder + injection (float32 masters, Adam moments); the decoder is not loaded.
+
+Goals (issue 8): Stage 2 on D = 8 within 20 GiB per device, Stage 1 on D = 1 within 36 GiB. The printed
+table marks each. Compile times are printed before/after each compile (tens of seconds at `paper` size);
+check `uptime` first: they are not benchmarks.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+
+def _early_devices(argv: list[str]) -> int:
+    """--devices D (before argparse, so XLA_FLAGS is set before jax's first import)."""
+    for i, a in enumerate(argv):
+        if a == "--devices" and i + 1 < len(argv):
+            return int(argv[i + 1])
+        if a.startswith("--devices="):
+            return int(a.split("=", 1)[1])
+    return 1
+
+
+if __name__ == "__main__":
+    if "jax" in sys.modules:
+        raise SystemExit("bench/memory.py: run it as a script (it sets XLA_FLAGS before jax is imported)")
+    _flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "xla_force_host_platform_device_count" not in f]
+    _flags.append(f"--xla_force_host_platform_device_count={_early_devices(sys.argv[1:])}")
+    os.environ["XLA_FLAGS"] = " ".join(_flags)
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import pathlib  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Callable, Mapping  # noqa: E402
+from typing import Any  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import optax  # noqa: E402
+from flax import struct  # noqa: E402
+
+from psr_jax import partition  # noqa: E402
+from psr_jax import sharding as sh  # noqa: E402
+from psr_jax.data.schema import ACTION_KEYS, CAMERAS, HISTORY_KEYS, TARGET_KEYS  # noqa: E402
+from psr_jax.psr_vla import PSRVLA, PSRVLAConfig, vla_preset  # noqa: E402
+
+GiB = 2**30
+GOALS_GIB: Mapping[tuple[str, int], float] = {("stage2", 8): 20.0, ("stage1", 1): 36.0}
+PAPER_BATCH = 32  # paper Sec. IV-A
+Params = dict[str, Any]
+
+
+# ------------------------------------------------------------------------------------------------------------
+# The step composition. psr_train.step (branch `train`) defines the same three names with the same meaning
+# (make_loss_fns, TrainState, train step with explicit shardings and a donated state); at merge, this block
+# can be replaced by those.
+
+
+def make_loss_fns(model: PSRVLA) -> dict[str, Callable]:
+    """{"stage1": Eq. 2 with pi0.5 frozen, "stage2": flow matching through the injected expert}, each
+    `(params, rng, batch) -> (loss, metrics)` on a batch of schema keys (as `psr train` calls them)."""
+    from psr_train.policy import model_inputs, training_targets
+
+    def stage1(params, rng, batch):
+        del rng
+        obs, sensors = model_inputs(batch)
+        return model.stage1_loss(params, obs, sensors, training_targets(batch))
+
+    def stage2(params, rng, batch):
+        obs, sensors = model_inputs(batch)
+        loss = jnp.mean(model.stage2_loss(params, rng, obs, sensors, batch["actions"]))
+        return loss, {"flow_mse": loss}
+
+    return {"stage1": stage1, "stage2": stage2}
+
+
+@struct.dataclass
+class TrainState:
+    step: jax.Array  # int32[]
+    trainable: Params
+    opt_state: optax.OptState
+    rng: jax.Array  # uint32 key data; step n uses fold_in(key, n)
+
+
+def train_step(loss_fn: Callable, optimizer: optax.GradientTransformation) -> Callable:
+    """`step(state, frozen, batch) -> (state, metrics)`: grads w.r.t. `state.trainable` only (frozen is an
+    argument, never differentiated), AdamW update of the trainable leaves (their optimizer state only)."""
+
+    def step(state: TrainState, frozen: Params, batch: Mapping[str, Any]):
+        batch = jax.tree.map(sh.constrain_batch, batch)
+        rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
+
+        def loss_of(trainable):
+            return loss_fn(partition.merge(trainable, frozen), rng, batch)
+
+        (loss, metrics), grads = jax.value_and_grad(loss_of, has_aux=True)(state.trainable)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.trainable)
+        trainable = optax.apply_updates(state.trainable, updates)
+        out = {**metrics, "loss": loss, "grad_norm": optax.tree.norm(grads)}
+        return state.replace(step=state.step + 1, trainable=trainable, opt_state=opt_state), out
+
+    return step
+
+
+def paper_optimizer() -> optax.GradientTransformation:
+    """The paper's recipe (AdamW, 5k warmup to 2e-5, cosine to 2e-6, clip 1.0): psr_train.loop.OptimizerConfig."""
+    from psr_train.loop import OptimizerConfig
+
+    return OptimizerConfig().make()
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Abstract inputs
+
+
+def abstract_batch(config: PSRVLAConfig, batch_size: int, stage: str) -> dict[str, Any]:
+    """The loader's batch (psr_jax/data/schema.py keys, as model_inputs / training_targets read them) as
+    ShapeDtypeStructs: images already float32[-1, 1] at the model's resolution, prompts tokenized."""
+    p, c, b = config.pi05, config.psr, batch_size
+    f32, i32, bool_ = jnp.float32, jnp.int32, jnp.bool_
+    h, k, a, L = c.history, p.action_horizon, p.action_dim, p.max_token_len
+    hw = tuple(p.image_resolution)
+    s = jax.ShapeDtypeStruct
+    shapes: dict[str, Any] = {
+        "images": {cam: s((b, *hw, 3), f32) for cam in p.image_keys},
+        "image_masks": {cam: s((b,), bool_) for cam in p.image_keys},
+        "state": s((b, a), f32),
+        "tokenized_prompt": s((b, L), i32),
+        "tokenized_prompt_mask": s((b, L), bool_),
+        "ft_history": s((b, h, c.ft_channels), f32),
+        "joint_state_history": s((b, h, a), f32),
+        "joint_effort_history": s((b, h, c.effort_channels), f32),
+        "history_mask": s((b, h), bool_),
+        "joint_mask": s((b, a), bool_),
+    }
+    if stage == "stage1":
+        shapes.update({
+            "future_ft": s((b, c.horizon, c.ft_channels), f32),
+            "future_effort": s((b, c.horizon, c.effort_channels), f32),
+            "future_mask": s((b, c.horizon), bool_),
+            "displacement": s((b, a), f32),
+            "displacement_mask": s((b, a), bool_),
+        })
+    else:
+        shapes.update({"actions": s((b, k, a), f32), "action_mask": s((b, a), bool_), "action_pad_mask": s((b, k), bool_)})
+    assert set(HISTORY_KEYS) <= set(shapes) and set(p.image_keys) <= set(CAMERAS)
+    assert set(TARGET_KEYS if stage == "stage1" else ACTION_KEYS) <= set(shapes)
+    return shapes
+
+
+def _cast(tree: Any, dtype: Any) -> Any:
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x,
+                        tree)
+
+
+def _with_shardings(tree: Any, shardings: Any) -> Any:
+    return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), tree, shardings)
+
+
+def nbytes(tree: Any) -> int:
+    return sum(math.prod(x.shape) * jnp.dtype(x.dtype).itemsize for x in jax.tree.leaves(tree))
+
+
+def count(tree: Any) -> int:
+    return sum(math.prod(x.shape) for x in jax.tree.leaves(tree))
+
+
+def stage_trees(model: PSRVLA, stage: str, *, frozen_dtype: Any, frozen: str) -> tuple[Params, Params]:
+    """(trainable, frozen) abstract subtrees: float32 trainable masters; the frozen part in `frozen_dtype`,
+    narrowed to what the stage reads unless `frozen == "all"` (Stage 2 never holds the decoder)."""
+    params = model.abstract_params()
+    trainable, rest = partition.split(params, stage)
+    if stage == "stage2" or frozen == "used":
+        rest = partition.frozen_used(rest, stage)
+    else:
+        rest = {k: v for k, v in rest.items() if k in partition.PI05_KEYS}  # pi0.5 whole; no injection
+    return _cast(trainable, jnp.float32), _cast(rest, frozen_dtype)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Lower, compile, measure
+
+
+def memory_of(compiled: Any) -> dict[str, int]:
+    """Per-device bytes of a compiled program: argument + output + temp - alias, and the parts."""
+    m = compiled.memory_analysis()
+    mem = {k: int(getattr(m, f"{k}_size_in_bytes")) for k in ("argument", "output", "temp", "alias", "generated_code")}
+    return {"bytes_per_device": mem["argument"] + mem["output"] + mem["temp"] - mem["alias"], **mem}
+
+
+def step_memory(model: PSRVLA, stage: str, mesh: jax.sharding.Mesh, *, batch_size: int, frozen_dtype: Any,
+                frozen: str, min_size: int = sh.DEFAULT_MIN_SIZE, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Lower + compile `stage`'s train step on `mesh` from abstract shapes; memory_analysis() per device."""
+    sh.check_batch_divisible(batch_size, mesh)
+    optimizer = paper_optimizer()
+    trainable, frozen_tree = stage_trees(model, stage, frozen_dtype=frozen_dtype, frozen=frozen)
+    rng = jax.ShapeDtypeStruct(jax.random.key_data(jax.random.key(0)).shape, jnp.uint32)
+    state = jax.eval_shape(lambda t, r: TrainState(step=jnp.zeros((), jnp.int32), trainable=t,
+                                                   opt_state=optimizer.init(t), rng=r), trainable, rng)
+    batch = abstract_batch(model.config, batch_size, stage)
+    state_sh = sh.param_shardings(state, mesh, min_size)
+    frozen_sh = sh.param_shardings(frozen_tree, mesh, min_size)
+    batch_sh = sh.batch_shardings(batch, mesh)
+    step = jax.jit(train_step(make_loss_fns(model)[stage], optimizer),
+                   in_shardings=(state_sh, frozen_sh, batch_sh), out_shardings=(state_sh, sh.replicated(mesh)),
+                   donate_argnums=(0,))
+    args = (_with_shardings(state, state_sh), _with_shardings(frozen_tree, frozen_sh), _with_shardings(batch, batch_sh))
+    d = mesh.devices.size
+    log(f"lowering the {stage} step ({count(trainable) / 1e9:.3f} B trainable, {count(frozen_tree) / 1e9:.3f} B frozen "
+        f"parameters, batch {batch_size}) on {d} device(s) ...")
+    t0 = time.perf_counter()
+    with jax.set_mesh(mesh):
+        lowered = step.lower(*args)
+    t1 = time.perf_counter()
+    log(f"  lowered in {t1 - t0:.1f} s; compiling the {stage} step (tens of seconds at paper size) ...")
+    compiled = lowered.compile()
+    t2 = time.perf_counter()
+    log(f"  compiled in {t2 - t1:.1f} s")
+    mem = memory_of(compiled)
+    per_device = mem.pop("bytes_per_device")
+    opt_leaves = [x for x in jax.tree.leaves(state.opt_state) if jnp.issubdtype(x.dtype, jnp.floating)]
+    return {
+        "bytes_per_device": per_device,
+        "gib_per_device": per_device / GiB,
+        **{f"{k}_bytes": v for k, v in mem.items()},
+        "trainable_params": count(trainable),
+        "frozen_params": count(frozen_tree),
+        "frozen_top_keys": sorted(frozen_tree),
+        "trainable_bytes": nbytes(trainable),
+        "optimizer_state_bytes": nbytes(state.opt_state),
+        "optimizer_state_is_two_moments": sum(math.prod(x.shape) for x in opt_leaves) == 2 * count(trainable),
+        "frozen_bytes": nbytes(frozen_tree),
+        "batch_bytes": nbytes(batch),
+        "lower_s": t1 - t0,
+        "compile_s": t2 - t1,
+    }
+
+
+def _load() -> list[float]:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return []
+
+
+def run(preset: str, devices: int, *, batch_size: int = PAPER_BATCH, frozen_dtype: str = "bfloat16",
+        compute_dtype: str = "bfloat16", frozen: str = "used", remat: bool = True, mesh_spec: str | None = None,
+        stages: tuple[str, ...] = ("stage1", "stage2"), log: Callable[[str], None] = print) -> dict[str, Any]:
+    if len(jax.devices()) != devices:
+        raise sh.MeshSpecError(f"--devices {devices}: jax sees {len(jax.devices())} devices (XLA_FLAGS must be set "
+                               "before jax is imported: run bench/memory.py as a script)")
+    config = vla_preset(preset)
+    config = config.replace(pi05=config.pi05.replace(dtype=compute_dtype), psr=config.psr.replace(dtype=compute_dtype))
+    model = PSRVLA(config, remat=remat)
+    mesh = sh.make_mesh(mesh_spec)
+    out: dict[str, Any] = {
+        "preset": preset, "devices": devices, "mesh": dict(mesh.shape), "batch_size": batch_size,
+        "frozen_dtype": frozen_dtype, "compute_dtype": compute_dtype, "frozen": frozen, "remat": remat,
+        "platform": jax.devices()[0].platform, "load_before": _load(),
+    }
+    for stage in stages:
+        r = step_memory(model, stage, mesh, batch_size=batch_size, frozen_dtype=jnp.dtype(frozen_dtype), frozen=frozen,
+                        log=log)
+        goal = GOALS_GIB.get((stage, devices))
+        r["goal_gib"] = goal
+        r["meets_goal"] = None if goal is None else r["bytes_per_device"] <= goal * GiB
+        out[stage] = r
+        out[f"{stage}_bytes_per_device"] = r["bytes_per_device"]
+    out["load_after"] = _load()
+    return out
+
+
+def format_table(res: Mapping[str, Any]) -> str:
+    lines = [f"preset {res['preset']}, {res['devices']} device(s) (mesh {res['mesh']}), batch {res['batch_size']}, "
+             f"frozen {res['frozen']} in {res['frozen_dtype']}, compute {res['compute_dtype']}, remat {res['remat']}",
+             f"{'stage':<7} {'GiB/dev':>8} {'args':>7} {'out':>7} {'temp':>7} {'alias':>7} {'compile s':>9}  goal"]
+    for stage in ("stage1", "stage2"):
+        if stage not in res:
+            continue
+        r = res[stage]
+        goal = "-" if r["goal_gib"] is None else f"{r['goal_gib']:.0f} GiB: {'met' if r['meets_goal'] else 'MISSED'}"
+        lines.append(f"{stage:<7} {r['gib_per_device']:8.2f} " + " ".join(
+            f"{r[f'{k}_bytes'] / GiB:7.2f}" for k in ("argument", "output", "temp", "alias")) +
+            f" {r['compile_s']:9.1f}  {goal}")
+    lines.append(f"load average before {res['load_before']}, after {res['load_after']}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="bench/memory.py", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--preset", default="paper", help="PSR-VLA preset (psr_jax.psr_vla: paper, mid, dummy)")
+    ap.add_argument("--devices", type=int, default=1, help="simulated CPU devices D (XLA_FLAGS is set from it)")
+    ap.add_argument("--mesh", default=None, help="batch=B,fsdp=F (default: all devices on fsdp)")
+    ap.add_argument("--batch", type=int, default=PAPER_BATCH, help=f"global batch (paper: {PAPER_BATCH})")
+    ap.add_argument("--frozen-dtype", default="bfloat16", choices=("bfloat16", "float32"))
+    ap.add_argument("--compute-dtype", default="bfloat16", choices=("bfloat16", "float32"))
+    ap.add_argument("--frozen", default="used", choices=("used", "all"),
+                    help="Stage 1's frozen pi0.5: only what it reads (SigLIP) or all of it")
+    ap.add_argument("--remat", action=argparse.BooleanOptionalAction, default=True,
+                    help="recompute pi0.5's layers in the backward pass (openpi's nothing_saveable)")
+    ap.add_argument("--stages", default="stage1,stage2")
+    ap.add_argument("--out", default=None, help="JSON file for the result")
+    args = ap.parse_args(argv)
+    stages = tuple(s.strip() for s in args.stages.split(",") if s.strip())
+    res = run(args.preset, args.devices, batch_size=args.batch, frozen_dtype=args.frozen_dtype,
+              compute_dtype=args.compute_dtype, frozen=args.frozen, remat=args.remat, mesh_spec=args.mesh,
+              stages=stages, log=lambda s: print(s, file=sys.stderr, flush=True))
+    print(format_table(res))
+    if args.out:
+        path = pathlib.Path(args.out)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(res, indent=2, default=lambda x: np.asarray(x).tolist()) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
