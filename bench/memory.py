@@ -13,8 +13,9 @@ all devices on fsdp unless --mesh). The state is donated, so XLA reuses its buff
 
 Reported per device, from the compiled step's `memory_analysis()`:
     bytes_per_device = argument + output + temp - alias
-(arguments = trainable parameters + optimizer state + frozen parameters + batch; outputs = the new state +
-metrics; alias = outputs written into donated argument buffers). Keys `stage1_bytes_per_device` and
+(arguments = trainable parameters + optimizer state + frozen parameters + batch, unused ones included:
+`keep_unused=True`, since a training program holds whatever it passes; outputs = the new state + metrics;
+alias = outputs written into donated argument buffers). Keys `stage1_bytes_per_device` and
 `stage2_bytes_per_device` (ints), with the breakdown under `stage1` / `stage2`.
 
 What each stage holds (paper Sec. III-D; `psr_jax.partition`):
@@ -230,7 +231,7 @@ def step_memory(model: PSRVLA, stage: str, mesh: jax.sharding.Mesh, *, batch_siz
     batch_sh = sh.batch_shardings(batch, mesh)
     step = jax.jit(train_step(make_loss_fns(model)[stage], optimizer),
                    in_shardings=(state_sh, frozen_sh, batch_sh), out_shardings=(state_sh, sh.replicated(mesh)),
-                   donate_argnums=(0,))
+                   donate_argnums=(0,), keep_unused=True)  # a frozen leaf the step ignores still sits on the device
     args = (_with_shardings(state, state_sh), _with_shardings(frozen_tree, frozen_sh), _with_shardings(batch, batch_sh))
     d = mesh.devices.size
     log(f"lowering the {stage} step ({count(trainable) / 1e9:.3f} B trainable, {count(frozen_tree) / 1e9:.3f} B frozen "
