@@ -20,6 +20,7 @@ import math
 import pathlib
 import re
 import sys
+import zipfile
 from collections.abc import Mapping
 from typing import Any
 
@@ -29,6 +30,7 @@ import numpy as np
 
 from openpi_bridge.checkpoint import flatten_params, load_params
 from openpi_bridge.config import Pi05Config
+from openpi_bridge.errors import ExpectedError
 from openpi_bridge.observation import Observation, preprocess_observation
 from openpi_bridge.pi05 import Pi05
 
@@ -39,6 +41,7 @@ GRAD_PREFIX = "grads_loss_explicit_mean/"
 BF16_PREFIX = "bf16params/"
 _DEFAULT_LOSS_KEY = 7
 _DEFAULT_NUM_STEPS = 10
+PARITY_HELP = "recompute an openpi pi0.5 fixture's outputs and compare (fails above 1e-5 relative, grads 1e-4)"
 
 # Reference outputs of the float32 checkpoint that `_outputs` recomputes (gradients come on top).
 OUTPUT_NAMES: tuple[str, ...] = (
@@ -154,6 +157,10 @@ def compare(name: str, ours: Any, ref: np.ndarray, tolerance: float, *, group_sc
 # Fixture reading
 
 
+class FixtureError(ExpectedError, ValueError):
+    """A directory that is not a readable openpi fixture (unparsable meta.json or reference.npz, missing inputs)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class Fixture:
     root: pathlib.Path
@@ -174,7 +181,7 @@ class Fixture:
         ref, cfg = self.reference, self.config
         missing = [k for k in (f"obs/images/{c}" for c in cfg.image_keys) if k not in ref]
         if missing:
-            raise ValueError(f"{self.root}/reference.npz lacks inputs {missing}")
+            raise FixtureError(f"{self.root}/reference.npz lacks inputs {missing}")
         masks = {c: ref[f"obs/image_masks/{c}"] for c in cfg.image_keys if f"obs/image_masks/{c}" in ref}
         prompt = ref["obs/tokenized_prompt"] if "obs/tokenized_prompt" in ref else None
         prompt_mask = ref["obs/tokenized_prompt_mask"] if "obs/tokenized_prompt_mask" in ref else None
@@ -198,10 +205,16 @@ def load_fixture(fixture_dir: str | pathlib.Path) -> Fixture:
     for part in ("meta.json", "reference.npz", "params"):
         if not (root / part).exists():
             raise FileNotFoundError(f"{root}: not an openpi fixture directory (no {part})")
-    meta = json.loads((root / "meta.json").read_text())
+    try:
+        meta = json.loads((root / "meta.json").read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise FixtureError(f"{root / 'meta.json'}: not valid JSON ({e})") from e
     config = Pi05Config.from_fixture_meta(meta)
-    with np.load(root / "reference.npz") as npz:
-        reference = {k: npz[k] for k in npz.files}
+    try:
+        with np.load(root / "reference.npz") as npz:
+            reference = {k: npz[k] for k in npz.files}
+    except (OSError, ValueError, zipfile.BadZipFile) as e:  # np.load: not a zip / pickled / truncated
+        raise FixtureError(f"{root / 'reference.npz'}: not a readable .npz ({e})") from e
     return Fixture(root=root, meta=meta, config=config, reference=reference)
 
 
@@ -267,7 +280,7 @@ def run_parity(fixture_dir: str | pathlib.Path) -> ParityReport:
     obs = fx.observation()
     for name in ("x_t", "time", "noise", "actions", "loss_explicit/noise"):
         if name not in ref:
-            raise ValueError(f"{fx.root}/reference.npz lacks input {name!r}")
+            raise FixtureError(f"{fx.root}/reference.npz lacks input {name!r}")
     inputs = (obs, ref["x_t"], ref["time"], ref["noise"], ref["actions"], ref["loss_explicit/noise"])
     key = jax.random.key(fx.loss_key)
 
@@ -309,36 +322,34 @@ def run_parity(fixture_dir: str | pathlib.Path) -> ParityReport:
 # CLI
 
 
-def _main(args: argparse.Namespace) -> int:
-    if args.model == "psr_vla":
-        # PSR-VLA's identity-at-init check lives with PSR (this package knows nothing of it).
-        from psr_jax.vla_parity import run_vla_parity
+def write_report(report: Any, json_path: str | None) -> int:
+    """Print a report's table, write its JSON to `json_path` (if given); 0 if it passed, else 1.
 
-        report = run_vla_parity(args.fixture_dir)
-    else:
-        report = run_parity(args.fixture_dir)
+    Any report with `format_table()`, `to_json()` and `passed` (this module's `ParityReport`, or a model
+    built on pi0.5 that checks itself against the same fixture)."""
     print(report.format_table())
-    if args.json:
-        path = pathlib.Path(args.json)
+    if json_path:
+        path = pathlib.Path(json_path)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(report.to_json(), indent=1) + "\n")
     return 0 if report.passed else 1
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
-        "parity",
-        help="recompute an openpi pi0.5 fixture's outputs and compare (fails above 1e-5 relative, grads 1e-4)",
-        description=__doc__.split("\n\n")[0],
-    )
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The fixture directory and `--json FILE`, shared with commands that check other models on a fixture."""
     parser.add_argument("fixture_dir", help="fixture directory with meta.json, params/, params_bf16/, reference.npz")
-    parser.add_argument(
-        "--model",
-        choices=("pi05", "psr_vla"),
-        default="pi05",
-        help="pi05: every pi0.5 output; psr_vla: a fresh PSR-VLA on these weights equals pi0.5, and moves when its injections do",
-    )
     parser.add_argument("--json", metavar="FILE", help="also write {outputs: {name: {max_abs, max_rel}}, worst_rel, passed}")
+
+
+def _main(args: argparse.Namespace) -> int:
+    return write_report(run_parity(args.fixture_dir), args.json)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """pi0.5 only. `psr parity` itself (which adds `--model psr_vla`) is registered by `psr_jax.parity_cli`:
+    this package sits below psr_jax and knows nothing of it."""
+    parser = subparsers.add_parser("parity", help=PARITY_HELP, description=__doc__.split("\n\n")[0])
+    add_arguments(parser)
     parser.set_defaults(func=_main)
 
 
