@@ -11,7 +11,9 @@ For evaluation over many batches, sum `prediction_sse`'s (sum, count) pairs and 
 (averaging per-batch MSEs would weight batches with fewer valid elements too much).
 
 Persistence baseline (paper Sec. V): repeat the last observed F/T and effort frame over the horizon and
-predict zero displacement; the last observed frame is the last frame with `history_mask` True.
+predict zero displacement; the last observed frame is the last frame with `history_mask` True. The
+displacement target is quantile-normalized with its own stats, so "zero displacement" is normalize(0)
+per joint (the window's `displacement_zero`), not a literal 0.
 
 Einsum legend: b batch, p horizon steps, c channels, a action dims (no einsums; shapes in annotations).
 """
@@ -116,17 +118,20 @@ def last_observed(values: Float[ArrayLike, "b h c"], history_mask: Bool[ArrayLik
 
 
 def persistence_baseline(
-    ft_history: jax.Array, joint_effort_history: jax.Array, history_mask: jax.Array, p: int, A: int
+    ft_history: jax.Array, joint_effort_history: jax.Array, history_mask: jax.Array, p: int,
+    displacement_zero: Float[ArrayLike, "b a"],
 ) -> Predictions:
-    """Repeat the last observed F/T and effort over p steps; zero terminal displacement of width A."""
+    """Repeat the last observed F/T and effort over p steps; zero terminal displacement, i.e. the
+    normalized zero `displacement_zero` [b, A] (the batch key of that name)."""
     b, h, _ = ft_history.shape
     check_array("history_mask", history_mask, {"B": b, "h": h}, "bool")
     check_array("joint_effort_history", joint_effort_history, {"B": b, "h": h, "C_eff": None}, "float")
+    check_array("displacement_zero", displacement_zero, {"B": b, "A": None}, "float")
     history_mask = jnp.asarray(history_mask)
     ft = last_observed(jnp.asarray(ft_history, jnp.float32), history_mask)
     eff = last_observed(jnp.asarray(joint_effort_history, jnp.float32), history_mask)
     return Predictions(
         future_ft=jnp.broadcast_to(ft[:, None], (b, p, ft.shape[-1])),
         future_effort=jnp.broadcast_to(eff[:, None], (b, p, eff.shape[-1])),
-        displacement=jnp.zeros((b, A), jnp.float32),
+        displacement=jnp.asarray(displacement_zero, jnp.float32),
     )

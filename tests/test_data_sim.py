@@ -69,8 +69,11 @@ def test_paper_windows_by_hand(sim_data):
             np.testing.assert_array_equal(w["actions"][0, :14], q("actions", ep.action[t]))
             if t + 30 <= n - 1:
                 np.testing.assert_array_equal(w["future_effort"][29, :14], q("joint_effort", ep.joint_effort[t + 30]))
-                want = q("state", ep.joint_state[t + 30]) - q("state", ep.joint_state[t])
-                np.testing.assert_allclose(w["displacement"][:14], want, atol=1e-6)
+                # The raw displacement with the dataset's own displacement stats for p = 30 (written
+                # by write_dataset from the training split).
+                want = q("displacement_p30", ep.joint_state[t + 30] - ep.joint_state[t])
+                np.testing.assert_allclose(w["displacement"][:14], want, atol=1e-5)
+                np.testing.assert_allclose(w["displacement_zero"][:14], q("displacement_p30", np.zeros(14)), atol=1e-6)
             assert w["images"]["base_0_rgb"].shape == (48, 48, 3)
 
 

@@ -112,6 +112,7 @@ def served(tmp_path_factory):
     fields = {"ft": episode.ft, "joint_state": episode.joint_state, "joint_effort": episode.joint_effort,
               "action": episode.action}
     normalizer = TaskNormalizer({TASK: {NORM_KEYS[f]: compute_norm_stats(x, key=f) for f, x in fields.items()}})
+    normalizer = normalizer.with_displacement_stats([episode], 4)  # p = the small pi0.5's action horizon
     sentences = demo.prompt_sentences([episode], normalizer)
     tok_path = demo.train_tokenizer(sentences, tmp_path_factory.mktemp("tok") / "spm", 512)
     base = tiny_config_for(_small_pi05(vocab=512))
@@ -193,6 +194,23 @@ def test_policy_rejects_a_mismatched_window_config(served):
 
 
 # ------------------------------------------------------------------------------------------ demo pieces
+
+
+def test_stage1_eval_persistence_predicts_the_normalized_zero_displacement(served):
+    """The baseline's "zero displacement" is normalize(0) with the displacement stats, not a literal 0."""
+    from psr_jax.data.loader import stack_windows
+
+    ep, cfg = served["episode"], served["window_config"]
+    windows = [make_window(ep, t, served["normalizer"], cfg, tokenizer=served["tokenizer"].tokenize) for t in (3, 20)]
+    batch = stack_windows(windows)
+    zero = served["normalizer"].displacement_zero(TASK, cfg.prediction_horizon)
+    assert np.abs(zero).max() > 0.1  # quantile normalization does not map 0 to 0 here
+    np.testing.assert_allclose(batch["displacement_zero"][:, :zero.shape[0]], np.broadcast_to(zero, (2, zero.shape[0])))
+    _, sse_persistence, count = jax.device_get(demo.make_stage1_eval(served["model"])(served["params"], batch)["displacement"])
+    mask = batch["displacement_mask"]
+    want = np.sum(np.where(mask, batch["displacement"] - batch["displacement_zero"], 0.0) ** 2)
+    assert count == mask.sum() > 0
+    np.testing.assert_allclose(sse_persistence, want, rtol=1e-5)
 
 
 def test_action_errors_by_hand():

@@ -57,6 +57,18 @@ def test_windows_and_batches(dataset):
             np.testing.assert_array_equal(batch["images"]["base_0_rgb"][r], want["images"]["base_0_rgb"])
 
 
+def test_displacement_stats_for_the_loaders_horizon_come_from_the_training_split(dataset):
+    """The dataset stores no stats for p = 4 (too short for its default p = 30): the loader computes them
+    from the TRAIN split, whichever split it reads."""
+    assert "displacement_p4" not in dataset.norm_stats("plug_insertion")
+    with _loader(dataset, prefetch=0) as loader:
+        got = loader.normalizer.displacement_stats("plug_insertion", 4)
+    train = [dataset.episode("train", i) for i, e in enumerate(dataset.entries("train")) if e["task"] == "plug_insertion"]
+    d = np.concatenate([e.joint_state[4:].astype(np.float64) - e.joint_state[:-4] for e in train])
+    np.testing.assert_allclose(got.q01, np.quantile(d, 0.01, axis=0), atol=1e-12)
+    np.testing.assert_allclose(got.q99, np.quantile(d, 0.99, axis=0), atol=1e-12)
+
+
 def test_epochs_are_seeded_permutations(dataset):
     with _loader(dataset, with_images=False) as loader:
         seen = [loader.batch_indices(0, b) for b in range(loader.batches_per_epoch)]

@@ -31,17 +31,19 @@ def _constructed():
 
 def test_persistence_baseline_equals_hand_computed_errors():
     ft_history, effort_history, history_mask, targets = _constructed()
-    pred = losses.persistence_baseline(ft_history, effort_history, history_mask, 2, 3)
+    # "Zero displacement" in the normalized target space: normalize(0) per joint, here -0.5 and 0.5.
+    zero = np.array([[-0.5, 0.5, 0.0], [-0.5, 0.5, 0.0]], np.float32)
+    pred = losses.persistence_baseline(ft_history, effort_history, history_mask, 2, zero)
     np.testing.assert_array_equal(np.asarray(pred.future_ft[0]), [[1.0, 2.0], [1.0, 2.0]])
     np.testing.assert_array_equal(np.asarray(pred.future_ft[1]), [[2.0, 0.0], [2.0, 0.0]])
-    np.testing.assert_array_equal(np.asarray(pred.displacement), np.zeros((2, 3)))
+    np.testing.assert_array_equal(np.asarray(pred.displacement), zero)
     mse = losses.prediction_mse(pred, targets)
     # F/T squared errors: ex0 (1,0),(2,2) -> 1+0+4+4 = 9; ex1 step 0 (0,1) -> 1; 6 valid elements
     np.testing.assert_allclose(float(mse["ft"]), 10.0 / 6.0, rtol=1e-6)
     # effort: ex0 last 3 -> (0, 2) -> 0+4; ex1 last -1 -> (1) -> 1; 3 valid elements
     np.testing.assert_allclose(float(mse["effort"]), 5.0 / 3.0, rtol=1e-6)
-    # displacement: zero vs (1, -2) -> (1 + 4) / 2
-    np.testing.assert_allclose(float(mse["displacement"]), 2.5, rtol=1e-6)
+    # displacement: (-0.5, 0.5) vs (1, -2) -> (1.5^2 + 2.5^2) / 2
+    np.testing.assert_allclose(float(mse["displacement"]), (2.25 + 6.25) / 2, rtol=1e-6)
     sse = losses.prediction_sse(pred, targets)
     assert [float(x) for x in sse["ft"]] == [10.0, 6.0]
 
@@ -72,7 +74,7 @@ def test_masked_targets_may_be_nan():
     targets = {k: np.array(v) for k, v in targets.items()}
     targets["future_ft"][1, 1] = np.nan
     targets["displacement"][1] = np.nan
-    pred = losses.persistence_baseline(ft_history, effort_history, history_mask, 2, 3)
+    pred = losses.persistence_baseline(ft_history, effort_history, history_mask, 2, np.zeros((2, 3), np.float32))
     np.testing.assert_allclose(float(losses.prediction_mse(pred, targets)["ft"]), 10.0 / 6.0, rtol=1e-6)
 
 
@@ -82,7 +84,7 @@ def test_no_valid_element_gives_zero():
 
 def test_missing_or_misshapen_targets_are_named():
     ft_history, effort_history, history_mask, targets = _constructed()
-    pred = losses.persistence_baseline(ft_history, effort_history, history_mask, 2, 3)
+    pred = losses.persistence_baseline(ft_history, effort_history, history_mask, 2, np.zeros((2, 3), np.float32))
     with pytest.raises(ValueError, match="missing key 'future_mask'"):
         losses.prediction_mse(pred, {k: v for k, v in targets.items() if k != "future_mask"})
     bad = dict(targets, displacement_mask=np.ones((2, 4), bool))

@@ -91,6 +91,22 @@ def test_norm_stats_training_split_only(written):
     assert sorted(body["norm_stats"]["ft"]) == ["mean", "q01", "q99", "std"]
 
 
+def test_displacement_stats_per_horizon_from_the_training_split(tmp_path):
+    """Paper: q01/q99 of s_{t+p} - s_t over the task's training windows, under the extra key
+    `displacement_p{p}`; horizons whose windows the episodes are too short for are not written."""
+    eps = _episodes()
+    out = write_dataset(tmp_path / "ds", iter(eps), name="synthetic", heldout_fraction=0.2, displacement_horizons=(3, 40))
+    for task in TASKS:
+        stats = load_norm_stats(out / "norm_stats" / task)
+        assert sorted(stats) == ["actions", "displacement_p3", "ft", "joint_effort", "state"]
+        train = [e for e in eps if e.task == task and e.seed % 10 != 2]
+        d = np.concatenate([e.joint_state[3:].astype(np.float64) - e.joint_state[:-3] for e in train])
+        np.testing.assert_allclose(stats["displacement_p3"].q01, np.quantile(d, 0.01, axis=0), atol=1e-12)
+        np.testing.assert_allclose(stats["displacement_p3"].q99, np.quantile(d, 0.99, axis=0), atol=1e-12)
+    body = json.loads((out / "norm_stats" / "plug_insertion" / "norm_stats.json").read_text())
+    assert sorted(body["norm_stats"]["displacement_p3"]) == ["mean", "q01", "q99", "std"]  # openpi's layout
+
+
 def test_heldout_seeds_override_and_no_heldout(tmp_path):
     eps = _episodes()
     write_dataset(tmp_path / "a", eps, name="x", heldout_seeds=[0, 13])

@@ -133,7 +133,7 @@ def test_tiny_psr_beats_persistence_on_damped_springs():
     model = {k: float(v) for k, v in evaluate(params, eval_inputs, eval_targets).items()}
     base_pred = losses.persistence_baseline(
         eval_inputs["ft_history"], eval_inputs["joint_effort_history"], eval_inputs["history_mask"],
-        cfg.horizon, cfg.action_dim,
+        cfg.horizon, np.zeros_like(eval_targets["displacement"]),  # raw displacement here: zero is 0
     )  # fmt: skip
     base = {k: float(v) for k, v in losses.prediction_mse(base_pred, eval_targets).items()}
     print(f"\nfirst loss {first_loss:.4f} -> last {float(metrics['loss']):.4f} in {elapsed:.1f}s ({STEPS - 1} steps after the first); "

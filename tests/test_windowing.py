@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -23,18 +25,39 @@ T, SEED, J = 10, 2, 7
 CFG = get_window_config("tiny")  # h = 3, k = 4, p = 4, A = 10, 24 x 24 images
 
 
+def _curve(t: np.ndarray) -> np.ndarray:
+    # Added to the synthetic joint state so that s_{t+p} - s_t varies with t and across joints.
+    return 0.01 * np.square(t)[..., None] * (1.0 + 0.5 * np.arange(J))
+
+
+def _curved(ep):
+    return dataclasses.replace(ep, joint_state=(ep.joint_state + _curve(np.arange(ep.num_steps))).astype(np.float32))
+
+
 def _raw(field: str, t: int) -> np.ndarray:
-    """The synthetic episode's values at step t, from its closed form (psr_jax/data/synthetic.py)."""
+    """The test episode's values at step t, from its closed form (psr_jax/data/synthetic.py, + `_curve`)."""
     c = np.arange(12 if field == "ft" else J)
     slope, offset = {"ft": (0.01, 0.1), "joint_state": (0.02, -0.3), "joint_effort": (-0.03, 0.2), "action": (0.04, 0.5)}[field]
-    return np.float32(SEED + slope * t + offset * c).astype(np.float64)
+    x = np.float32(SEED + slope * t + offset * c)
+    if field == "joint_state":
+        x = np.float32(x + _curve(np.asarray(t)))
+    return x.astype(np.float64)
+
+
+def _disp_stats(*episodes, p: int) -> NormStats:
+    # Paper: q01/q99 of the raw s_{t+p} - s_t over the training windows with t+p inside the episode.
+    d = np.concatenate([ep.joint_state[p:].astype(np.float64) - ep.joint_state[:-p] for ep in episodes])
+    q01, q99 = np.quantile(d, [0.01, 0.99], axis=0)
+    return NormStats(mean=d.mean(0), std=d.std(0), q01=q01, q99=q99)
 
 
 @pytest.fixture(scope="module")
 def setup():
-    ep = synthetic_episode("plug_insertion", SEED, T)
-    other = synthetic_episode("plug_insertion", 5, 12)
+    ep = _curved(synthetic_episode("plug_insertion", SEED, T))
+    other = _curved(synthetic_episode("plug_insertion", 5, 12))
     stats = {key: compute_norm_stats(np.concatenate([getattr(ep, f), getattr(other, f)]), key=key) for f, key in NORM_KEYS.items()}
+    stats["displacement_p4"] = _disp_stats(ep, other, p=4)
+    stats["displacement_p6"] = _disp_stats(ep, other, p=6)
     return ep, TaskNormalizer({"plug_insertion": stats}), stats
 
 
@@ -83,11 +106,15 @@ def test_window_by_hand(setup, t, pad):
         ok = src <= 9
         np.testing.assert_allclose(w["future_ft"][i], _qn(_raw("ft", src), st["ft"]) if ok else np.zeros(12), atol=2e-6)
         np.testing.assert_allclose(w["future_effort"][i], _qn(_raw("joint_effort", src), st["joint_effort"]) if ok else np.zeros(7), atol=2e-6)
-    # Displacement s_{t+4} - s_t in normalized space; masked entirely when t + 4 > 9.
-    end = t + 4 if t + 4 <= 9 else (9 if pad == "edge" else t)
-    want = _pad(_qn(_raw("joint_state", end), st["state"]) - _qn(_raw("joint_state", t), st["state"]))
-    np.testing.assert_allclose(w["displacement"], want, atol=4e-6)
+    # Displacement: raw s_{t+4} - s_t normalized with its own q01/q99 (not a difference of normalized
+    # states); masked entirely when t + 4 > 9, where "zero" padding writes 0.
+    end = t + 4 if t + 4 <= 9 else 9
+    want = _pad(_qn(_raw("joint_state", end) - _raw("joint_state", t), st["displacement_p4"]))
+    if pad == "zero" and t + 4 > 9:
+        want = np.zeros(10)
+    np.testing.assert_allclose(w["displacement"], want, atol=2e-5)
     np.testing.assert_array_equal(w["displacement_mask"], np.array([True] * 7 + [False] * 3) & (t + 4 <= 9))
+    np.testing.assert_allclose(w["displacement_zero"], _pad(_qn(np.zeros(J), st["displacement_p4"])), atol=2e-6)
     for key, shape in {"ft_history": (3, 12), "joint_state_history": (3, 10), "actions": (4, 10), "future_ft": (4, 12),
                        "future_effort": (4, 7), "displacement": (10,), "state": (10,)}.items():
         assert w[key].shape == shape and w[key].dtype == np.float32, key
@@ -141,9 +168,28 @@ def test_mismatched_norm_stats(setup):
         prepare_episode(ep, TaskNormalizer({"plug_insertion": missing}), CFG)
 
 
+def test_displacement_stats_belong_to_the_horizon(setup):
+    """The target's stats are those of its own p; a normalizer without them refuses (never another p's)."""
+    ep, norm, stats = setup
+    cfg6 = CFG.replace(prediction_horizon=6)
+    w = sensor_window(prepare_episode(ep, norm, cfg6), 1, cfg6)
+    want = _pad(_qn(_raw("joint_state", 7) - _raw("joint_state", 1), stats["displacement_p6"]))
+    np.testing.assert_allclose(w["displacement"], want, atol=2e-5)
+    only4 = TaskNormalizer({"plug_insertion": {k: v for k, v in stats.items() if k != "displacement_p6"}})
+    with pytest.raises(EpisodeError, match=r"key 'norm_stats/plug_insertion/displacement_p6': no displacement stats "
+                                           r"for prediction horizon p=6 \(have \['displacement_p4'\]\)"):
+        prepare_episode(ep, only4, cfg6)
+    # Computing them from the (training) episodes gives exactly the stats of the paper's definition.
+    other = _curved(synthetic_episode("plug_insertion", 5, 12))
+    computed = only4.with_displacement_stats([ep, other], 6).stats["plug_insertion"]["displacement_p6"]
+    assert computed.allclose(stats["displacement_p6"], atol=1e-6)
+    assert only4.with_displacement_stats([ep], 4) is only4  # present for p = 4: kept
+
+
 def test_too_many_joints_for_the_model():
     ep = synthetic_episode("t", 0, 8, joint_dim=12)
     stats = {key: compute_norm_stats(getattr(ep, f), key=key) for f, key in NORM_KEYS.items()}
+    stats["displacement_p4"] = compute_norm_stats(ep.joint_state[4:] - ep.joint_state[:-4], key="d")
     with pytest.raises(EpisodeError, match=r"key 'steps/observation/joint_state': 12 channels do not fit the model's action_dim 10"):
         prepare_episode(ep, TaskNormalizer({"t": stats}), CFG)
 

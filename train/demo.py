@@ -285,7 +285,7 @@ def make_stage1_eval(model: Any) -> Callable:
         targets = training_targets(batch)
         _, metrics = model.stage1_loss(params, obs, sensors, targets)
         base = persistence_baseline(batch["ft_history"], batch["joint_effort_history"], batch["history_mask"],
-                                    c.horizon, c.action_dim)
+                                    c.horizon, targets["displacement_zero"])
         # Same masks for both, so the baseline's counts are the model's: its SSE is MSE x count.
         return {k: (metrics[f"mse/{k}"] * n, sse, n) for k, (sse, n) in prediction_sse(base, targets).items()}
 

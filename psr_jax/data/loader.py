@@ -94,6 +94,11 @@ class WindowLoader:
 
         self.dataset, self.window_config, self.config = dataset, window_config, config
         self.normalizer = normalizer or TaskNormalizer({t: dataset.norm_stats(t) for t in dataset.tasks})
+        p = window_config.prediction_horizon
+        if not all(self.normalizer.has_displacement_stats(t, p) for t in dataset.tasks if t in self.normalizer.stats):
+            # The dataset stores displacement stats for its own horizons; other p: from the TRAIN split
+            # (whichever split this loader reads), as the stored ones were.
+            self.normalizer = self.normalizer.with_displacement_stats(dataset.episodes(TRAIN), p)
         self._tokenizer = tokenizer
         self.process_index = jax.process_index() if process_index is None else process_index
         self.process_count = jax.process_count() if process_count is None else process_count

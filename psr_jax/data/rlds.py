@@ -6,7 +6,8 @@ Layout of a dataset written by `write_dataset(out_dir, ...)` (a tfds "builder di
     out_dir/<name>-train.array_record-XXXXX-of-YYYYY     training episodes, in arrival order
     out_dir/<name>-heldout.array_record-...              held-out episodes (absent if there are none)
     out_dir/psr_dataset.json                             the manifest: the split of every episode, the spec
-    out_dir/norm_stats/<task>/norm_stats.json            openpi layout; training split of that task only
+    out_dir/norm_stats/<task>/norm_stats.json            openpi layout; training split of that task only,
+                                                         plus `displacement_p{p}` per `displacement_horizons`
 
 Each record is one RLDS episode (`episode.py` lists the keys): `steps` is a `tfds.features.Dataset` of
 per-step dicts, images are uint8 `Tensor` features (zlib-compressed bytes; `tfds.features.Image` cannot
@@ -41,7 +42,7 @@ import numpy as np
 
 from openpi_bridge.norm_stats import NormStats, compute_norm_stats, load_norm_stats, save_norm_stats
 from psr_jax.data.episode import Episode, EpisodeError, EpisodeSpec
-from psr_jax.data.normalization import NORM_KEYS
+from psr_jax.data.normalization import NORM_KEYS, compute_displacement_stats, displacement_key
 
 MANIFEST = "psr_dataset.json"
 NORM_STATS_DIR = "norm_stats"
@@ -131,6 +132,7 @@ class _Stream:
         self._heldout_files: list[pathlib.Path] = []
         self.entries: list[dict[str, Any]] = []  # manifest rows, in arrival order
         self.train_values: dict[str, dict[str, list[np.ndarray]]] = {}  # task -> stats key -> arrays
+        self.train_states: dict[str, list[np.ndarray]] = {}  # task -> joint states (displacement stats)
         self._per_task: dict[str, int] = {}
         self._n_split = {TRAIN: 0, HELDOUT: 0}
 
@@ -179,6 +181,7 @@ class _Stream:
             values = self.train_values.setdefault(ep.task, {k: [] for k in NORM_KEYS.values()})
             for field, key in NORM_KEYS.items():
                 values[key].append(getattr(ep, field))
+            self.train_states.setdefault(ep.task, []).append(np.asarray(ep.joint_state))
             yield self._n_split[TRAIN] - 1, _record(ep)
         if not self._n_split[TRAIN]:
             raise ValueError(f"write_dataset: every one of the {len(self.entries)} episodes is held out; "
@@ -284,6 +287,7 @@ def write_dataset(
     image_encoding: str = "zlib",
     file_format: str = "array_record",
     overwrite: bool = False,
+    displacement_horizons: Collection[int] = (30,),
 ) -> pathlib.Path:
     """Writes `episodes` (Episodes or their RLDS dicts, any iterable, consumed once) as an RLDS dataset.
 
@@ -295,6 +299,9 @@ def write_dataset(
       spec: what every episode must agree on; by default the first episode's shapes (and 12 F/T channels).
       image_encoding: "zlib" (default), "bytes" or "none" (tfds Tensor encodings).
       file_format: "array_record" (default, no TensorFlow needed) or "tfrecord" (needs TensorFlow).
+      displacement_horizons: prediction horizons p whose terminal-displacement stats are stored (key
+        `displacement_p{p}`; default the paper's p = 30; skipped where episodes are too short for 2
+        windows); a loader with a p not stored computes its own from the training split.
     Returns:
       The dataset directory. Norm stats per task (training split) are in `out_dir/norm_stats/<task>/`.
     """
@@ -325,6 +332,9 @@ def write_dataset(
         stats_paths = {}
         for task, values in sorted(stream.train_values.items()):
             stats = {key: compute_norm_stats(np.concatenate(v), key=f"{task}/{key}") for key, v in values.items()}
+            for p in displacement_horizons:
+                if sum(max(len(x) - p, 0) for x in stream.train_states[task]) >= 2:  # else: absent, see above
+                    stats[displacement_key(p)] = compute_displacement_stats(stream.train_states[task], p, task=task)
             rel = pathlib.Path(NORM_STATS_DIR) / task
             save_norm_stats(built / rel, stats)
             stats_paths[task] = str(rel / "norm_stats.json")

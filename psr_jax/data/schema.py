@@ -25,8 +25,10 @@ Targets:
     future_ft               float32[p, C_ft]    F/T at t+1..t+p
     future_effort           float32[p, C_eff]   effort at t+1..t+p
     future_mask             bool[p]             True where t+1+i is inside the episode
-    displacement            float32[A]          s_{t+p} - s_t in normalized space, padded to A
+    displacement            float32[A]          s_{t+p} - s_t, normalized with the task's displacement stats
+                                                for p (key displacement_p{p}), padded to A
     displacement_mask       bool[A]             joint_mask, and False everywhere if t+p is past the end
+    displacement_zero       float32[A]          normalize(0): zero displacement in that space (persistence)
 """
 
 from __future__ import annotations
@@ -41,5 +43,6 @@ TARGET_KEYS: tuple[str, ...] = (
     "future_mask",
     "displacement",
     "displacement_mask",
+    "displacement_zero",
 )
 ACTION_KEYS: tuple[str, ...] = ("actions", "action_mask", "action_pad_mask")

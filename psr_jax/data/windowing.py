@@ -6,7 +6,9 @@ action dimension, J = the robot's joint count and A_raw its action dimension, th
     history    frames t-h+1 .. t        ft / joint state / joint effort; `history_mask` = index >= 0
     actions    steps  t .. t+k-1        `action_pad_mask` = index <= T-1
     future     steps  t+1 .. t+p        F/T and effort targets; `future_mask` = index <= T-1
-    displacement  s_{t+p} - s_t         (normalized joint state); `displacement_mask` all False if t+p > T-1
+    displacement  s_{t+p} - s_t         raw joint units, normalized with the task's displacement stats
+                                        for p (`normalization.py`); `displacement_mask` all False if t+p > T-1
+    displacement_zero  normalize(0)     the zero displacement in that space (the persistence baseline)
     state      s_t                      the current normalized joint state (pi0.5 reads it via the prompt)
 
 Edges are never filled silently: every padded time step is False in its mask. What the padded slots hold
@@ -118,6 +120,10 @@ class EpisodeStreams:
     actions: Float[np.ndarray, "t a"]  # padded A_raw -> A with zeros
     joint_mask: Bool[np.ndarray, " a"]
     action_mask: Bool[np.ndarray, " a"]
+    # Per step t: normalized s_{min(t+p, T-1)} - s_t padded to A, and normalize(0) padded to A. None when
+    # only histories are needed (a served policy), then windows carry no displacement keys.
+    displacement: Float[np.ndarray, "t a"] | None = None
+    displacement_zero: Float[np.ndarray, " a"] | None = None
 
     @property
     def num_steps(self) -> int:
@@ -143,6 +149,14 @@ def prepare_episode(episode: Episode, normalizer: TaskNormalizer, config: Window
     if config.effort_dim is not None:
         effort = _pad_dim(effort, config.effort_dim, "steps/observation/joint_effort", episode.name, "effort_dim")
     j, a_raw = episode.joint_state.shape[1], episode.action.shape[1]
+    # Terminal displacement from the raw joint state (paper: its own per-task q01/q99 for this p).
+    p = config.prediction_horizon
+    end = np.minimum(np.arange(n) + p, n - 1)
+    disp = normalizer.normalize_displacement(episode.task, p, episode.joint_state[end] - episode.joint_state,
+                                             episode=episode.name)
+    if config.pad == "zero":
+        disp = np.where((np.arange(n) + p <= n - 1)[:, None], disp, 0.0).astype(np.float32)
+    zero = normalizer.displacement_zero(episode.task, p)[None]
     return EpisodeStreams(
         name=episode.name,
         task=episode.task,
@@ -153,6 +167,8 @@ def prepare_episode(episode: Episode, normalizer: TaskNormalizer, config: Window
         actions=_pad_dim(norm["action"], a, "steps/action", episode.name, "action_dim"),
         joint_mask=np.arange(a) < j,
         action_mask=np.arange(a) < a_raw,
+        displacement=_pad_dim(disp, a, "steps/observation/joint_state", episode.name, "action_dim"),
+        displacement_zero=_pad_dim(zero, a, "steps/observation/joint_state", episode.name, "action_dim")[0],
     )
 
 
@@ -176,9 +192,7 @@ def sensor_window(streams: EpisodeStreams, t: int, config: WindowConfig) -> Wind
     hist_ok, act_ok, fut_ok = hist >= 0, act <= n - 1, fut <= n - 1
     disp_ok = t + p <= n - 1
     s_t = streams.joint_state[t]
-    # s_{t+p} - s_t (paper: terminal displacement target); past the end it is masked out entirely.
-    s_end = streams.joint_state[min(t + p, n - 1)] if (disp_ok or config.pad == "edge") else s_t
-    return {
+    window = {
         "ft_history": _take(streams.ft, hist, hist_ok, config.pad),
         "joint_state_history": _take(streams.joint_state, hist, hist_ok, config.pad),
         "joint_effort_history": _take(streams.joint_effort, hist, hist_ok, config.pad),
@@ -191,9 +205,13 @@ def sensor_window(streams: EpisodeStreams, t: int, config: WindowConfig) -> Wind
         "future_ft": _take(streams.ft, fut, fut_ok, config.pad),
         "future_effort": _take(streams.joint_effort, fut, fut_ok, config.pad),
         "future_mask": fut_ok,
-        "displacement": (s_end - s_t).astype(np.float32),
-        "displacement_mask": streams.joint_mask & disp_ok,
     }
+    if streams.displacement is not None:
+        # s_{t+p} - s_t (paper: terminal displacement target); past the end it is masked out entirely.
+        window["displacement"] = streams.displacement[t]
+        window["displacement_mask"] = streams.joint_mask & disp_ok
+        window["displacement_zero"] = streams.displacement_zero
+    return window
 
 
 def image_window(frames: Mapping[str, UInt8[np.ndarray, "h w 3"]], config: WindowConfig) -> Window:
