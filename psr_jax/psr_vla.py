@@ -121,8 +121,30 @@ def vla_preset(name: str) -> PSRVLAConfig:
     return PRESETS[name]()
 
 
+def levels_for_expert_depth(expert_depth: int, levels: int = 6) -> dict[str, int]:
+    """Our rule for an action expert shallower than the PSR hierarchy: fewer PSR levels.
+
+    Every alignment but `output_level` needs one expert layer per level, so the encoder gets
+    L = min(levels, depth) levels, the same for every alignment (ablations then compare one encoder).
+    The layers are dropped keeping the paper's order (modality-independent, fusion, refinement) and at
+    least one fusion layer, the paper's core: fusion = clip(L - 2, 1, 3); of the rest, one refinement
+    layer once two remain, the others modality-independent. Depth 1: (0, 1, 0); 2: (1, 1, 0);
+    3: (1, 1, 1); 4: (1, 2, 1) (openpi's `dummy` expert); 5: (1, 3, 1); >= 6: the paper's (2, 3, 1).
+    """
+    if expert_depth < 1:
+        raise ValueError(f"action-expert depth must be >= 1, got {expert_depth}")
+    n = min(levels, expert_depth)
+    if n >= 6:
+        return {"num_modality_layers": n - 4, "num_fusion_layers": 3, "num_refinement_layers": 1}
+    fusion = min(3, max(1, n - 2))
+    rest = n - fusion
+    refinement = 1 if rest >= 2 else 0
+    return {"num_modality_layers": rest - refinement, "num_fusion_layers": fusion, "num_refinement_layers": refinement}
+
+
 def tiny_config_for(pi05: Pi05Config, **injection: Any) -> PSRVLAConfig:
-    """The `tiny` PSR preset fitted to a given (e.g. fixture-built) pi0.5 config."""
+    """The `tiny` PSR preset fitted to a given (e.g. fixture-built) pi0.5 config; an action expert with
+    fewer than 6 layers gets fewer PSR levels (`levels_for_expert_depth`), for every alignment."""
     psr = get_config(
         "tiny",
         horizon=pi05.action_horizon,
@@ -130,6 +152,7 @@ def tiny_config_for(pi05: Pi05Config, **injection: Any) -> PSRVLAConfig:
         num_cameras=len(pi05.image_keys),
         image_token_width=pi05.paligemma.width,
         image_tokens_per_camera=pi05.num_image_tokens,
+        **levels_for_expert_depth(pi05.action_expert.depth),
     )
     return PSRVLAConfig(pi05=pi05, psr=psr, injection=InjectionConfig(**{"num_heads": 2, "head_dim": 16, **injection}))
 

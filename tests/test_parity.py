@@ -93,7 +93,7 @@ def test_not_a_fixture_directory(tmp_path):
 # Its reference values are this model's own outputs, so this checks the plumbing, not openpi parity.
 
 
-def _write_fixture(root: pathlib.Path, perturb: str | None = None) -> None:
+def _write_fixture(root: pathlib.Path, perturb: str | None = None, depth: int = 2) -> None:
     import jax
     import jax.numpy as jnp
 
@@ -102,8 +102,8 @@ def _write_fixture(root: pathlib.Path, perturb: str | None = None) -> None:
     from openpi_bridge.observation import Observation
     from openpi_bridge.pi05 import Pi05
 
-    pg = {"width": 32, "depth": 2, "mlp_dim": 40, "num_heads": 2, "num_kv_heads": 2, "head_dim": 8}
-    ae = {"width": 16, "depth": 2, "mlp_dim": 24, "num_heads": 2, "num_kv_heads": 2, "head_dim": 8}
+    pg = {"width": 32, "depth": depth, "mlp_dim": 40, "num_heads": 2, "num_kv_heads": 2, "head_dim": 8}
+    ae = {"width": 16, "depth": depth, "mlp_dim": 24, "num_heads": 2, "num_kv_heads": 2, "head_dim": 8}
     sig = {"width": 16, "depth": 1, "mlp_dim": 32, "num_heads": 2, "patch_size": [14, 14]}
     cfg = Pi05Config(paligemma=GemmaConfig(**pg), action_expert=GemmaConfig(**ae), siglip=SiglipConfig(**sig),
                      action_dim=8, action_horizon=4, max_token_len=6, vocab_size=50, dtype="float32",
@@ -169,3 +169,63 @@ def test_off_output_fails_the_run(tmp_path, capsys):
     assert cli.main(["parity", str(tmp_path)]) == 1
     table = capsys.readouterr().out
     assert "sample_actions " in table and "FAIL" in table and "FAILED" in table
+
+
+# --------------------------------------------------------------------------------------------------
+# Shallow action experts (openpi's `dummy` Gemma has 4 layers): PSR-VLA gets min(6, depth) PSR levels.
+
+
+def _pi05_of_depth(depth: int):
+    from openpi_bridge.config import GemmaConfig, Pi05Config, SiglipConfig
+
+    pg = GemmaConfig(width=32, depth=depth, mlp_dim=40, num_heads=2, num_kv_heads=2, head_dim=8)
+    ae = GemmaConfig(width=16, depth=depth, mlp_dim=24, num_heads=2, num_kv_heads=2, head_dim=8)
+    return Pi05Config(paligemma=pg, action_expert=ae, siglip=SiglipConfig(width=16, depth=1, mlp_dim=32, num_heads=2,
+                      patch_size=(14, 14)), action_dim=8, action_horizon=4, max_token_len=6, vocab_size=50,
+                      dtype="float32", image_resolution=(28, 28))
+
+
+# Each depth traces one full PSR-VLA forward with one alignment (all four alignments covered).
+_TRACED = {1: "default", 2: "reversed", 4: "shared_z6", 18: "output_level"}
+
+
+@pytest.mark.parametrize("depth", [1, 2, 4, 18])
+def test_tiny_config_for_every_expert_depth_and_alignment(depth):
+    import jax
+    import jax.numpy as jnp
+
+    from openpi_bridge.observation import Observation
+    from psr_jax.injection import ALIGNMENTS
+    from psr_jax.psr_vla import PSRVLA, levels_for_expert_depth, tiny_config_for
+    from psr_jax.vla_parity import random_sensors
+
+    levels = {1: (0, 1, 0), 2: (1, 1, 0), 4: (1, 2, 1), 18: (2, 3, 1)}[depth]
+    assert tuple(levels_for_expert_depth(depth).values()) == levels
+    for alignment in ALIGNMENTS:
+        model = PSRVLA(tiny_config_for(_pi05_of_depth(depth), alignment=alignment))
+        psr = model.config.psr
+        assert (psr.num_modality_layers, psr.num_fusion_layers, psr.num_refinement_layers) == levels
+        assert psr.num_layers == min(6, depth)
+        sites = model.sites
+        assert all(0 <= layer < depth for layer in sites.layers), sites
+        if alignment != "output_level":
+            assert len(sites.layers) == len(set(sites.layers)) == psr.num_layers
+        psr_params = jax.eval_shape(model.init_psr, jax.random.key(0))
+        assert psr_params["psr_injection"]["eta"].shape == (len(sites.layers),)
+        if alignment == _TRACED[depth]:
+            b, keys = 2, model.config.pi05.image_keys
+            obs = Observation(images={c: jnp.zeros((b, 28, 28, 3)) for c in keys},
+                              image_masks={c: jnp.ones((b,), bool) for c in keys}, state=jnp.zeros((b, 8)),
+                              tokenized_prompt=jnp.zeros((b, 6), jnp.int32), tokenized_prompt_mask=jnp.ones((b, 6), bool))
+            v = jax.eval_shape(lambda p, obs=obs, model=model, b=b: model.velocity(
+                p, obs, random_sensors(model, b), jnp.zeros((b, 4, 8)), jnp.full((b,), 0.5)), model.abstract_params())
+            assert v.shape == (b, 4, 8)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("depth", [1, 2, 4])
+def test_psr_vla_parity_on_shallow_expert_fixtures(tmp_path, depth):
+    """`psr parity FIXTURE --model psr_vla` on a pi0.5 whose action expert has `depth` layers (slow: writing
+    a fixture compiles every pi0.5 output and its gradients; 110-190 s each on 2 loaded cores)."""
+    _write_fixture(tmp_path, depth=depth)
+    assert cli.main(["parity", str(tmp_path), "--model", "psr_vla"]) == 0
