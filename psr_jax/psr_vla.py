@@ -45,6 +45,22 @@ from psr_jax.losses import stage1_loss as prediction_loss
 
 Params = dict[str, Any]
 
+# Training-time randomness (`train=True`), each from its own key derived from the step key `rng`:
+#   image augmentation  jax.random.split(rng, 3)[0], openpi's preprocess key (its compute_loss draws noise
+#                       and time from the other two; Stage 1 draws neither, and uses the same position)
+#   dropout             jax.random.fold_in(rng, DROPOUT_STREAM), for the PSR encoder and decoder where
+#                       PSRConfig.dropout > 0
+# Evaluation (train=False) and sampling draw nothing of either: the same inputs give the same outputs.
+DROPOUT_STREAM = 0x64726F70  # "drop"
+
+
+def augmentation_key(rng: jax.Array) -> jax.Array:
+    return jax.random.split(rng, 3)[0]
+
+
+def dropout_key(rng: jax.Array) -> jax.Array:
+    return jax.random.fold_in(rng, DROPOUT_STREAM)
+
 
 @dataclasses.dataclass(frozen=True)
 class PSRVLAConfig:
@@ -363,11 +379,15 @@ class PSRVLA:
         sensors: SensorHistory,
         *,
         deterministic: bool = True,
+        dropout_rng: jax.Array | None = None,
     ) -> EncoderOutput:
-        """Z = PSR encoder(image tokens of the pi0.5 prefix, sensor history)."""
+        """Z = PSR encoder(image tokens of the pi0.5 prefix, sensor history); `deterministic=False` applies
+        the config's dropout with `dropout_rng`."""
         encoder = self.encoder
+        if not deterministic and dropout_rng is None:
+            raise ValueError("encode(deterministic=False) needs a dropout_rng")
 
-        def psr_encoder(enc_params, tokens, masks, sensors):
+        def psr_encoder(enc_params, tokens, masks, sensors, dropout_rng):
             return encoder.apply(
                 {"params": enc_params},
                 tokens.astype(jnp.float32),
@@ -378,9 +398,10 @@ class PSRVLA:
                 sensors.history_mask,
                 sensors.joint_mask,
                 deterministic=deterministic,
+                rngs=None if dropout_rng is None else {"dropout": dropout_rng},
             )
 
-        return jax.jit(psr_encoder)(params["psr_encoder"], image_tokens, image_masks, sensors)
+        return jax.jit(psr_encoder)(params["psr_encoder"], image_tokens, image_masks, sensors, dropout_rng)
 
     def injection_cache(self, params: Params, encoded: EncoderOutput) -> InjectionCache:
         return self.injection.apply({"params": params["psr_injection"]}, encoded.z, encoded.z_mask, method="precompute")
@@ -393,12 +414,14 @@ class PSRVLA:
 
         return expert_hook
 
-    def hook_factory(self, params: Params, sensors: SensorHistory):
+    def hook_factory(self, params: Params, sensors: SensorHistory, *, dropout_rng: jax.Array | None = None):
         """prefix -> expert hook. Z and the per-site K/V are computed when the factory is called
-        (once per pi0.5 call: once per `sample_actions`, before its flow loop)."""
+        (once per pi0.5 call: once per `sample_actions`, before its flow loop). With `dropout_rng` the
+        encoder runs with the config's dropout (training only)."""
 
         def factory(prefix: Prefix):
-            encoded = self.encode(params, prefix.image_tokens, prefix.image_masks, sensors)
+            encoded = self.encode(params, prefix.image_tokens, prefix.image_masks, sensors,
+                                  deterministic=dropout_rng is None, dropout_rng=dropout_rng)
             return self.hook_from_cache(params, self.injection_cache(params, encoded))
 
         return factory
@@ -406,33 +429,55 @@ class PSRVLA:
     # ---- Stage 1 ----
 
     def stage1_loss(
-        self, params: Params, obs: Observation, sensors: SensorHistory, targets: Mapping[str, jax.Array]
+        self,
+        params: Params,
+        obs: Observation,
+        sensors: SensorHistory,
+        targets: Mapping[str, jax.Array],
+        *,
+        rng: jax.Array | None = None,
+        train: bool = False,
     ) -> tuple[jax.Array, dict[str, jax.Array]]:
-        """Eq. 2 on one batch. pi0.5 is frozen: its parameters enter under stop_gradient, so their
+        """Eq. (1) on one batch. pi0.5 is frozen: its parameters enter under stop_gradient, so their
         gradient is exactly zero; train with `partition.split(params, "stage1")` so they are not even
-        differentiated (and get no optimizer state)."""
+        differentiated (and get no optimizer state). `train=True` (needs the step key `rng`) augments
+        pi0.5's images as openpi does and applies the config's dropout, each from its own key (see
+        DROPOUT_STREAM); `train=False` is deterministic."""
         validate_inputs(self.config, obs, sensors)
+        if train and rng is None:
+            raise ValueError("stage1_loss(train=True) needs the step key rng (image augmentation, dropout)")
         c = self.config.psr
         check_targets(targets, obs.batch_size, c.horizon, c.ft_channels, c.effort_channels, c.action_dim)
         frozen_pi05 = jax.lax.stop_gradient({k: params[k] for k in partition.PI05_KEYS})
-        obs = preprocess_observation(obs, self.config.pi05)
+        obs = preprocess_observation(obs, self.config.pi05, rng=augmentation_key(rng) if train else None, train=train)
         tokens, masks = self.pi05.embed_images(frozen_pi05, obs)
-        encoded = self.encode(params, jax.lax.stop_gradient(tokens), masks, sensors)
-        pred = self.decoder.apply({"params": params["psr_decoder"]}, encoded.z, encoded.z_mask)
+        k_enc, k_dec = jax.random.split(dropout_key(rng)) if train else (None, None)
+        encoded = self.encode(params, jax.lax.stop_gradient(tokens), masks, sensors, deterministic=not train, dropout_rng=k_enc)
+        pred = self.decoder.apply({"params": params["psr_decoder"]}, encoded.z, encoded.z_mask, deterministic=not train,
+                                  rngs=None if k_dec is None else {"dropout": k_dec})
         loss, metrics = prediction_loss(pred, targets, encoded.route_loss, self.config.psr)
         return loss, {**metrics, **{k: v for k, v in encoded.metrics.items() if k != "route_loss"}}
 
     # ---- Stage 2 and inference ----
 
     def stage2_loss(
-        self, params: Params, rng: jax.Array, obs: Observation, sensors: SensorHistory, actions: Float[Array, "B S A"]
+        self,
+        params: Params,
+        rng: jax.Array,
+        obs: Observation,
+        sensors: SensorHistory,
+        actions: Float[Array, "B S A"],
+        *,
+        train: bool = False,
     ) -> Float[Array, "B S"]:
         """pi0.5's flow-matching loss (noise/time drawn from `rng` exactly as openpi does) through the
-        augmented action expert. The prediction decoder is not called."""
+        augmented action expert (Eq. (3)). The prediction decoder is not called. `train=True` is openpi's
+        `compute_loss(train=True)` (images augmented from its preprocess key) plus the PSR encoder's dropout
+        from `dropout_key(rng)` where the config has dropout > 0."""
         validate_inputs(self.config, obs, sensors)
-        return self.pi05.compute_loss(
-            params, rng, obs, actions, hook_factory=self.hook_factory(params, sensors), hook_layers=self.sites.layers
-        )
+        hooks = self.hook_factory(params, sensors, dropout_rng=dropout_key(rng) if train else None)
+        return self.pi05.compute_loss(params, rng, obs, actions, hook_factory=hooks, hook_layers=self.sites.layers,
+                                      train=train)
 
     def velocity(
         self, params: Params, obs: Observation, sensors: SensorHistory, x_t: Float[Array, "B S A"], time: Float[Array, " B"]

@@ -259,13 +259,12 @@ def make_loss_fns(model: Any) -> tuple[Callable, Callable]:
     from psr_train.policy import model_inputs, training_targets
 
     def stage1(params, rng, batch):
-        del rng  # Eq. 2 draws nothing (dropout is off in the tiny preset)
-        obs, sensors = model_inputs(batch)
-        return model.stage1_loss(params, obs, sensors, training_targets(batch))
+        obs, sensors = model_inputs(batch)  # train=True: openpi's image augmentation, the config's dropout
+        return model.stage1_loss(params, obs, sensors, training_targets(batch), rng=rng, train=True)
 
     def stage2(params, rng, batch):
         obs, sensors = model_inputs(batch)
-        loss = jnp.mean(model.stage2_loss(params, rng, obs, sensors, batch["actions"]))
+        loss = jnp.mean(model.stage2_loss(params, rng, obs, sensors, batch["actions"], train=True))
         return loss, {"flow_mse": loss}
 
     return stage1, stage2
