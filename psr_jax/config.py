@@ -61,6 +61,11 @@ class DecoderConfig:
     num_heads: int = 8  # our choice
     head_dim: int = 128  # our choice
     mlp_ratio: int = 4  # our choice: gated-GELU hidden = mlp_ratio * width
+    # Our choice (off by default; the paper's targets are unchanged, only the heads' parameterization):
+    # the F/T and effort heads predict the change from the last observed frame (added back in
+    # `PSRVLA.stage1_loss`, `losses.add_last_observed`) and start at zero, so at init they equal the
+    # persistence baseline; the displacement head predicts the (normalized) displacement as is.
+    residual: bool = False
 
     def __post_init__(self) -> None:
         for name in ("width", "num_layers", "num_heads", "head_dim", "mlp_ratio"):

@@ -85,12 +85,16 @@ class PredictionDecoder(nn.Module):
             q = q + ResidualDropout(cfg.dropout)(y, deterministic)
         q = RMSNorm(cfg.norm_eps, jnp.float32, name="final_norm")(q)
 
-        def head(name: str, features: int, x: jax.Array) -> jax.Array:
+        def head(name: str, features: int, x: jax.Array, zero: bool = False) -> jax.Array:
             # Heads run in float32: they are small and their outputs are the regression targets' scale.
-            return nn.Dense(features, dtype=jnp.float32, param_dtype=jnp.float32, name=name)(x)
+            init = {"kernel_init": nn.initializers.zeros} if zero else {}
+            return nn.Dense(features, dtype=jnp.float32, param_dtype=jnp.float32, name=name, **init)(x)
 
+        # DecoderConfig.residual: the F/T and effort heads emit changes from the last observed frame,
+        # zero at init (the caller adds the frame back: `losses.add_last_observed`).
+        res = dec.residual
         return Predictions(
-            future_ft=head("ft_head", cfg.ft_channels, q[:, :p]),
-            future_effort=head("effort_head", cfg.effort_channels, q[:, p : 2 * p]),
+            future_ft=head("ft_head", cfg.ft_channels, q[:, :p], res),
+            future_effort=head("effort_head", cfg.effort_channels, q[:, p : 2 * p], res),
             displacement=head("displacement_head", 1, q[:, 2 * p :])[..., 0],
         )

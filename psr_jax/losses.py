@@ -135,3 +135,15 @@ def persistence_baseline(
         future_effort=jnp.broadcast_to(eff[:, None], (b, p, eff.shape[-1])),
         displacement=jnp.asarray(displacement_zero, jnp.float32),
     )
+
+
+def add_last_observed(
+    pred: Predictions, ft_history: jax.Array, joint_effort_history: jax.Array, history_mask: jax.Array
+) -> Predictions:
+    """`DecoderConfig.residual`: F/T and effort predictions as changes from the last observed frame, made
+    absolute (the displacement is predicted as is). Zero changes give exactly the persistence baseline."""
+    history_mask = jnp.asarray(history_mask)
+    ft = last_observed(jnp.asarray(ft_history, jnp.float32), history_mask)
+    eff = last_observed(jnp.asarray(joint_effort_history, jnp.float32), history_mask)
+    return Predictions(future_ft=pred.future_ft + ft[:, None], future_effort=pred.future_effort + eff[:, None],
+                       displacement=pred.displacement)

@@ -40,7 +40,7 @@ from psr_jax.config import PSRConfig, get_config
 from psr_jax.decoder import PredictionDecoder
 from psr_jax.encoder import EncoderOutput, PSREncoder
 from psr_jax.injection import InjectionBlocks, InjectionCache, InjectionConfig, injection_sites
-from psr_jax.losses import check_targets
+from psr_jax.losses import add_last_observed, check_targets
 from psr_jax.losses import stage1_loss as prediction_loss
 
 Params = dict[str, Any]
@@ -455,6 +455,8 @@ class PSRVLA:
         encoded = self.encode(params, jax.lax.stop_gradient(tokens), masks, sensors, deterministic=not train, dropout_rng=k_enc)
         pred = self.decoder.apply({"params": params["psr_decoder"]}, encoded.z, encoded.z_mask, deterministic=not train,
                                   rngs=None if k_dec is None else {"dropout": k_dec})
+        if c.decoder.residual:
+            pred = add_last_observed(pred, sensors.ft_history, sensors.joint_effort_history, sensors.history_mask)
         loss, metrics = prediction_loss(pred, targets, encoded.route_loss, self.config.psr)
         return loss, {**metrics, **{k: v for k, v in encoded.metrics.items() if k != "route_loss"}}
 

@@ -79,3 +79,33 @@ def test_wrong_z_shape_names_key():
     z = jnp.zeros((5, B, cfg.num_tokens, cfg.width))
     with pytest.raises(ValueError, match=r"z: expected float\[L=6, B=2, N=16, D=32\], got float32\[5, 2, 16, 32\]"):
         PredictionDecoder(cfg).init(jax.random.key(0), z, jnp.ones((B, cfg.num_tokens), bool))
+
+
+def test_residual_heads_start_at_persistence():
+    """DecoderConfig.residual: F/T and effort heads emit changes from the last observed frame and start at
+    zero, so a fresh decoder plus `add_last_observed` is exactly the persistence baseline; the
+    displacement head is unchanged."""
+    from psr_jax import losses
+
+    base = get_config("tiny")
+    cfg = base.replace(decoder=base.decoder.__class__(**{**base.decoder.__dict__, "residual": True}))
+    dec = PredictionDecoder(cfg)
+    rng = np.random.default_rng(1)
+    z = rng.normal(size=(cfg.num_layers, B, cfg.num_tokens, cfg.width)).astype(np.float32)
+    z_mask = np.ones((B, cfg.num_tokens), bool)
+    params = dec.init(jax.random.key(0), z, z_mask)
+    pred = dec.apply(params, z, z_mask)
+    np.testing.assert_array_equal(np.asarray(pred.future_ft), 0.0)
+    np.testing.assert_array_equal(np.asarray(pred.future_effort), 0.0)
+    assert np.abs(np.asarray(pred.displacement)).max() > 0
+    ft_h = rng.normal(size=(B, cfg.history, cfg.ft_channels)).astype(np.float32)
+    eff_h = rng.normal(size=(B, cfg.history, cfg.effort_channels)).astype(np.float32)
+    mask = np.ones((B, cfg.history), bool)
+    mask[1, -2:] = False  # example 1's last observed frame is h-3
+    full = losses.add_last_observed(pred, ft_h, eff_h, mask)
+    base_pred = losses.persistence_baseline(ft_h, eff_h, mask, cfg.horizon, np.zeros((B, cfg.action_dim), np.float32))
+    np.testing.assert_array_equal(np.asarray(full.future_ft), np.asarray(base_pred.future_ft))
+    np.testing.assert_array_equal(np.asarray(full.future_effort), np.asarray(base_pred.future_effort))
+    np.testing.assert_array_equal(np.asarray(full.displacement), np.asarray(pred.displacement))
+    plain = PredictionDecoder(base).init(jax.random.key(0), z, z_mask)
+    assert np.abs(np.asarray(plain["params"]["ft_head"]["kernel"])).max() > 0  # default: unchanged

@@ -22,7 +22,7 @@ INPUT_KEYS = (
     "image_tokens", "image_masks", "ft_history", "joint_state_history", "joint_effort_history",
     "history_mask", "joint_mask",
 )  # fmt: skip
-_CAPTURED = ("visual_slots", "ft_tokens", "proprio_tokens", "embeddings", "exchange")
+_CAPTURED = ("visual_slots", "ft_tokens", "proprio_tokens", "embeddings", "exchange", *STREAMS)
 
 
 def make_batch(cfg, seed=0):
@@ -124,14 +124,11 @@ def test_shapes_and_dtypes_through_every_stage(which, request):
         assert z.shape == (B, n, d) and z.dtype == dt
         assert bottleneck.shape == (B, cfg.num_bottleneck, d)
         assert sorted(stats) == ["ft", "visual"]
-        exch_z, _ = _inter(inter, f"layer_{i}_fusion", "exchange")
-        np.testing.assert_array_equal(np.asarray(exch_z, np.float32), np.asarray(z, np.float32))
     ref_x, _ = _inter(inter, "layer_6_refinement")
     assert ref_x.shape == (B, n, d)
-    # encoder output
+    # encoder output (the fusion layers' values: test_fusion_exchange_matches_a_numpy_reference)
     assert out.z.shape == (6, B, n, d) and out.z.dtype == dt
     assert out.z_mask.shape == (B, n) and out.z_mask.dtype == jnp.bool_
-    np.testing.assert_array_equal(np.asarray(out.z[5], np.float32), np.asarray(ref_x, np.float32))
     np.testing.assert_array_equal(
         np.asarray(out.z_mask), np.concatenate([np.ones((B, q), bool), inputs["history_mask"], inputs["history_mask"]], 1)
     )
@@ -160,6 +157,66 @@ def test_shapes_and_dtypes_through_every_stage(which, request):
     )  # fmt: skip
     np.testing.assert_allclose(float(loss), float(expected), rtol=1e-6)
     assert float(metrics["mse/ft"]) > 0.1  # random targets vs an untrained model
+
+
+# ------------------------------------------------------------------------------------------------
+# Eq. (2) in plain numpy: the bottleneck update and the gated write-back of one fusion layer.
+
+
+def _np_rms(x, scale, eps):
+    return x / np.sqrt(np.mean(x * x, -1, keepdims=True) + eps) * (1.0 + scale)
+
+
+def _np_attention(p, x_q, x_kv, kv_mask):
+    """Multi-head attention, masked keys weight 0, a query with no valid key gets 0."""
+    q = np.einsum("bsd,dnh->bsnh", x_q, p["q"])
+    k = np.einsum("btk,knh->btnh", x_kv, p["k"])
+    v = np.einsum("btk,knh->btnh", x_kv, p["v"])
+    logits = np.einsum("bsnh,btnh->bnst", q, k) / np.sqrt(q.shape[-1])
+    logits = np.where(kv_mask[:, None, None, :], logits, -np.inf)
+    w = np.exp(logits - logits.max(-1, keepdims=True))
+    w = np.where(kv_mask[:, None, None, :], w, 0.0)
+    w = w / np.maximum(w.sum(-1, keepdims=True), 1e-300) * kv_mask.any(-1)[:, None, None, None]
+    return np.einsum("bsnh,nhd->bsd", np.einsum("bnst,btnh->bsnh", w, v), p["o"])
+
+
+def np_fusion_exchange(p, x, x_mask, b, eps):
+    """b~ = b + CA_{b<-x}(b, x, x);  z = x + sigmoid(eta) CA_{x<-b}(x, b~, b~)  (pre-norm on both sides)."""
+    x_n, b_n = _np_rms(x, p["x_norm"]["scale"], eps), _np_rms(b, p["b_norm"]["scale"], eps)
+    b_tilde = b + _np_attention(p["ca_b_from_x"], b_n, x_n, x_mask)
+    bt_n = _np_rms(b_tilde, p["b_tilde_norm"]["scale"], eps)
+    g = 1.0 / (1.0 + np.exp(-p["gate"]))
+    z = x + g * _np_attention(p["ca_x_from_b"], x_n, bt_n, np.ones(b_tilde.shape[:2], bool))
+    return z, b_tilde
+
+
+def test_fusion_exchange_matches_a_numpy_reference(f32):
+    """Layer 4's exchange on the inputs it really receives in the encoder (its streams after their blocks,
+    layer 3's b~), with non-trivial norm scales and gate, against Eq. (2) in numpy at 1e-5."""
+    from psr_jax.fusion import BottleneckExchange
+
+    cfg, forward, params, inputs, targets = f32
+    out, _, _, _, inter = forward(params, inputs, targets)
+    layer = "layer_4_fusion"
+    x = np.concatenate([np.asarray(_inter(inter, layer, s)[0], np.float64) for s in STREAMS], axis=1)
+    x_mask = np.asarray(out.z_mask)
+    b_in = np.asarray(_inter(inter, "layer_3_fusion", "exchange")[1], np.float64)
+    rng = np.random.default_rng(7)
+    p = jax.tree.map(np.asarray, params["encoder"]["params"][layer]["exchange"])
+    p = {k: ({"scale": rng.normal(0, 0.3, v["scale"].shape).astype(np.float32)} if k.endswith("_norm") else v)
+         for k, v in p.items()}
+    p["gate"] = np.float32(-0.8)  # sigmoid(-0.8) = 0.31; eta + 1 would be 0.2
+    z, b_tilde = BottleneckExchange(cfg).apply({"params": p}, x.astype(np.float32), x_mask, b_in.astype(np.float32), True)
+    p64 = jax.tree.map(lambda a: np.asarray(a, np.float64), p)
+    z_ref, b_ref = np_fusion_exchange(p64, x, x_mask, b_in, cfg.norm_eps)
+    assert np.abs(z_ref - x).max() > 1e-2 and np.abs(b_ref - b_in).max() > 1e-2  # both branches matter
+    np.testing.assert_allclose(np.asarray(b_tilde), b_ref, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(z), z_ref, rtol=1e-5, atol=1e-5)
+    # The encoder's own z_4 / carried bottleneck are this exchange's output at its parameters.
+    p0 = jax.tree.map(lambda a: np.asarray(a, np.float64), params["encoder"]["params"][layer]["exchange"])
+    z0, b0 = np_fusion_exchange(p0, x, x_mask, b_in, cfg.norm_eps)
+    np.testing.assert_allclose(np.asarray(out.z[3]), z0, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(_inter(inter, layer, "exchange")[1]), b0, rtol=1e-5, atol=1e-5)
 
 
 def test_bfloat16_tracks_float32(f32, bf16):

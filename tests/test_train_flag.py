@@ -81,3 +81,22 @@ def test_stage2_train_flag_is_openpis_compute_loss_train(setup):
     # Encoder dropout reaches the loss once the injections are non-zero (they start at zero: identity).
     bumped = perturb_injection(params)
     assert not np.allclose(np.asarray(s2_drop(bumped, K1, True)), np.asarray(s2(bumped, K1, True)))
+
+
+def test_residual_decoder_is_wired_into_stage1(setup):
+    """With DecoderConfig.residual a fresh PSR-VLA's Stage-1 F/T and effort errors are persistence's."""
+    from psr_jax import losses
+
+    model = setup["model"]
+    psr = model.config.psr
+    res = PSRVLA(model.config.replace(psr=psr.replace(decoder=psr.decoder.__class__(
+        **{**psr.decoder.__dict__, "residual": True}))), remat=False)
+    params = {**setup["params"], **res.init_psr(jax.random.key(0))}
+    _, targets = make_inputs(model)[1:3]
+    sensors = setup["sensors"]
+    _, metrics = jax.jit(lambda p: res.stage1_loss(p, setup["obs"], sensors, targets))(params)
+    base = losses.persistence_baseline(sensors.ft_history, sensors.joint_effort_history, sensors.history_mask,
+                                       psr.horizon, np.zeros((2, psr.action_dim), np.float32))
+    want = losses.prediction_mse(base, targets)
+    np.testing.assert_allclose(float(metrics["mse/ft"]), float(want["ft"]), rtol=1e-6)
+    np.testing.assert_allclose(float(metrics["mse/effort"]), float(want["effort"]), rtol=1e-6)
