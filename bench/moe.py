@@ -11,7 +11,7 @@ FLOPs come from XLA's cost analysis of the compiled functions (`jax.jit(f).lower
            with the (zero outside the top-2) gates, i.e. what an einsum-over-all-experts layer costs.
 Ratio = top2 / dense; with capacity factor c the expert matmuls shrink to ~ 2c/4 of dense.
 
-Step times: median wall time of a jitted Stage-1 step (value_and_grad of Eq. 2 through encoder and
+Step times: median wall time of a jitted Stage-1 step (value_and_grad of Eq. (1) through encoder and
 decoder) and of the encoder forward alone, on synthetic inputs, after one warm-up call, for the `tiny`
 and `mid` presets.
 """

@@ -74,7 +74,7 @@ class DecoderConfig:
 
 @dataclasses.dataclass(frozen=True)
 class LossWeights:
-    """(alpha, beta, gamma, delta) of Eq. 2."""
+    """(alpha, beta, gamma, delta) of Eq. (1)."""
 
     alpha: float = 1.0  # paper: future F/T
     beta: float = 1.0  # paper: future joint effort
@@ -105,7 +105,7 @@ class PSRConfig:
     head_dim: int = 128  # our choice
     mlp_ratio: int = 4  # our choice: every FFN / expert is gated GELU with hidden = mlp_ratio * width
     num_visual_slots: int = 64  # our choice: learned queries compressing 3 x 256 image tokens
-    num_bottleneck: int = 8  # our choice: bottleneck tokens b_i of Eq. 3
+    num_bottleneck: int = 8  # our choice: bottleneck tokens b_i of Eq. (2)
     # Our choice: one F/T token per history frame and one proprio token (joint state + effort) per
     # history frame, so a masked frame masks exactly its two tokens.
     sensor_frames_per_token: int = 1

@@ -3,11 +3,11 @@
     tokens      visual slots v (q)  |  F/T tokens f (h)  |  proprio tokens p (h)     (+ temporal/modality emb.)
     layers 1-2  modality-independent: one StreamBlock per stream, each attends only within itself
     layers 3-5  fusion: one StreamBlock per stream (visual & F/T FFN = Top-2-of-4 MoE, proprio dense),
-                then the bottleneck exchange of Eq. 3 over x = [v; f; p]
+                then the bottleneck exchange of Eq. (2) over x = [v; f; p]
     layer 6     refinement: one StreamBlock over all N tokens together (dense FFN)
 
 z_i is the full token set after layer i, in the order [visual slots; F/T tokens; proprio tokens], so
-every z_i is [B, N, D] with N = num_visual_slots + 2 h. Bottleneck tokens are not part of z (Eq. 3 defines
+every z_i is [B, N, D] with N = num_visual_slots + 2 h. Bottleneck tokens are not part of z (Eq. (2) defines
 z_i on the modality tokens; the bottleneck is a workspace): the first fusion layer starts from a learned
 bottleneck, each later fusion layer from the previous one's b~ (see `fusion.py`).
 
@@ -108,7 +108,7 @@ class ModalityLayer(nn.Module):
 
 
 class FusionLayer(nn.Module):
-    """Layers 3-5: per-stream blocks (MoE in visual/F/T), then the bottleneck exchange (Eq. 3)."""
+    """Layers 3-5: per-stream blocks (MoE in visual/F/T), then the bottleneck exchange (Eq. (2))."""
 
     config: PSRConfig
 

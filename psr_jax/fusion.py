@@ -1,4 +1,4 @@
-"""The bottleneck exchange of the fusion layers (paper Eq. 3, after Nagrani et al.'s attention bottlenecks).
+"""The bottleneck exchange of the fusion layers (paper Eq. (2), after Nagrani et al.'s attention bottlenecks).
 
     b~_i = b_i + CA_{b<-x}(b_i, x_i, x_i)           bottleneck queries gather from all modality tokens
     z_i  = x_i + g_i * CA_{x<-b}(x_i, b~_i, b~_i)   modality tokens read the gathered context back
@@ -11,7 +11,7 @@ frames before the episode start) are masked keys of CA_{b<-x}, so they cannot re
 How bottleneck tokens are carried (our choice, documented in `encoder.py` too): the first fusion layer
 starts from a learned [n_b, d] parameter broadcast over the batch; every later fusion layer starts from
 the previous layer's b~ (the bottleneck is a workspace that accumulates across the fusion depths, as in
-MBT). Bottleneck tokens are *not* part of z: Eq. 3 defines z_i on the modality tokens only, so every
+MBT). Bottleneck tokens are *not* part of z: Eq. (2) defines z_i on the modality tokens only, so every
 z_i has the same N tokens (slots + F/T + proprio) in the same order.
 
 Einsum legend: none (composition only).

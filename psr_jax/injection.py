@@ -1,4 +1,4 @@
-"""Multi-depth gated cross-attention from the PSR hierarchy into the action expert (paper Eq. 4).
+"""Multi-depth gated cross-attention from the PSR hierarchy into the action expert (paper Eq. (3)).
 
 After action-expert layer d_j:  q_j = Norm(h~),  h <- h~ + sigma(eta_j) * CA_j(q_j, z_j, z_j),
 applied to the action-expert tokens only. The output projection of every CA_j starts at zero, so a fresh
@@ -150,7 +150,7 @@ class InjectionBlocks(nn.Module):
         return InjectionCache(k=k, v=v, mask=mask)
 
     def apply_site(self, j: int, h: Float[Array, "B S W"], cache: InjectionCache) -> Float[Array, "B S W"]:
-        """Eq. 4 at site j (a static Python int): h + sigma(eta_j) * CA_j(Norm(h), z_j, z_j)."""
+        """Eq. (3) at site j (a static Python int): h + sigma(eta_j) * CA_j(Norm(h), z_j, z_j)."""
         q = _rms_norm(h, self.query_norm[j])
         q = jnp.einsum("BSW,WHK->BSHK", q.astype(self.dtype), self.q_proj[j].astype(self.dtype))
         q = q * (self.config.head_dim**-0.5)

@@ -1,4 +1,4 @@
-"""The Stage-1 objective (paper Eq. 2), masked per-target errors and the persistence baseline.
+"""The Stage-1 objective (paper Eq. (1)), masked per-target errors and the persistence baseline.
 
     L_pred = alpha L_ft + beta L_eff + gamma L_disp + delta L_route
 
@@ -98,7 +98,7 @@ def stage1_loss(
     route_loss: jax.Array,
     config: PSRConfig | LossWeights,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """Eq. 2: (L_pred, metrics) with metrics `loss`, `mse/ft`, `mse/effort`, `mse/displacement`, `route_loss`."""
+    """Eq. (1): (L_pred, metrics) with metrics `loss`, `mse/ft`, `mse/effort`, `mse/displacement`, `route_loss`."""
     w = config.loss if isinstance(config, PSRConfig) else config
     mse = prediction_mse(pred, batch_targets)
     route_loss = jnp.asarray(route_loss, jnp.float32)

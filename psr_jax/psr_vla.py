@@ -3,11 +3,11 @@
     obs ──► SigLIP ──► image tokens ──► prefix (+ prompt) ─────────────► PaliGemma ┐ shared attention
                             │                                                       │ per layer
     sensor history ─────────┴──► PSR encoder ──► Z = [z_1..z_6] ──► K/V per site ──► action expert
-                                                   │                 (Eq. 4 after layers d_j)
-                                                   └──► prediction decoder (Stage 1 only, Eq. 2)
+                                                   │                 (Eq. (3) after layers d_j)
+                                                   └──► prediction decoder (Stage 1 only, Eq. (1))
 
 Three entry points, all pure functions of a parameter tree (see `partition.py` for its layout):
-  * `stage1_loss`   Eq. 2 with pi0.5 frozen: pi0.5 only supplies image tokens, under stop_gradient.
+  * `stage1_loss`   Eq. (1) with pi0.5 frozen: pi0.5 only supplies image tokens, under stop_gradient.
   * `stage2_loss`   pi0.5's flow-matching loss through the augmented action expert; no decoder.
   * `sample_actions` Euler flow with the prefix KV cache; Z and every site's K/V are computed once per
                     call, before the flow loop, and reused by every step (Sec. III-D).

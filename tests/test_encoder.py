@@ -1,4 +1,4 @@
-"""PSR encoder (+ decoder and Eq. 2 loss) on the tiny preset: shapes/dtypes per stage, masks, errors.
+"""PSR encoder (+ decoder and Eq. (1) loss) on the tiny preset: shapes/dtypes per stage, masks, errors.
 
 One jitted forward per compute dtype (module-scoped) serves every test here; the mask tests call it on
 perturbed inputs and compare bit for bit.

@@ -1,4 +1,4 @@
-"""Injection blocks (Eq. 4): wiring of every alignment mode, identity at init, masks."""
+"""Injection blocks (Eq. (3)): wiring of every alignment mode, identity at init, masks."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Eq. 2 loss and the persistence baseline against hand-computed values."""
+"""Eq. (1) loss and the persistence baseline against hand-computed values."""
 
 from __future__ import annotations
 

@@ -12,9 +12,9 @@ Stages (each prints real numbers; all of them land in DIR/summary.json):
               actions sampled from pi0.5 alone
   3 PSR-VLA   the tiny PSR preset fitted to that pi0.5 and to the dataset's channels; parameter counts
               per part; identity at init (PSR-VLA samples what pi0.5 alone samples, contract 2)
-  4 Stage 1   encoder + decoder trained, pi0.5 frozen (Eq. 2); held-out MSE per target vs the
+  4 Stage 1   encoder + decoder trained, pi0.5 frozen (Eq. (1)); held-out MSE per target vs the
               persistence baseline (normalized space), before and after training
-  5 Stage 2   all but the decoder trained (flow matching through the injected expert, Eq. 4);
+  5 Stage 2   all but the decoder trained (flow matching through the injected expert, Eq. (3));
               held-out action MSE / L1 in normalized space over the action-mask dims (paper Table II's
               metric), before (= pi0.5, injections still zero) and after, and a zero-action reference
   6 closed loop  the trained policy (`psr_train.policy.PSRPolicy`) in the simulator with a replan

@@ -94,7 +94,7 @@ def model_inputs(batch: Mapping[str, Any]) -> tuple[Observation, SensorHistory]:
 
 
 def training_targets(batch: Mapping[str, Any]) -> dict[str, Any]:
-    """The Stage-1 targets of a batch (Eq. 2: future F/T, future effort, terminal displacement + masks)."""
+    """The Stage-1 targets of a batch (Eq. (1): future F/T, future effort, terminal displacement + masks)."""
     missing = [k for k in TARGET_KEYS if k not in batch]
     if missing:
         raise ValueError(f"batch lacks target keys {missing}; has {sorted(batch)}")
