@@ -1,6 +1,7 @@
 """Top-2-of-4 MoE cost vs evaluating all four experts densely, and PSR encoder step times.
 
     python bench/moe.py                         # width 512, capacity factor 1.0, tiny + mid step times
+                                                # (plus the FLOPs ratio at the preset capacity factor 1.25)
     python bench/moe.py --width 1536 --out moe.json
     python bench/moe.py --skip-steps            # FLOPs only
 
@@ -30,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from psr_jax import losses
-from psr_jax.config import get_config
+from psr_jax.config import MoEConfig, get_config
 from psr_jax.decoder import PredictionDecoder
 from psr_jax.encoder import PSREncoder
 from psr_jax.moe import MoEFeedForward, expert_ffn, route
@@ -154,9 +155,17 @@ def main() -> None:
         f"{moe['flops_dense_all_experts']:.4g} -> ratio {moe['ratio']:.3f} "
         f"(ample-capacity output diff vs dense {moe['max_abs_diff_ample_capacity_vs_dense']:.2e})"
     )
+    # Also at the preset's capacity factor (MoEConfig: 1.25, Switch's training default), the one the
+    # encoder actually runs with.
+    preset_cf = MoEConfig().capacity_factor
+    moe_preset = moe if preset_cf == args.capacity_factor else moe_flops(args.width, args.mlp_ratio, args.groups,
+                                                                          args.tokens, preset_cf)
+    print(f"  at the preset's capacity factor {preset_cf}: ratio {moe_preset['ratio']:.3f}")
     result: dict[str, Any] = {
         "flops_ratio_top2_vs_dense": moe["ratio"],
+        "flops_ratio_top2_vs_dense_preset_cf": moe_preset["ratio"],
         "moe": moe,
+        "moe_preset_cf": moe_preset,
         "device": str(jax.devices()[0].device_kind),
         "platform": platform.platform(),
         "jax": jax.__version__,

@@ -6,8 +6,11 @@ Reports the compile time and the median of 10 timed runs (after one warm-up call
     python bench/pi05.py [--out FILE] [--fixture DIR] [--repeats 10]
 
 `--out` writes {"tiny": {"sample_actions_s", "train_step_s", "compile_s", ...}, "mid": {...}}.
-openpi itself (jax 0.5.3, same 2-core CPU, median of 10) took 0.349 s / 0.728 s (tiny) and
-1.89 s / 3.92 s (mid) for these two functions (`../shared/design/STACK.md`).
+The "openpi*" columns are figures from elsewhere, quoted, not measured by this script: openpi's own code
+(jax 0.5.3, median of 10) on a quiet machine of the same kind (2 CPU cores, load < 2), run alternating
+with this benchmark in separate processes, took 0.119 s / 0.382 s (tiny: sample_actions / train step) and
+0.586 s / 1.997 s (mid) (the project's design notes, STACK.md). Absolute times on shared machines move
+2-3x with load; compare them only with this script's numbers from a quiet run.
 """
 
 from __future__ import annotations
@@ -30,8 +33,9 @@ from openpi_bridge.pi05 import Pi05
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DEFAULT_FIXTURE = ROOT / "tests" / "fixtures" / "openpi_pi05_tiny_a"
-# openpi's own numbers on these CPUs (seconds; sample_actions, train step).
-OPENPI_CPU = {"tiny": (0.349, 0.728), "mid": (1.89, 3.92)}
+# Quoted from elsewhere (STACK.md; see the docstring): openpi's own code on a quiet 2-core CPU, seconds
+# (sample_actions, train step). Not measured here.
+OPENPI_CPU = {"tiny": (0.119, 0.382), "mid": (0.586, 1.997)}
 
 
 def random_params(model: Pi05, seed: int) -> dict:
@@ -111,7 +115,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
 
     device = jax.devices()[0]
     print(f"pi0.5 benchmark on {device.platform} ({device.device_kind}), batch 1, median of {args.repeats}")
-    header = f"{'config':<6} {'params':>11} {'sample_actions':>15} {'openpi':>7} {'train_step':>11} {'openpi':>7} {'compile':>8}"
+    header = f"{'config':<6} {'params':>11} {'sample_actions':>15} {'openpi*':>7} {'train_step':>11} {'openpi*':>7} {'compile':>8}"
     print(header)
     print("-" * len(header))
     for name, r in results.items():
@@ -120,7 +124,8 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
             f"{name:<6} {r['num_params']:>11,} {r['sample_actions_s']:>14.3f}s {ref_sample:>6.3f}s "
             f"{r['train_step_s']:>10.3f}s {ref_train:>6.3f}s {r['compile_s']:>7.1f}s"
         )
-    print("(openpi columns: openpi's own code on the project's 2-core CPU, jax 0.5.3)")
+    print("(* quoted, not measured by this run: openpi's own code, jax 0.5.3, on a quiet machine of this kind, "
+          "alternating with this benchmark in separate processes; STACK.md)")
     if args.out:
         out = pathlib.Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)

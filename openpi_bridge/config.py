@@ -280,7 +280,8 @@ def _pi05_dummy() -> Pi05Config:
 
 
 def _pi05_mid() -> Pi05Config:
-    # The benchmark's mid size (issue 2 item 7); openpi took 1.89 s / 3.92 s per sample / train step here.
+    # The benchmark's mid size (issue 2 item 7); openpi took 0.586 s / 1.997 s per sample / train step on a
+    # quiet 2-core CPU (quoted from STACK.md).
     return Pi05Config(
         paligemma=GemmaConfig(width=512, depth=6, mlp_dim=2048, num_heads=8, num_kv_heads=1, head_dim=64),
         action_expert=GemmaConfig(width=256, depth=6, mlp_dim=1024, num_heads=8, num_kv_heads=1, head_dim=64),

@@ -10,6 +10,12 @@ experts on all tokens (`bench/moe.py` measures it).
 
 Routing happens in float32 whatever the compute dtype (router weights, logits, softmax, gates).
 
+Not GShard's random second-expert dispatch: GShard sends a token to its 2nd choice only at random, with a
+probability that grows with that gate (2 g_2 of the renormalized gates in its reference code), to save
+capacity. Here the 2nd choice is always dispatched (deterministic Top-2, as the paper's "Top-2
+routing" reads and as Switch/ST-MoE-style top-k implementations do); only capacity drops a choice. Routing therefore draws no random numbers, and a
+batch-1 serving call routes exactly as batched evaluation does.
+
 GShard priority, worked example (top-2 of 4 experts, 4 tokens in one group, capacity c = 2):
 
     token : (1st choice, 2nd choice)      t0:(e0,e1)  t1:(e0,e2)  t2:(e0,e1)  t3:(e1,e0)

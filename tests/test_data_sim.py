@@ -6,6 +6,7 @@ checks paper-sized windows against the raw episodes by hand-computed indices and
 
 from __future__ import annotations
 
+import mujoco  # noqa: F401  (a hard dependency: a broken install must fail here, not skip)
 import numpy as np
 import pytest
 
@@ -15,8 +16,6 @@ from psr_jax.data.loader import LoaderConfig, WindowLoader
 from psr_jax.data.normalization import TaskNormalizer
 from psr_jax.data.rlds import RLDSDataset, write_dataset
 from psr_jax.data.windowing import WindowConfig, make_window
-
-pytest.importorskip("mujoco")
 
 
 @pytest.fixture(scope="module")

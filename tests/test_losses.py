@@ -54,7 +54,7 @@ def test_last_observed_uses_last_valid_frame_and_zero_without_one():
     np.testing.assert_array_equal(np.asarray(losses.last_observed(values, mask)), [[2.0, 3.0], [0.0, 0.0]])
 
 
-def test_stage1_loss_weights_terms_as_eq2():
+def test_stage1_loss_weights_terms_as_eq1():
     _, _, _, targets = _constructed()
     pred = Predictions(
         future_ft=np.zeros((2, 2, 2), np.float32),
