@@ -21,6 +21,7 @@ import json
 import os
 import pathlib
 import re
+import sys
 from collections.abc import Mapping
 from typing import Any
 
@@ -142,6 +143,25 @@ def _check_layout(path: epath.Path) -> None:
                 raise CheckpointFormatError(f"{path} is truncated: its OCDBT {name} is missing")
 
 
+def _drop_closed_loop_callbacks() -> None:
+    """After a failed orbax read, tensorstore still holds callbacks for the event loop orbax ran the read
+    on; they fire once that loop is closed (at garbage collection or interpreter exit) and each prints an
+    unraisable "RuntimeError: Event loop is closed" traceback, burying the one error we raise. This
+    installs (once) an unraisable hook that drops exactly those and passes everything else on."""
+    previous = sys.unraisablehook
+    if getattr(previous, "_drops_closed_loop", False):
+        return
+
+    def hook(unraisable: Any) -> None:
+        exc = unraisable.exc_value
+        if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
+            return
+        previous(unraisable)
+
+    hook._drops_closed_loop = True  # type: ignore[attr-defined]
+    sys.unraisablehook = hook
+
+
 def _item_metadata(path: epath.Path) -> Any:
     """The tree metadata of the ``params`` item; clear errors for every way a directory can be unreadable."""
     if not path.exists():
@@ -160,9 +180,11 @@ def _item_metadata(path: epath.Path) -> Any:
         with ocp.PyTreeCheckpointer() as ckptr:
             metadata = ckptr.metadata(path)
     except Exception as e:  # orbax raises many types for unreadable directories
+        _drop_closed_loop_callbacks()
         raise CheckpointFormatError(f"{path}: cannot read the checkpoint metadata: {e}") from e
     tree = getattr(metadata, "item_metadata", metadata)
     if tree is None:
+        _drop_closed_loop_callbacks()
         raise CheckpointFormatError(
             f"{path} is truncated or corrupt: orbax finds no readable tree metadata "
             "(check _METADATA, manifest.ocdbt and d/)"
@@ -332,6 +354,7 @@ def load_params(
         with ocp.PyTreeCheckpointer() as ckptr:
             restored = ckptr.restore(root, args=ocp.args.PyTreeRestore(item=item, restore_args=restore_args))
     except Exception as e:  # tensorstore/orbax report unreadable data with ValueError, OSError, ...
+        _drop_closed_loop_callbacks()
         raise _restore_error(root, e) from e
     loaded = flatten_params(restored[PARAMS_ITEM])
     out = {}

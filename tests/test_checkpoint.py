@@ -303,6 +303,25 @@ def test_deleted_or_truncated_data_file_names_the_directory_and_parameter(tmp_pa
     assert named in ck.read_param_metadata(params)
 
 
+def test_corrupt_d_file_prints_only_the_error(tmp_path):
+    """A corrupt params/d/ file: the process prints the one error (and orbax's one-line warning), not the
+    "RuntimeError: Event loop is closed" tracebacks of tensorstore's leftover callbacks at exit."""
+    import subprocess
+    import sys
+
+    params = _copy(tmp_path)
+    (data,) = (params / "d").iterdir()
+    data.write_bytes(data.read_bytes()[: data.stat().st_size // 2])
+    code = ("import sys\nfrom openpi_bridge import checkpoint as ck\n"
+            f"try:\n    ck.load_params({str(params)!r})\n"
+            "except ck.CheckpointFormatError as e:\n    print('ERROR', e, file=sys.stderr)\n    sys.exit(2)\n")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 2, run.stderr
+    lines = [line for line in run.stderr.splitlines() if line.strip()]
+    assert [line for line in lines if line.startswith("ERROR")] == [lines[-1]], run.stderr
+    assert len(lines) <= 2 and all(line.startswith("WARNING:absl:") for line in lines[:-1]), run.stderr
+
+
 @pytest.mark.parametrize("victim", ["_METADATA", "manifest.ocdbt", "d"])
 def test_missing_metadata_gives_clear_error(tmp_path, victim):
     params = _copy(tmp_path)

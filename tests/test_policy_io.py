@@ -225,6 +225,27 @@ def test_cli_eval_runs_a_saved_policy(trained, tmp_path, capsys):
     assert f"was trained for task '{TASK}', not for --task 'board_wiping'" in capsys.readouterr().err
 
 
+def test_corrupt_policy_params_give_only_the_error_line(trained, tmp_path):
+    """`psr sim eval --policy` on a policy whose params/d/ file is corrupt: exit 2, and stderr is the one
+    error line plus at most orbax's one-line warning (no "Event loop is closed" tracebacks)."""
+    import subprocess
+    import sys
+
+    root = tmp_path / "policy"
+    shutil.copytree(trained["root"], root)
+    (data,) = (root / "params" / "d").iterdir()
+    data.write_bytes(data.read_bytes()[: data.stat().st_size // 2])
+    run = subprocess.run([sys.executable, "-c", "import sys; from psr_eval.cli import main; sys.exit(main())",
+                          "sim", "eval", "--task", TASK, "--policy", str(root), "--episodes", "1"],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 2, run.stderr
+    lines = [line for line in run.stderr.splitlines() if line.strip()]
+    errors = [line for line in lines if "truncated or corrupt" in line and str(root / "params") in line]
+    others = [line for line in lines if line not in errors]
+    assert len(errors) == 1, run.stderr
+    assert len(others) <= 1 and all(line.startswith("WARNING:absl:") for line in others), run.stderr
+
+
 @pytest.mark.slow
 def test_demo_policy_reproduces_its_closed_loop_trials(tmp_path, capsys):
     summary = demo.run_demo(demo.demo_preset("smoke"), tmp_path / "demo", log=lambda s: None)
