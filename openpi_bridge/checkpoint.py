@@ -145,9 +145,10 @@ def _check_layout(path: epath.Path) -> None:
 
 def _drop_closed_loop_callbacks() -> None:
     """After a failed orbax read, tensorstore still holds callbacks for the event loop orbax ran the read
-    on; they fire once that loop is closed (at garbage collection or interpreter exit) and each prints an
-    unraisable "RuntimeError: Event loop is closed" traceback, burying the one error we raise. This
-    installs (once) an unraisable hook that drops exactly those and passes everything else on."""
+    on; they fire once that loop is closed (during the read, at garbage collection or at interpreter exit)
+    and each prints an unraisable "RuntimeError: Event loop is closed" traceback, burying the one error we
+    raise. Installed (once) before orbax reads: an unraisable hook that drops exactly those and passes
+    everything else on to the previous hook."""
     previous = sys.unraisablehook
     if getattr(previous, "_drops_closed_loop", False):
         return
@@ -176,15 +177,14 @@ def _item_metadata(path: epath.Path) -> Any:
             f"{path} is truncated or not an orbax checkpoint: _METADATA is missing{hint}"
         )
     _check_layout(path)
+    _drop_closed_loop_callbacks()  # before the read: some of those callbacks fire while orbax still runs
     try:
         with ocp.PyTreeCheckpointer() as ckptr:
             metadata = ckptr.metadata(path)
     except Exception as e:  # orbax raises many types for unreadable directories
-        _drop_closed_loop_callbacks()
         raise CheckpointFormatError(f"{path}: cannot read the checkpoint metadata: {e}") from e
     tree = getattr(metadata, "item_metadata", metadata)
     if tree is None:
-        _drop_closed_loop_callbacks()
         raise CheckpointFormatError(
             f"{path} is truncated or corrupt: orbax finds no readable tree metadata "
             "(check _METADATA, manifest.ocdbt and d/)"
@@ -350,11 +350,11 @@ def load_params(
             )
     item = {PARAMS_ITEM: unflatten_params(item_flat)}
     restore_args = {PARAMS_ITEM: unflatten_params(args_flat)}
+    _drop_closed_loop_callbacks()
     try:
         with ocp.PyTreeCheckpointer() as ckptr:
             restored = ckptr.restore(root, args=ocp.args.PyTreeRestore(item=item, restore_args=restore_args))
     except Exception as e:  # tensorstore/orbax report unreadable data with ValueError, OSError, ...
-        _drop_closed_loop_callbacks()
         raise _restore_error(root, e) from e
     loaded = flatten_params(restored[PARAMS_ITEM])
     out = {}
