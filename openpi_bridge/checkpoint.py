@@ -21,6 +21,7 @@ import json
 import os
 import pathlib
 import re
+import sys
 from collections.abc import Mapping
 from typing import Any
 
@@ -144,6 +145,26 @@ def _check_layout(path: epath.Path) -> None:
                 raise CheckpointFormatError(f"{path} is truncated: its OCDBT {name} is missing")
 
 
+def _drop_closed_loop_callbacks() -> None:
+    """After a failed orbax read, tensorstore still holds callbacks for the event loop orbax ran the read
+    on; they fire once that loop is closed (during the read, at garbage collection or at interpreter exit)
+    and each prints an unraisable "RuntimeError: Event loop is closed" traceback, burying the one error we
+    raise. Installed (once) before orbax reads: an unraisable hook that drops exactly those and passes
+    everything else on to the previous hook."""
+    previous = sys.unraisablehook
+    if getattr(previous, "_drops_closed_loop", False):
+        return
+
+    def hook(unraisable: Any) -> None:
+        exc = unraisable.exc_value
+        if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
+            return
+        previous(unraisable)
+
+    hook._drops_closed_loop = True  # type: ignore[attr-defined]
+    sys.unraisablehook = hook
+
+
 def _item_metadata(path: epath.Path) -> Any:
     """The tree metadata of the ``params`` item; clear errors for every way a directory can be unreadable."""
     if not path.exists():
@@ -158,6 +179,7 @@ def _item_metadata(path: epath.Path) -> Any:
             f"{path} is truncated or not an orbax checkpoint: _METADATA is missing{hint}"
         )
     _check_layout(path)
+    _drop_closed_loop_callbacks()  # before the read: some of those callbacks fire while orbax still runs
     try:
         with ocp.PyTreeCheckpointer() as ckptr:
             metadata = ckptr.metadata(path)
@@ -330,6 +352,7 @@ def load_params(
             )
     item = {PARAMS_ITEM: unflatten_params(item_flat)}
     restore_args = {PARAMS_ITEM: unflatten_params(args_flat)}
+    _drop_closed_loop_callbacks()
     try:
         with ocp.PyTreeCheckpointer() as ckptr:
             restored = ckptr.restore(root, args=ocp.args.PyTreeRestore(item=item, restore_args=restore_args))

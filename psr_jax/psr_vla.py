@@ -3,11 +3,11 @@
     obs ──► SigLIP ──► image tokens ──► prefix (+ prompt) ─────────────► PaliGemma ┐ shared attention
                             │                                                       │ per layer
     sensor history ─────────┴──► PSR encoder ──► Z = [z_1..z_6] ──► K/V per site ──► action expert
-                                                   │                 (Eq. 4 after layers d_j)
-                                                   └──► prediction decoder (Stage 1 only, Eq. 2)
+                                                   │                 (Eq. (3) after layers d_j)
+                                                   └──► prediction decoder (Stage 1 only, Eq. (1))
 
 Three entry points, all pure functions of a parameter tree (see `partition.py` for its layout):
-  * `stage1_loss`   Eq. 2 with pi0.5 frozen: pi0.5 only supplies image tokens, under stop_gradient.
+  * `stage1_loss`   Eq. (1) with pi0.5 frozen: pi0.5 only supplies image tokens, under stop_gradient.
   * `stage2_loss`   pi0.5's flow-matching loss through the augmented action expert; no decoder.
   * `sample_actions` Euler flow with the prefix KV cache; Z and every site's K/V are computed once per
                     call, before the flow loop, and reused by every step (Sec. III-D).
@@ -41,10 +41,26 @@ from psr_jax.config import PSRConfig, get_config
 from psr_jax.decoder import PredictionDecoder
 from psr_jax.encoder import EncoderOutput, PSREncoder
 from psr_jax.injection import InjectionBlocks, InjectionCache, InjectionConfig, injection_sites
-from psr_jax.losses import check_targets
+from psr_jax.losses import add_last_observed, check_targets
 from psr_jax.losses import stage1_loss as prediction_loss
 
 Params = dict[str, Any]
+
+# Training-time randomness (`train=True`), each from its own key derived from the step key `rng`:
+#   image augmentation  jax.random.split(rng, 3)[0], openpi's preprocess key (its compute_loss draws noise
+#                       and time from the other two; Stage 1 draws neither, and uses the same position)
+#   dropout             jax.random.fold_in(rng, DROPOUT_STREAM), for the PSR encoder and decoder where
+#                       PSRConfig.dropout > 0
+# Evaluation (train=False) and sampling draw nothing of either: the same inputs give the same outputs.
+DROPOUT_STREAM = 0x64726F70  # "drop"
+
+
+def augmentation_key(rng: jax.Array) -> jax.Array:
+    return jax.random.split(rng, 3)[0]
+
+
+def dropout_key(rng: jax.Array) -> jax.Array:
+    return jax.random.fold_in(rng, DROPOUT_STREAM)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,8 +138,30 @@ def vla_preset(name: str) -> PSRVLAConfig:
     return PRESETS[name]()
 
 
+def levels_for_expert_depth(expert_depth: int, levels: int = 6) -> dict[str, int]:
+    """Our rule for an action expert shallower than the PSR hierarchy: fewer PSR levels.
+
+    Every alignment but `output_level` needs one expert layer per level, so the encoder gets
+    L = min(levels, depth) levels, the same for every alignment (ablations then compare one encoder).
+    The layers are dropped keeping the paper's order (modality-independent, fusion, refinement) and at
+    least one fusion layer, the paper's core: fusion = clip(L - 2, 1, 3); of the rest, one refinement
+    layer once two remain, the others modality-independent. Depth 1: (0, 1, 0); 2: (1, 1, 0);
+    3: (1, 1, 1); 4: (1, 2, 1) (openpi's `dummy` expert); 5: (1, 3, 1); >= 6: the paper's (2, 3, 1).
+    """
+    if expert_depth < 1:
+        raise ValueError(f"action-expert depth must be >= 1, got {expert_depth}")
+    n = min(levels, expert_depth)
+    if n >= 6:
+        return {"num_modality_layers": n - 4, "num_fusion_layers": 3, "num_refinement_layers": 1}
+    fusion = min(3, max(1, n - 2))
+    rest = n - fusion
+    refinement = 1 if rest >= 2 else 0
+    return {"num_modality_layers": rest - refinement, "num_fusion_layers": fusion, "num_refinement_layers": refinement}
+
+
 def tiny_config_for(pi05: Pi05Config, **injection: Any) -> PSRVLAConfig:
-    """The `tiny` PSR preset fitted to a given (e.g. fixture-built) pi0.5 config."""
+    """The `tiny` PSR preset fitted to a given (e.g. fixture-built) pi0.5 config; an action expert with
+    fewer than 6 layers gets fewer PSR levels (`levels_for_expert_depth`), for every alignment."""
     psr = get_config(
         "tiny",
         horizon=pi05.action_horizon,
@@ -131,6 +169,7 @@ def tiny_config_for(pi05: Pi05Config, **injection: Any) -> PSRVLAConfig:
         num_cameras=len(pi05.image_keys),
         image_token_width=pi05.paligemma.width,
         image_tokens_per_camera=pi05.num_image_tokens,
+        **levels_for_expert_depth(pi05.action_expert.depth),
     )
     return PSRVLAConfig(pi05=pi05, psr=psr, injection=InjectionConfig(**{"num_heads": 2, "head_dim": 16, **injection}))
 
@@ -353,11 +392,15 @@ class PSRVLA:
         sensors: SensorHistory,
         *,
         deterministic: bool = True,
+        dropout_rng: jax.Array | None = None,
     ) -> EncoderOutput:
-        """Z = PSR encoder(image tokens of the pi0.5 prefix, sensor history)."""
+        """Z = PSR encoder(image tokens of the pi0.5 prefix, sensor history); `deterministic=False` applies
+        the config's dropout with `dropout_rng`."""
         encoder = self.encoder
+        if not deterministic and dropout_rng is None:
+            raise ValueError("encode(deterministic=False) needs a dropout_rng")
 
-        def psr_encoder(enc_params, tokens, masks, sensors):
+        def psr_encoder(enc_params, tokens, masks, sensors, dropout_rng):
             return encoder.apply(
                 {"params": enc_params},
                 tokens.astype(jnp.float32),
@@ -370,9 +413,10 @@ class PSRVLA:
                 deterministic=deterministic,
                 ft_mask=sensors.ft_mask,
                 effort_mask=sensors.effort_mask,
+                rngs=None if dropout_rng is None else {"dropout": dropout_rng},
             )
 
-        return jax.jit(psr_encoder)(params["psr_encoder"], image_tokens, image_masks, sensors)
+        return jax.jit(psr_encoder)(params["psr_encoder"], image_tokens, image_masks, sensors, dropout_rng)
 
     def injection_cache(self, params: Params, encoded: EncoderOutput) -> InjectionCache:
         return self.injection.apply({"params": params["psr_injection"]}, encoded.z, encoded.z_mask, method="precompute")
@@ -385,12 +429,14 @@ class PSRVLA:
 
         return expert_hook
 
-    def hook_factory(self, params: Params, sensors: SensorHistory):
+    def hook_factory(self, params: Params, sensors: SensorHistory, *, dropout_rng: jax.Array | None = None):
         """prefix -> expert hook. Z and the per-site K/V are computed when the factory is called
-        (once per pi0.5 call: once per `sample_actions`, before its flow loop)."""
+        (once per pi0.5 call: once per `sample_actions`, before its flow loop). With `dropout_rng` the
+        encoder runs with the config's dropout (training only)."""
 
         def factory(prefix: Prefix):
-            encoded = self.encode(params, prefix.image_tokens, prefix.image_masks, sensors)
+            encoded = self.encode(params, prefix.image_tokens, prefix.image_masks, sensors,
+                                  deterministic=dropout_rng is None, dropout_rng=dropout_rng)
             return self.hook_from_cache(params, self.injection_cache(params, encoded))
 
         return factory
@@ -398,34 +444,58 @@ class PSRVLA:
     # ---- Stage 1 ----
 
     def stage1_loss(
-        self, params: Params, obs: Observation, sensors: SensorHistory, targets: Mapping[str, jax.Array]
+        self,
+        params: Params,
+        obs: Observation,
+        sensors: SensorHistory,
+        targets: Mapping[str, jax.Array],
+        *,
+        rng: jax.Array | None = None,
+        train: bool = False,
     ) -> tuple[jax.Array, dict[str, jax.Array]]:
-        """Eq. 2 on one batch. pi0.5 is frozen: its parameters enter under stop_gradient, so their
+        """Eq. (1) on one batch. pi0.5 is frozen: its parameters enter under stop_gradient, so their
         gradient is exactly zero; train with `partition.split(params, "stage1")` so they are not even
-        differentiated (and get no optimizer state)."""
+        differentiated (and get no optimizer state). `train=True` (needs the step key `rng`) augments
+        pi0.5's images as openpi does and applies the config's dropout, each from its own key (see
+        DROPOUT_STREAM); `train=False` is deterministic."""
         validate_inputs(self.config, obs, sensors)
+        if train and rng is None:
+            raise ValueError("stage1_loss(train=True) needs the step key rng (image augmentation, dropout)")
         c = self.config.psr
         check_targets(targets, obs.batch_size, c.horizon, c.ft_channels, c.effort_channels, c.action_dim)
         # pi0.5 parameters present (all of them, or only SigLIP: `partition.frozen_used(frozen, "stage1")`).
         frozen_pi05 = jax.lax.stop_gradient({k: params[k] for k in partition.PI05_KEYS if k in params})
-        obs = preprocess_observation(obs, self.config.pi05)
+        obs = preprocess_observation(obs, self.config.pi05, rng=augmentation_key(rng) if train else None, train=train)
         tokens, masks = self.pi05.embed_images(frozen_pi05, obs)
-        encoded = self.encode(params, jax.lax.stop_gradient(tokens), masks, sensors)
-        pred = self.decoder.apply({"params": params["psr_decoder"]}, encoded.z, encoded.z_mask)
+        k_enc, k_dec = jax.random.split(dropout_key(rng)) if train else (None, None)
+        encoded = self.encode(params, jax.lax.stop_gradient(tokens), masks, sensors, deterministic=not train, dropout_rng=k_enc)
+        pred = self.decoder.apply({"params": params["psr_decoder"]}, encoded.z, encoded.z_mask, deterministic=not train,
+                                  rngs=None if k_dec is None else {"dropout": k_dec})
+        if c.decoder.residual:
+            pred = add_last_observed(pred, sensors.ft_history, sensors.joint_effort_history, sensors.history_mask)
         loss, metrics = prediction_loss(pred, targets, encoded.route_loss, self.config.psr)
         return loss, {**metrics, **{k: v for k, v in encoded.metrics.items() if k != "route_loss"}}
 
     # ---- Stage 2 and inference ----
 
     def stage2_loss(
-        self, params: Params, rng: jax.Array, obs: Observation, sensors: SensorHistory, actions: Float[Array, "B S A"]
+        self,
+        params: Params,
+        rng: jax.Array,
+        obs: Observation,
+        sensors: SensorHistory,
+        actions: Float[Array, "B S A"],
+        *,
+        train: bool = False,
     ) -> Float[Array, "B S"]:
         """pi0.5's flow-matching loss (noise/time drawn from `rng` exactly as openpi does) through the
-        augmented action expert. The prediction decoder is not called."""
+        augmented action expert (Eq. (3)). The prediction decoder is not called. `train=True` is openpi's
+        `compute_loss(train=True)` (images augmented from its preprocess key) plus the PSR encoder's dropout
+        from `dropout_key(rng)` where the config has dropout > 0."""
         validate_inputs(self.config, obs, sensors)
-        return self.pi05.compute_loss(
-            params, rng, obs, actions, hook_factory=self.hook_factory(params, sensors), hook_layers=self.sites.layers
-        )
+        hooks = self.hook_factory(params, sensors, dropout_rng=dropout_key(rng) if train else None)
+        return self.pi05.compute_loss(params, rng, obs, actions, hook_factory=hooks, hook_layers=self.sites.layers,
+                                      train=train)
 
     def velocity(
         self, params: Params, obs: Observation, sensors: SensorHistory, x_t: Float[Array, "B S A"], time: Float[Array, " B"]

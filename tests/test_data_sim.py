@@ -6,6 +6,7 @@ checks paper-sized windows against the raw episodes by hand-computed indices and
 
 from __future__ import annotations
 
+import mujoco  # noqa: F401  (a hard dependency: a broken install must fail here, not skip)
 import numpy as np
 import pytest
 
@@ -15,8 +16,6 @@ from psr_jax.data.loader import LoaderConfig, WindowLoader
 from psr_jax.data.normalization import TaskNormalizer
 from psr_jax.data.rlds import RLDSDataset, write_dataset
 from psr_jax.data.windowing import WindowConfig, make_window
-
-pytest.importorskip("mujoco")
 
 
 @pytest.fixture(scope="module")
@@ -69,8 +68,11 @@ def test_paper_windows_by_hand(sim_data):
             np.testing.assert_array_equal(w["actions"][0, :14], q("actions", ep.action[t]))
             if t + 30 <= n - 1:
                 np.testing.assert_array_equal(w["future_effort"][29, :14], q("joint_effort", ep.joint_effort[t + 30]))
-                want = q("state", ep.joint_state[t + 30]) - q("state", ep.joint_state[t])
-                np.testing.assert_allclose(w["displacement"][:14], want, atol=1e-6)
+                # The raw displacement with the dataset's own displacement stats for p = 30 (written
+                # by write_dataset from the training split).
+                want = q("displacement_p30", ep.joint_state[t + 30] - ep.joint_state[t])
+                np.testing.assert_allclose(w["displacement"][:14], want, atol=1e-5)
+                np.testing.assert_allclose(w["displacement_zero"][:14], q("displacement_p30", np.zeros(14)), atol=1e-6)
             assert w["images"]["base_0_rgb"].shape == (48, 48, 3)
 
 

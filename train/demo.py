@@ -12,9 +12,9 @@ Stages (each prints real numbers; all of them land in DIR/summary.json):
               actions sampled from pi0.5 alone
   3 PSR-VLA   the tiny PSR preset fitted to that pi0.5 and to the dataset's channels; parameter counts
               per part; identity at init (PSR-VLA samples what pi0.5 alone samples, contract 2)
-  4 Stage 1   encoder + decoder trained, pi0.5 frozen (Eq. 2); held-out MSE per target vs the
+  4 Stage 1   encoder + decoder trained, pi0.5 frozen (Eq. (1)); held-out MSE per target vs the
               persistence baseline (normalized space), before and after training
-  5 Stage 2   all but the decoder trained (flow matching through the injected expert, Eq. 4);
+  5 Stage 2   all but the decoder trained (flow matching through the injected expert, Eq. (3));
               held-out action MSE / L1 in normalized space over the action-mask dims (paper Table II's
               metric), before (= pi0.5, injections still zero) and after, and a zero-action reference
   6 closed loop  the trained policy (`psr_train.policy.PSRPolicy`) in the simulator with a replan
@@ -261,13 +261,12 @@ def make_loss_fns(model: Any) -> tuple[Callable, Callable]:
     from psr_train.policy import model_inputs, training_targets
 
     def stage1(params, rng, batch):
-        del rng  # Eq. 2 draws nothing (dropout is off in the tiny preset)
-        obs, sensors = model_inputs(batch)
-        return model.stage1_loss(params, obs, sensors, training_targets(batch))
+        obs, sensors = model_inputs(batch)  # train=True: openpi's image augmentation, the config's dropout
+        return model.stage1_loss(params, obs, sensors, training_targets(batch), rng=rng, train=True)
 
     def stage2(params, rng, batch):
         obs, sensors = model_inputs(batch)
-        loss = jnp.mean(model.stage2_loss(params, rng, obs, sensors, batch["actions"]))
+        loss = jnp.mean(model.stage2_loss(params, rng, obs, sensors, batch["actions"], train=True))
         return loss, {"flow_mse": loss}
 
     return stage1, stage2
@@ -287,7 +286,7 @@ def make_stage1_eval(model: Any) -> Callable:
         targets = training_targets(batch)
         _, metrics = model.stage1_loss(params, obs, sensors, targets)
         base = persistence_baseline(batch["ft_history"], batch["joint_effort_history"], batch["history_mask"],
-                                    c.horizon, c.action_dim)
+                                    c.horizon, targets["displacement_zero"])
         # Same masks for both, so the baseline's counts are the model's: its SSE is MSE x count.
         return {k: (metrics[f"mse/{k}"] * n, sse, n) for k, (sse, n) in prediction_sse(base, targets).items()}
 

@@ -6,7 +6,8 @@ Layout of a dataset written by `write_dataset(out_dir, ...)` (a tfds "builder di
     out_dir/<name>-train.array_record-XXXXX-of-YYYYY     training episodes, in arrival order
     out_dir/<name>-heldout.array_record-...              held-out episodes (absent if there are none)
     out_dir/psr_dataset.json                             the manifest: the split of every episode, the spec
-    out_dir/norm_stats/<task>/norm_stats.json            openpi layout; training split of that task only
+    out_dir/norm_stats/<task>/norm_stats.json            openpi layout; training split of that task only,
+                                                         plus `displacement_p{p}` per `displacement_horizons`
 
 Each record is one RLDS episode (`episode.py` lists the keys): `steps` is a `tfds.features.Dataset` of
 per-step dicts, images are uint8 `Tensor` features (zlib-compressed bytes; `tfds.features.Image` cannot
@@ -42,7 +43,12 @@ import numpy as np
 from openpi_bridge.errors import ExpectedError
 from openpi_bridge.norm_stats import NormStats, compute_norm_stats, load_norm_stats, save_norm_stats
 from psr_jax.data.episode import Episode, EpisodeError, EpisodeSpec
-from psr_jax.data.normalization import NORM_KEYS
+from psr_jax.data.normalization import (
+    NORM_KEYS,
+    compute_displacement_stats,
+    displacement_key,
+    terminal_displacements,
+)
 from psr_jax.data.quantiles import TaskSketches
 
 MANIFEST = "psr_dataset.json"
@@ -138,6 +144,8 @@ class _Stream:
         self.entries: list[dict[str, Any]] = []  # manifest rows, in arrival order
         self.train_values: dict[str, dict[str, list[np.ndarray]]] = {}  # task -> stats key -> arrays
         self.sketches = sketches  # streaming norm stats instead of train_values (bounded memory)
+        self.train_states: dict[str, list[np.ndarray]] = {}  # task -> joint states (displacement stats)
+        self.displacement_horizons: tuple[int, ...] = ()  # sketched displacement stats for these p
         self._per_task: dict[str, int] = {}
         self._n_split = {TRAIN: 0, HELDOUT: 0}
 
@@ -186,11 +194,15 @@ class _Stream:
             if self.sketches is not None:
                 for field, key in NORM_KEYS.items():
                     self.sketches.add(ep.task, key, getattr(ep, field))
+                for p in self.displacement_horizons:
+                    if ep.num_steps > p:
+                        self.sketches.add(ep.task, displacement_key(p), terminal_displacements(ep.joint_state, p))
                 yield self._n_split[TRAIN] - 1, _record(ep)
                 continue
             values = self.train_values.setdefault(ep.task, {k: [] for k in NORM_KEYS.values()})
             for field, key in NORM_KEYS.items():
                 values[key].append(getattr(ep, field))
+            self.train_states.setdefault(ep.task, []).append(np.asarray(ep.joint_state))
             yield self._n_split[TRAIN] - 1, _record(ep)
         if not self._n_split[TRAIN]:
             raise ValueError(f"write_dataset: every one of the {len(self.entries)} episodes is held out; "
@@ -298,6 +310,7 @@ def write_dataset(
     overwrite: bool = False,
     quantile_sketch_k: int | None = None,
     manifest_extra: Callable[[], Mapping[str, Any]] | None = None,
+    displacement_horizons: Collection[int] = (30,),
 ) -> pathlib.Path:
     """Writes `episodes` (Episodes or their RLDS dicts, any iterable, consumed once) as an RLDS dataset.
 
@@ -313,6 +326,9 @@ def write_dataset(
         integer k: one streaming pass through `quantiles.QuantileSketch` (k values per level; memory
         bounded, exact while a task has at most k frames), as `psr data import` does.
       manifest_extra: called after the last episode; its entries are added to the manifest (import report).
+      displacement_horizons: prediction horizons p whose terminal-displacement stats are stored (key
+        `displacement_p{p}`; default the paper's p = 30; skipped where episodes are too short for 2
+        windows); a loader with a p not stored computes its own from the training split.
     Returns:
       The dataset directory. Norm stats per task (training split) are in `out_dir/norm_stats/<task>/`.
     """
@@ -335,6 +351,7 @@ def write_dataset(
         spool.mkdir()
         sketches = None if quantile_sketch_k is None else TaskSketches(quantile_sketch_k)
         stream = _Stream(episodes, spec, heldout_fraction, heldout_seeds, spool, sketches)
+        stream.displacement_horizons = tuple(displacement_horizons)
         builder = _builder_class(name)(stream=stream, image_encoding=image_encoding, data_dir=str(tmp / "tfds"), file_format=file_format)
         # tfds prints "Downloading and preparing ..." with the temporary path on stdout; progress is the
         # caller's to report (wrap the episode iterator in tqdm), so both are kept off the console.
@@ -344,8 +361,14 @@ def write_dataset(
         stats_paths = {}
         sketched = {} if sketches is None else sketches.norm_stats()
         for task in sorted({**stream.train_values, **sketched}):
-            stats = sketched.get(task) or {key: compute_norm_stats(np.concatenate(v), key=f"{task}/{key}")
-                                           for key, v in stream.train_values[task].items()}
+            if task in sketched:  # one streaming pass (displacement sketches included, see _Stream)
+                stats = dict(sketched[task])
+            else:
+                stats = {key: compute_norm_stats(np.concatenate(v), key=f"{task}/{key}")
+                         for key, v in stream.train_values[task].items()}
+                for p in displacement_horizons:
+                    if sum(max(len(x) - p, 0) for x in stream.train_states[task]) >= 2:  # else: absent, see above
+                        stats[displacement_key(p)] = compute_displacement_stats(stream.train_states[task], p, task=task)
             rel = pathlib.Path(NORM_STATS_DIR) / task
             save_norm_stats(built / rel, stats)
             stats_paths[task] = str(rel / "norm_stats.json")

@@ -25,8 +25,10 @@ Targets:
     future_ft               float32[p, C_ft]    F/T at t+1..t+p
     future_effort           float32[p, C_eff]   effort at t+1..t+p
     future_mask             bool[p]             True where t+1+i is inside the episode
-    displacement            float32[A]          s_{t+p} - s_t in normalized space, padded to A
+    displacement            float32[A]          s_{t+p} - s_t, normalized with the task's displacement stats
+                                                for p (key displacement_p{p}), padded to A
     displacement_mask       bool[A]             joint_mask, and False everywhere if t+p is past the end
+    displacement_zero       float32[A]          normalize(0): zero displacement in that space (persistence)
 
 Channel masks (per episode; encoder inputs and Stage-1 loss masks alike):
     ft_mask                 bool[C_ft]          True on real F/T channels (False: padded, e.g. a one-arm
@@ -49,6 +51,7 @@ TARGET_KEYS: tuple[str, ...] = (
     "future_mask",
     "displacement",
     "displacement_mask",
+    "displacement_zero",
 )
 ACTION_KEYS: tuple[str, ...] = ("actions", "action_mask", "action_pad_mask")
 CHANNEL_MASK_KEYS: tuple[str, ...] = ("ft_mask", "effort_mask")
