@@ -153,6 +153,7 @@ def test_no_channel_masks_is_every_channel_real(model):
 def test_windows_carry_channel_masks_sim_14_of_20_efforts():
     ep = synthetic_episode("plug_insertion", 0, 12, joint_dim=14)  # 14 efforts, as the sim suite's
     norm = TaskNormalizer({ep.task: {k: compute_norm_stats(getattr(ep, f)) for f, k in NORM_KEYS.items()}})
+    norm = norm.with_displacement_stats([ep], 4)  # the displacement target's own stats for p = 4
     cfg = WindowConfig(history=3, action_horizon=4, prediction_horizon=4, action_dim=16, effort_dim=20, ft_dim=12,
                        image_size=(8, 8))
     w = sensor_window(prepare_episode(ep, norm, cfg), 5, cfg)

@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from typing import Any
 
 import numpy as np
 
-from psr_jax.data.normalization import NORM_KEYS
+from psr_jax.data.normalization import NORM_KEYS, displacement_key, terminal_displacements
 from psr_jax.data.rlds import RLDSDataset
 
 
@@ -80,10 +81,23 @@ def recompute_norm_stats(path: str, *, k: int | None = None) -> dict[str, str]:
     from psr_jax.data.rlds import MANIFEST, NORM_STATS_DIR, TRAIN
 
     ds = RLDSDataset(path)
+    # The terminal-displacement stats are recomputed for the horizons the old stats had (keys
+    # displacement_p{p}); a dataset written elsewhere, with none, gets the paper's p = 30.
+    horizons: dict[str, tuple[int, ...]] = {}
+    for task in ds.tasks:
+        try:
+            old = ds.norm_stats(task)
+        except Exception:  # missing or unreadable: that is what a recompute is for
+            old = {}
+        found = sorted(int(m.group(1)) for key in old if (m := re.fullmatch(r"displacement_p(\d+)", key)))
+        horizons[task] = tuple(found) or (30,)
     sketches = TaskSketches(k or DEFAULT_K)
     for ep in ds.episodes(TRAIN):
         for field, key in NORM_KEYS.items():
             sketches.add(ep.task, key, getattr(ep, field))
+        for p in horizons.get(ep.task, (30,)):
+            if ep.num_steps > p:
+                sketches.add(ep.task, displacement_key(p), terminal_displacements(ep.joint_state, p))
     paths = {}
     for task, stats in sorted(sketches.norm_stats().items()):
         rel = pathlib.Path(NORM_STATS_DIR) / task / "norm_stats.json"
