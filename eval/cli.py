@@ -18,6 +18,7 @@ _SUBCOMMANDS: tuple[tuple[str, str], ...] = (
     ("data", "psr_jax.data.stats_cli"),
     ("sim", "psr_eval.sim.cli"),
     ("demo", "psr_train.demo"),
+    ("train", "psr_train.run"),
 )
 
 

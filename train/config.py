@@ -1,0 +1,359 @@
+"""Training configuration: one frozen dataclass tree per run, presets, and `--set KEY=VALUE` overrides.
+
+    TrainConfig
+      stage, steps, seed, frozen_dtype, remat, rng_impl, save_every, keep, log_every, eval_every, ...
+      pi05       openpi_bridge.config.Pi05Config        (the pi0.5 the checkpoint was trained as)
+      psr        psr_jax.config.PSRConfig               (encoder, decoder, Eq. 2 weights)
+      injection  psr_jax.injection.InjectionConfig      (Eq. 3 sites and sizes)
+      optimizer  OptimizerConfig                        (AdamW + openpi's warmup-cosine schedule)
+      data       DataConfig                             (global batch, loader, tokenizer)
+      sharding   ShardingConfig                         (--mesh, FSDP size threshold)
+
+`pi05`, `psr` and `injection` together are the PSR-VLA model config (`TrainConfig.model`), so
+`--set psr.width=64`, `--set injection.alignment=shared_z6` or `--set pi05.dtype=float32` reach it.
+Compute dtypes are `pi05.dtype` (pi0.5's activations) and `psr.dtype` (the encoder's); trained leaves keep
+float32 master copies, the frozen part can be held in bfloat16 with `frozen_dtype`.
+
+Presets (`preset(name, stage)`): `sim_tiny` (the embedded openpi fixture's pi0.5 + a tiny PSR encoder,
+sized for 2 CPU cores; global batch 8 so it divides over 8 simulated devices) and `paper` (pi05_base + the
+paper's PSR preset and recipe: batch 32, AdamW, 5k warmup to 2e-5, cosine to 2e-6; Stage 1 10k steps,
+Stage 2 30k steps).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import json
+import pathlib
+import types
+import typing
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, Literal
+
+from openpi_bridge.config import Pi05Config, pi05_preset
+from psr_jax.config import PSRConfig, get_config
+from psr_jax.injection import InjectionConfig
+from psr_jax.psr_vla import PSRVLAConfig, tiny_config_for
+
+Stage = Literal["stage1", "stage2"]
+STAGES: tuple[str, ...] = ("stage1", "stage2")
+_REPO = pathlib.Path(__file__).resolve().parents[1]
+EMBEDDED_PI05 = _REPO / "tests" / "fixtures" / "openpi_pi05_tiny_a"
+"""The embedded openpi checkpoint: a tiny *test* model (random weights), not a trained pi0.5."""
+
+# Fields that may differ between the run that wrote a checkpoint and the one resuming it.
+RESUMABLE_FIELDS: frozenset[str] = frozenset({"steps", "save_every", "keep", "log_every", "eval_every"})
+
+
+class ConfigError(ValueError):
+    """A bad preset name or `--set` override (the message names the closest field)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimizerConfig:
+    """AdamW with openpi's `CosineDecaySchedule` (optax.warmup_cosine_decay_schedule) and clipping.
+
+    openpi's schedule, exactly: it starts at `peak_lr / (warmup_steps + 1)` (so step 0 already moves the
+    parameters), rises linearly to `peak_lr` at step `warmup_steps`, then follows a cosine to `decay_lr`
+    at step `decay_steps`. `decay_steps` counts from step 0, warmup included (optax's and openpi's reading),
+    and the rate stays at `decay_lr` after it.
+
+    The paper's "5,000-step warmup to 2e-5 followed by a 50,000-step cosine to 2e-6" is, in that reading,
+    warmup_steps = 5_000 and decay_steps = 55_000 (the cosine runs from step 5k to step 55k). Neither stage
+    reaches its end (Stage 1 stops at 10k, Stage 2 at 30k), as in the paper.
+    """
+
+    peak_lr: float = 2e-5  # paper
+    decay_lr: float = 2e-6  # paper
+    warmup_steps: int = 5_000  # paper
+    decay_steps: int = 55_000  # paper: 5k warmup + a 50k cosine, in openpi's convention (see above)
+    weight_decay: float = 1e-10  # openpi's AdamW default (effectively none)
+    b1: float = 0.9  # openpi's AdamW defaults
+    b2: float = 0.95
+    eps: float = 1e-8
+    clip_global_norm: float = 1.0  # openpi clips gradients at global norm 1.0
+
+    def __post_init__(self) -> None:
+        if not self.peak_lr > 0 or self.decay_lr < 0:
+            raise ConfigError(f"optimizer: need peak_lr > 0 and decay_lr >= 0, got {self.peak_lr}, {self.decay_lr}")
+        if self.warmup_steps < 0 or self.decay_steps <= self.warmup_steps:
+            raise ConfigError(f"optimizer: need 0 <= warmup_steps < decay_steps, got {self.warmup_steps}, "
+                              f"{self.decay_steps}")
+        if not self.clip_global_norm > 0:
+            raise ConfigError(f"optimizer.clip_global_norm must be > 0, got {self.clip_global_norm}")
+
+    def schedule(self):
+        import optax
+
+        return optax.warmup_cosine_decay_schedule(
+            init_value=self.peak_lr / (self.warmup_steps + 1),
+            peak_value=self.peak_lr,
+            warmup_steps=self.warmup_steps,
+            decay_steps=self.decay_steps,
+            end_value=self.decay_lr,
+        )
+
+    def make(self):
+        import optax
+
+        adamw = optax.adamw(self.schedule(), b1=self.b1, b2=self.b2, eps=self.eps, weight_decay=self.weight_decay)
+        return optax.chain(optax.clip_by_global_norm(self.clip_global_norm), adamw)
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    batch_size: int = 32  # paper: global batch 32 (over all hosts and devices)
+    seed: int = 0  # shuffling: epoch e visits the windows in default_rng((seed, e)).permutation
+    num_workers: int = 2  # threads building one batch's windows
+    prefetch: int = 2  # batches prepared ahead
+    eval_batches: int = 4  # held-out batches per evaluation (each of batch_size windows)
+    # SentencePiece model of the prompts. None: train one on the training split's prompts (only for test
+    # checkpoints such as the embedded one, whose vocabulary is not PaliGemma's); written to RUN_DIR.
+    tokenizer: str | None = None
+    tokenizer_vocab: int = 1024  # upper bound of the trained tokenizer's pieces (<= pi05.vocab_size)
+
+    def __post_init__(self) -> None:
+        for name in ("batch_size", "num_workers", "eval_batches", "tokenizer_vocab"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"data.{name} must be >= 1, got {getattr(self, name)}")
+
+
+@dataclasses.dataclass(frozen=True)
+class ShardingConfig:
+    mesh: str = ""  # "batch=B,fsdp=F"; "" puts every device on fsdp
+    min_size: int = 2**20  # leaves with fewer elements are replicated (psr_jax.sharding.fsdp_spec)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    stage: Stage
+    steps: int
+    pi05: Pi05Config
+    psr: PSRConfig
+    injection: InjectionConfig = dataclasses.field(default_factory=InjectionConfig)
+    optimizer: OptimizerConfig = dataclasses.field(default_factory=OptimizerConfig)
+    data: DataConfig = dataclasses.field(default_factory=DataConfig)
+    sharding: ShardingConfig = dataclasses.field(default_factory=ShardingConfig)
+    seed: int = 0  # PSR init and the per-step key (step n draws from fold_in(key(seed), n))
+    rng_impl: str = "threefry2x32"  # threefry: the same draws on any mesh (partitionable)
+    frozen_dtype: Literal["float32", "bfloat16"] = "float32"  # dtype of the frozen leaves (Stage-1 pi0.5)
+    remat: bool = True  # rematerialize pi0.5's layers in the backward pass (memory for compute)
+    save_every: int = 1000  # steps between checkpoints (0: only at the end)
+    keep: int = 2  # checkpoints kept
+    log_every: int = 10  # steps between metrics.jsonl rows
+    eval_every: int = 1000  # steps between held-out evaluations (0: only before and after training)
+    eval_flow_steps: int = 10  # Euler steps of sample_actions in the Stage-2 evaluation (openpi's default)
+
+    def __post_init__(self) -> None:
+        if self.stage not in STAGES:
+            raise ConfigError(f"stage must be one of {STAGES}, got {self.stage!r}")
+        for name in ("steps", "keep", "log_every", "eval_flow_steps"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("save_every", "eval_every"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.frozen_dtype not in ("float32", "bfloat16"):
+            raise ConfigError(f"frozen_dtype must be float32 or bfloat16, got {self.frozen_dtype!r}")
+        if self.rng_impl not in ("threefry2x32", "rbg", "unsafe_rbg"):
+            raise ConfigError(f"rng_impl must be threefry2x32, rbg or unsafe_rbg, got {self.rng_impl!r}")
+        try:
+            self.model  # noqa: B018  (the cross-part shape rules of PSRVLAConfig)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+
+    @property
+    def model(self) -> PSRVLAConfig:
+        return PSRVLAConfig(pi05=self.pi05, psr=self.psr, injection=self.injection)
+
+    def replace(self, **changes: Any) -> TrainConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return _jsonable(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
+        return _build(cls, d, "config")
+
+
+# -------------------------------------------------------------------------------------------------
+# Presets
+
+
+def _sim_tiny(stage: Stage) -> TrainConfig:
+    """The embedded fixture's pi0.5 (action horizon 10, 224 px, vocabulary 1024) + the tiny PSR encoder
+    fitted to it and to the simulator's channels (12 F/T, 14 joint efforts), sized for 2 CPU cores.
+
+    The step counts and learning rates are the demo's (ours: a from-scratch tiny encoder learns at a far
+    higher rate than the paper's 2e-5 for a 1.17 B encoder); every one is a field, retune with --set."""
+    meta = json.loads((EMBEDDED_PI05 / "meta.json").read_text())
+    pi05 = Pi05Config.from_fixture_meta(meta)
+    base = tiny_config_for(pi05)
+    psr = base.psr.replace(history=12, ft_channels=12, effort_channels=14)
+    stage1 = stage == "stage1"
+    steps = 300 if stage1 else 100
+    optimizer = OptimizerConfig(peak_lr=1e-3 if stage1 else 3e-4, decay_lr=1e-4 if stage1 else 3e-5,
+                                warmup_steps=10, decay_steps=steps)
+    return TrainConfig(
+        stage=stage, steps=steps, pi05=pi05, psr=psr, injection=base.injection, optimizer=optimizer,
+        data=DataConfig(batch_size=8, eval_batches=4, num_workers=2, prefetch=2),
+        sharding=ShardingConfig(mesh="", min_size=2**20), remat=False, save_every=100, keep=2, log_every=1,
+        eval_every=100, eval_flow_steps=10,
+    )
+
+
+def _paper(stage: Stage) -> TrainConfig:
+    psr = get_config("paper")
+    pi05 = pi05_preset("pi05_base").replace(action_horizon=psr.horizon)
+    return TrainConfig(
+        stage=stage, steps=10_000 if stage == "stage1" else 30_000, pi05=pi05, psr=psr,
+        optimizer=OptimizerConfig(), data=DataConfig(batch_size=32),
+    )
+
+
+PRESETS: Mapping[str, Callable[[Stage], TrainConfig]] = types.MappingProxyType({"sim_tiny": _sim_tiny, "paper": _paper})
+
+
+def preset(name: str, stage: Stage) -> TrainConfig:
+    if name not in PRESETS:
+        close = difflib.get_close_matches(name, list(PRESETS), n=1)
+        hint = f" Did you mean {close[0]!r}?" if close else ""
+        raise ConfigError(f"training preset {name!r} not found; available: {sorted(PRESETS)}.{hint}")
+    return PRESETS[name](stage)
+
+
+# -------------------------------------------------------------------------------------------------
+# --set KEY=VALUE
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _coerce(text: str, hint: Any, where: str) -> Any:
+    """A command-line string as a value of the field's declared type."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is typing.Union or isinstance(hint, types.UnionType):
+        if text.lower() in ("none", "null") and type(None) in args:
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(text, a, where)
+            except ConfigError as e:
+                errors.append(str(e))
+        raise ConfigError(errors[0] if errors else f"{where}: cannot parse {text!r}")
+    if origin is Literal:
+        if text not in args:
+            raise ConfigError(f"{where}: {text!r} is not one of {list(args)}")
+        return text
+    if origin is tuple:
+        items = [s.strip() for s in text.strip("()[]").split(",") if s.strip()]
+        item = args[0] if args else str
+        return tuple(_coerce(s, item, where) for s in items)
+    if hint is bool:
+        low = text.lower()
+        if low in ("1", "true", "yes", "on"):
+            return True
+        if low in ("0", "false", "no", "off"):
+            return False
+        raise ConfigError(f"{where}: expected a boolean (true/false), got {text!r}")
+    if hint in (int, float):
+        try:
+            return hint(float(text)) if hint is int and "e" in text.lower() else hint(text)
+        except ValueError:
+            raise ConfigError(f"{where}: expected {hint.__name__}, got {text!r}") from None
+    if hint is str or hint is Any:
+        return text
+    raise ConfigError(f"{where}: cannot set a field of type {hint}")
+
+
+def _replace_path(obj: Any, path: Sequence[str], text: str, done: str) -> Any:
+    hints = _hints(type(obj))
+    name = path[0]
+    where = f"{done}{name}"
+    if name not in hints:
+        close = difflib.get_close_matches(name, list(hints), n=1)
+        hint = f"; did you mean {done}{close[0]}?" if close else ""
+        raise ConfigError(f"--set {where}: {type(obj).__name__} has no field {name!r}{hint}")
+    current = getattr(obj, name)
+    if len(path) == 1:
+        if dataclasses.is_dataclass(current):
+            raise ConfigError(f"--set {where}: is a group of fields ({', '.join(_hints(type(current)))}); set one")
+        value = _coerce(text, hints[name], f"--set {where}")
+    else:
+        if not dataclasses.is_dataclass(current):
+            raise ConfigError(f"--set {where}.{path[1]}: {where} is a {type(current).__name__}, not a group of fields")
+        value = _replace_path(current, path[1:], text, f"{where}.")
+    try:
+        return dataclasses.replace(obj, **{name: value})
+    except ConfigError:
+        raise
+    except (ValueError, TypeError) as e:
+        raise ConfigError(f"--set {where}={text}: {e}") from None
+
+
+def apply_overrides(config: TrainConfig, overrides: Sequence[str]) -> TrainConfig:
+    """`["psr.width=64", "optimizer.peak_lr=1e-3"]` applied in order (dotted paths, typed by the fields)."""
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. --set optimizer.peak_lr=1e-4")
+        config = _replace_path(config, key.strip().split("."), value.strip(), "")
+    return config
+
+
+# -------------------------------------------------------------------------------------------------
+# JSON form and comparison
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, Mapping):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (tuple, list)):
+        return [_jsonable(v) for v in x]
+    return x
+
+
+def _build(cls: type, d: Any, where: str) -> Any:
+    if not isinstance(d, Mapping):
+        raise ConfigError(f"{where}: expected a mapping for {cls.__name__}, got {type(d).__name__}")
+    hints = _hints(cls)
+    unknown = sorted(set(d) - set(hints))
+    if unknown:
+        raise ConfigError(f"{where}: unknown keys {unknown}; {cls.__name__} has {sorted(hints)}")
+    kwargs = {}
+    for name, value in d.items():
+        hint = hints[name]
+        if isinstance(hint, type) and dataclasses.is_dataclass(hint):
+            value = _build(hint, value, f"{where}.{name}")
+        elif typing.get_origin(hint) is tuple:
+            value = tuple(tuple(v) if isinstance(v, list) else v for v in value)
+        kwargs[name] = value
+    return cls(**kwargs)
+
+
+def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(d, Mapping):
+        out: dict[str, Any] = {}
+        for k, v in d.items():
+            out.update(_flat(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: d}
+
+
+def config_differences(old: Mapping[str, Any], new: Mapping[str, Any],
+                       ignore: frozenset[str] = RESUMABLE_FIELDS) -> list[str]:
+    """`["optimizer.peak_lr: 0.001 (checkpoint) != 0.0003 (now)", ...]` over fields not in `ignore`."""
+    a, b = _flat(_jsonable(old)), _flat(_jsonable(new))
+    out = []
+    for key in sorted(set(a) | set(b)):
+        if key in ignore:
+            continue
+        if a.get(key, "<absent>") != b.get(key, "<absent>"):
+            out.append(f"{key}: {a.get(key, '<absent>')!r} (checkpoint) != {b.get(key, '<absent>')!r} (now)")
+    return out

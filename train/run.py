@@ -1,0 +1,582 @@
+"""`psr train stage1|stage2`: the two training programs of the paper (Sec. III-D, IV-A), sharded and resumable.
+
+    psr train stage1 --preset P --data DATASET_DIR --pi05 OPENPI_PARAMS_DIR --out RUN_DIR [--steps N] [--set K=V ...]
+    psr train stage2 --preset P --data DATASET_DIR --pi05 OPENPI_PARAMS_DIR --init STAGE1_RUN_DIR|none --out RUN_DIR
+
+Stage 1 trains the PSR encoder and the prediction decoder on Eq. 2 with pi0.5 frozen (it only supplies
+image tokens); at the end RUN_DIR/psr_params/ holds the trained encoder + decoder, which Stage 2's
+`--init` reads. Stage 2 trains pi0.5, the encoder and the injections on the flow-matching loss (the
+decoder is never loaded; `--init none` starts from a fresh encoder: the paper's "w/o Stage-1
+pretraining") and leaves RUN_DIR/policy/ (`psr sim eval --policy RUN_DIR/policy`).
+
+A run directory that holds checkpoints resumes from the latest one (same config, or an error naming the
+fields that differ); one killed before its first checkpoint starts over; `--fresh` discards an old run.
+Every check (paths, dataset keys and channels, config, checkpoint) runs before anything in RUN_DIR is
+written. Multi-host: `--coordinator HOST:PORT --num-processes N --process-id I` (or JAX's environment
+variables) call `jax.distributed.initialize` before any device is touched; every process reads only its
+rows of each global batch and the step sees one global array.
+
+Layout of RUN_DIR: `checkpoints.py` (checkpoints, config, norm stats, tokenizer), `logs.py` (metrics).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import pathlib
+import shutil
+import sys
+import time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+from psr_train import config as cfg_lib
+from psr_train.config import STAGES, TrainConfig
+
+STAGE_TITLE = {"stage1": "Stage-1", "stage2": "Stage-2"}
+PSR_PARAMS = "psr_params"  # Stage 1's trained encoder + decoder (openpi_bridge.checkpoint layout)
+POLICY = "policy"
+TOKENIZER = "tokenizer.model"
+CONFIG = "config.json"
+NORM_STATS = "norm_stats"
+
+
+class TrainError(ValueError):
+    """An expected failure (bad path, bad dataset, mismatched config or checkpoint): one line, exit 2."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RunPaths:
+    data: pathlib.Path
+    pi05: pathlib.Path
+    out: pathlib.Path
+    init: pathlib.Path | None = None  # Stage 2: a Stage-1 run directory (None: a fresh encoder)
+
+
+# -------------------------------------------------------------------------------------------------
+# Start-up checks (nothing written)
+
+
+def _resolve_pi05(path: str | None, config: TrainConfig, preset_name: str) -> pathlib.Path:
+    if path is None:
+        if preset_name != "sim_tiny":
+            raise TrainError(f"--pi05 is required with --preset {preset_name} (an openpi checkpoint's params/ directory)")
+        return cfg_lib.EMBEDDED_PI05 / "params"
+    p = pathlib.Path(path).expanduser()
+    if str(path).startswith("gs://"):
+        return p
+    if not p.exists():
+        raise TrainError(f"--pi05 {path}: no such directory")
+    if (p / "params").is_dir() and not (p / "_METADATA").exists():
+        p = p / "params"  # an openpi checkpoint step directory: its params/ part
+    return p.resolve()
+
+
+def _check_dataset(path: pathlib.Path, config: TrainConfig):
+    from psr_jax.data.rlds import HELDOUT, TRAIN, RLDSDataset
+
+    if not path.exists():
+        raise TrainError(f"--data {path}: no such directory")
+    try:
+        ds = RLDSDataset(path)
+    except Exception as e:
+        raise TrainError(f"--data {path}: not a readable dataset ({_one_line(e)})") from None
+    for split in (TRAIN, HELDOUT):
+        if split not in ds.splits or not ds.entries(split):
+            raise TrainError(f"--data {path}: has no {split!r} episodes (splits: {list(ds.splits)}); write it with "
+                             f"psr sim generate --heldout-fraction > 0")
+    first = ds.episode(TRAIN, 0)
+    want = {"ft": config.psr.ft_channels, "joint_effort": config.psr.effort_channels}
+    key = {"ft": "psr.ft_channels", "joint_effort": "psr.effort_channels"}
+    for field, n in want.items():
+        x = getattr(first, field, None)
+        if x is None:
+            raise TrainError(f"--data {path}: episodes lack {field!r} (PSR-VLA needs ft, joint_state, joint_effort)")
+        if x.shape[1] != n:
+            raise TrainError(f"--data {path}: {field} has {x.shape[1]} channels, the config {n} "
+                             f"(--set {key[field]}={x.shape[1]})")
+    missing = [c for c in config.pi05.image_keys if c not in first.images]
+    if missing:
+        raise TrainError(f"--data {path}: episodes lack cameras {missing} (have {sorted(first.images)})")
+    return ds
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split())[:400] or type(e).__name__
+
+
+def _run_state(out: pathlib.Path, fresh: bool) -> str:
+    """'new' | 'resume' | 'restart' (a run dir with no checkpoint) for RUN_DIR; errors for a foreign dir."""
+    from psr_train.checkpoints import existing_steps
+
+    if not out.exists():
+        return "new"
+    if not out.is_dir():
+        raise TrainError(f"--out {out} exists and is not a directory")
+    if fresh:
+        return "fresh"
+    if existing_steps(out):
+        return "resume"
+    entries = [p.name for p in out.iterdir()]
+    if entries and not (out / CONFIG).exists():
+        raise TrainError(f"--out {out} exists and is not a run directory (holds {sorted(entries)[:5]}); "
+                         f"choose another --out or pass --fresh to replace it")
+    return "restart"
+
+
+# -------------------------------------------------------------------------------------------------
+# The program
+
+
+def _distributed(args: argparse.Namespace) -> None:
+    """jax.distributed.initialize from the flags (or, with none given, JAX's own environment variables)."""
+    import jax
+
+    coord = args.coordinator or os.environ.get("PSR_COORDINATOR")
+    if coord is None and args.num_processes is None:
+        return
+    if coord is None or args.num_processes is None or args.process_id is None:
+        raise TrainError("multi-host: give --coordinator HOST:PORT, --num-processes N and --process-id I together")
+    jax.distributed.initialize(coordinator_address=coord, num_processes=args.num_processes, process_id=args.process_id)
+
+
+def _train_tokenizer(ds, normalizer, out_path: pathlib.Path, vocab: int) -> pathlib.Path:
+    from openpi_bridge.tokenizer import format_prompt, train_sentencepiece
+    from psr_jax.data.rlds import TRAIN
+
+    sentences, instructions = [], set()
+    for ep in ds.episodes(TRAIN):
+        states = normalizer.normalize(ep.task, "joint_state", ep.joint_state)
+        instructions.add(ep.language_instruction)
+        sentences.extend(format_prompt(ep.language_instruction, s) for s in states)
+    prefix = out_path.with_suffix("")
+    return train_sentencepiece(sorted(instructions) + sentences, prefix, vocab, hard_vocab_limit=False)
+
+
+def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_name: str = "",
+          log: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Runs (or resumes) one stage; returns a summary (final metrics, last evaluation, output paths)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from jax.experimental import multihost_utils
+    from psr_train import evaluation, logs
+    from psr_train import step as step_lib
+    from psr_train.checkpoints import CheckpointError, RunCheckpoints, existing_steps
+
+    from openpi_bridge.checkpoint import (
+        CheckpointFormatError,
+        CheckpointMismatchError,
+        load_params,
+        save_params,
+    )
+    from openpi_bridge.norm_stats import save_norm_stats
+    from openpi_bridge.tokenizer import PaligemmaTokenizer
+    from psr_jax import partition
+    from psr_jax import sharding as sh
+    from psr_jax.data.loader import LoaderConfig, WindowLoader
+    from psr_jax.data.normalization import TaskNormalizer
+    from psr_jax.data.rlds import HELDOUT, TRAIN
+    from psr_jax.data.windowing import WindowConfig
+    from psr_jax.psr_vla import PSRVLA
+
+    t_start = time.perf_counter()
+    main = jax.process_index() == 0
+    log = log or (logs.say if main else (lambda s: None))
+    stage, title = config.stage, STAGE_TITLE[config.stage]
+    out = paths.out.expanduser().resolve()
+
+    # ---------------------------------------------------------------- checks (nothing written yet)
+    mode = _run_state(out, fresh)
+    ds = _check_dataset(paths.data, config)
+    if paths.init is not None and not (paths.init / PSR_PARAMS).is_dir():
+        raise TrainError(f"--init {paths.init}: not a finished Stage-1 run ({paths.init / PSR_PARAMS} is missing)")
+    if not str(paths.pi05).startswith("gs://") and not paths.pi05.is_dir():
+        raise TrainError(f"--pi05 {paths.pi05}: no such directory")
+    resume_step = None
+    if mode == "resume":
+        saved = out / CONFIG
+        if saved.exists():
+            diff = cfg_lib.config_differences(json.loads(saved.read_text()), config.to_dict())
+            if diff:
+                raise TrainError(f"--out {out}: config differs from the run's {saved}: {'; '.join(diff[:5])}"
+                                 + (f" (and {len(diff) - 5} more)" if len(diff) > 5 else "")
+                                 + "; pass the same --set values, or --fresh to start over")
+        resume_step = existing_steps(out)[-1]
+
+    mesh = sh.make_mesh(sh.MeshShape.parse(config.sharding.mesh))
+    sh.check_batch_divisible(config.data.batch_size, mesh)
+    normalizer = TaskNormalizer({t: ds.norm_stats(t) for t in ds.tasks})
+
+    # Tokenizer: given, reused from the run / the Stage-1 run, or trained on the prompts (test checkpoints).
+    if config.data.tokenizer is not None:
+        tok_source = pathlib.Path(config.data.tokenizer).expanduser()
+        if not tok_source.is_file():
+            raise TrainError(f"data.tokenizer {tok_source}: no such file")
+    elif mode == "resume" and (out / TOKENIZER).is_file():
+        tok_source = out / TOKENIZER
+    elif paths.init is not None and (paths.init / TOKENIZER).is_file():
+        tok_source = paths.init / TOKENIZER
+    else:
+        tok_source = None
+
+    # ---------------------------------------------------------------- the run directory
+    if mode == "fresh":
+        if main:
+            for child in out.iterdir():
+                shutil.rmtree(child) if child.is_dir() else child.unlink()
+    if main:
+        out.mkdir(parents=True, exist_ok=True)
+        if mode in ("new", "fresh", "restart"):
+            (out / CONFIG).write_text(json.dumps(config.to_dict(), indent=1) + "\n")
+            for task in ds.tasks:
+                save_norm_stats(out / NORM_STATS / task, ds.norm_stats(task))
+        if tok_source is None:
+            log("training a SentencePiece tokenizer on the training prompts (the checkpoint is a test model) ...")
+            tok_source = _train_tokenizer(ds, normalizer, out / TOKENIZER, min(config.data.tokenizer_vocab,
+                                                                               config.pi05.vocab_size))
+        elif tok_source.resolve() != (out / TOKENIZER).resolve():
+            shutil.copyfile(tok_source, out / TOKENIZER)
+    if jax.process_count() > 1:
+        multihost_utils.sync_global_devices("psr-train-run-dir")
+    tokenizer = PaligemmaTokenizer(out / TOKENIZER, max_len=config.pi05.max_token_len)
+    if tokenizer.vocab_size > config.pi05.vocab_size:
+        raise TrainError(f"tokenizer {out / TOKENIZER} has {tokenizer.vocab_size} pieces, pi05.vocab_size is "
+                         f"{config.pi05.vocab_size}")
+
+    log(f"psr train {stage}: {mode} run in {out}")
+    log("config: " + json.dumps(config.to_dict()))
+    log(f"devices: {jax.device_count()} ({jax.process_count()} processes); mesh batch={mesh.shape['batch']} x "
+        f"fsdp={mesh.shape['fsdp']}; global batch {config.data.batch_size}")
+
+    # ---------------------------------------------------------------- model and parameters
+    model = PSRVLA(config.model, remat=config.remat)
+    abstract = model.abstract_params()
+    if stage == "stage2":
+        abstract = {k: v for k, v in abstract.items() if k != "psr_decoder"}  # never loaded in Stage 2
+    trainable_keys = [k for k in abstract if partition.is_trainable(k, stage)]
+    frozen_dtype = jnp.dtype(config.frozen_dtype)
+
+    def abstract_of(tree, dtype_of):
+        return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, dtype_of(x)), tree)
+
+    pi05_abstract = {k: abstract[k] for k in partition.PI05_KEYS}
+    pi05_dtype = jnp.dtype(config.pi05.param_dtype) if stage == "stage2" else frozen_dtype
+    pi05_abstract = abstract_of(pi05_abstract, lambda x: pi05_dtype if jnp.issubdtype(x.dtype, jnp.floating)
+                                else x.dtype)
+    min_size = config.sharding.min_size
+    try:
+        pi05 = load_params(paths.pi05, pi05_abstract, dtype=pi05_dtype,
+                           shardings=sh.param_shardings(pi05_abstract, mesh, min_size))
+    except (FileNotFoundError, CheckpointFormatError, CheckpointMismatchError) as e:
+        raise TrainError(f"--pi05 {paths.pi05}: {_one_line(e)}") from None
+
+    psr_abstract = {k: abstract[k] for k in abstract if k not in partition.PI05_KEYS}
+    psr_sharding = sh.param_shardings(psr_abstract, mesh, min_size)
+    base_key = jax.random.key(config.seed, impl=config.rng_impl)
+    k_init, k_run, k_eval = jax.random.split(base_key, 3)
+    if resume_step is None:
+        psr = jax.jit(lambda k: {k2: v for k2, v in model.init_psr(k).items() if k2 in psr_abstract},
+                      out_shardings=psr_sharding)(k_init)
+        if paths.init is not None:  # Stage 2 from Stage 1: its trained encoder (fresh injections)
+            enc_abstract = {"psr_encoder": abstract["psr_encoder"], "psr_decoder": model.abstract_params()["psr_decoder"]}
+            try:
+                loaded = load_params(paths.init / PSR_PARAMS, enc_abstract, dtype=jnp.float32,
+                                     shardings=sh.param_shardings(enc_abstract, mesh, min_size))
+            except (FileNotFoundError, CheckpointFormatError, CheckpointMismatchError) as e:
+                raise TrainError(f"--init {paths.init}: {_one_line(e)} (Stage 1 ran with another psr config?)") from None
+            psr["psr_encoder"] = loaded["psr_encoder"]
+    else:
+        psr = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), psr_abstract, psr_sharding)
+    params = {**pi05, **psr}
+    trainable, frozen = partition.split(params, stage)
+    frozen_sharding = jax.tree.map(lambda x: x.sharding, frozen)
+
+    optimizer = config.optimizer.make()
+    schedule = config.optimizer.schedule()
+    rng_data = jax.random.key_data(k_run)
+    abs_state = step_lib.abstract_state(
+        jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), trainable), optimizer, rng_data)
+    state_sharding = step_lib.state_shardings(abs_state, mesh, min_size)
+    state_sharding = state_sharding.replace(rng=sh.replicated(mesh))
+
+    # ---------------------------------------------------------------- data
+    window_config = WindowConfig.from_psr(config.psr, image_size=config.pi05.image_resolution)
+    d = config.data
+    try:
+        loader = WindowLoader(ds, window_config, LoaderConfig(batch_size=d.batch_size, seed=d.seed, split=TRAIN,
+                                                              prefetch=d.prefetch, num_workers=d.num_workers),
+                              normalizer=normalizer, tokenizer=tokenizer.tokenize, mesh=mesh)
+        held_loader = WindowLoader(ds, window_config, LoaderConfig(batch_size=d.batch_size, seed=d.seed + 1,
+                                                                   split=HELDOUT, prefetch=0,
+                                                                   num_workers=d.num_workers),
+                                   normalizer=normalizer, tokenizer=tokenizer.tokenize, mesh=mesh)
+    except (ValueError, KeyError) as e:
+        raise TrainError(f"--data {paths.data}: {_one_line(e)}") from None
+    n_eval = min(d.eval_batches, held_loader.batches_per_epoch)
+    held_batches = [held_loader.build_batch(0, b) for b in range(n_eval)]
+    held_loader.close()
+    batch_sharding = jax.tree.map(lambda x: x.sharding, held_batches[0])
+
+    # ---------------------------------------------------------------- state: fresh or restored
+    ckpts = RunCheckpoints(out, save_every=config.save_every, keep=config.keep)
+    try:
+        if resume_step is not None:
+            target = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abs_state,
+                                  state_sharding)
+            stored_cfg = ckpts.read_config(resume_step)
+            diff = cfg_lib.config_differences(stored_cfg, config.to_dict())
+            if diff:
+                raise TrainError(f"checkpoint {ckpts.root / str(resume_step)}: config differs: {'; '.join(diff[:5])}")
+            state, loader_state = ckpts.restore(resume_step, target)
+            try:
+                loader.restore(loader_state)
+            except (ValueError, KeyError) as e:
+                raise TrainError(f"checkpoint {ckpts.root / str(resume_step)}: loader state: {_one_line(e)}") from None
+            if int(state.step) != resume_step:
+                raise TrainError(f"checkpoint {ckpts.root / str(resume_step)} holds step {int(state.step)}")
+            log(f"resumed from {ckpts.root / str(resume_step)} (step {resume_step}, loader epoch "
+                f"{loader_state['epoch']} batch {loader_state['batch']})")
+        else:
+            state = step_lib.init_state(trainable, optimizer, rng_data, state_sharding)
+    except CheckpointError as e:
+        ckpts.close()
+        loader.close()
+        raise TrainError(str(e)) from None
+    del trainable, params
+
+    # ---------------------------------------------------------------- compile, memory plan
+    loss_fn = step_lib.make_loss_fns(model)[stage]
+    step_fn = step_lib.make_train_step(loss_fn, optimizer, schedule, rng_impl=config.rng_impl, mesh=mesh,
+                                       state_sharding=state_sharding, frozen_sharding=frozen_sharding,
+                                       batch_sharding=batch_sharding)
+    with logs.announce(f"compiling the {title} step", log):
+        compiled = step_fn.lower(state, frozen, held_batches[0]).compile()
+    log(logs.memory_plan(compiled, {
+        "trainable parameters": sh.bytes_per_device(state.trainable),
+        "optimizer state": sh.bytes_per_device(state.opt_state),
+        "frozen parameters": sh.bytes_per_device(frozen),
+    }))
+
+    eval_params_sharding = (state_sharding.trainable, frozen_sharding)
+    if stage == "stage1":
+        ev = evaluation.make_stage1_eval(model)
+        ev_jit = jax.jit(lambda t, f, b: ev(partition.merge(t, f), b),
+                         in_shardings=(*eval_params_sharding, batch_sharding), out_shardings=sh.replicated(mesh))
+
+        def run_eval(st) -> dict[str, float]:
+            return evaluation.stage1_heldout(lambda p, b: ev_jit(p[0], p[1], b), (st.trainable, frozen), held_batches)
+    else:
+        ev = evaluation.make_stage2_eval(model, config.eval_flow_steps)
+        ev_jit = jax.jit(lambda t, f, r, b: ev(partition.merge(t, f), r, b),
+                         in_shardings=(*eval_params_sharding, sh.replicated(mesh), batch_sharding),
+                         out_shardings=sh.replicated(mesh))
+
+        def run_eval(st) -> dict[str, float]:
+            return evaluation.stage2_heldout(lambda p, r, b: ev_jit(p[0], p[1], r, b), (st.trainable, frozen),
+                                             held_batches, k_eval)
+
+    metrics_log = logs.MetricsLog(out, resume_step=resume_step, enabled=main)
+    first_eval = [True]
+
+    def evaluate_now(st, step: int) -> dict[str, float]:
+        if first_eval[0]:
+            with logs.announce(f"compiling the {title} held-out evaluation", log):
+                row = run_eval(st)
+            first_eval[0] = False
+        else:
+            row = run_eval(st)
+        metrics_log.write({"step": step, **row})
+        return row
+
+    # ---------------------------------------------------------------- the loop
+    start = int(resume_step or 0)
+    last_eval: dict[str, float] = {}
+    if start == 0:
+        last_eval = evaluate_now(state, 0)
+        log("held-out before training: " + _fmt_eval(last_eval))
+    progress = logs.Progress(config.steps, start, f"{stage}", enabled=main)
+    last: dict[str, Any] = {}
+    t_last, n_since = time.perf_counter(), 0
+    steps_per_s = float("nan")
+    first_loss = None
+    try:
+        for n in range(start, config.steps):
+            batch = next(loader)
+            state, metrics = compiled(state, frozen, batch)
+            n_since += 1
+            step = n + 1
+            if step % config.log_every == 0 or step == config.steps:
+                host = jax.device_get(metrics)
+                now = time.perf_counter()
+                steps_per_s = n_since / max(now - t_last, 1e-9)
+                t_last, n_since = now, 0
+                for key in ("loss", "grad_norm"):
+                    if not math.isfinite(float(host[key])):
+                        raise TrainError(f"{key} became {float(host[key])} at step {step}; lower "
+                                         f"optimizer.peak_lr or check the data")
+                row = logs.metrics_row(step, host, steps_per_s=steps_per_s)
+                metrics_log.write(row)
+                last = row
+                first_loss = row["loss"] if first_loss is None else first_loss
+                progress.update(step, float(host["loss"]), float(host["learning_rate"]), steps_per_s)
+            if config.eval_every and step % config.eval_every == 0 and step != config.steps:
+                last_eval = evaluate_now(state, step)
+                progress.write(f"step {step} held-out: " + _fmt_eval(last_eval))
+            if config.save_every and step % config.save_every == 0 and step != config.steps:
+                ckpts.save(step, state, loader.state(), config.to_dict())
+        progress.close()
+        end = int(state.step)
+        if end > start or resume_step is None:
+            last_eval = evaluate_now(state, end)
+        if ckpts.latest_step() != end:
+            ckpts.save(end, state, loader.state(), config.to_dict())
+        ckpts.wait()
+        log(f"held-out after {end} steps: " + _fmt_eval(last_eval))
+
+        # ---------------------------------------------------------------- outputs
+        trained = state.trainable
+        if jax.process_count() > 1:
+            trained = multihost_utils.process_allgather(trained, tiled=True)
+        host_trained = jax.device_get(trained)
+        result: dict[str, Any] = {"stage": stage, "run_dir": str(out), "steps": end, "final": last,
+                                  "first_loss": first_loss, "heldout": last_eval,
+                                  "wall_s": time.perf_counter() - t_start}
+        if main and stage == "stage1":
+            save_params(out / PSR_PARAMS, {k: host_trained[k] for k in ("psr_encoder", "psr_decoder")},
+                        overwrite=True)
+            result["psr_params"] = str(out / PSR_PARAMS)
+        if main and stage == "stage2":
+            from psr_train.policy import save_policy
+
+            host_frozen = jax.device_get(frozen) if jax.process_count() == 1 else \
+                multihost_utils.process_allgather(frozen, tiled=True)
+            full = {**host_frozen, **host_trained}
+            full = {k: jax.tree.map(lambda x: np.asarray(x, np.float32) if np.issubdtype(x.dtype, np.floating)
+                                    else np.asarray(x), v) for k, v in full.items()}
+            task = ds.tasks[0]
+            save_policy(out / POLICY, model=model, params=full, task=task,
+                        norm_stats_dir_or_stats=ds.norm_stats(task), tokenizer_model_path=out / TOKENIZER,
+                        window_config=window_config, num_steps=config.eval_flow_steps,
+                        rng=jax.random.fold_in(k_eval, 10**6), overwrite=True)
+            result["policy"] = str(out / POLICY)
+        if main:
+            (out / "result.json").write_text(json.dumps(result, indent=1, default=float) + "\n")
+        log(f"psr train {stage}: {end} steps in {result['wall_s']:.1f} s; outputs in {out}")
+        return result
+    finally:
+        progress.close()
+        metrics_log.close()
+        loader.close()
+        ckpts.close()
+        del trainable_keys
+
+
+def _fmt_eval(row: Mapping[str, float]) -> str:
+    if "eval/action_mse" in row:
+        return (f"action MSE {row['eval/action_mse']:.4f} L1 {row['eval/action_l1']:.4f} (zero action MSE "
+                f"{row['eval/zero_action_mse']:.4f} L1 {row['eval/zero_action_l1']:.4f})")
+    parts = []
+    for k in ("ft", "effort", "displacement"):
+        if f"eval/{k}/mse" in row:
+            parts.append(f"{k} {row[f'eval/{k}/mse']:.4f} (persistence {row[f'eval/{k}/persistence_mse']:.4f})")
+    return "MSE " + ", ".join(parts)
+
+
+# -------------------------------------------------------------------------------------------------
+# CLI
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    config = cfg_lib.preset(args.preset, args.stage)
+    config = cfg_lib.apply_overrides(config, args.set or [])
+    flags = {"steps": args.steps, "save_every": args.save_every, "keep": args.keep, "log_every": args.log_every,
+             "eval_every": args.eval_every}
+    config = config.replace(**{k: v for k, v in flags.items() if v is not None})
+    if args.mesh is not None:
+        config = config.replace(sharding=dataclasses.replace(config.sharding, mesh=args.mesh))
+    return config
+
+
+def _main(args: argparse.Namespace) -> int:
+    try:
+        _distributed(args)
+        config = config_from_args(args)
+        init = None
+        if args.stage == "stage2":
+            if args.init is None:
+                raise TrainError("stage2 needs --init STAGE1_RUN_DIR (or --init none for a fresh encoder)")
+            if args.init.lower() != "none":
+                init = pathlib.Path(args.init).expanduser().resolve()
+                if not init.is_dir():
+                    raise TrainError(f"--init {args.init}: no such directory")
+        paths = RunPaths(data=pathlib.Path(args.data).expanduser().resolve(),
+                         pi05=_resolve_pi05(args.pi05, config, args.preset),
+                         out=pathlib.Path(args.out), init=init)
+        train(config, paths, fresh=args.fresh, preset_name=args.preset)
+        return 0
+    except Exception as e:
+        from psr_jax.sharding import MeshSpecError
+
+        if args.debug or not isinstance(e, (TrainError, cfg_lib.ConfigError, MeshSpecError, FileNotFoundError)):
+            raise
+        sys.stderr.write(f"psr train {args.stage}: {_one_line(e)}\n")
+        return 2
+    finally:
+        import jax
+
+        if jax.process_count() > 1:
+            jax.distributed.shutdown()
+
+
+def _positive(value: str) -> int:
+    n = int(value)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return n
+
+
+def _nonnegative(value: str) -> int:
+    n = int(value)
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return n
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser("train", help="Stage 1 / Stage 2 training (sharded, checkpointed, resumable)",
+                              description=__doc__.split("\n\n")[0])
+    stages = p.add_subparsers(dest="stage", required=True)
+    for stage in STAGES:
+        s = stages.add_parser(stage, help={"stage1": "PSR encoder + decoder on Eq. 2, pi0.5 frozen",
+                                           "stage2": "pi0.5 + encoder + injections on flow matching"}[stage])
+        s.add_argument("--preset", default="sim_tiny", help=f"{', '.join(cfg_lib.PRESETS)} (default sim_tiny)")
+        s.add_argument("--data", required=True, help="dataset directory (psr sim generate / an RLDS dataset)")
+        s.add_argument("--pi05", default=None, help="openpi params/ directory (default with sim_tiny: the embedded "
+                                                    "tiny test checkpoint)")
+        if stage == "stage2":
+            s.add_argument("--init", default=None, help="a Stage-1 run directory, or 'none' for a fresh encoder")
+        s.add_argument("--out", required=True, help="run directory (resumed if it holds checkpoints)")
+        s.add_argument("--steps", type=_positive, default=None)
+        s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="override a config field by its dotted path, e.g. psr.width=64, optimizer.peak_lr=1e-4")
+        s.add_argument("--mesh", default=None, help="batch=B,fsdp=F (default: every device on fsdp)")
+        s.add_argument("--save-every", type=_nonnegative, default=None)
+        s.add_argument("--keep", type=_positive, default=None)
+        s.add_argument("--log-every", type=_positive, default=None)
+        s.add_argument("--eval-every", type=_nonnegative, default=None)
+        s.add_argument("--fresh", action="store_true", help="discard an existing run in --out")
+        s.add_argument("--coordinator", default=None, help="multi-host: HOST:PORT of process 0")
+        s.add_argument("--num-processes", type=_positive, default=None)
+        s.add_argument("--process-id", type=_nonnegative, default=None)
+        s.add_argument("--debug", action="store_true", help="show tracebacks of expected errors")
+        s.set_defaults(func=_main)
+
+
+if __name__ == "__main__":
+    from psr_eval.cli import main as cli_main
+
+    sys.exit(cli_main(["train", *sys.argv[1:]]))

@@ -1,0 +1,121 @@
+"""The pure training step of both stages (paper Sec. III-D) and the two losses it minimizes.
+
+    loss_fn(params, rng, batch) -> (loss, metrics)         params = merge(trainable, frozen), the full tree
+    step(state, frozen, batch)  -> (state, metrics)        jitted with explicit shardings, state donated
+
+Gradients are taken with respect to the trainable subtree only (`psr_jax.partition.split`): the frozen
+part (pi0.5 in Stage 1) is an argument, never differentiated, and the optimizer holds no state for it
+(ARCHITECTURE contract 4). Step n draws from `fold_in(key, n)` with the key stored in the state, so a
+resumed run draws exactly what an uninterrupted one draws.
+
+State, parameters and optimizer state follow the one sharding rule (`psr_jax.sharding.param_shardings`),
+batches are split over both mesh axes, metrics are replicated.
+
+No einsums here; pytree letters: P trainable parameters, F frozen parameters.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from psr_jax import partition
+from psr_jax import sharding as sh
+
+Params = dict[str, Any]
+Batch = Mapping[str, Any]
+LossFn = Callable[[Params, jax.Array, Batch], tuple[jax.Array, Mapping[str, jax.Array]]]
+
+
+def make_loss_fns(model: Any) -> dict[str, LossFn]:
+    """{"stage1": Eq. 2 with pi0.5 frozen, "stage2": flow matching through the injected expert}, both in
+    the step's form `(params, rng, batch) -> (loss, metrics)`. The one place the model's losses are called."""
+    from psr_train.policy import model_inputs, training_targets
+
+    def stage1(params: Params, rng: jax.Array, batch: Batch):
+        del rng  # merge: train=True (and rng=rng: dropout / augmentation keys)
+        obs, sensors = model_inputs(batch)
+        loss, metrics = model.stage1_loss(params, obs, sensors, training_targets(batch))
+        return loss, dict(metrics)
+
+    def stage2(params: Params, rng: jax.Array, batch: Batch):
+        obs, sensors = model_inputs(batch)
+        per_step = model.stage2_loss(params, rng, obs, sensors, batch["actions"])  # merge: train=True
+        loss = jnp.mean(per_step)
+        return loss, {"flow_mse": loss}
+
+    return {"stage1": stage1, "stage2": stage2}
+
+
+@struct.dataclass
+class TrainState:
+    """Everything that changes from step to step (and all a checkpoint needs besides the loader)."""
+
+    step: jax.Array  # int32[]
+    trainable: Params
+    opt_state: optax.OptState
+    rng: jax.Array  # uint32 key data of the run's key (constant; step n uses fold_in(key, n))
+
+
+def abstract_state(trainable: Params, optimizer: optax.GradientTransformation, rng_data: Any) -> TrainState:
+    """The state's shapes and dtypes (no arrays) for a trainable tree of arrays or ShapeDtypeStructs."""
+    def fresh(t, r):
+        return TrainState(step=jnp.zeros((), jnp.int32), trainable=t, opt_state=optimizer.init(t), rng=r)
+
+    return jax.eval_shape(fresh, trainable, rng_data)
+
+
+def state_shardings(state: TrainState, mesh: jax.sharding.Mesh, min_size: int) -> TrainState:
+    """The one rule over the whole state: parameters and both Adam moments sharded alike, scalars replicated."""
+    return sh.param_shardings(state, mesh, min_size)
+
+
+def init_state(trainable: Params, optimizer: optax.GradientTransformation, rng_data: jax.Array,
+               shardings: TrainState) -> TrainState:
+    """A fresh state placed by `shardings` (one compiled program; the trainable leaves are copied, so the
+    caller's arrays survive the donating step)."""
+    def fresh(t, r):
+        t = jax.tree.map(jnp.copy, t)
+        return TrainState(step=jnp.zeros((), jnp.int32), trainable=t, opt_state=optimizer.init(t), rng=r)
+
+    return jax.jit(fresh, out_shardings=shardings)(trainable, rng_data)
+
+
+def make_train_step(
+    loss_fn: LossFn,
+    optimizer: optax.GradientTransformation,
+    schedule: optax.Schedule,
+    *,
+    rng_impl: str,
+    mesh: jax.sharding.Mesh,
+    state_sharding: TrainState,
+    frozen_sharding: Any,
+    batch_sharding: Any,
+) -> Callable[[TrainState, Params, Batch], tuple[TrainState, dict[str, jax.Array]]]:
+    """The jitted `step(state, frozen, batch) -> (state, metrics)` (explicit in/out shardings, state donated).
+
+    metrics = the loss's metrics + `loss`, `grad_norm`, `param_norm` (trainable part, before the update)
+    and `learning_rate` (the schedule at this step)."""
+
+    def step(state: TrainState, frozen: Params, batch: Batch):
+        batch = jax.tree.map(sh.constrain_batch, batch)
+        step_rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng, impl=rng_impl), state.step)
+
+        def loss_of(trainable: Params):
+            return loss_fn(partition.merge(trainable, frozen), step_rng, batch)
+
+        (loss, metrics), grads = jax.value_and_grad(loss_of, has_aux=True)(state.trainable)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.trainable)
+        trainable = optax.apply_updates(state.trainable, updates)
+        out = {**metrics, "loss": loss, "grad_norm": optax.tree.norm(grads),
+               "param_norm": optax.tree.norm(state.trainable), "learning_rate": schedule(state.step)}
+        return state.replace(step=state.step + 1, trainable=trainable, opt_state=opt_state), out
+
+    replicated = sh.replicated(mesh)
+    return jax.jit(step, in_shardings=(state_sharding, frozen_sharding, batch_sharding),
+                   out_shardings=(state_sharding, replicated), donate_argnums=(0,))
