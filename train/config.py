@@ -272,39 +272,44 @@ def _coerce(text: str, hint: Any, where: str) -> Any:
     raise ConfigError(f"{where}: cannot set a field of type {hint}")
 
 
-def _replace_path(obj: Any, path: Sequence[str], text: str, done: str) -> Any:
-    hints = _hints(type(obj))
+def _set_path(cls: type, tree: dict[str, Any], path: Sequence[str], text: str, done: str) -> None:
+    """Sets `path` in the JSON form `tree` of dataclass `cls`, the value typed by the field's annotation."""
+    hints = _hints(cls)
     name = path[0]
     where = f"{done}{name}"
     if name not in hints:
         close = difflib.get_close_matches(name, list(hints), n=1)
         hint = f"; did you mean {done}{close[0]}?" if close else ""
-        raise ConfigError(f"--set {where}: {type(obj).__name__} has no field {name!r}{hint}")
-    current = getattr(obj, name)
+        raise ConfigError(f"--set {where}: {cls.__name__} has no field {name!r}{hint}")
+    sub = hints[name]
+    is_group = isinstance(sub, type) and dataclasses.is_dataclass(sub)
     if len(path) == 1:
-        if dataclasses.is_dataclass(current):
-            raise ConfigError(f"--set {where}: is a group of fields ({', '.join(_hints(type(current)))}); set one")
-        value = _coerce(text, hints[name], f"--set {where}")
+        if is_group:
+            raise ConfigError(f"--set {where}: is a group of fields ({', '.join(_hints(sub))}); set one")
+        tree[name] = _jsonable(_coerce(text, sub, f"--set {where}"))
     else:
-        if not dataclasses.is_dataclass(current):
-            raise ConfigError(f"--set {where}.{path[1]}: {where} is a {type(current).__name__}, not a group of fields")
-        value = _replace_path(current, path[1:], text, f"{where}.")
-    try:
-        return dataclasses.replace(obj, **{name: value})
-    except ConfigError:
-        raise
-    except (ValueError, TypeError) as e:
-        raise ConfigError(f"--set {where}={text}: {e}") from None
+        if not is_group:
+            raise ConfigError(f"--set {where}.{path[1]}: {where} is a single value, not a group of fields")
+        _set_path(sub, tree[name], path[1:], text, f"{where}.")
 
 
 def apply_overrides(config: TrainConfig, overrides: Sequence[str]) -> TrainConfig:
-    """`["psr.width=64", "optimizer.peak_lr=1e-3"]` applied in order (dotted paths, typed by the fields)."""
+    """`["psr.width=64", "optimizer.peak_lr=1e-3"]` (dotted paths, values typed by the fields). All are
+    applied before the config is validated, so their order does not matter."""
+    if not overrides:
+        return config
+    tree = config.to_dict()
     for item in overrides:
         key, sep, value = item.partition("=")
         if not sep or not key.strip():
             raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. --set optimizer.peak_lr=1e-4")
-        config = _replace_path(config, key.strip().split("."), value.strip(), "")
-    return config
+        _set_path(TrainConfig, tree, key.strip().split("."), value.strip(), "")
+    try:
+        return TrainConfig.from_dict(tree)
+    except ConfigError as e:
+        raise ConfigError(f"--set {' '.join(overrides)}: {e}") from None
+    except (ValueError, TypeError) as e:
+        raise ConfigError(f"--set {' '.join(overrides)}: {e}") from None
 
 
 # -------------------------------------------------------------------------------------------------

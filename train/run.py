@@ -135,25 +135,24 @@ def _distributed(args: argparse.Namespace) -> None:
     """jax.distributed.initialize from the flags (or, with none given, JAX's own environment variables)."""
     import jax
 
-    coord = args.coordinator or os.environ.get("PSR_COORDINATOR")
-    if coord is None and args.num_processes is None:
+    env = os.environ
+    coord = args.coordinator or env.get("JAX_COORDINATOR_ADDRESS")
+    num = args.num_processes if args.num_processes is not None else env.get("JAX_NUM_PROCESSES")
+    pid = args.process_id if args.process_id is not None else env.get("JAX_PROCESS_ID")
+    if coord is None and num is None and pid is None:
         return
-    if coord is None or args.num_processes is None or args.process_id is None:
-        raise TrainError("multi-host: give --coordinator HOST:PORT, --num-processes N and --process-id I together")
-    jax.distributed.initialize(coordinator_address=coord, num_processes=args.num_processes, process_id=args.process_id)
+    if coord is None or num is None or pid is None:
+        raise TrainError("multi-host: give --coordinator HOST:PORT, --num-processes N and --process-id I together "
+                         "(or JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID)")
+    jax.distributed.initialize(coordinator_address=coord, num_processes=int(num), process_id=int(pid))
 
 
 def _train_tokenizer(ds, normalizer, out_path: pathlib.Path, vocab: int) -> pathlib.Path:
-    from openpi_bridge.tokenizer import format_prompt, train_sentencepiece
+    from psr_train.prompts import prompt_sentences, train_tokenizer
+
     from psr_jax.data.rlds import TRAIN
 
-    sentences, instructions = [], set()
-    for ep in ds.episodes(TRAIN):
-        states = normalizer.normalize(ep.task, "joint_state", ep.joint_state)
-        instructions.add(ep.language_instruction)
-        sentences.extend(format_prompt(ep.language_instruction, s) for s in states)
-    prefix = out_path.with_suffix("")
-    return train_sentencepiece(sorted(instructions) + sentences, prefix, vocab, hard_vocab_limit=False)
+    return train_tokenizer(prompt_sentences(ds.episodes(TRAIN), normalizer), out_path.with_suffix(""), vocab)
 
 
 def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_name: str = "",
@@ -444,6 +443,7 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
         host_trained = jax.device_get(trained)
         result: dict[str, Any] = {"stage": stage, "run_dir": str(out), "steps": end, "final": last,
                                   "first_loss": first_loss, "heldout": last_eval,
+                                  "sharding": sharding_report(state, frozen, mesh),
                                   "wall_s": time.perf_counter() - t_start}
         if main and stage == "stage1":
             save_params(out / PSR_PARAMS, {k: host_trained[k] for k in ("psr_encoder", "psr_decoder")},
@@ -473,6 +473,28 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
         loader.close()
         ckpts.close()
         del trainable_keys
+
+
+def sharding_report(state: Any, frozen: Any, mesh: Any) -> dict[str, Any]:
+    """Over the fsdp-sharded leaves of the state and the frozen tree: how many, and the largest
+    (bytes on one device x fsdp size / leaf bytes), 1.0 when every device holds exactly 1/F."""
+    import jax
+    import numpy as np
+
+    f = mesh.shape["fsdp"]
+    ratios, sharded_bytes, total_bytes = [], 0, 0
+    for leaf in jax.tree.leaves((state.trainable, state.opt_state, frozen)):
+        if not isinstance(leaf, jax.Array):
+            continue
+        total_bytes += leaf.nbytes
+        if "fsdp" not in [a for a in leaf.sharding.spec if a is not None]:
+            continue
+        per_device = max(int(np.prod(s.data.shape)) * leaf.dtype.itemsize for s in leaf.addressable_shards)
+        ratios.append(per_device * f / leaf.nbytes)
+        sharded_bytes += leaf.nbytes
+    return {"fsdp": f, "batch": mesh.shape["batch"], "fsdp_sharded_leaves": len(ratios),
+            "max_bytes_ratio": max(ratios) if ratios else None, "sharded_bytes": sharded_bytes,
+            "total_bytes": total_bytes}
 
 
 def _fmt_eval(row: Mapping[str, float]) -> str:
@@ -569,7 +591,8 @@ def register(subparsers: Any) -> None:
         s.add_argument("--log-every", type=_positive, default=None)
         s.add_argument("--eval-every", type=_nonnegative, default=None)
         s.add_argument("--fresh", action="store_true", help="discard an existing run in --out")
-        s.add_argument("--coordinator", default=None, help="multi-host: HOST:PORT of process 0")
+        s.add_argument("--coordinator", default=None, help="multi-host: HOST:PORT of process 0 "
+                       "(or JAX_COORDINATOR_ADDRESS; with JAX_NUM_PROCESSES and JAX_PROCESS_ID)")
         s.add_argument("--num-processes", type=_positive, default=None)
         s.add_argument("--process-id", type=_nonnegative, default=None)
         s.add_argument("--debug", action="store_true", help="show tracebacks of expected errors")

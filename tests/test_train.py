@@ -1,0 +1,301 @@
+"""`psr train stage1|stage2` (psr_train.run): sharding, optimizer state, exact resume, multi-host, errors.
+
+Everything runs the real CLI on a tiny dataset written by `psr sim generate` (4 episodes, 32 px) and a
+small random pi0.5 (28 px images: 4 tokens per camera, 6 layers, width 32) saved as an openpi `params/`
+checkpoint, both made once per session. Runs with several simulated CPU devices are subprocesses, since
+the device count (XLA_FLAGS) must be set before jax is imported.
+
+    1 device      stage1 5 steps, stage2 5 steps (--init none)          in this process
+    8 devices     the same, --mesh batch=2,fsdp=4                       one subprocess
+    2 x 4 devices stage1, jax.distributed, --mesh batch=2,fsdp=4        two subprocesses (slow)
+    kill -9       stage1 killed right after its step-2 checkpoint, resumed (slow)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+import pytest
+from conftest import FIXTURES
+from psr_eval import cli
+from psr_train import config as cfg_lib
+
+from openpi_bridge.checkpoint import save_params
+from openpi_bridge.config import GemmaConfig, Pi05Config, SiglipConfig
+from openpi_bridge.pi05 import Pi05
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+STEPS = 5
+
+SMALL_PI05 = Pi05Config(
+    paligemma=GemmaConfig(width=32, depth=6, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=8),
+    action_expert=GemmaConfig(width=16, depth=6, mlp_dim=32, num_heads=2, num_kv_heads=1, head_dim=8),
+    siglip=SiglipConfig(width=16, depth=1, mlp_dim=32, num_heads=2, patch_size=(14, 14)),
+    action_dim=16, action_horizon=4, max_token_len=48, vocab_size=512, dtype="float32", image_resolution=(28, 28),
+)
+
+
+def small_overrides(tokenizer: pathlib.Path) -> list[str]:
+    """--set items turning the sim_tiny preset into the small model of these tests."""
+    base = cfg_lib.preset("sim_tiny", "stage1").to_dict()
+    want = dict(base, pi05=cfg_lib._jsonable(dataclasses.asdict(SMALL_PI05)))
+    items = [f"{k}={','.join(map(str, v)) if isinstance(v, list) else v}"
+             for k, v in cfg_lib._flat(want).items() if k.startswith("pi05.") and cfg_lib._flat(base)[k] != v]
+    return items + [
+        "psr.horizon=4", "psr.action_dim=16", "psr.image_token_width=32", "psr.image_tokens_per_camera=4",
+        "psr.history=3", f"data.tokenizer={tokenizer}", "data.eval_batches=1", "data.prefetch=0",
+        "sharding.min_size=64", "eval_flow_steps=2", "optimizer.warmup_steps=2", "optimizer.decay_steps=20",
+    ]
+
+
+@pytest.fixture(scope="session")
+def setup(tmp_path_factory):
+    """The dataset, the small pi0.5 checkpoint, a tokenizer, the common --set list."""
+    root = tmp_path_factory.mktemp("train")
+    data = root / "dataset"
+    assert cli.main(["sim", "generate", "--task", "plug_insertion", "--episodes", "4", "--out", str(data),
+                     "--image-size", "32", "--heldout-fraction", "0.25"]) == 0
+    pi05_dir = root / "pi05" / "params"
+    save_params(pi05_dir, jax.device_get(jax.jit(Pi05(SMALL_PI05).init)(jax.random.key(0))))
+    from psr_train.prompts import prompt_sentences, train_tokenizer
+
+    from psr_jax.data.normalization import TaskNormalizer
+    from psr_jax.data.rlds import TRAIN, RLDSDataset
+
+    ds = RLDSDataset(data)
+    tok = train_tokenizer(prompt_sentences(ds.episodes(TRAIN), TaskNormalizer({t: ds.norm_stats(t) for t in ds.tasks})),
+                          root / "tok" / "spm", 512)
+    return {"root": root, "data": data, "pi05": pi05_dir, "sets": small_overrides(tok)}
+
+
+def argv(setup, stage: str, out: pathlib.Path, *extra: str) -> list[str]:
+    a = ["train", stage, "--preset", "sim_tiny", "--data", str(setup["data"]), "--pi05", str(setup["pi05"]),
+         "--out", str(out), "--steps", str(STEPS), "--eval-every", "0", "--save-every", "2"]
+    if stage == "stage2":
+        a += ["--init", "none"]
+    for s in setup["sets"]:
+        a += ["--set", s]
+    return a + list(extra)
+
+
+def losses(run_dir: pathlib.Path) -> list[float]:
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    return [r["loss"] for r in rows if "loss" in r]
+
+
+def subprocess_env(devices: int) -> dict[str, str]:
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])])
+    env.setdefault("MUJOCO_GL", "egl")
+    return env
+
+
+def psr_subprocess(*argvs: list[str], devices: int) -> subprocess.Popen:
+    """One python process running `psr ARGV` for each argv in turn (one jax start-up for all)."""
+    code = ("import sys, json; from psr_eval.cli import main\n"
+            f"for a in json.loads({json.dumps(json.dumps(list(argvs)))}):\n"
+            "    rc = main(a)\n    if rc: sys.exit(rc)\n")
+    return subprocess.Popen([sys.executable, "-c", code], env=subprocess_env(devices), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def _finish(proc: subprocess.Popen, timeout: float = 600) -> str:
+    out, _ = proc.communicate(timeout=timeout)
+    assert proc.returncode == 0, out[-4000:]
+    return out
+
+
+@pytest.fixture(scope="session")
+def runs(setup):
+    """Both stages on 1 device (this process) and on 8 simulated devices (a subprocess, started first)."""
+    root = setup["root"]
+    eight = psr_subprocess(argv(setup, "stage1", root / "s1_8", "--mesh", "batch=2,fsdp=4"),
+                           argv(setup, "stage2", root / "s2_8", "--mesh", "batch=2,fsdp=4"), devices=8)
+    try:
+        assert cli.main(argv(setup, "stage1", root / "s1_1")) == 0
+        assert cli.main(argv(setup, "stage2", root / "s2_1")) == 0
+    finally:
+        _finish(eight)
+    return {k: root / k for k in ("s1_1", "s2_1", "s1_8", "s2_8")}
+
+
+# ------------------------------------------------------------------------------------------ schedule
+
+
+def test_learning_rate_schedule_is_openpis():
+    """openpi's CosineDecaySchedule: init peak/(warmup+1), linear to peak at warmup, cosine to decay_lr at
+    decay_steps (counted from step 0); step 0 already moves the parameters."""
+    o = cfg_lib.OptimizerConfig(peak_lr=2e-5, decay_lr=2e-6, warmup_steps=5_000, decay_steps=55_000)
+    s = o.schedule()
+
+    def openpi(step):  # openpi's formula written out
+        if step < o.warmup_steps:
+            init = o.peak_lr / (o.warmup_steps + 1)
+            return init + (o.peak_lr - init) * step / o.warmup_steps
+        frac = min(step - o.warmup_steps, o.decay_steps - o.warmup_steps) / (o.decay_steps - o.warmup_steps)
+        return o.decay_lr + (o.peak_lr - o.decay_lr) * 0.5 * (1 + np.cos(np.pi * frac))
+
+    for step in (0, 1, 2_500, 5_000, 10_000, 30_000, 55_000, 60_000):
+        assert float(s(step)) == pytest.approx(openpi(step), rel=1e-5), step
+    assert float(s(0)) == pytest.approx(2e-5 / 5_001) and float(s(0)) > 0
+    assert float(s(55_000)) == pytest.approx(2e-6)
+    paper = cfg_lib.preset("paper", "stage1").optimizer
+    assert (paper.peak_lr, paper.decay_lr, paper.warmup_steps, paper.decay_steps) == (2e-5, 2e-6, 5_000, 55_000)
+
+
+def test_set_overrides_and_typos():
+    c = cfg_lib.apply_overrides(cfg_lib.preset("sim_tiny", "stage1"),
+                                ["optimizer.decay_steps=3", "optimizer.warmup_steps=1", "psr.width=64",
+                                 "injection.alignment=shared_z6", "frozen_dtype=bfloat16", "data.tokenizer=none"])
+    assert (c.optimizer.decay_steps, c.psr.width, c.injection.alignment, c.frozen_dtype) == (3, 64, "shared_z6",
+                                                                                              "bfloat16")
+    assert cfg_lib.TrainConfig.from_dict(json.loads(json.dumps(c.to_dict()))) == c
+    with pytest.raises(cfg_lib.ConfigError, match="did you mean psr.width"):
+        cfg_lib.apply_overrides(c, ["psr.widht=3"])
+    with pytest.raises(cfg_lib.ConfigError, match="did you mean optimizer"):
+        cfg_lib.apply_overrides(c, ["optimzer.peak_lr=1"])
+    with pytest.raises(cfg_lib.ConfigError, match="expected int"):
+        cfg_lib.apply_overrides(c, ["psr.width=wide"])
+    args = cli.build_parser().parse_args(["train", "stage2", "--data", "d", "--out", "o", "--init", "none"])
+    assert args.stage == "stage2" and args.preset == "sim_tiny"
+
+
+# ------------------------------------------------------------------------------------------ sharding
+
+
+def test_eight_devices_equal_one_device_and_hold_a_quarter(runs):
+    for stage in ("s1", "s2"):
+        one, eight = np.asarray(losses(runs[f"{stage}_1"])), np.asarray(losses(runs[f"{stage}_8"]))
+        assert len(one) == len(eight) == STEPS
+        np.testing.assert_allclose(eight, one, rtol=1e-5, err_msg=stage)
+        report = json.loads((runs[f"{stage}_8"] / "result.json").read_text())["sharding"]
+        assert (report["batch"], report["fsdp"]) == (2, 4)
+        assert report["fsdp_sharded_leaves"] > 10, report
+        assert report["max_bytes_ratio"] <= 1.1, report
+    assert losses(runs["s1_1"])[-1] < losses(runs["s1_1"])[0]
+
+
+def test_stage1_optimizer_state_is_adams_two_moments(setup):
+    """Built as the program builds it: the opt state holds mu and nu of the trainable leaves, nothing of pi0.5."""
+    from psr_train import step as step_lib
+
+    from psr_jax import partition
+    from psr_jax.psr_vla import PSRVLA
+
+    config = cfg_lib.apply_overrides(cfg_lib.preset("sim_tiny", "stage1"), setup["sets"])
+    abstract = PSRVLA(config.model).abstract_params()
+    trainable, frozen = partition.split(abstract, "stage1")
+    state = step_lib.abstract_state(trainable, config.optimizer.make(), jax.random.key_data(jax.random.key(0)))
+    nbytes = lambda t: sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(t))  # noqa: E731
+    big = [x for x in jax.tree.leaves(state.opt_state) if x.ndim > 0]
+    scalars = [x for x in jax.tree.leaves(state.opt_state) if x.ndim == 0]
+    assert sum(x.size * x.dtype.itemsize for x in big) == 2 * nbytes(trainable)
+    assert len(scalars) <= 3  # Adam's count (and the clipping / schedule counters)
+    paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(state.opt_state)]
+    assert not any(k in p for p in paths for k in partition.PI05_KEYS)
+    assert set(trainable) == {"psr_encoder", "psr_decoder"} and "PaliGemma" in frozen
+
+
+# ------------------------------------------------------------------------------------------ resume
+
+
+def _wait_for(path: pathlib.Path, proc: subprocess.Popen, timeout: float = 600) -> None:
+    t0 = time.time()
+    while not path.exists():
+        assert proc.poll() is None, f"the run ended before {path} appeared:\n{proc.stdout.read()[-3000:]}"
+        assert time.time() - t0 < timeout, f"{path} did not appear in {timeout} s"
+        time.sleep(0.05)
+
+
+@pytest.mark.slow
+def test_kill_9_right_after_a_checkpoint_then_resume_gives_the_same_losses(setup, runs):
+    out = setup["root"] / "killed"
+    a = argv(setup, "stage1", out)
+    proc = psr_subprocess(a, devices=1)
+    _wait_for(out / "checkpoints" / "2" / "commit_success.txt", proc)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert (out / "checkpoints" / "2").is_dir()
+    _finish(psr_subprocess(a, devices=1))
+    assert losses(out) == losses(runs["s1_1"])
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_two_processes_of_four_devices_equal_one_process_of_eight(setup, runs):
+    out = setup["root"] / "two_processes"
+    port = _free_port()
+    procs = [psr_subprocess(argv(setup, "stage1", out, "--mesh", "batch=2,fsdp=4", "--coordinator",
+                                 f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)), devices=4)
+             for i in range(2)]
+    for p in procs:
+        _finish(p)
+    np.testing.assert_allclose(losses(out), losses(runs["s1_8"]), rtol=1e-6)
+
+
+# ------------------------------------------------------------------------------------------ errors
+
+
+def _snapshot(d: pathlib.Path) -> dict[str, bytes]:
+    return {str(p.relative_to(d)): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+def _one_line_error(capsys, argv_: list[str], *needles: str) -> str:
+    capsys.readouterr()
+    assert cli.main(argv_) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "Traceback" not in err[0], err
+    for n in needles:
+        assert n in err[0], err[0]
+    return err[0]
+
+
+def test_config_mismatch_and_corrupt_checkpoint_are_one_line_errors_that_change_nothing(setup, runs, capsys,
+                                                                                         tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(runs["s1_1"], run)
+    before = _snapshot(run)
+    _one_line_error(capsys, argv(setup, "stage1", run, "--set", "optimizer.peak_lr=0.5"), "optimizer.peak_lr",
+                    "differs")
+    assert _snapshot(run) == before
+    state = run / "checkpoints" / str(STEPS) / "state"
+    for f in state.rglob("*"):
+        if f.is_file() and "d" in f.parent.name:  # the array data files
+            f.write_bytes(f.read_bytes()[: len(f.read_bytes()) // 3])
+    before = _snapshot(run)
+    _one_line_error(capsys, argv(setup, "stage1", run, "--steps", str(STEPS + 1)), str(run / "checkpoints"))
+    assert _snapshot(run) == before
+
+
+def test_bad_inputs_are_one_line_errors(setup, capsys, tmp_path):
+    from psr_jax.data.rlds import write_dataset
+    from psr_jax.data.synthetic import synthetic_episode
+
+    no_cams = write_dataset(tmp_path / "no_cams", [synthetic_episode("plug_insertion", s, 30, joint_dim=14,
+                                                                     cameras=()) for s in range(4)],
+                            name="no_cams", heldout_fraction=0.25)
+    _one_line_error(capsys, argv(setup, "stage1", tmp_path / "r1", "--data", str(no_cams)), "lack cameras")
+    _one_line_error(capsys, argv(setup, "stage1", tmp_path / "r2", "--data", str(tmp_path / "nothing")),
+                    "no such directory")
+    _one_line_error(capsys, argv(setup, "stage1", tmp_path / "r3", "--set", "psr.effort_channels=20"),
+                    "psr.effort_channels=14")
+    _one_line_error(capsys, argv(setup, "stage1", tmp_path / "r4", "--mesh", "batch=3"), "does not fit")
+    assert not any((tmp_path / f"r{i}").exists() for i in range(1, 5))
+    assert (FIXTURES / "openpi_pi05_tiny_a" / "params").is_dir()
