@@ -1,10 +1,9 @@
-"""psr_train.loop, psr_train.policy and the pieces of `psr demo`.
+"""psr_train.policy and `psr demo` (a composition of psr sim generate, psr train stage1/stage2, psr sim eval).
 
-Fast tests: the generic train step on a least-squares problem (frozen part untouched, no optimizer state
-for it, deterministic, fails fast on NaN), the policy on a small PSR-VLA against a real simulator
-episode (its live history, prompt and images equal the training pipeline's window at the same step;
-actions are the model's sample unnormalized; under the evaluator with a replan interval it sees every
-frame), the held-out metric arithmetic, the tokenizer trained at run time, the CLI wiring.
+Fast tests: the policy on a small PSR-VLA against a real simulator episode (its live history, prompt and
+images equal the training pipeline's window at the same step; actions are the model's sample
+unnormalized; under the evaluator with a replan interval it sees every frame), the held-out action
+metric against a hand computation, the demo's command lines and CLI wiring.
 Slow: the whole `psr demo` (smoke preset) end to end.
 """
 
@@ -14,12 +13,10 @@ import json
 import math
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import FIXTURES
 from psr_train import demo
-from psr_train.loop import OptimizerConfig, init_state, make_train_step, train_loop
 from psr_train.policy import PSRPolicy, make_sample_fn, model_inputs
 
 from openpi_bridge.config import GemmaConfig, Pi05Config, SiglipConfig
@@ -32,61 +29,6 @@ from psr_jax.psr_vla import PSRVLA, tiny_config_for
 
 TASK = "plug_insertion"
 H = 3  # history frames of the small policy
-
-
-# ------------------------------------------------------------------------------------------ loop
-
-
-def _lsq_problem():
-    rng = np.random.default_rng(0)
-    x = rng.standard_normal((16, 3)).astype(np.float32)
-    w_true = np.array([1.0, -2.0, 0.5], np.float32)
-    y = x @ w_true + 0.3
-    params = {"w": jnp.zeros(3), "bias": jnp.asarray(0.3)}  # bias frozen at its true value
-
-    def loss_fn(p, rng, batch):
-        noise = 1e-3 * jax.random.normal(rng, (batch["x"].shape[0],))  # exercises the per-step key
-        err = batch["x"] @ p["w"] + p["bias"] - batch["y"] + noise
-        loss = jnp.mean(err**2)
-        return loss, {"mse": loss, "per_example": err}
-
-    return params, loss_fn, {"x": x, "y": y}, w_true
-
-
-def test_train_loop_trains_only_the_trainable_part_and_is_deterministic():
-    params, loss_fn, batch, w_true = _lsq_problem()
-    opt = OptimizerConfig(peak_lr=0.1, end_lr=1e-3, warmup_steps=2, decay_steps=200, clip_global_norm=None)
-    trainable, frozen = {"w": params["w"]}, {"bias": params["bias"]}
-    runs = [train_loop(loss_fn, trainable, frozen, opt.make(), iter([batch] * 200), num_steps=200,
-                       rng=jax.random.key(3), schedule=opt.schedule(), log=None) for _ in range(2)]
-    first, second = runs
-    np.testing.assert_array_equal(first.params["w"], second.params["w"])  # same key, same batches: same run
-    np.testing.assert_allclose(first.params["w"], w_true, atol=0.01)
-    assert float(first.params["bias"]) == pytest.approx(0.3)  # frozen: exactly the input
-    assert first.final["loss"] < 1e-3 * first.history[0]["loss"]
-    assert [r["learning_rate"] for r in first.history[:3]] == pytest.approx([0.0, 0.05, 0.1])
-    assert "per_example" not in first.final  # vectors stay out of the log
-    assert {"loss", "mse", "grad_norm", "param_norm"} <= set(first.final)
-    np.testing.assert_array_equal(np.asarray(trainable["w"]), np.zeros(3))  # donation did not eat the input
-
-
-def test_train_step_keeps_no_state_for_frozen_leaves_and_fails_on_nan():
-    params, loss_fn, batch, _ = _lsq_problem()
-    opt = OptimizerConfig(peak_lr=0.1, warmup_steps=1, decay_steps=10).make()
-    state = init_state({"w": params["w"]}, opt)
-    paths = {jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(state.opt_state)}
-    assert paths and all("bias" not in p for p in paths)
-    step = make_train_step(loss_fn, opt, jax.random.key(0))
-    state, metrics = step(state, {"bias": params["bias"]}, batch)
-    assert int(state.step) == 1 and float(metrics["grad_norm"]) > 0
-
-    bad = {"x": batch["x"], "y": np.full_like(batch["y"], np.nan)}
-    with pytest.raises(RuntimeError, match="loss became nan at step 1"):
-        train_loop(loss_fn, {"w": params["w"]}, {"bias": params["bias"]}, opt, iter([bad]), num_steps=1,
-                   rng=jax.random.key(0), log=None)
-    with pytest.raises(RuntimeError, match="ended after 1 of 2 steps"):
-        train_loop(loss_fn, {"w": params["w"]}, {"bias": params["bias"]}, opt, iter([batch]), num_steps=2,
-                   rng=jax.random.key(0), log=None)
 
 
 # ------------------------------------------------------------------------------------------ policy
@@ -195,22 +137,31 @@ def test_policy_rejects_a_mismatched_window_config(served):
 # ------------------------------------------------------------------------------------------ demo pieces
 
 
-def test_action_errors_by_hand():
+def test_stage2_action_metric_by_hand():
+    from psr_train import evaluation
+
     batch = {
-        "actions": np.array([[[1.0, 2.0, 9.0], [3.0, 4.0, 9.0]]]),  # [B=1, k=2, A=3]; dim 2 is padding
+        "actions": np.array([[[1.0, 2.0, 9.0], [3.0, 4.0, 9.0]]], np.float32),  # [B=1, k=2, A=3]; dim 2 padding
         "action_mask": np.array([[True, True, False]]),
         "action_pad_mask": np.array([[True, False]]),  # step 1 is past the episode end
     }
-    pred = np.array([[[0.0, 4.0, 0.0], [0.0, 0.0, 0.0]]])
+    pred = np.array([[[0.0, 4.0, 0.0], [0.0, 0.0, 0.0]]], np.float32)
     # valid: step 0, dims 0-1 -> errors -1, 2: SE 5, AE 3, count 2
-    assert demo.action_errors(pred, batch) == {"se": 5.0, "ae": 3.0, "count": 2.0}
+    assert [float(x) for x in evaluation.action_errors(pred, batch)] == [5.0, 3.0, 2.0]
+    sums = {"model": (5.0, 3.0, 2.0), "zero_action": (5.0, 3.0, 2.0)}  # zero action: errors -1, -2
+    assert [float(x) for x in evaluation.action_errors(np.zeros_like(pred), batch)] == [5.0, 3.0, 2.0]
+    row = evaluation.stage2_heldout(lambda p, r, b: sums, None, [batch, batch], jax.random.key(0))
+    assert row == {"eval/action_mse": 2.5, "eval/action_l1": 1.5, "eval/zero_action_mse": 2.5,
+                   "eval/zero_action_l1": 1.5, "eval/count": 4.0}
 
 
-def test_demo_config_and_cli_wiring():
+def test_demo_config_commands_and_cli_wiring(tmp_path):
     from psr_eval import cli
 
-    args = cli.build_parser().parse_args(["demo", "--out", "x", "--steps-stage1", "3", "--preset", "smoke"])
+    args = cli.build_parser().parse_args(["demo", "--out", "x", "--steps-stage1", "3", "--preset", "smoke",
+                                          "--set1", "psr.width=64"])
     assert args.func is demo._run and args.steps_stage1 == 3 and args.steps_stage2 is None and args.out == "x"
+    assert args.set1 == ["psr.width=64"]
     cfg = demo.demo_preset("smoke", steps_stage1=3)
     assert cfg.steps_stage1 == 3 and cfg.episodes == 4
     with pytest.raises(ValueError, match="Did you mean 'smoke'"):
@@ -218,21 +169,30 @@ def test_demo_config_and_cli_wiring():
     with pytest.raises(ValueError, match="need at least 1 held-out"):
         demo.DemoConfig(episodes=2, heldout_fraction=0.1)
     assert (FIXTURES / "openpi_pi05_tiny_a").resolve() == demo.DEFAULT_FIXTURE.resolve()
+    # The demo's stages are the real commands: their argv parse as `psr train ...` with the demo's sizes.
+    s2 = demo.stage_argv("stage2", cfg, tmp_path, demo.DEFAULT_FIXTURE)
+    parsed = cli.build_parser().parse_args(s2)
+    assert parsed.stage == "stage2" and parsed.init == str(tmp_path / "stage1") and parsed.steps == cfg.steps_stage2
+    from psr_train.run import config_from_args
+
+    config = config_from_args(parsed)
+    assert config.steps == cfg.steps_stage2 and config.eval_flow_steps == 2 and config.data.eval_batches == 1
 
 
 @pytest.mark.slow
 def test_psr_demo_smoke_end_to_end(tmp_path):
     summary = demo.run_demo(demo.demo_preset("smoke"), tmp_path / "demo", log=lambda s: None)
     on_disk = json.loads((tmp_path / "demo" / "summary.json").read_text())
-    assert set(on_disk["stages"]) == {"data", "pi05", "psr_vla", "stage1", "stage2", "closed_loop"}
+    assert set(on_disk["stages"]) == {"data", "stage1", "stage2", "closed_loop"}
     assert on_disk["data"]["episodes"] == {"train": 3, "heldout": 1}
-    assert on_disk["pi05"]["sample_actions"]["shape"] == [1, 10, 32]
-    assert on_disk["psr_vla"]["identity_max_abs"] <= 1e-5
     for stage in ("stage1", "stage2"):
         assert all(math.isfinite(x) for x in on_disk[stage]["loss"])
     for target in ("ft", "effort", "displacement"):
-        assert on_disk["stage1"]["heldout"][target]["count"] > 0
-    assert on_disk["stage2"]["heldout_actions"]["model"]["count"] > 0
+        h = on_disk["stage1"]["heldout"][target]
+        assert h["count"] > 0 and h["mse"] >= 0 and h["persistence_mse"] >= 0
+    for key in ("untrained", "trained", "zero_action"):
+        assert on_disk["stage2"]["heldout_actions"][key]["count"] > 0
+    assert (tmp_path / "demo" / "stage2" / "policy" / "policy.json").is_file()
     lo, hi = on_disk["closed_loop"]["psr_vla"]["wilson95"]
     assert 0.0 <= lo <= hi <= 1.0
     assert summary["total_wall_s"] == pytest.approx(on_disk["total_wall_s"])

@@ -228,7 +228,7 @@ def test_cli_eval_runs_a_saved_policy(trained, tmp_path, capsys):
 @pytest.mark.slow
 def test_demo_policy_reproduces_its_closed_loop_trials(tmp_path, capsys):
     summary = demo.run_demo(demo.demo_preset("smoke"), tmp_path / "demo", log=lambda s: None)
-    policy_dir = tmp_path / "demo" / "policy"
+    policy_dir = tmp_path / "demo" / "stage2" / "policy"  # written by the demo's `psr train stage2`
     assert summary["policy"]["dir"] == str(policy_dir.resolve())
     command = summary["policy"]["eval_command"]
     assert f"--policy {policy_dir.resolve()}" in command

@@ -148,8 +148,9 @@ def test_learning_rate_schedule_is_openpis():
         return o.decay_lr + (o.peak_lr - o.decay_lr) * 0.5 * (1 + np.cos(np.pi * frac))
 
     for step in (0, 1, 2_500, 5_000, 10_000, 30_000, 55_000, 60_000):
-        assert float(s(step)) == pytest.approx(openpi(step), rel=1e-5), step
-    assert float(s(0)) == pytest.approx(2e-5 / 5_001) and float(s(0)) > 0
+        # abs: optax evaluates the warmup as (init - peak) (1 - frac) + peak in float32 (its ulp at 2e-5 ~ 2e-12)
+        assert float(s(step)) == pytest.approx(openpi(step), rel=1e-5, abs=1e-11), step
+    assert float(s(0)) == pytest.approx(2e-5 / 5_001, abs=1e-11) and float(s(0)) > 1e-9
     assert float(s(55_000)) == pytest.approx(2e-6)
     paper = cfg_lib.preset("paper", "stage1").optimizer
     assert (paper.peak_lr, paper.decay_lr, paper.warmup_steps, paper.decay_steps) == (2e-5, 2e-6, 5_000, 55_000)

@@ -3,8 +3,8 @@
     TrainConfig
       stage, steps, seed, frozen_dtype, remat, rng_impl, save_every, keep, log_every, eval_every, ...
       pi05       openpi_bridge.config.Pi05Config        (the pi0.5 the checkpoint was trained as)
-      psr        psr_jax.config.PSRConfig               (encoder, decoder, Eq. 2 weights)
-      injection  psr_jax.injection.InjectionConfig      (Eq. 3 sites and sizes)
+      psr        psr_jax.config.PSRConfig               (encoder, decoder, Eq. (1) weights)
+      injection  psr_jax.injection.InjectionConfig      (Eq. (3) sites and sizes)
       optimizer  OptimizerConfig                        (AdamW + openpi's warmup-cosine schedule)
       data       DataConfig                             (global batch, loader, tokenizer)
       sharding   ShardingConfig                         (--mesh, FSDP size threshold)
@@ -107,16 +107,19 @@ class DataConfig:
     seed: int = 0  # shuffling: epoch e visits the windows in default_rng((seed, e)).permutation
     num_workers: int = 2  # threads building one batch's windows
     prefetch: int = 2  # batches prepared ahead
-    eval_batches: int = 4  # held-out batches per evaluation (each of batch_size windows)
+    eval_batches: int = 4  # held-out batches per evaluation (each of batch_size windows; 0: no evaluation)
     # SentencePiece model of the prompts. None: train one on the training split's prompts (only for test
     # checkpoints such as the embedded one, whose vocabulary is not PaliGemma's); written to RUN_DIR.
     tokenizer: str | None = None
     tokenizer_vocab: int = 1024  # upper bound of the trained tokenizer's pieces (<= pi05.vocab_size)
 
     def __post_init__(self) -> None:
-        for name in ("batch_size", "num_workers", "eval_batches", "tokenizer_vocab"):
+        for name in ("batch_size", "num_workers", "tokenizer_vocab"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"data.{name} must be >= 1, got {getattr(self, name)}")
+        if self.eval_batches < 0 or self.prefetch < 0:
+            raise ConfigError(f"data.eval_batches and data.prefetch must be >= 0, got {self.eval_batches}, "
+                              f"{self.prefetch}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -4,7 +4,7 @@
              [--set1 KEY=VALUE ...] [--set2 KEY=VALUE ...]
 
   1 data         psr sim generate --task T --episodes N --out DIR/dataset (train / held-out split by episode)
-  2 Stage 1      psr train stage1 --preset sim_tiny --data DIR/dataset --out DIR/stage1   (pi0.5 frozen, Eq. 2)
+  2 Stage 1      psr train stage1 --preset sim_tiny --data DIR/dataset --out DIR/stage1   (pi0.5 frozen, Eq. (1))
   3 Stage 2      psr train stage2 --preset sim_tiny --init DIR/stage1 --out DIR/stage2    (flow matching)
   4 held-out     the programs' own evaluations (DIR/stage*/metrics.jsonl, `eval/` rows at step 0 = untrained
                  and at the last step): Stage-1 MSE per target next to persistence, Stage-2 action MSE/L1

@@ -41,6 +41,15 @@ def make_stage1_eval(model: Any) -> Callable:
     return evaluate
 
 
+def action_errors(pred: jax.Array, batch: Mapping[str, Any]) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(sum of squared errors, sum of absolute errors, count) over the action-mask dims of the steps
+    inside the episode: pred, batch["actions"] float[B, k, A], action_mask bool[B, A], action_pad_mask bool[B, k]."""
+    target = jnp.asarray(batch["actions"], jnp.float32)
+    mask = jnp.asarray(batch["action_mask"])[:, None, :] & jnp.asarray(batch["action_pad_mask"])[:, :, None]
+    err = jnp.where(mask, jnp.asarray(pred, jnp.float32) - target, 0.0)
+    return jnp.sum(err**2), jnp.sum(jnp.abs(err)), jnp.sum(mask.astype(jnp.float32))
+
+
 def make_stage2_eval(model: Any, num_steps: int) -> Callable:
     """`(params, rng, batch) -> {"model": (se, ae, count), "zero_action": (se, ae, count)}` (pure)."""
     from psr_train.policy import model_inputs
@@ -48,15 +57,7 @@ def make_stage2_eval(model: Any, num_steps: int) -> Callable:
     def evaluate(params, rng, batch):
         obs, sensors = model_inputs(batch)
         pred = model.sample_actions(params, rng, obs, sensors, num_steps=num_steps)
-        target = batch["actions"].astype(jnp.float32)
-        mask = batch["action_mask"][:, None, :] & batch["action_pad_mask"][:, :, None]
-        count = jnp.sum(mask.astype(jnp.float32))
-
-        def errors(p):
-            err = jnp.where(mask, p.astype(jnp.float32) - target, 0.0)
-            return jnp.sum(err**2), jnp.sum(jnp.abs(err)), count
-
-        return {"model": errors(pred), "zero_action": errors(jnp.zeros_like(pred))}
+        return {"model": action_errors(pred, batch), "zero_action": action_errors(jnp.zeros_like(pred), batch)}
 
     return evaluate
 

@@ -3,7 +3,7 @@
     psr train stage1 --preset P --data DATASET_DIR --pi05 OPENPI_PARAMS_DIR --out RUN_DIR [--steps N] [--set K=V ...]
     psr train stage2 --preset P --data DATASET_DIR --pi05 OPENPI_PARAMS_DIR --init STAGE1_RUN_DIR|none --out RUN_DIR
 
-Stage 1 trains the PSR encoder and the prediction decoder on Eq. 2 with pi0.5 frozen (it only supplies
+Stage 1 trains the PSR encoder and the prediction decoder on Eq. (1) with pi0.5 frozen (it only supplies
 image tokens); at the end RUN_DIR/psr_params/ holds the trained encoder + decoder, which Stage 2's
 `--init` reads. Stage 2 trains pi0.5, the encoder and the injections on the flow-matching loss (the
 decoder is never loaded; `--init none` starts from a fresh encoder: the paper's "w/o Stage-1
@@ -316,9 +316,10 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
     except (ValueError, KeyError) as e:
         raise TrainError(f"--data {paths.data}: {_one_line(e)}") from None
     n_eval = min(d.eval_batches, held_loader.batches_per_epoch)
-    held_batches = [held_loader.build_batch(0, b) for b in range(n_eval)]
+    held_batches = [held_loader.build_batch(0, b) for b in range(n_eval)]  # eval_batches=0: no evaluation
     held_loader.close()
-    batch_sharding = jax.tree.map(lambda x: x.sharding, held_batches[0])
+    example_batch = held_batches[0] if held_batches else loader.build_batch(0, 0)
+    batch_sharding = jax.tree.map(lambda x: x.sharding, example_batch)
 
     # ---------------------------------------------------------------- state: fresh or restored
     ckpts = RunCheckpoints(out, save_every=config.save_every, keep=config.keep)
@@ -353,7 +354,7 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
                                        state_sharding=state_sharding, frozen_sharding=frozen_sharding,
                                        batch_sharding=batch_sharding)
     with logs.announce(f"compiling the {title} step", log):
-        compiled = step_fn.lower(state, frozen, held_batches[0]).compile()
+        compiled = step_fn.lower(state, frozen, example_batch).compile()
     log(logs.memory_plan(compiled, {
         "trainable parameters": sh.bytes_per_device(state.trainable),
         "optimizer state": sh.bytes_per_device(state.opt_state),
@@ -382,6 +383,8 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
     first_eval = [True]
 
     def evaluate_now(st, step: int) -> dict[str, float]:
+        if not held_batches:
+            return {}
         if first_eval[0]:
             with logs.announce(f"compiling the {title} held-out evaluation", log):
                 row = run_eval(st)
@@ -498,6 +501,8 @@ def sharding_report(state: Any, frozen: Any, mesh: Any) -> dict[str, Any]:
 
 
 def _fmt_eval(row: Mapping[str, float]) -> str:
+    if not row:
+        return "(no held-out evaluation: data.eval_batches=0)"
     if "eval/action_mse" in row:
         return (f"action MSE {row['eval/action_mse']:.4f} L1 {row['eval/action_l1']:.4f} (zero action MSE "
                 f"{row['eval/zero_action_mse']:.4f} L1 {row['eval/zero_action_l1']:.4f})")
@@ -573,7 +578,7 @@ def register(subparsers: Any) -> None:
                               description=__doc__.split("\n\n")[0])
     stages = p.add_subparsers(dest="stage", required=True)
     for stage in STAGES:
-        s = stages.add_parser(stage, help={"stage1": "PSR encoder + decoder on Eq. 2, pi0.5 frozen",
+        s = stages.add_parser(stage, help={"stage1": "PSR encoder + decoder on Eq. (1), pi0.5 frozen",
                                            "stage2": "pi0.5 + encoder + injections on flow matching"}[stage])
         s.add_argument("--preset", default="sim_tiny", help=f"{', '.join(cfg_lib.PRESETS)} (default sim_tiny)")
         s.add_argument("--data", required=True, help="dataset directory (psr sim generate / an RLDS dataset)")

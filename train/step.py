@@ -33,7 +33,7 @@ LossFn = Callable[[Params, jax.Array, Batch], tuple[jax.Array, Mapping[str, jax.
 
 
 def make_loss_fns(model: Any) -> dict[str, LossFn]:
-    """{"stage1": Eq. 2 with pi0.5 frozen, "stage2": flow matching through the injected expert}, both in
+    """{"stage1": Eq. (1) with pi0.5 frozen, "stage2": flow matching through the injected expert}, both in
     the step's form `(params, rng, batch) -> (loss, metrics)`. The one place the model's losses are called."""
     from psr_train.policy import model_inputs, training_targets
 
