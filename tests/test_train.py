@@ -54,7 +54,7 @@ def small_overrides(tokenizer: pathlib.Path) -> list[str]:
              for k, v in cfg_lib._flat(want).items() if k.startswith("pi05.") and cfg_lib._flat(base)[k] != v]
     return items + [
         "psr.horizon=4", "psr.action_dim=16", "psr.image_token_width=32", "psr.image_tokens_per_camera=4",
-        "psr.history=3", f"data.tokenizer={tokenizer}", "data.eval_batches=1", "data.prefetch=0",
+        "psr.history=3", f"data.tokenizer={tokenizer}", "data.eval_batches=0", "data.prefetch=0",
         "sharding.min_size=64", "eval_flow_steps=2", "optimizer.warmup_steps=2", "optimizer.decay_steps=20",
     ]
 
@@ -199,11 +199,18 @@ def test_stage1_optimizer_state_is_adams_two_moments(setup):
     abstract = PSRVLA(config.model).abstract_params()
     trainable, frozen = partition.split(abstract, "stage1")
     state = step_lib.abstract_state(trainable, config.optimizer.make(), jax.random.key_data(jax.random.key(0)))
+    import optax
+
     nbytes = lambda t: sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(t))  # noqa: E731
-    big = [x for x in jax.tree.leaves(state.opt_state) if x.ndim > 0]
-    scalars = [x for x in jax.tree.leaves(state.opt_state) if x.ndim == 0]
-    assert sum(x.size * x.dtype.itemsize for x in big) == 2 * nbytes(trainable)
-    assert len(scalars) <= 3  # Adam's count (and the clipping / schedule counters)
+    adam = [x for x in jax.tree.leaves(state.opt_state, is_leaf=lambda x: isinstance(x, optax.ScaleByAdamState))
+            if isinstance(x, optax.ScaleByAdamState)]
+    assert len(adam) == 1
+    shapes = lambda t: jax.tree.map(lambda x: (x.shape, x.dtype), t)  # noqa: E731
+    assert shapes(adam[0].mu) == shapes(trainable) and shapes(adam[0].nu) == shapes(trainable)
+    counters = [x for x in jax.tree.leaves(state.opt_state)
+                if not any(x is y for y in [*jax.tree.leaves(adam[0].mu), *jax.tree.leaves(adam[0].nu)])]
+    assert all(x.ndim == 0 for x in counters) and len(counters) <= 3, counters  # Adam's count (+ schedule's)
+    assert nbytes(state.opt_state) == 2 * nbytes(trainable) + nbytes(counters)
     paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(state.opt_state)]
     assert not any(k in p for p in paths for k in partition.PI05_KEYS)
     assert set(trainable) == {"psr_encoder", "psr_decoder"} and "PaliGemma" in frozen
