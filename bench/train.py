@@ -37,7 +37,9 @@ def run(stage: str, devices: int, data: pathlib.Path, work: pathlib.Path, steps:
         argv += ["--mesh", mesh]
     if stage == "stage2":
         argv += ["--init", "none"]
-    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+    flags = (f"--xla_force_host_platform_device_count={devices} --xla_cpu_collective_call_terminate_timeout_seconds=900 "
+             "--xla_cpu_collective_timeout_seconds=900")  # a loaded machine can exceed XLA's 40 s rendezvous
+    env = dict(os.environ, XLA_FLAGS=flags,
                PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     env.setdefault("MUJOCO_GL", "egl")
     load0 = os.getloadavg()[0]

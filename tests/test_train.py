@@ -96,7 +96,11 @@ def losses(run_dir: pathlib.Path) -> list[float]:
 
 def subprocess_env(devices: int) -> dict[str, str]:
     env = dict(os.environ)
-    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    # Generous collective timeouts: on a loaded machine the 8 device threads of one all-reduce can take
+    # longer than XLA's default 40 s to meet (it then aborts the process).
+    env["XLA_FLAGS"] = (f"--xla_force_host_platform_device_count={devices} "
+                        "--xla_cpu_collective_call_terminate_timeout_seconds=900 "
+                        "--xla_cpu_collective_timeout_seconds=900")
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), *([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])])
     env.setdefault("MUJOCO_GL", "egl")
     return env
@@ -296,8 +300,9 @@ def test_bad_inputs_are_one_line_errors(setup, capsys, tmp_path):
     from psr_jax.data.rlds import write_dataset
     from psr_jax.data.synthetic import synthetic_episode
 
+    one_cam = ("base_0_rgb",)
     no_cams = write_dataset(tmp_path / "no_cams", [synthetic_episode("plug_insertion", s, 30, joint_dim=14,
-                                                                     cameras=()) for s in range(4)],
+                                                                     cameras=one_cam) for s in range(4)],
                             name="no_cams", heldout_fraction=0.25)
     _one_line_error(capsys, argv(setup, "stage1", tmp_path / "r1", "--data", str(no_cams)), "lack cameras")
     _one_line_error(capsys, argv(setup, "stage1", tmp_path / "r2", "--data", str(tmp_path / "nothing")),
