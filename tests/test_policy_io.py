@@ -249,7 +249,7 @@ def test_corrupt_policy_params_give_only_the_error_line(trained, tmp_path):
 @pytest.mark.slow
 def test_demo_policy_reproduces_its_closed_loop_trials(tmp_path, capsys):
     summary = demo.run_demo(demo.demo_preset("smoke"), tmp_path / "demo", log=lambda s: None)
-    policy_dir = tmp_path / "demo" / "policy"
+    policy_dir = tmp_path / "demo" / "stage2" / "policy"  # written by the demo's `psr train stage2`
     assert summary["policy"]["dir"] == str(policy_dir.resolve())
     command = summary["policy"]["eval_command"]
     assert f"--policy {policy_dir.resolve()}" in command
