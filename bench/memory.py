@@ -65,7 +65,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
-from flax import struct  # noqa: E402
+from psr_train import step as step_lib  # noqa: E402
+from psr_train.config import OptimizerConfig  # noqa: E402
 
 from psr_jax import partition  # noqa: E402
 from psr_jax import sharding as sh  # noqa: E402
@@ -79,61 +80,15 @@ Params = dict[str, Any]
 
 
 # ------------------------------------------------------------------------------------------------------------
-# The step composition. psr_train.step (branch `train`) defines the same three names with the same meaning
-# (make_loss_fns, TrainState, train step with explicit shardings and a donated state); at merge, this block
-# can be replaced by those.
+# The step: the training programs' own (psr_train.step: the loss functions, the state, the jitted step with
+# explicit shardings and a donated state), so the bench measures exactly what `psr train` runs.
 
-
-def make_loss_fns(model: PSRVLA) -> dict[str, Callable]:
-    """{"stage1": Eq. 2 with pi0.5 frozen, "stage2": flow matching through the injected expert}, each
-    `(params, rng, batch) -> (loss, metrics)` on a batch of schema keys (as `psr train` calls them)."""
-    from psr_train.policy import model_inputs, training_targets
-
-    def stage1(params, rng, batch):
-        del rng
-        obs, sensors = model_inputs(batch)
-        return model.stage1_loss(params, obs, sensors, training_targets(batch))
-
-    def stage2(params, rng, batch):
-        obs, sensors = model_inputs(batch)
-        loss = jnp.mean(model.stage2_loss(params, rng, obs, sensors, batch["actions"]))
-        return loss, {"flow_mse": loss}
-
-    return {"stage1": stage1, "stage2": stage2}
-
-
-@struct.dataclass
-class TrainState:
-    step: jax.Array  # int32[]
-    trainable: Params
-    opt_state: optax.OptState
-    rng: jax.Array  # uint32 key data; step n uses fold_in(key, n)
-
-
-def train_step(loss_fn: Callable, optimizer: optax.GradientTransformation) -> Callable:
-    """`step(state, frozen, batch) -> (state, metrics)`: grads w.r.t. `state.trainable` only (frozen is an
-    argument, never differentiated), AdamW update of the trainable leaves (their optimizer state only)."""
-
-    def step(state: TrainState, frozen: Params, batch: Mapping[str, Any]):
-        batch = jax.tree.map(sh.constrain_batch, batch)
-        rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
-
-        def loss_of(trainable):
-            return loss_fn(partition.merge(trainable, frozen), rng, batch)
-
-        (loss, metrics), grads = jax.value_and_grad(loss_of, has_aux=True)(state.trainable)
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.trainable)
-        trainable = optax.apply_updates(state.trainable, updates)
-        out = {**metrics, "loss": loss, "grad_norm": optax.tree.norm(grads)}
-        return state.replace(step=state.step + 1, trainable=trainable, opt_state=opt_state), out
-
-    return step
+make_loss_fns = step_lib.make_loss_fns
+TrainState = step_lib.TrainState
 
 
 def paper_optimizer() -> optax.GradientTransformation:
-    """The paper's recipe (AdamW, 5k warmup to 2e-5, cosine to 2e-6, clip 1.0): psr_train.loop.OptimizerConfig."""
-    from psr_train.loop import OptimizerConfig
-
+    """The paper's recipe (AdamW, 5k warmup to 2e-5, cosine to 2e-6, clip 1.0): psr_train.config's defaults."""
     return OptimizerConfig().make()
 
 
@@ -229,9 +184,10 @@ def step_memory(model: PSRVLA, stage: str, mesh: jax.sharding.Mesh, *, batch_siz
     state_sh = sh.param_shardings(state, mesh, min_size)
     frozen_sh = sh.param_shardings(frozen_tree, mesh, min_size)
     batch_sh = sh.batch_shardings(batch, mesh)
-    step = jax.jit(train_step(make_loss_fns(model)[stage], optimizer),
-                   in_shardings=(state_sh, frozen_sh, batch_sh), out_shardings=(state_sh, sh.replicated(mesh)),
-                   donate_argnums=(0,), keep_unused=True)  # a frozen leaf the step ignores still sits on the device
+    step = step_lib.make_train_step(make_loss_fns(model)[stage], optimizer, OptimizerConfig().schedule(),
+                                    rng_impl="threefry2x32", mesh=mesh, state_sharding=state_sh,
+                                    frozen_sharding=frozen_sh, batch_sharding=batch_sh,
+                                    keep_unused=True)  # a frozen leaf the step ignores still sits on the device
     args = (_with_shardings(state, state_sh), _with_shardings(frozen_tree, frozen_sh), _with_shardings(batch, batch_sh))
     d = mesh.devices.size
     log(f"lowering the {stage} step ({count(trainable) / 1e9:.3f} B trainable, {count(frozen_tree) / 1e9:.3f} B frozen "

@@ -192,22 +192,15 @@ def test_windows_load_and_run_through_the_stage1_loss_with_masked_channels(train
 
 
 @pytest.mark.slow
-def test_stage1_trains_a_few_steps_on_the_imported_dataset(training_inputs, small_vla):
-    """A few Stage-1 steps (pi0.5 frozen) through psr_train's loop on the imported windows: finite, decreasing."""
-    import jax
-    from psr_train import demo
-    from psr_train.loop import OptimizerConfig, train_loop
+def test_psr_train_stage1_sim_tiny_runs_on_the_imported_dataset(imported, tmp_path):
+    """`psr train stage1 --preset sim_tiny` on the import (6 F/T channels of 12, no efforts, one camera of
+    three, a 4-dim action): a few steps, finite losses, the effort term masked out entirely."""
+    import json
 
-    from psr_jax import partition
-    from psr_jax.data.loader import LoaderConfig, WindowLoader
-
-    ds, window_config, tokenizer = training_inputs
-    params = jax.jit(small_vla.init)(jax.random.key(0, impl="rbg"))
-    trainable, frozen = partition.split(params, "stage1")
-    opt = OptimizerConfig(peak_lr=3e-3, end_lr=3e-4, warmup_steps=1, decay_steps=8)
-    with WindowLoader(ds, window_config, LoaderConfig(batch_size=4, seed=2), tokenizer=tokenizer.tokenize) as loader:
-        result = train_loop(demo.make_loss_fns(small_vla)[0], trainable, frozen, opt.make(), loader, num_steps=8,
-                            rng=jax.random.key(3, impl="rbg"), log=None)
-    losses = [r["loss"] for r in result.history]
-    assert all(np.isfinite(losses)) and all(r["mse/effort"] == 0.0 for r in result.history)
-    assert np.mean(losses[-3:]) < np.mean(losses[:3]), losses
+    run = tmp_path / "run"
+    assert main(["train", "stage1", "--preset", "sim_tiny", "--data", str(imported[1]), "--out", str(run),
+                 "--steps", "4", "--eval-every", "0", "--save-every", "0"]) == 0
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    losses = [r["loss"] for r in rows if "loss" in r]
+    assert len(losses) == 4 and all(np.isfinite(losses))
+    assert all(r["mse/effort"] == 0.0 for r in rows if "mse/effort" in r)

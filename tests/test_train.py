@@ -304,10 +304,15 @@ def test_bad_inputs_are_one_line_errors(setup, capsys, tmp_path):
     no_cams = write_dataset(tmp_path / "no_cams", [synthetic_episode("plug_insertion", s, 30, joint_dim=14,
                                                                      cameras=one_cam) for s in range(4)],
                             name="no_cams", heldout_fraction=0.25)
-    _one_line_error(capsys, argv(setup, "stage1", tmp_path / "r1", "--data", str(no_cams)), "lack cameras")
+    # A camera the dataset lacks is masked in every window (issue 11), not an error: the check accepts it.
+    from psr_train import config as cfg_lib
+    from psr_train.run import _check_dataset
+
+    assert _check_dataset(no_cams, cfg_lib.preset("sim_tiny", "stage1")).spec.cameras == one_cam
     _one_line_error(capsys, argv(setup, "stage1", tmp_path / "r2", "--data", str(tmp_path / "nothing")),
                     "no such directory")
-    _one_line_error(capsys, argv(setup, "stage1", tmp_path / "r3", "--set", "psr.effort_channels=20"),
+    # Fewer data channels than the model's are padded and masked; more than the model's is an error.
+    _one_line_error(capsys, argv(setup, "stage1", tmp_path / "r3", "--set", "psr.effort_channels=8"),
                     "psr.effort_channels=14")
     _one_line_error(capsys, argv(setup, "stage1", tmp_path / "r4", "--mesh", "batch=3"), "does not fit")
     assert not any((tmp_path / f"r{i}").exists() for i in range(1, 5))

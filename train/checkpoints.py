@@ -24,10 +24,12 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from openpi_bridge.errors import ExpectedError
+
 CHECKPOINTS = "checkpoints"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(ExpectedError, ValueError):
     """A checkpoint that is unreadable or does not belong to this run (the message names the path)."""
 
 

@@ -32,6 +32,7 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Literal
 
 from openpi_bridge.config import Pi05Config, pi05_preset
+from openpi_bridge.errors import ConfigError as _BaseConfigError
 from psr_jax.config import PSRConfig, get_config
 from psr_jax.injection import InjectionConfig
 from psr_jax.psr_vla import PSRVLAConfig, tiny_config_for
@@ -46,8 +47,8 @@ EMBEDDED_PI05 = _REPO / "tests" / "fixtures" / "openpi_pi05_tiny_a"
 RESUMABLE_FIELDS: frozenset[str] = frozenset({"steps", "save_every", "keep", "log_every", "eval_every"})
 
 
-class ConfigError(ValueError):
-    """A bad preset name or `--set` override (the message names the closest field)."""
+class ConfigError(_BaseConfigError):
+    """A bad preset name or `--set` override (the message names the closest field); an `ExpectedError`."""
 
 
 @dataclasses.dataclass(frozen=True)

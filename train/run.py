@@ -36,6 +36,8 @@ from typing import Any
 from psr_train import config as cfg_lib
 from psr_train.config import STAGES, TrainConfig
 
+from openpi_bridge.errors import ExpectedError
+
 STAGE_TITLE = {"stage1": "Stage-1", "stage2": "Stage-2"}
 PSR_PARAMS = "psr_params"  # Stage 1's trained encoder + decoder (openpi_bridge.checkpoint layout)
 POLICY = "policy"
@@ -44,7 +46,7 @@ CONFIG = "config.json"
 NORM_STATS = "norm_stats"
 
 
-class TrainError(ValueError):
+class TrainError(ExpectedError, ValueError):
     """An expected failure (bad path, bad dataset, mismatched config or checkpoint): one line, exit 2."""
 
 
@@ -95,12 +97,16 @@ def _check_dataset(path: pathlib.Path, config: TrainConfig):
         x = getattr(first, field, None)
         if x is None:
             raise TrainError(f"--data {path}: episodes lack {field!r} (PSR-VLA needs ft, joint_state, joint_effort)")
-        if x.shape[1] != n:
-            raise TrainError(f"--data {path}: {field} has {x.shape[1]} channels, the config {n} "
+        # Fewer channels than the model's are padded and masked (ft_mask / effort_mask: the encoder and the
+        # Stage-1 loss ignore them bit for bit; a stream the dataset lacks is all masked); more is an error.
+        if x.shape[1] > n:
+            raise TrainError(f"--data {path}: {field} has {x.shape[1]} channels, more than the config's {n} "
                              f"(--set {key[field]}={x.shape[1]})")
-    missing = [c for c in config.pi05.image_keys if c not in first.images]
-    if missing:
-        raise TrainError(f"--data {path}: episodes lack cameras {missing} (have {sorted(first.images)})")
+    # A camera the dataset does not have is masked in every window (pi0.5's image mask); none at all is an error.
+    present = [c for c in config.pi05.image_keys if c in ds.spec.cameras]
+    if not present:
+        raise TrainError(f"--data {path}: episodes have none of the model's cameras {list(config.pi05.image_keys)} "
+                         f"(have {list(ds.spec.cameras)})")
     return ds
 
 

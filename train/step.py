@@ -96,11 +96,13 @@ def make_train_step(
     state_sharding: TrainState,
     frozen_sharding: Any,
     batch_sharding: Any,
+    keep_unused: bool = False,
 ) -> Callable[[TrainState, Params, Batch], tuple[TrainState, dict[str, jax.Array]]]:
     """The jitted `step(state, frozen, batch) -> (state, metrics)` (explicit in/out shardings, state donated).
 
     metrics = the loss's metrics + `loss`, `grad_norm`, `param_norm` (trainable part, before the update)
-    and `learning_rate` (the schedule at this step)."""
+    and `learning_rate` (the schedule at this step). `keep_unused` keeps frozen leaves the loss ignores in
+    the program (bench/memory.py: what a program that passes them holds)."""
 
     def step(state: TrainState, frozen: Params, batch: Batch):
         batch = jax.tree.map(sh.constrain_batch, batch)
@@ -118,4 +120,4 @@ def make_train_step(
 
     replicated = sh.replicated(mesh)
     return jax.jit(step, in_shardings=(state_sharding, frozen_sharding, batch_sharding),
-                   out_shardings=(state_sharding, replicated), donate_argnums=(0,))
+                   out_shardings=(state_sharding, replicated), donate_argnums=(0,), keep_unused=keep_unused)
