@@ -115,6 +115,8 @@ def abstract_batch(config: PSRVLAConfig, batch_size: int, stage: str) -> dict[st
         "joint_effort_history": s((b, h, c.effort_channels), f32),
         "history_mask": s((b, h), bool_),
         "joint_mask": s((b, a), bool_),
+        "ft_mask": s((b, c.ft_channels), bool_),  # channel masks (padded / absent channels)
+        "effort_mask": s((b, c.effort_channels), bool_),
     }
     if stage == "stage1":
         shapes.update({
@@ -123,6 +125,7 @@ def abstract_batch(config: PSRVLAConfig, batch_size: int, stage: str) -> dict[st
             "future_mask": s((b, c.horizon), bool_),
             "displacement": s((b, a), f32),
             "displacement_mask": s((b, a), bool_),
+            "displacement_zero": s((b, a), f32),
         })
     else:
         shapes.update({"actions": s((b, k, a), f32), "action_mask": s((b, a), bool_), "action_pad_mask": s((b, k), bool_)})
