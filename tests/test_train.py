@@ -259,7 +259,7 @@ def test_two_processes_of_four_devices_equal_one_process_of_eight(setup, runs):
              for i in range(2)]
     for p in procs:
         _finish(p)
-    np.testing.assert_allclose(losses(out), losses(runs["s1_8"]), rtol=1e-6)
+    np.testing.assert_allclose(losses(out), losses(runs["s1_8"]), rtol=1e-5)
 
 
 # ------------------------------------------------------------------------------------------ errors

@@ -51,11 +51,13 @@ class DemoConfig:
     image_size: int = 64  # camera pixels in the dataset (resized with padding to pi0.5's 224)
     data_seed: int = 0  # demonstration i uses seed data_seed + i
     steps_stage1: int = 300
-    steps_stage2: int = 60
+    steps_stage2: int = 80
     # Extra `--set KEY=VALUE` of each stage (on top of the sim_tiny preset): learning rates, schedule,
     # batch, PSR sizes, e.g. ("optimizer.peak_lr=1e-3", "psr.decoder.residual=true").
     set_stage1: tuple[str, ...] = ("optimizer.peak_lr=1e-3", "optimizer.decay_lr=1e-4", "optimizer.warmup_steps=10")
-    set_stage2: tuple[str, ...] = ("optimizer.peak_lr=3e-4", "optimizer.decay_lr=3e-5", "optimizer.warmup_steps=5")
+    # Measured (16 episodes, 2 CPU cores): 60 steps at 3e-4 -> held-out action MSE 1.47, 80 at 1e-3 -> 1.13
+    # (pi0.5 alone 2.31, zero action 0.50): the embedded pi0.5 is a random init, it needs more steps.
+    set_stage2: tuple[str, ...] = ("optimizer.peak_lr=1e-3", "optimizer.decay_lr=1e-4", "optimizer.warmup_steps=5")
     eval_batches: int = 4  # held-out batches of 8 windows per evaluation
     eval_episodes: int = 2  # closed-loop episodes
     replan_interval: int = 5

@@ -429,35 +429,36 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
                 last_eval = evaluate_now(state, step)
                 progress.write(f"step {step} held-out: " + _fmt_eval(last_eval))
             if config.save_every and step % config.save_every == 0 and step != config.steps:
+                # The step's collectives finish before orbax copies the state to the host: with simulated CPU
+                # devices an in-flight all-reduce and the copy can otherwise starve each other's threads.
+                jax.block_until_ready(state)
                 ckpts.save(step, state, loader.state(), config.to_dict())
         progress.close()
         end = int(state.step)
         if end > start or resume_step is None:
             last_eval = evaluate_now(state, end)
         if ckpts.latest_step() != end:
+            jax.block_until_ready(state)
             ckpts.save(end, state, loader.state(), config.to_dict())
         ckpts.wait()
         log(f"held-out after {end} steps: " + _fmt_eval(last_eval))
 
         # ---------------------------------------------------------------- outputs
-        trained = state.trainable
-        if jax.process_count() > 1:
-            trained = multihost_utils.process_allgather(trained, tiled=True)
-        host_trained = jax.device_get(trained)
         result: dict[str, Any] = {"stage": stage, "run_dir": str(out), "steps": end, "final": last,
                                   "first_loss": first_loss, "heldout": last_eval,
                                   "sharding": sharding_report(state, frozen, mesh),
                                   "wall_s": time.perf_counter() - t_start}
-        if main and stage == "stage1":
-            save_params(out / PSR_PARAMS, {k: host_trained[k] for k in ("psr_encoder", "psr_decoder")},
+        if stage == "stage1":  # every process takes part (orbax), each writing its shards
+            save_params(out / PSR_PARAMS, {k: state.trainable[k] for k in ("psr_encoder", "psr_decoder")},
                         overwrite=True)
             result["psr_params"] = str(out / PSR_PARAMS)
-        if main and stage == "stage2":
+        if stage == "stage2" and jax.process_count() > 1:
+            log(f"policy/ is written by single-process runs: rerun this command in one process to resume at step "
+                f"{end} and write {out / POLICY}")
+        elif stage == "stage2":
             from psr_train.policy import save_policy
 
-            host_frozen = jax.device_get(frozen) if jax.process_count() == 1 else \
-                multihost_utils.process_allgather(frozen, tiled=True)
-            full = {**host_frozen, **host_trained}
+            full = jax.device_get({**frozen, **state.trainable})
             full = {k: jax.tree.map(lambda x: np.asarray(x, np.float32) if np.issubdtype(x.dtype, np.floating)
                                     else np.asarray(x), v) for k, v in full.items()}
             task = ds.tasks[0]
