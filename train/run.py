@@ -395,6 +395,9 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
         return row
 
     # ---------------------------------------------------------------- the loop
+    # Several CPU devices in one process: orbax's background write and the next step's all-reduces were seen
+    # to deadlock (one device thread missing from the rendezvous), so the save completes before the next step.
+    cpu_collectives = jax.default_backend() == "cpu" and jax.local_device_count() > 1
     start = int(resume_step or 0)
     last_eval: dict[str, float] = {}
     if start == 0:
@@ -433,6 +436,8 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
                 # devices an in-flight all-reduce and the copy can otherwise starve each other's threads.
                 jax.block_until_ready(state)
                 ckpts.save(step, state, loader.state(), config.to_dict())
+                if cpu_collectives:  # see below
+                    ckpts.wait()
         progress.close()
         end = int(state.step)
         if end > start or resume_step is None:
