@@ -122,17 +122,24 @@ def _finish(proc: subprocess.Popen, timeout: float = 600) -> str:
 
 
 @pytest.fixture(scope="session")
-def runs(setup):
-    """Both stages on 1 device (this process) and on 8 simulated devices (a subprocess, started first)."""
+def runs_one(setup):
+    """Stage 1 on 1 device (this process): the reference of the resume and error tests."""
+    root = setup["root"]
+    assert cli.main(argv(setup, "stage1", root / "s1_1")) == 0
+    return {"s1_1": root / "s1_1"}
+
+
+@pytest.fixture(scope="session")
+def runs(setup, runs_one):
+    """Both stages on 1 device (this process) and on 8 simulated devices (a subprocess)."""
     root = setup["root"]
     eight = psr_subprocess(argv(setup, "stage1", root / "s1_8", "--mesh", "batch=2,fsdp=4"),
                            argv(setup, "stage2", root / "s2_8", "--mesh", "batch=2,fsdp=4"), devices=8)
     try:
-        assert cli.main(argv(setup, "stage1", root / "s1_1")) == 0
         assert cli.main(argv(setup, "stage2", root / "s2_1")) == 0
     finally:
         _finish(eight)
-    return {k: root / k for k in ("s1_1", "s2_1", "s1_8", "s2_8")}
+    return {**runs_one, **{k: root / k for k in ("s2_1", "s1_8", "s2_8")}}
 
 
 # ------------------------------------------------------------------------------------------ schedule
@@ -232,7 +239,7 @@ def _wait_for(path: pathlib.Path, proc: subprocess.Popen, timeout: float = 600) 
 
 
 @pytest.mark.slow
-def test_kill_9_right_after_a_checkpoint_then_resume_gives_the_same_losses(setup, runs):
+def test_kill_9_right_after_a_checkpoint_then_resume_gives_the_same_losses(setup, runs_one):
     out = setup["root"] / "killed"
     a = argv(setup, "stage1", out)
     proc = psr_subprocess(a, devices=1)
@@ -241,7 +248,7 @@ def test_kill_9_right_after_a_checkpoint_then_resume_gives_the_same_losses(setup
     proc.wait()
     assert (out / "checkpoints" / "2").is_dir()
     _finish(psr_subprocess(a, devices=1))
-    assert losses(out) == losses(runs["s1_1"])
+    assert losses(out) == losses(runs_one["s1_1"])
 
 
 def _free_port() -> int:
@@ -272,17 +279,19 @@ def _snapshot(d: pathlib.Path) -> dict[str, bytes]:
 def _one_line_error(capsys, argv_: list[str], *needles: str) -> str:
     capsys.readouterr()
     assert cli.main(argv_) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "Traceback" not in err[0], err
+    text = capsys.readouterr().err
+    # The error is the last line (status lines of the start may precede it), with no traceback.
+    err = text.strip().splitlines()
+    assert "Traceback" not in text and err[-1].startswith("psr train stage1: "), text[-2000:]
     for n in needles:
-        assert n in err[0], err[0]
-    return err[0]
+        assert n in err[-1], err[-1]
+    return err[-1]
 
 
-def test_config_mismatch_and_corrupt_checkpoint_are_one_line_errors_that_change_nothing(setup, runs, capsys,
+def test_config_mismatch_and_corrupt_checkpoint_are_one_line_errors_that_change_nothing(setup, runs_one, capsys,
                                                                                          tmp_path):
     run = tmp_path / "run"
-    shutil.copytree(runs["s1_1"], run)
+    shutil.copytree(runs_one["s1_1"], run)
     before = _snapshot(run)
     _one_line_error(capsys, argv(setup, "stage1", run, "--set", "optimizer.peak_lr=0.5"), "optimizer.peak_lr",
                     "differs")
