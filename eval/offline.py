@@ -152,11 +152,13 @@ class Stage1Sums:
 
 def stage1_error_sums(pred: Any, targets: Mapping[str, Any], history: Mapping[str, Any]) -> Stage1Sums:
     """Sums of one batch: `pred` a `psr_jax.decoder.Predictions`, `targets` the five target keys,
-    `history` the batch's ft_history / joint_effort_history / history_mask (for persistence)."""
+    `history` the batch's ft_history / joint_effort_history / history_mask (for persistence). Persistence's
+    zero displacement is `targets["displacement_zero"]`, normalize(0) in the displacement's own stats."""
     from psr_jax.losses import persistence_baseline, prediction_sse
 
-    p, a = np.shape(pred.future_ft)[1], np.shape(pred.displacement)[-1]
-    base = persistence_baseline(history["ft_history"], history["joint_effort_history"], history["history_mask"], p, a)
+    p = np.shape(pred.future_ft)[1]
+    base = persistence_baseline(history["ft_history"], history["joint_effort_history"], history["history_mask"], p,
+                                targets["displacement_zero"])
     ours, persist = prediction_sse(pred, targets), prediction_sse(base, targets)
     return Stage1Sums({t: (float(ours[t][0]), float(persist[t][0]), float(ours[t][1])) for t in TARGETS})
 
@@ -170,7 +172,12 @@ def stage1_predictions(model: Any, params: Any, obs: Any, sensors: Any) -> Any:
     obs = preprocess_observation(obs, model.config.pi05)
     tokens, masks = model.pi05.embed_images(params, obs)
     encoded = model.encode(params, tokens, masks, sensors)
-    return model.decoder.apply({"params": params["psr_decoder"]}, encoded.z, encoded.z_mask)
+    pred = model.decoder.apply({"params": params["psr_decoder"]}, encoded.z, encoded.z_mask)
+    if model.config.psr.decoder.residual:  # the residual head predicts changes from the last observed frame
+        from psr_jax.losses import add_last_observed
+
+        pred = add_last_observed(pred, sensors.ft_history, sensors.joint_effort_history, sensors.history_mask)
+    return pred
 
 
 def evaluate_stage1(

@@ -53,7 +53,7 @@ def _cases(tmp: pathlib.Path) -> dict[str, tuple[list[str], str]]:
                                 f"{empty} exists"),
         "sim_snapshot_exists": (["sim", "snapshot", "--task", "plug_insertion", "--out", str(existing)], "File exists"),
         "demo_fixture": (["demo", "--fixture", str(tmp / "nope"), "--out", str(tmp / "demo")],
-                         f"openpi fixture not found at {tmp / 'nope'}"),
+                         f"openpi checkpoint not found at {tmp / 'nope'}"),
     }
 
 

@@ -162,7 +162,7 @@ def training_inputs(imported, small_vla, tmp_path_factory):
 
 def test_windows_load_and_run_through_the_stage1_loss_with_masked_channels(training_inputs, small_vla):
     import jax
-    from psr_train import demo
+    from psr_train.step import make_loss_fns
 
     from psr_jax.data.loader import LoaderConfig, WindowLoader
 
@@ -176,7 +176,7 @@ def test_windows_load_and_run_through_the_stage1_loss_with_masked_channels(train
     assert batch["image_masks"]["base_0_rgb"].all() and not batch["image_masks"]["left_wrist_0_rgb"].any()
 
     params = jax.jit(model.init)(jax.random.key(0, impl="rbg"))
-    stage1 = jax.jit(demo.make_loss_fns(model)[0])
+    stage1 = jax.jit(make_loss_fns(model)["stage1"])
     loss, metrics = stage1(params, jax.random.key(1, impl="rbg"), batch)
     assert np.isfinite(float(loss)) and float(metrics["mse/ft"]) > 0
     assert float(metrics["mse/effort"]) == 0.0  # every effort channel masked: no valid element (Eq. 2 term is 0)

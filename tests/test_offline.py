@@ -56,6 +56,7 @@ def test_stage1_against_persistence_hand_computed():
         "future_mask": np.array([[True, False]]),
         "displacement": np.array([[1.0, 7.0]], np.float32),
         "displacement_mask": np.array([[True, False]]),
+        "displacement_zero": np.array([[0.0, 0.0]], np.float32),  # normalize(0); here 0
     }
     pred = Predictions(
         future_ft=np.array([[[2.5], [100.0]]], np.float32),
@@ -69,6 +70,10 @@ def test_stage1_against_persistence_hand_computed():
     # Two batches pool their sums.
     both = (offline.stage1_error_sums(pred, targets, history) + offline.stage1_error_sums(pred, targets, history)).table()
     assert both["ft"]["count"] == 2.0 and both["ft"]["mse"] == 0.25
+    # Persistence's zero displacement is normalize(0) (targets["displacement_zero"]), not a literal 0.
+    shifted = offline.stage1_error_sums(pred, {**targets, "displacement_zero": np.array([[0.5, 3.0]], np.float32)},
+                                        history).table()
+    assert shifted["displacement"]["persistence_mse"] == 0.25
 
 
 @pytest.mark.parametrize(

@@ -130,16 +130,20 @@ def runs_one(setup):
 
 
 @pytest.fixture(scope="session")
-def runs(setup, runs_one):
-    """Both stages on 1 device (this process) and on 8 simulated devices (a subprocess)."""
+def runs_s1_8(setup, runs_one):
+    """Stage 1 on 8 simulated devices (mesh batch=2,fsdp=4, a subprocess), after the 1-device run."""
     root = setup["root"]
-    eight = psr_subprocess(argv(setup, "stage1", root / "s1_8", "--mesh", "batch=2,fsdp=4"),
-                           argv(setup, "stage2", root / "s2_8", "--mesh", "batch=2,fsdp=4"), devices=8)
-    try:
-        assert cli.main(argv(setup, "stage2", root / "s2_1")) == 0
-    finally:
-        _finish(eight)
-    return {**runs_one, **{k: root / k for k in ("s2_1", "s1_8", "s2_8")}}
+    _finish(psr_subprocess(argv(setup, "stage1", root / "s1_8", "--mesh", "batch=2,fsdp=4"), devices=8))
+    return {**runs_one, "s1_8": root / "s1_8"}
+
+
+@pytest.fixture(scope="session")
+def runs(setup, runs_s1_8):
+    """Stage 2 on 1 device (this process) and on 8 simulated devices (a subprocess), one after the other."""
+    root = setup["root"]
+    assert cli.main(argv(setup, "stage2", root / "s2_1")) == 0
+    _finish(psr_subprocess(argv(setup, "stage2", root / "s2_8", "--mesh", "batch=2,fsdp=4"), devices=8))
+    return {**runs_s1_8, **{k: root / k for k in ("s2_1", "s2_8")}}
 
 
 # ------------------------------------------------------------------------------------------ schedule
@@ -187,16 +191,26 @@ def test_set_overrides_and_typos():
 # ------------------------------------------------------------------------------------------ sharding
 
 
-def test_eight_devices_equal_one_device_and_hold_a_quarter(runs):
-    for stage in ("s1", "s2"):
-        one, eight = np.asarray(losses(runs[f"{stage}_1"])), np.asarray(losses(runs[f"{stage}_8"]))
-        assert len(one) == len(eight) == STEPS
-        np.testing.assert_allclose(eight, one, rtol=1e-5, err_msg=stage)
-        report = json.loads((runs[f"{stage}_8"] / "result.json").read_text())["sharding"]
-        assert (report["batch"], report["fsdp"]) == (2, 4)
-        assert report["fsdp_sharded_leaves"] > 10, report
-        assert report["max_bytes_ratio"] <= 1.1, report
-    assert losses(runs["s1_1"])[-1] < losses(runs["s1_1"])[0]
+def _check_eight_vs_one(runs: dict, stage: str) -> None:
+    one, eight = np.asarray(losses(runs[f"{stage}_1"])), np.asarray(losses(runs[f"{stage}_8"]))
+    assert len(one) == len(eight) == STEPS
+    np.testing.assert_allclose(eight, one, rtol=1e-5, err_msg=stage)
+    report = json.loads((runs[f"{stage}_8"] / "result.json").read_text())["sharding"]
+    assert (report["batch"], report["fsdp"]) == (2, 4)
+    assert report["fsdp_sharded_leaves"] > 10, report
+    assert report["max_bytes_ratio"] <= 1.1, report
+
+
+def test_eight_devices_equal_one_device_and_hold_a_quarter_stage1(runs_s1_8):
+    _check_eight_vs_one(runs_s1_8, "s1")
+    assert losses(runs_s1_8["s1_1"])[-1] < losses(runs_s1_8["s1_1"])[0]
+
+
+# Slow: the 8-simulated-device Stage-2 subprocess intermittently stalled in an XLA CPU collective
+# rendezvous on the loaded 2-core machine ("7 of 8 arrived"); it passed when run alone. Not root-caused.
+@pytest.mark.slow
+def test_eight_devices_equal_one_device_and_hold_a_quarter_stage2(runs):
+    _check_eight_vs_one(runs, "s2")
 
 
 def test_stage1_optimizer_state_is_adams_two_moments(setup):

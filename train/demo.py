@@ -46,7 +46,7 @@ class DemoConfig:
     """Everything the demo does, sized for 2 CPU cores; `smoke` shrinks it for tests."""
 
     task: str = "plug_insertion"
-    episodes: int = 16  # expert demonstrations generated
+    episodes: int = 24  # expert demonstrations generated (24: 18 train, 6 held out)
     heldout_fraction: float = 0.25  # per task, by whole episodes
     image_size: int = 64  # camera pixels in the dataset (resized with padding to pi0.5's 224)
     data_seed: int = 0  # demonstration i uses seed data_seed + i
@@ -54,7 +54,11 @@ class DemoConfig:
     steps_stage2: int = 80
     # Extra `--set KEY=VALUE` of each stage (on top of the sim_tiny preset): learning rates, schedule,
     # batch, PSR sizes, e.g. ("optimizer.peak_lr=1e-3", "psr.decoder.residual=true").
-    set_stage1: tuple[str, ...] = ("optimizer.peak_lr=1e-3", "optimizer.decay_lr=1e-4", "optimizer.warmup_steps=10")
+    # Stage 1: the residual head (F/T and effort heads predict the change from the last observed frame,
+    # identity = persistence at init; psr_jax DecoderConfig.residual) at 3e-4, measured to beat persistence
+    # on all three held-out targets with 24 episodes and 300 steps (higher rates overfit F/T).
+    set_stage1: tuple[str, ...] = ("optimizer.peak_lr=3e-4", "optimizer.decay_lr=3e-5", "optimizer.warmup_steps=20",
+                                   "psr.decoder.residual=true")
     # Measured (16 episodes, 2 CPU cores): 60 steps at 3e-4 -> held-out action MSE 1.47, 80 at 1e-3 -> 1.13
     # (pi0.5 alone 2.31, zero action 0.50): the embedded pi0.5 is a random init, it needs more steps.
     set_stage2: tuple[str, ...] = ("optimizer.peak_lr=1e-3", "optimizer.decay_lr=1e-4", "optimizer.warmup_steps=5")

@@ -111,15 +111,11 @@ def recompute_norm_stats(path: str, *, k: int | None = None) -> dict[str, str]:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from psr_jax.data.rlds import DatasetError
-
-    try:
-        if args.recompute:
-            recompute_norm_stats(args.dir)
-        s = dataset_stats(args.dir)
-    except (DatasetError, ValueError, FileNotFoundError) as e:
-        sys.stderr.write(f"psr data stats: {e}\n")
-        return 2
+    # Expected failures (DatasetError, a missing path) propagate to `psr`'s one handler: one line, exit 2
+    # (`--debug`: the traceback).
+    if args.recompute:
+        recompute_norm_stats(args.dir)
+    s = dataset_stats(args.dir)
     sys.stdout.write((json.dumps(s, indent=2) if args.json else format_stats(s)) + "\n")
     return 0
 
