@@ -135,7 +135,7 @@ def test_missing_ft_stream_masks_its_tokens_and_loss_counts_real_channels(model)
     np.testing.assert_array_equal(z_mask[1, q:q + h], False)  # example 1: no F/T token is a key
     np.testing.assert_array_equal(z_mask[0, q:q + h], inputs["history_mask"][0])
     np.testing.assert_array_equal(z_mask[:, q + h:], inputs["history_mask"])  # proprio tokens unchanged
-    # Eq. 2's L_ft / L_eff are means over the real channels only (computed here independently)
+    # Eq. (1)'s L_ft / L_eff are means over the real channels only (computed here independently)
     for name, pred, key, mask_key in (("ft", pred_ft, "future_ft", "ft_mask"), ("effort", pred_eff, "future_effort", "effort_mask")):
         m = targets["future_mask"][:, :, None] & targets[mask_key][:, None, :]
         err = (pred.astype(np.float64) - targets[key]) ** 2

@@ -1,7 +1,7 @@
 """`psr data import --format rlds`: an Open-X-style tfrecord RLDS dataset (written here through tfds, the
 `tf` extra) with forces [T, 50, 6] at 20 Hz, one camera, no efforts and a 4-dim action imports through a
 mapping file: forces reduced (mean over the 50 sub-samples), resampled to 30 Hz, efforts masked; its
-windows load through `WindowLoader` and run through PSR-VLA's Stage-1 loss (Eq. 2), which ignores the
+windows load through `WindowLoader` and run through PSR-VLA's Stage-1 loss (Eq. (1)), which ignores the
 masked channels bit for bit.
 
 Source values (episode e, step k at 20 Hz, sub-sample s, channel c), chosen linear in k so that linear
@@ -179,7 +179,7 @@ def test_windows_load_and_run_through_the_stage1_loss_with_masked_channels(train
     stage1 = jax.jit(make_loss_fns(model)["stage1"])
     loss, metrics = stage1(params, jax.random.key(1, impl="rbg"), batch)
     assert np.isfinite(float(loss)) and float(metrics["mse/ft"]) > 0
-    assert float(metrics["mse/effort"]) == 0.0  # every effort channel masked: no valid element (Eq. 2 term is 0)
+    assert float(metrics["mse/effort"]) == 0.0  # every effort channel masked: no valid element (the Eq. (1) term is 0)
     garbage = dict(batch)
     for key, index in (("ft_history", (..., slice(6, None))), ("future_ft", (..., slice(6, None))),
                        ("joint_effort_history", ...), ("future_effort", ...)):
