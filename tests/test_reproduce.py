@@ -1,0 +1,179 @@
+"""`psr reproduce`: the plan (every method and ablation under one Stage-2 budget, one seed schedule), the
+budget pin, resuming without redoing finished steps, and (slow) the whole smoke reproduction."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import pytest
+from psr_eval import reproduce as rp
+from psr_eval.cli import main as psr
+
+
+def _train_flags(argv: tuple[str, ...]) -> dict[str, list[str]]:
+    flags: dict[str, list[str]] = {}
+    for i, a in enumerate(argv):
+        if a.startswith("--") and i + 1 < len(argv):
+            flags.setdefault(a, []).append(argv[i + 1])
+    return flags
+
+
+def test_plan_trains_every_method_and_ablation_under_one_stage2_budget(tmp_path):
+    budget = rp.get_budget("cpu")
+    steps = rp.plan(budget, ["plug_insertion", "press_fit_assembly"], tmp_path, None)
+    names = {(s.task, s.name) for s in steps}
+    for task in ("plug_insertion", "press_fit_assembly"):
+        for step in ("data", "stage1", "stage1_eval", "reference/scripted", "reference/blind"):
+            assert (task, step) in names
+        for r in rp.RUNS:
+            assert (task, f"{r.name}/train") in names and (task, f"{r.name}/actions") in names
+            assert ((task, f"{r.name}/closed_loop") in names) == (r.name in ("pi05", "forcevla", "forcevla2", "psr_vla"))
+    assert [r.name for r in rp.RUNS] == ["pi05", "forcevla", "forcevla2", "psr_vla", "no_stage1", "shared_z6",
+                                         "reversed", "output_level"]
+    assert {r.ablation for r in rp.RUNS} == {None, "no_stage1", "shared_z6", "reversed", "output_level"}
+
+    trains = [s for s in steps if s.name.endswith("/train")]
+    assert len(trains) == 16
+    common = None
+    for s in trains:
+        f = _train_flags(s.argv)
+        run = s.name.split("/")[0]
+        spec = next(r for r in rp.RUNS if r.name == run)
+        assert f["--method"] == [spec.method]
+        assert f["--steps"] == [str(budget.steps_stage2)]
+        assert "--fresh" not in s.argv  # an interrupted run resumes from its checkpoints
+        if spec.stage1_init:
+            assert f["--init"] == [str(tmp_path / s.task / "stage1")]
+        else:
+            assert f["--init"] == ["none"]
+        base = [x for x in f["--set"] if x not in spec.sets]
+        common = base if common is None else common
+        assert base == common  # the same Stage-2 budget (rates, schedule) for every run
+    assert [x for x in _train_flags(next(s for s in trains if s.name == "reversed/train").argv)["--set"]
+            if x.startswith("injection.")] == ["injection.alignment=reversed"]
+
+    # One seed schedule, fixed before evaluation, the same for every method and reference on a task.
+    evals = [s for s in steps if s.argv[:2] == ("sim", "eval")]
+    assert len(evals) == 2 * (4 + 2)
+    for s in evals:
+        f = _train_flags(s.argv)
+        assert f["--seed"] == [str(budget.eval_seed)] and f["--episodes"] == ["20"]
+    assert budget.seeds() == list(range(budget.eval_seed, budget.eval_seed + 20))
+    # The held-out episodes are far from the evaluation seeds (demonstrations use data_seed + attempt).
+    assert budget.eval_seed - budget.data_seed > 100 * budget.episodes
+
+
+def test_unknown_budget_and_task_are_one_line_errors(tmp_path, capsys):
+    assert psr(["reproduce", "--budget", "cpuu", "--tasks", "plug_insertion", "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "budget 'cpuu' not found" in err[0] and "'cpu'" in err[0]
+    assert psr(["reproduce", "--budget", "smoke", "--tasks", "plug_inserton", "--out", str(tmp_path / "r"),
+                "--compile-cache", "none"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "plug_inserton" in err[0]
+    assert not (tmp_path / "r").exists()  # nothing written by a failed start
+
+
+def test_budget_pin_refuses_another_budget_and_foreign_directories(tmp_path):
+    out = tmp_path / "r"
+    rp._pin(out, rp.get_budget("smoke"), None)
+    rp._pin(out, rp.get_budget("smoke"), None)  # the same budget: a resume
+    with pytest.raises(rp.ReproduceError, match=r"another budget \(differs in \[.*'steps_stage2'.*\]\)"):
+        rp._pin(out, rp.get_budget("cpu"), None)
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    with pytest.raises(rp.ReproduceError, match="not a reproduction directory"):
+        rp._pin(foreign, rp.get_budget("smoke"), None)
+    assert (foreign / "notes.txt").read_text() == "mine"
+
+
+def _blind(task: str, out: pathlib.Path, policy: str = "blind") -> tuple[str, ...]:
+    return ("sim", "eval", "--task", task, "--policy", policy, "--episodes", "1", "--max-steps", "3",
+            "--image-size", "32", "--out", str(out))
+
+
+def test_interrupted_steps_resume_without_redoing_finished_ones(tmp_path):
+    """Real psr commands: the second fails (a missing policy), the run stops there with a one-line error;
+    the rerun skips the finished first step and runs the rest."""
+    calls: list[list[str]] = []
+
+    def counting(argv: list[str]) -> int:
+        calls.append(argv)
+        return psr(argv)
+
+    first = rp.Step("plug_insertion", "reference/blind", _blind("plug_insertion", tmp_path / "a.json"))
+    broken = rp.Step("plug_insertion", "x/closed_loop", _blind("plug_insertion", tmp_path / "b.json",
+                                                               str(tmp_path / "no_policy")))
+    with pytest.raises(rp.ReproduceError, match="step plug_insertion x/closed_loop failed .*rerun"):
+        rp.run_steps([first, broken], tmp_path, psr=counting, log=lambda s: None)
+    assert len(calls) == 2 and (tmp_path / "a.json").exists() and not (tmp_path / "b.json").exists()
+    record = json.loads((tmp_path / "plug_insertion" / "steps" / "reference__blind.json").read_text())
+    assert record["argv"] == list(first.argv) and record["wall_s"] > 0
+    assert not (tmp_path / "plug_insertion" / "steps" / "x__closed_loop.json").exists()
+    stamp = (tmp_path / "a.json").stat().st_mtime_ns
+
+    fixed = rp.Step("plug_insertion", "x/closed_loop", _blind("plug_insertion", tmp_path / "b.json"))
+    calls.clear()
+    lines: list[str] = []
+    counts = rp.run_steps([first, fixed], tmp_path, psr=counting, log=lines.append)
+    assert counts == {"ran": 1, "skipped": 1}
+    assert calls == [list(fixed.argv)]  # the finished step was not run again
+    assert (tmp_path / "a.json").stat().st_mtime_ns == stamp
+    assert "skipped" in lines[0] and (tmp_path / "b.json").exists()
+
+
+def test_spread_says_when_every_method_fails():
+    from psr_eval.offline import success_table
+
+    table = success_table({"a": {"t": (0, 20)}, "b": {"t": (0, 20)}})
+    s = rp.spread(table, ["t"])
+    assert s["per_task"] == {"t": "all fail"} and not s["any_separated"]
+    table = success_table({"a": {"t": (18, 20)}, "b": {"t": (2, 20)}, "c": {"t": (20, 20)}})
+    s = rp.spread(table, ["t"])
+    assert s["per_task"] == {"t": "spread"}
+    # Wilson 95%: 18/20 -> [0.699, 0.972], 2/20 -> [0.028, 0.301]: separated; 18/20 vs 20/20 [0.839, 1]: not.
+    assert {(p["a"], p["b"]): p["separated"] for p in s["pairs"]} == {("a", "b"): True, ("a", "c"): False,
+                                                                       ("b", "c"): True}
+
+
+@pytest.mark.slow
+def test_smoke_reproduction_writes_every_table_and_resumes(tmp_path):
+    """`psr reproduce --budget smoke --tasks plug_insertion`: interrupted after the Stage-2 run of psr_vla
+    (a KeyboardInterrupt in the middle), then the same command finishes without redoing a finished step."""
+    out = tmp_path / "repro"
+    budget = rp.get_budget("smoke")
+    steps = rp.plan(budget, ["plug_insertion"], out.resolve(), None)
+    stop_at = next(i for i, s in enumerate(steps) if s.name == "psr_vla/train") + 1
+    seen: list[str] = []
+
+    def interrupting(argv: list[str]) -> int:
+        if len(seen) == stop_at:
+            raise KeyboardInterrupt
+        seen.append(" ".join(argv))
+        return psr(argv)
+
+    with pytest.raises(KeyboardInterrupt):
+        rp.reproduce(budget, ["plug_insertion"], out, psr=interrupting, log=lambda s: None)
+    assert len(seen) == stop_at
+
+    assert psr(["reproduce", "--budget", "smoke", "--tasks", "plug_insertion", "--out", str(out)]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results["this_invocation"]["skipped"] == stop_at
+    assert results["this_invocation"]["ran"] == len(steps) - stop_at
+    assert set(results["runs"]["plug_insertion"]) == {r.name for r in rp.RUNS}
+    for name, run in results["runs"]["plug_insertion"].items():
+        spec = next(r for r in rp.RUNS if r.name == name)
+        assert run["method"] == spec.method and run["ablation"] == spec.ablation
+        assert run["actions"]["count"] > 0 and run["num_params"]["total"] > 0
+    assert set(results["table_i"]) == {"pi05", "forcevla", "forcevla2", "psr_vla"}
+    cell = results["table_i"]["psr_vla"]["plug_insertion"]
+    assert cell["trials"] == budget.trials and len(cell["wilson95"]) == 2
+    assert set(results["table_ii"]) == {"psr_vla", "no_stage1", "shared_z6", "reversed", "output_level"}
+    assert set(results["stage1"]["plug_insertion"]) == {"ft", "effort", "displacement"}
+    assert results["seed_schedule"]["plug_insertion"] == budget.seeds()
+    report = (out / "report.md").read_text()
+    assert "Table I" in report and "Table II" in report and "Stage 1" in report
+    for png in ("success_rates.png", "ablations.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
