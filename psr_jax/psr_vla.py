@@ -429,14 +429,18 @@ class PSRVLA:
 
         return expert_hook
 
-    def hook_factory(self, params: Params, sensors: SensorHistory, *, dropout_rng: jax.Array | None = None):
+    def hook_factory(self, params: Params, sensors: SensorHistory, *, dropout_rng: jax.Array | None = None,
+                     sink: dict[str, Any] | None = None):
         """prefix -> expert hook. Z and the per-site K/V are computed when the factory is called
         (once per pi0.5 call: once per `sample_actions`, before its flow loop). With `dropout_rng` the
-        encoder runs with the config's dropout (training only)."""
+        encoder runs with the config's dropout (training only). With `sink` (a dict), the encoder's
+        routing diagnostics `moe/...` are put there when the factory runs (in the caller's trace)."""
 
         def factory(prefix: Prefix):
             encoded = self.encode(params, prefix.image_tokens, prefix.image_masks, sensors,
                                   deterministic=dropout_rng is None, dropout_rng=dropout_rng)
+            if sink is not None:
+                sink.update({k: v for k, v in encoded.metrics.items() if k != "route_loss"})
             return self.hook_from_cache(params, self.injection_cache(params, encoded))
 
         return factory
@@ -492,10 +496,27 @@ class PSRVLA:
         augmented action expert (Eq. (3)). The prediction decoder is not called. `train=True` is openpi's
         `compute_loss(train=True)` (images augmented from its preprocess key) plus the PSR encoder's dropout
         from `dropout_key(rng)` where the config has dropout > 0."""
+        return self.stage2_loss_and_metrics(params, rng, obs, sensors, actions, train=train)[0]
+
+    def stage2_loss_and_metrics(
+        self,
+        params: Params,
+        rng: jax.Array,
+        obs: Observation,
+        sensors: SensorHistory,
+        actions: Float[Array, "B S A"],
+        *,
+        train: bool = False,
+    ) -> tuple[Float[Array, "B S"], dict[str, jax.Array]]:
+        """`stage2_loss` and its diagnostics: `flow_mse` (its mean) and the encoder MoE's routing metrics
+        `moe/<layer>/<stream>/...` as Stage 1 reports them (expert loads, dropped fraction, ...). The
+        encoder's routing loss is reported by Stage 1 only: Stage 2's objective is flow matching alone."""
         validate_inputs(self.config, obs, sensors)
-        hooks = self.hook_factory(params, sensors, dropout_rng=dropout_key(rng) if train else None)
-        return self.pi05.compute_loss(params, rng, obs, actions, hook_factory=hooks, hook_layers=self.sites.layers,
+        sink: dict[str, jax.Array] = {}
+        hooks = self.hook_factory(params, sensors, dropout_rng=dropout_key(rng) if train else None, sink=sink)
+        loss = self.pi05.compute_loss(params, rng, obs, actions, hook_factory=hooks, hook_layers=self.sites.layers,
                                       train=train)
+        return loss, {"flow_mse": jnp.mean(loss), **sink}
 
     def velocity(
         self, params: Params, obs: Observation, sensors: SensorHistory, x_t: Float[Array, "B S A"], time: Float[Array, " B"]

@@ -1,7 +1,7 @@
 """Training configuration: one frozen dataclass tree per run, presets, and `--set KEY=VALUE` overrides.
 
     TrainConfig
-      stage, steps, seed, frozen_dtype, remat, rng_impl, save_every, keep, log_every, eval_every, ...
+      stage, method, steps, seed, frozen_dtype, remat, rng_impl, save_every, keep, log_every, eval_every, ...
       pi05       openpi_bridge.config.Pi05Config        (the pi0.5 the checkpoint was trained as)
       psr        psr_jax.config.PSRConfig               (encoder, decoder, Eq. (1) weights)
       injection  psr_jax.injection.InjectionConfig      (Eq. (3) sites and sizes)
@@ -9,6 +9,8 @@
       data       DataConfig                             (global batch, loader, tokenizer)
       sharding   ShardingConfig                         (--mesh, FSDP size threshold)
 
+`method` is the Stage-2 method (`psr_jax.methods.METHODS`: pi05, forcevla, forcevla2, psr_vla; Stage 1 is
+PSR-VLA's only); every method reads the same batches, whose sizes `psr` gives.
 `pi05`, `psr` and `injection` together are the PSR-VLA model config (`TrainConfig.model`), so
 `--set psr.width=64`, `--set injection.alignment=shared_z6` or `--set pi05.dtype=float32` reach it.
 Compute dtypes are `pi05.dtype` (pi0.5's activations) and `psr.dtype` (the encoder's); trained leaves keep
@@ -45,6 +47,8 @@ EMBEDDED_PI05 = _REPO / "tests" / "fixtures" / "openpi_pi05_tiny_a"
 
 # Fields that may differ between the run that wrote a checkpoint and the one resuming it.
 RESUMABLE_FIELDS: frozenset[str] = frozenset({"steps", "save_every", "keep", "log_every", "eval_every"})
+# Fields added after runs were written: an old config.json without one had this value.
+ADDED_FIELDS: Mapping[str, Any] = types.MappingProxyType({"method": "psr_vla"})
 
 
 class ConfigError(_BaseConfigError):
@@ -148,10 +152,20 @@ class TrainConfig:
     log_every: int = 10  # steps between metrics.jsonl rows
     eval_every: int = 1000  # steps between held-out evaluations (0: only before and after training)
     eval_flow_steps: int = 10  # Euler steps of sample_actions in the Stage-2 evaluation (openpi's default)
+    method: str = "psr_vla"  # the Stage-2 method (psr_jax.methods.METHODS); Stage 1 trains PSR-VLA's encoder
 
     def __post_init__(self) -> None:
         if self.stage not in STAGES:
             raise ConfigError(f"stage must be one of {STAGES}, got {self.stage!r}")
+        from psr_jax.methods import check_method
+
+        try:
+            check_method(self.method)
+        except ValueError as e:
+            raise ConfigError(f"method: {e}") from None
+        if self.stage == "stage1" and self.method != "psr_vla":
+            raise ConfigError(f"method {self.method!r} has no Stage 1 (Stage 1 pretrains PSR-VLA's encoder); "
+                              f"train it with psr train stage2 --method {self.method}")
         for name in ("steps", "keep", "log_every", "eval_flow_steps"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -359,6 +373,9 @@ def config_differences(old: Mapping[str, Any], new: Mapping[str, Any],
                        ignore: frozenset[str] = RESUMABLE_FIELDS) -> list[str]:
     """`["optimizer.peak_lr: 0.001 (checkpoint) != 0.0003 (now)", ...]` over fields not in `ignore`."""
     a, b = _flat(_jsonable(old)), _flat(_jsonable(new))
+    for key, value in ADDED_FIELDS.items():  # a run written before the field existed had its default
+        a.setdefault(key, value)
+        b.setdefault(key, value)
     out = []
     for key in sorted(set(a) | set(b)):
         if key in ignore:

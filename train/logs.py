@@ -56,7 +56,8 @@ def metrics_row(step: int, metrics: Mapping[str, Any], **extra: float) -> dict[s
     expert loads and dropped fractions are left out to keep rows short)."""
     row: dict[str, Any] = {"step": int(step)}
     for k, v in metrics.items():
-        if k.startswith("moe/") and not (k.endswith("/expert_load") or k.endswith("/dropped_fraction")):
+        is_router = k.startswith("moe/") or "/moe/" in k  # PSR-VLA's encoder MoE, forcevla/moe/, forcevla2/moe/
+        if is_router and not (k.endswith("/expert_load") or k.endswith("/dropped_fraction")):
             continue
         row[k] = _jsonable(v)
     row.update(extra)
@@ -96,6 +97,9 @@ class MetricsLog:
             for k, v in row.items():
                 if k != "step" and isinstance(v, (int, float)) and not isinstance(v, bool):
                     self._tb.add_scalar(k, v, step)
+                elif isinstance(v, list) and v and all(isinstance(x, (int, float)) for x in v):
+                    for i, x in enumerate(v):  # a per-expert vector (expert loads): one scalar per expert
+                        self._tb.add_scalar(f"{k}/{i}", x, step)
 
     def close(self) -> None:
         if not self.enabled:

@@ -1,4 +1,4 @@
-"""A served PSR-VLA policy with openpi's interface: `infer(observation) -> {"actions": chunk}`.
+"""A served policy (PSR-VLA or any Stage-2 method of `psr_jax.methods`) with openpi's interface: `infer(observation) -> {"actions": chunk}`.
 
 The closed-loop evaluator (`psr_eval.sim.evaluate`) hands the policy raw robot observations; the policy
 turns each into exactly the model input a training window holds, by the data pipeline's own functions
@@ -13,7 +13,8 @@ turns each into exactly the model input a training window holds, by the data pip
                                                resolution, mapped to [-1, 1]
     prompt + current normalized state        -> `tokenize` (pi0.5's "Task: ..., State: ...;" prompt)
 
-then runs `PSRVLA.sample_actions` (jitted once; Z computed once per call, Sec. III-D) and maps the
+then runs the model's `sample_actions` (jitted once; PSR-VLA's Z computed once per call, Sec. III-D; a
+baseline's head once per call likewise) and maps the
 normalized chunk float32[1, k, A] back to raw joint targets float32[k, J] (`unnormalize_actions`).
 
 History between replans: with a replan interval r > 1 the evaluator asks for a chunk only every r steps;
@@ -27,7 +28,8 @@ A trained policy on disk (`save_policy` writes it, `load_policy` reads it back a
 `psr sim eval --policy DIR` evaluates it):
 
     DIR/policy.json                          {"format": "psr_vla_policy", "format_version": 1,
-                                              "config": psr_vla.config_to_dict(config), "task": T,
+                                              "method": M, "config": method_to_dict(model)["config"],
+                                              "task": T,
                                               "window_config": {WindowConfig fields}, "num_steps": flow steps,
                                               "tokenizer": {"max_len": L, "vocab_size": V},
                                               "rng": {"impl": ..., "key_data": [...]} | null}
@@ -38,7 +40,9 @@ A trained policy on disk (`save_policy` writes it, `load_policy` reads it back a
     DIR/tokenizer.model                      the SentencePiece model the prompts were tokenized with
 
 The directory is assembled under a temporary sibling and renamed into place, so an interrupted save
-leaves no half policy at DIR. `rng` is the key of the flow-matching noise (call n draws from
+leaves no half policy at DIR. `method` names the model (pi05, forcevla, forcevla2, psr_vla;
+`psr_jax.methods.method_from_dict` rebuilds it); a policy.json without it (written before the baselines)
+is PSR-VLA's, whose "config" is `psr_vla.config_to_dict`. `rng` is the key of the flow-matching noise (call n draws from
 fold_in(rng, n)): with it an evaluation of the loaded policy repeats the saving run's draws exactly.
 
 Shape letters: B batch, h history, k action horizon, A model action dim, J robot joints.
@@ -71,7 +75,9 @@ from psr_jax.data.loader import stack_windows
 from psr_jax.data.normalization import NORM_KEYS, TaskNormalizer
 from psr_jax.data.schema import CHANNEL_MASK_KEYS, TARGET_KEYS
 from psr_jax.data.windowing import EpisodeStreams, WindowConfig, image_window, sensor_window, tokenize
-from psr_jax.psr_vla import PSRVLA, SensorHistory, config_from_dict, config_to_dict, validate_inputs
+from psr_jax.methods import DEFAULT_METHOD, SensorSpec, method_from_dict, method_to_dict
+from psr_jax.methods.base import validate_method_inputs
+from psr_jax.psr_vla import PSRVLA, SensorHistory, validate_inputs
 
 Params = dict[str, Any]
 Tokenizer = Callable[[str, np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -104,7 +110,7 @@ def training_targets(batch: Mapping[str, Any]) -> dict[str, Any]:
     return {k: batch[k] for k in TARGET_KEYS} | {k: batch[k] for k in CHANNEL_MASK_KEYS if k in batch}
 
 
-def make_sample_fn(model: PSRVLA, num_steps: int = 10) -> SampleFn:
+def make_sample_fn(model: Any, num_steps: int = 10) -> SampleFn:
     """`sample(params, rng, obs, sensors) -> float32[B, k, A]`, jitted (one compile per batch shape)."""
 
     def sample(params: Params, rng: jax.Array, obs: Observation, sensors: SensorHistory) -> jax.Array:
@@ -113,7 +119,7 @@ def make_sample_fn(model: PSRVLA, num_steps: int = 10) -> SampleFn:
     return jax.jit(sample)
 
 
-def make_batch_sample_fn(model: PSRVLA, num_steps: int = 10) -> BatchSampleFn:
+def make_batch_sample_fn(model: Any, num_steps: int = 10) -> BatchSampleFn:
     """`sample(params, keys, obs, sensors) -> float32[B, k, A]` for B = len(keys) requests stacked in one
     batch, jitted (one compile per B). Row b's flow noise is drawn from keys[b] exactly as a batch-of-1
     `make_sample_fn` call with that key draws it, so row b is the chunk of a lone call with keys[b]."""
@@ -124,6 +130,24 @@ def make_batch_sample_fn(model: PSRVLA, num_steps: int = 10) -> BatchSampleFn:
         return model.sample_actions(params, keys[0], obs, sensors, num_steps=num_steps, noise=noise)
 
     return jax.jit(sample)
+
+
+def method_name(model: Any) -> str:
+    """The `psr_jax.methods` name of a model (PSR-VLA or a baseline)."""
+    return "psr_vla" if isinstance(model, PSRVLA) else str(model.name)
+
+
+def sensor_spec(model: Any) -> SensorSpec | None:
+    """The sensor history the model reads (None: plain pi0.5 reads none)."""
+    return SensorSpec.of(model.config.psr) if isinstance(model, PSRVLA) else model.config.sensors
+
+
+def validate_model_inputs(model: Any, obs: Observation, sensors: SensorHistory) -> None:
+    """The model's own input checks (shapes, dtypes, finite values) of a batch, for any method."""
+    if isinstance(model, PSRVLA):
+        validate_inputs(model.config, obs, sensors)
+    else:
+        validate_method_inputs(model.config.pi05, sensor_spec(model), obs, sensors)
 
 
 def served_params(params: Params) -> Params:
@@ -140,10 +164,11 @@ class _History:
 
 
 class PSRPolicy:
-    """PSR-VLA behind openpi's policy interface, for one task (whose norm stats it applies).
+    """A Stage-2 model behind openpi's policy interface, for one task (whose norm stats it applies).
 
     Args:
-      model, params: the PSR-VLA and its (Stage-2-trained) parameters; the decoder is dropped.
+      model, params: the PSR-VLA (or a baseline of `psr_jax.methods`) and its Stage-2-trained parameters;
+        PSR-VLA's decoder is dropped.
       normalizer: the dataset's per-task norm stats (the same object the loader normalized with).
       task: the task whose stats apply (an episode handed to `reset` overrides it).
       tokenizer: `(prompt, state) -> (tokens, mask)`, e.g. `PaligemmaTokenizer.tokenize`.
@@ -152,11 +177,12 @@ class PSRPolicy:
         offline evaluation at batch 1); default: a fresh one with `num_steps` flow steps.
       rng: the flow-matching noise of call n is drawn from `fold_in(rng, n)` (default `key(0)`); pass a key
         of the same implementation as the other callers of a shared `sample_fn`, or it compiles again.
+      name: the policy's name in reports (default: the method's name).
     """
 
     def __init__(
         self,
-        model: PSRVLA,
+        model: Any,
         params: Params,
         *,
         normalizer: TaskNormalizer,
@@ -166,10 +192,12 @@ class PSRPolicy:
         sample_fn: SampleFn | None = None,
         num_steps: int = 10,
         rng: jax.Array | None = None,
-        name: str = "psr_vla",
+        name: str | None = None,
     ):
-        c = model.config.psr
-        expected = {"history": c.history, "action_dim": c.action_dim, "effort_dim": c.effort_channels}
+        spec = sensor_spec(model)
+        expected = {"action_dim": model.config.pi05.action_dim}
+        if spec is not None:  # the windows' sensor history must be the one the model reads
+            expected |= {"history": spec.history, "action_dim": spec.action_dim, "effort_dim": spec.effort_channels}
         for key, want in expected.items():
             if getattr(window_config, key) != want:
                 raise ConfigError(f"window_config.{key} is {getattr(window_config, key)}, the model needs {want}")
@@ -179,7 +207,7 @@ class PSRPolicy:
         normalizer.task_stats(task)  # fails now, naming the task, if the stats lack it
         self.model, self.params = model, served_params(params)
         self.normalizer, self.task, self.tokenizer, self.window_config = normalizer, task, tokenizer, window_config
-        self.name = name
+        self.name = method_name(model) if name is None else name
         self._sample = sample_fn if sample_fn is not None else make_sample_fn(model, num_steps)
         self._batch_sample = make_batch_sample_fn(model, num_steps)  # `sample_batch` for B > 1
         self._rng = jax.random.key(0) if rng is None else rng
@@ -275,7 +303,7 @@ class PSRPolicy:
         input, and takes this call's noise key (call n draws from fold_in(rng, n))."""
         batch = self.model_batch(observation)
         obs, sensors = model_inputs(batch)
-        validate_inputs(self.model.config, obs, sensors)  # shapes, dtypes and finite values, before the call
+        validate_model_inputs(self.model, obs, sensors)  # shapes, dtypes and finite values, before the call
         rng = jax.random.fold_in(self._rng, self.calls)
         self.calls += 1
         return batch, rng
@@ -311,17 +339,18 @@ PARAMS_DIR = "params"
 NORM_STATS_DIR = "norm_stats"
 TOKENIZER_FILE = "tokenizer.model"
 _MANIFEST_KEYS = ("format", "format_version", "config", "task", "window_config", "num_steps", "tokenizer", "rng")
+_OPTIONAL_MANIFEST_KEYS = ("method",)  # absent in policies written before the baselines: psr_vla
 
 
 class PolicyFormatError(ExpectedError, ValueError):
     """A policy directory whose policy.json is unreadable or not this format."""
 
 
-def _served_abstract(model: PSRVLA) -> Params:
+def _served_abstract(model: Any) -> Params:
     return served_params(model.abstract_params())
 
 
-def _check_params(where: str, params: Params, model: PSRVLA) -> None:
+def _check_params(where: str, params: Params, model: Any) -> None:
     """The served tree must be exactly the model's (minus the decoder): every offending path at once."""
     want = {p: (tuple(x.shape), np.dtype(x.dtype)) for p, x in flatten_params(_served_abstract(model)).items()}
     got = {p: (tuple(np.shape(x)), np.dtype(x.dtype)) for p, x in flatten_params(params).items()}
@@ -378,7 +407,7 @@ def _window_config_from_json(d: Mapping[str, Any], where: str) -> WindowConfig:
 def save_policy(
     directory: str | os.PathLike,
     *,
-    model: PSRVLA,
+    model: Any,
     params: Params,
     task: str,
     norm_stats_dir_or_stats: str | os.PathLike | Mapping[str, NormStats],
@@ -410,8 +439,10 @@ def save_policy(
     # The serving checks (window vs model sizes, stats for the task), without compiling anything.
     PSRPolicy(model, served, normalizer=TaskNormalizer({task: stats}), task=task, tokenizer=tokenizer.tokenize,
               window_config=window_config)
+    described = method_to_dict(model)
     manifest = {
-        "format": POLICY_FORMAT, "format_version": POLICY_FORMAT_VERSION, "config": config_to_dict(model.config),
+        "format": POLICY_FORMAT, "format_version": POLICY_FORMAT_VERSION, "method": described["method"],
+        "config": described["config"],
         "task": task, "window_config": _window_config_to_json(window_config), "num_steps": num_steps,
         "tokenizer": {"max_len": tokenizer.max_len, "vocab_size": tokenizer.vocab_size}, "rng": _key_to_json(rng),
     }
@@ -460,7 +491,7 @@ def read_policy_manifest(directory: str | os.PathLike) -> dict[str, Any]:
         raise PolicyFormatError(f"{file}: format_version {manifest.get('format_version')!r}, this reader knows "
                                 f"{POLICY_FORMAT_VERSION}")
     missing = sorted(set(_MANIFEST_KEYS) - set(manifest))
-    unknown = sorted(set(manifest) - set(_MANIFEST_KEYS))
+    unknown = sorted(set(manifest) - set(_MANIFEST_KEYS) - set(_OPTIONAL_MANIFEST_KEYS))
     if missing or unknown:
         raise PolicyFormatError(f"{file}: missing keys {missing}, unknown keys {unknown}; expected {list(_MANIFEST_KEYS)}")
     return manifest
@@ -472,26 +503,28 @@ def load_policy(
     num_steps: int | None = None,
     rng: jax.Array | None = None,
     sample_fn: SampleFn | None = None,
-    name: str = "psr_vla",
+    name: str | None = None,
     remat: bool = False,
 ) -> PSRPolicy:
     """A `PSRPolicy` from a `save_policy` directory. The keywords override what the directory holds
     (`num_steps`, `rng`: the saved flow steps and noise key) or pass through to `PSRPolicy`.
 
-    The parameters are checked against `PSRVLA(config).abstract_params()` minus the decoder before any
-    array is read (`openpi_bridge.checkpoint.load_params`: every missing / unexpected / mis-shaped path)."""
+    The model is the manifest's method (`method_from_dict`; psr_vla when policy.json names none). The
+    parameters are checked against its `abstract_params()` (PSR-VLA's minus the decoder) before any array
+    is read (`openpi_bridge.checkpoint.load_params`: every missing / unexpected / mis-shaped path)."""
     manifest = read_policy_manifest(directory)
     root = pathlib.Path(directory).expanduser()
     where = str(root / POLICY_FILE)
     try:
-        config = config_from_dict(manifest["config"])
-    except (TypeError, ValueError) as e:
+        model = method_from_dict({"method": manifest.get("method", DEFAULT_METHOD), "config": manifest["config"]},
+                                 remat=remat)
+    except (TypeError, ValueError, KeyError) as e:
         raise PolicyFormatError(f"{where}: {e}") from e
+    config = model.config
     window_config = _window_config_from_json(manifest["window_config"], where)
     for path in (root / PARAMS_DIR, root / NORM_STATS_DIR / manifest["task"], root / TOKENIZER_FILE):
         if not path.exists():
             raise FileNotFoundError(f"policy directory {root} is incomplete: {path} is missing")
-    model = PSRVLA(config, remat=remat)
     params = load_params(root / PARAMS_DIR, _served_abstract(model), dtype=jnp.dtype(config.pi05.param_dtype))
     stats = load_norm_stats(root / NORM_STATS_DIR / manifest["task"])
     tokenizer = PaligemmaTokenizer(root / TOKENIZER_FILE, max_len=int(manifest["tokenizer"]["max_len"]))

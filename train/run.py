@@ -2,12 +2,15 @@
 
     psr train stage1 --preset P --data DATASET_DIR --pi05 OPENPI_PARAMS_DIR --out RUN_DIR [--steps N] [--set K=V ...]
     psr train stage2 --preset P --data DATASET_DIR --pi05 OPENPI_PARAMS_DIR --init STAGE1_RUN_DIR|none --out RUN_DIR
+                     [--method pi05|forcevla|forcevla2|psr_vla]
 
 Stage 1 trains the PSR encoder and the prediction decoder on Eq. (1) with pi0.5 frozen (it only supplies
 image tokens); at the end RUN_DIR/psr_params/ holds the trained encoder + decoder, which Stage 2's
 `--init` reads. Stage 2 trains pi0.5, the encoder and the injections on the flow-matching loss (the
 decoder is never loaded; `--init none` starts from a fresh encoder: the paper's "w/o Stage-1
-pretraining") and leaves RUN_DIR/policy/ (`psr sim eval --policy RUN_DIR/policy`).
+pretraining") and leaves RUN_DIR/policy/ (`psr sim eval --policy RUN_DIR/policy`). `--method` trains one of
+the paper's baselines instead (`psr_jax.methods`: pi05, forcevla, forcevla2) on the same batches and by
+the same loop; they have no PSR encoder, so their `--init` is omitted or `none`.
 
 A run directory that holds checkpoints resumes from the latest one (same config, or an error naming the
 fields that differ); one killed before its first checkpoint starts over; `--fresh` discards an old run.
@@ -186,7 +189,7 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
     from psr_jax.data.normalization import TaskNormalizer
     from psr_jax.data.rlds import HELDOUT, TRAIN
     from psr_jax.data.windowing import WindowConfig
-    from psr_jax.psr_vla import PSRVLA
+    from psr_jax.methods import count_params, get_method
 
     t_start = time.perf_counter()
     main = jax.process_index() == 0
@@ -197,6 +200,9 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
     # ---------------------------------------------------------------- checks (nothing written yet)
     mode = _run_state(out, fresh)
     ds = _check_dataset(paths.data, config)
+    if paths.init is not None and config.method != "psr_vla":
+        raise TrainError(f"--init {paths.init}: method {config.method!r} has no PSR encoder to initialise from a "
+                         f"Stage-1 run; omit --init (or pass --init none)")
     if paths.init is not None and not (paths.init / PSR_PARAMS).is_dir():
         raise TrainError(f"--init {paths.init}: not a finished Stage-1 run ({paths.init / PSR_PARAMS} is missing)")
     if not str(paths.pi05).startswith("gs://") and not paths.pi05.is_dir():
@@ -258,10 +264,14 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
         f"fsdp={mesh.shape['fsdp']}; global batch {config.data.batch_size}")
 
     # ---------------------------------------------------------------- model and parameters
-    model = PSRVLA(config.model, remat=config.remat)
+    model = get_method(config.method, config.model, remat=config.remat)
     abstract = model.abstract_params()
     if stage == "stage2":
         abstract = {k: v for k, v in abstract.items() if k != "psr_decoder"}  # never loaded in Stage 2
+    num_params = {g: count_params(sub) for g, sub in partition.groups(abstract).items()}
+    num_params["total"] = count_params(abstract)
+    log(f"method {config.method}: {num_params['total']:,} parameters ("
+        + ", ".join(f"{g} {n:,}" for g, n in num_params.items() if g != "total") + ")")
     trainable_keys = [k for k in abstract if partition.is_trainable(k, stage)]
     frozen_dtype = jnp.dtype(config.frozen_dtype)
 
@@ -284,8 +294,7 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
     base_key = jax.random.key(config.seed, impl=config.rng_impl)
     k_init, k_run, k_eval = jax.random.split(base_key, 3)
     if resume_step is None:
-        psr = jax.jit(lambda k: {k2: v for k2, v in model.init_psr(k).items() if k2 in psr_abstract},
-                      out_shardings=psr_sharding)(k_init)
+        psr = jax.jit(lambda k: _init_method_leaves(model, k, psr_abstract), out_shardings=psr_sharding)(k_init)
         if paths.init is not None:  # Stage 2 from Stage 1: its trained encoder (fresh injections)
             enc_abstract = {"psr_encoder": abstract["psr_encoder"], "psr_decoder": model.abstract_params()["psr_decoder"]}
             try:
@@ -459,7 +468,9 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
         log(f"held-out after {end} steps: " + _fmt_eval(last_eval))
 
         # ---------------------------------------------------------------- outputs
-        result: dict[str, Any] = {"stage": stage, "run_dir": str(out), "steps": end, "final": last,
+        result: dict[str, Any] = {"stage": stage, "method": config.method, "num_params": num_params,
+                                  "run_dir": str(out), "data": str(paths.data), "pi05": str(paths.pi05),
+                                  "init": None if paths.init is None else str(paths.init), "steps": end, "final": last,
                                   "first_loss": first_loss, "heldout": last_eval,
                                   "sharding": sharding_report(state, frozen, mesh),
                                   "wall_s": time.perf_counter() - t_start}
@@ -492,6 +503,18 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
         loader.close()
         ckpts.close()
         del trainable_keys
+
+
+def _init_method_leaves(model: Any, rng: Any, keep: Mapping[str, Any]) -> dict[str, Any]:
+    """Fresh parameters of the method's own (non-pi0.5) top-level keys in `keep`: PSR-VLA's encoder,
+    injections (and decoder), or a baseline's head; plain pi0.5 has none."""
+    if hasattr(model, "init_psr"):
+        fresh = model.init_psr(rng)
+    elif getattr(model, "key", None) is not None:
+        fresh = {model.key: model.init_head(rng)}
+    else:
+        fresh = {}
+    return {k: v for k, v in fresh.items() if k in keep}
 
 
 def sharding_report(state: Any, frozen: Any, mesh: Any) -> dict[str, Any]:
@@ -550,9 +573,11 @@ def _main(args: argparse.Namespace) -> int:
         config = config_from_args(args)
         init = None
         if args.stage == "stage2":
-            if args.init is None:
+            if args.method is not None:
+                config = config.replace(method=args.method)
+            if args.init is None and config.method == "psr_vla":
                 raise TrainError("stage2 needs --init STAGE1_RUN_DIR (or --init none for a fresh encoder)")
-            if args.init.lower() != "none":
+            if args.init is not None and args.init.lower() != "none":
                 init = pathlib.Path(args.init).expanduser().resolve()
                 if not init.is_dir():
                     raise TrainError(f"--init {args.init}: no such directory")
@@ -601,7 +626,10 @@ def register(subparsers: Any) -> None:
         s.add_argument("--pi05", default=None, help="openpi params/ directory (default with sim_tiny: the embedded "
                                                     "tiny test checkpoint)")
         if stage == "stage2":
-            s.add_argument("--init", default=None, help="a Stage-1 run directory, or 'none' for a fresh encoder")
+            s.add_argument("--init", default=None, help="a Stage-1 run directory, or 'none' for a fresh encoder "
+                                                        "(baselines: omit it or 'none')")
+            s.add_argument("--method", default=None, help="the Stage-2 method: pi05, forcevla, forcevla2 or psr_vla "
+                                                          "(default psr_vla; the paper's baselines, psr_jax.methods)")
         s.add_argument("--out", required=True, help="run directory (resumed if it holds checkpoints)")
         s.add_argument("--steps", type=_positive, default=None)
         s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",

@@ -33,9 +33,11 @@ LossFn = Callable[[Params, jax.Array, Batch], tuple[jax.Array, Mapping[str, jax.
 
 
 def make_loss_fns(model: Any) -> dict[str, LossFn]:
-    """{"stage1": Eq. (1) with pi0.5 frozen, "stage2": flow matching through the injected expert}, both in
+    """{"stage1": Eq. (1) with pi0.5 frozen, "stage2": flow matching of the run's method}, both in
     the step's form `(params, rng, batch) -> (loss, metrics)`. The one place the model's losses are called."""
     from psr_train.policy import model_inputs, training_targets
+
+    from psr_jax.methods import stage2_loss_and_metrics
 
     def stage1(params: Params, rng: jax.Array, batch: Batch):
         obs, sensors = model_inputs(batch)
@@ -45,9 +47,10 @@ def make_loss_fns(model: Any) -> dict[str, LossFn]:
 
     def stage2(params: Params, rng: jax.Array, batch: Batch):
         obs, sensors = model_inputs(batch)
-        per_step = model.stage2_loss(params, rng, obs, sensors, batch["actions"], train=True)
-        loss = jnp.mean(per_step)
-        return loss, {"flow_mse": loss}
+        # Every method's loss and its router diagnostics (expert loads of each MoE: PSR-VLA's encoder,
+        # ForceVLA's FVLMoE, ForceVLA2's cross-scale MoE); `flow_mse` is the flow-matching term alone.
+        per_step, metrics = stage2_loss_and_metrics(model, params, rng, obs, sensors, batch["actions"], train=True)
+        return jnp.mean(per_step), dict(metrics)
 
     return {"stage1": stage1, "stage2": stage2}
 

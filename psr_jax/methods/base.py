@@ -85,7 +85,8 @@ def _accepts_train(fn: Any) -> bool:
 def stage2_loss_and_metrics(
     model: Any, params: Params, rng: jax.Array, obs: Observation, sensors: Any, actions: jax.Array, *, train: bool = False
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """(loss [B, S], metrics) of any method, PSR-VLA included (which reports no Stage-2 metrics of its own)."""
+    """(loss [B, S], metrics) of any method: its own `stage2_loss_and_metrics` (every method here has one),
+    else `stage2_loss` with `flow_mse`."""
     if hasattr(model, "stage2_loss_and_metrics"):
         return model.stage2_loss_and_metrics(params, rng, obs, sensors, actions, train=train)
     kwargs = {"train": train} if _accepts_train(model.stage2_loss) else {}
