@@ -29,6 +29,7 @@ _SUBCOMMANDS: tuple[tuple[str, str], ...] = (
     ("demo", "psr_train.demo"),
     ("train", "psr_train.run"),
     ("serve", "psr_train.serve"),
+    ("eval", "psr_eval.eval_cli"),
 )
 
 

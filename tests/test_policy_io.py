@@ -204,6 +204,20 @@ def test_bad_policy_directories_are_named_errors(trained, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["copy", "over"]
 
 
+def test_manifest_names_the_method_and_one_written_before_methods_loads_as_psr_vla(trained, tmp_path):
+    manifest = json.loads((trained["root"] / "policy.json").read_text())
+    assert manifest["method"] == "psr_vla" and manifest["config"] == config_to_dict(trained["model"].config)
+    old = tmp_path / "old"
+    shutil.copytree(trained["root"], old)
+    (old / "policy.json").write_text(json.dumps({k: v for k, v in manifest.items() if k != "method"}))
+    loaded = load_policy(old)
+    assert isinstance(loaded.model, PSRVLA) and loaded.model.config == trained["model"].config
+    assert loaded.name == "psr_vla"
+    (old / "policy.json").write_text(json.dumps({**manifest, "method": "forcevla3"}))
+    with pytest.raises(PolicyFormatError, match="unknown method 'forcevla3'"):
+        load_policy(old)
+
+
 def test_cli_eval_runs_a_saved_policy(trained, tmp_path, capsys):
     out = tmp_path / "res.json"
     rc = cli.main(["sim", "eval", "--task", TASK, "--policy", str(trained["root"]), "--episodes", "1",

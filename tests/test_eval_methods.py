@@ -1,0 +1,186 @@
+"""`psr train stage2 --method`, the policies of every method, `psr eval stage1` and `psr eval actions`.
+
+Real CLI runs on the small setup of test_train.py (a `psr sim generate` dataset of 4 episodes at 32 px,
+a small random pi0.5 saved as an openpi checkpoint), made once per module:
+
+    forcevla   stage2 --method forcevla, 2 steps (no --init)      policy, metrics rows with expert loads
+    pi05       stage2 --method pi05, 2 steps                      policy of plain pi0.5
+    stage1     stage1, 2 steps                                    psr eval stage1's run
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import jax
+import numpy as np
+import pytest
+from psr_eval import cli
+from test_train import SMALL_PI05, small_overrides
+
+from openpi_bridge.checkpoint import save_params
+from openpi_bridge.pi05 import Pi05
+
+STEPS = 2
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    from psr_train.prompts import prompt_sentences, train_tokenizer
+
+    from psr_jax.data.normalization import TaskNormalizer
+    from psr_jax.data.rlds import TRAIN, RLDSDataset
+
+    root = tmp_path_factory.mktemp("methods")
+    data = root / "dataset"
+    assert cli.main(["sim", "generate", "--task", "plug_insertion", "--episodes", "4", "--out", str(data),
+                     "--image-size", "32", "--heldout-fraction", "0.25"]) == 0
+    pi05_dir = root / "ckpt" / "params"
+    save_params(pi05_dir, jax.device_get(jax.jit(Pi05(SMALL_PI05).init)(jax.random.key(0))))
+    ds = RLDSDataset(data)
+    tok = train_tokenizer(prompt_sentences(ds.episodes(TRAIN), TaskNormalizer({t: ds.norm_stats(t) for t in ds.tasks})),
+                          root / "tok" / "spm", 512)
+    return {"root": root, "data": data, "pi05": pi05_dir, "sets": small_overrides(tok), "ds": ds}
+
+
+def train_argv(env, stage: str, out: pathlib.Path, *extra: str) -> list[str]:
+    a = ["train", stage, "--preset", "sim_tiny", "--data", str(env["data"]), "--pi05", str(env["pi05"]),
+         "--out", str(out), "--steps", str(STEPS), "--eval-every", "0", "--save-every", "0"]
+    for s in env["sets"]:
+        a += ["--set", s]
+    return a + list(extra)
+
+
+@pytest.fixture(scope="module")
+def runs(env):
+    root = env["root"]
+    out = {}
+    for method in ("forcevla", "pi05"):
+        out[method] = root / f"run_{method}"
+        assert cli.main(train_argv(env, "stage2", out[method], "--method", method)) == 0
+    out["stage1"] = root / "run_stage1"
+    assert cli.main(train_argv(env, "stage1", out["stage1"])) == 0
+    return out
+
+
+def _rows(run: pathlib.Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+
+
+@pytest.mark.parametrize("method", ["forcevla", "pi05"])
+def test_baseline_stage2_leaves_a_policy_of_its_method(env, runs, method):
+    from psr_train.policy import load_policy
+
+    run = runs[method]
+    manifest = json.loads((run / "policy" / "policy.json").read_text())
+    assert manifest["method"] == method
+    result = json.loads((run / "result.json").read_text())
+    assert result["method"] == method and result["steps"] == STEPS
+    n = result["num_params"]
+    assert set(n) == ({"pi05", "total"} | ({"forcevla"} if method == "forcevla" else set()))
+    assert n["total"] == sum(v for k, v in n.items() if k != "total") and n["pi05"] > 0
+    assert json.loads((run / "config.json").read_text())["method"] == method
+
+    policy = load_policy(run / "policy")
+    assert policy.name == method and type(policy.model).__name__ == {"forcevla": "ForceVLA", "pi05": "Pi05Method"}[method]
+    ep = env["ds"].episode("heldout", 0)
+    policy.reset()
+    a = policy.infer(ep.observation_at(0))["actions"]
+    assert a.shape == (SMALL_PI05.action_horizon, ep.action.shape[1]) and np.isfinite(a).all()
+
+
+def test_forcevla_metrics_rows_carry_its_expert_loads(runs):
+    rows = [r for r in _rows(runs["forcevla"]) if "loss" in r]
+    assert [r["step"] for r in rows] == list(range(1, STEPS + 1))
+    for r in rows:
+        load = r["forcevla/moe/expert_load"]
+        assert len(load) == 4 and abs(sum(load) - 1.0) < 1e-5  # ForceVLA's 4 experts, top-1: loads sum to 1
+        assert 0.0 <= r["forcevla/moe/dropped_fraction"] <= 1.0
+        assert "forcevla/moe/router_entropy" not in r  # only loads and dropped fractions are logged
+        assert r["flow_mse"] == pytest.approx(r["loss"])  # ForceVLA's loss is flow matching alone
+    assert not any(k.startswith("forcevla") for r in _rows(runs["pi05"]) for k in r)
+
+
+def _hand_count(ds, split: str, stride: int, horizon: int) -> tuple[int, int]:
+    """(windows, valid elements): windows at t = 0, S, 2S, ..., each counting its chunk steps inside the
+    episode times the action dimensions."""
+    windows = count = 0
+    for i in range(len(ds.entries(split))):
+        ep = ds.episode(split, i)
+        steps, dims = ep.action.shape
+        for t in range(0, steps, stride):
+            windows += 1
+            count += min(horizon, steps - t) * dims
+    return windows, count
+
+
+def test_eval_actions_is_repeatable_and_counts_every_valid_element_once(env, runs, tmp_path):
+    policy = runs["forcevla"] / "policy"
+    args = ["eval", "actions", "--policy", str(policy), "--data", str(env["data"]), "--stride", "3", "--seed", "1"]
+    assert cli.main([*args, "--out", str(tmp_path / "a.json")]) == 0
+    assert cli.main([*args, "--out", str(tmp_path / "b.json")]) == 0
+    a, b = (json.loads((tmp_path / f).read_text()) for f in ("a.json", "b.json"))
+    assert a == b
+    assert set(a) == {"policy", "method", "data", "split", "episodes", "windows", "stride", "seed", "num_steps",
+                      "mse", "l1", "count", "zero_action"}
+    windows, count = _hand_count(env["ds"], "heldout", 3, SMALL_PI05.action_horizon)
+    assert (a["method"], a["split"], a["stride"], a["seed"], a["episodes"]) == ("forcevla", "heldout", 3, 1, 1)
+    assert a["windows"] == windows and a["count"] == count == a["zero_action"]["count"]
+    assert np.isfinite(a["mse"]) and a["mse"] >= 0 and a["l1"] > 0 and a["zero_action"]["mse"] > 0
+
+
+def test_eval_stage1_writes_the_three_targets_and_plots(env, runs, tmp_path):
+    out = tmp_path / "s1"
+    assert cli.main(["eval", "stage1", "--run", str(runs["stage1"]), "--data", str(env["data"]), "--batches", "2",
+                     "--out", str(out)]) == 0
+    report = json.loads((out / "stage1.json").read_text())
+    assert set(report) == {"run", "data", "split", "windows", "targets", "plots"}
+    assert report["split"] == "heldout" and report["windows"] == 16  # 2 batches of the preset's 8
+    assert set(report["targets"]) == {"ft", "effort", "displacement"}
+    for row in report["targets"].values():
+        assert set(row) == {"mse", "persistence_mse", "relative_reduction", "count"}
+        assert row["count"] > 0 and row["mse"] >= 0 and row["persistence_mse"] >= 0
+        assert row["relative_reduction"] == pytest.approx(1 - row["mse"] / row["persistence_mse"])
+    assert report["plots"] and all((out / p).is_file() and (out / p).read_bytes()[:4] == b"\x89PNG"
+                                   for p in report["plots"])
+    assert {p.split("_")[-1] for p in report["plots"]} == {"ft.png", "effort.png"}
+
+
+def _one_line(capsys, argv: list[str], *needles: str) -> str:
+    capsys.readouterr()
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert "Traceback" not in err and len(lines) >= 1, err
+    for n in needles:
+        assert n in lines[-1], lines[-1]
+    return lines[-1]
+
+
+def test_expected_failures_are_one_line_exit_2(env, runs, tmp_path, capsys):
+    from psr_jax.data.rlds import write_dataset
+    from psr_jax.data.synthetic import synthetic_episode
+
+    data, policy = str(env["data"]), str(runs["forcevla"] / "policy")
+    out = str(tmp_path / "x.json")
+    _one_line(capsys, ["eval", "actions", "--policy", str(tmp_path / "nope"), "--data", data, "--out", out],
+              "no such directory")
+    _one_line(capsys, ["eval", "actions", "--policy", str(runs["forcevla"]), "--data", data, "--out", out],
+              "policy.json")
+    _one_line(capsys, ["eval", "actions", "--policy", policy, "--data", str(tmp_path / "nope"), "--out", out],
+              "no such directory")
+    train_only = write_dataset(tmp_path / "train_only", [synthetic_episode("plug_insertion", s, 30, joint_dim=14)
+                                                         for s in range(2)], name="train_only", heldout_fraction=0.0)
+    _one_line(capsys, ["eval", "actions", "--policy", policy, "--data", str(train_only), "--out", out], "'heldout'")
+    _one_line(capsys, ["eval", "stage1", "--run", str(runs["forcevla"]), "--data", data, "--out", str(tmp_path / "s")],
+              "stage2 run")
+    _one_line(capsys, ["eval", "stage1", "--run", str(tmp_path), "--data", data, "--out", str(tmp_path / "s")],
+              "not a run directory")
+    assert not (tmp_path / "x.json").exists() and not (tmp_path / "s").exists()
+    # psr train: a Stage-1 run for a method without a PSR encoder, a method name typo
+    _one_line(capsys, train_argv(env, "stage2", tmp_path / "r1", "--method", "forcevla", "--init", str(runs["stage1"])),
+              "forcevla", "no PSR encoder")
+    _one_line(capsys, train_argv(env, "stage2", tmp_path / "r2", "--method", "forcvla"), "forcvla",
+              "Did you mean 'forcevla'")
+    assert not (tmp_path / "r1").exists() and not (tmp_path / "r2").exists()
