@@ -91,15 +91,17 @@ _NO_TRAIN_EVAL = ("data.eval_batches=0",)
 
 
 def _cpu() -> Budget:
-    """Two tasks within 2 hours on 2 CPU cores: the demo's data and Stage-1 recipe (psr_train.demo), and the
-    demo's Stage-2 rates for fewer steps (8 Stage-2 runs per task share the budget)."""
-    from psr_train.demo import DemoConfig
-
-    d = DemoConfig()
-    return Budget(name="cpu", preset="sim_tiny", episodes=d.episodes, heldout_fraction=d.heldout_fraction,
-                  image_size=d.image_size, steps_stage1=d.steps_stage1, steps_stage2=min(d.steps_stage2, 60),
-                  set_stage1=(*d.set_stage1, *_NO_TRAIN_EVAL), set_stage2=(*d.set_stage2, *_NO_TRAIN_EVAL), trials=20,
-                  replan_interval=10, eval_stride=10)
+    """Two tasks within 2 hours on 2 CPU cores (16 Stage-2 runs and 160 learned closed-loop episodes share
+    them): the demo's data and Stage-1 recipe (24 episodes at 64 px; 300 steps at 3e-4 with the residual
+    head) and its Stage-2 rates (1e-3 peak) for 40 steps per run. Written out, not read from `psr demo`'s
+    defaults, so that a finished reproduction stays valid when the demo is retuned."""
+    return Budget(name="cpu", preset="sim_tiny", episodes=24, heldout_fraction=0.25, image_size=64, steps_stage1=300,
+                  steps_stage2=40,
+                  set_stage1=("optimizer.peak_lr=3e-4", "optimizer.decay_lr=3e-5", "optimizer.warmup_steps=20",
+                              "psr.decoder.residual=true", *_NO_TRAIN_EVAL),
+                  set_stage2=("optimizer.peak_lr=1e-3", "optimizer.decay_lr=1e-4", "optimizer.warmup_steps=5",
+                              *_NO_TRAIN_EVAL),
+                  trials=20, replan_interval=10, eval_stride=15)
 
 
 def _smoke() -> Budget:
