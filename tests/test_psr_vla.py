@@ -145,10 +145,18 @@ def test_stage2_trains_all_but_decoder(small):
         loss = lambda p: jnp.mean(model.stage2_loss(p, jax.random.key(3), obs, sensors, actions))  # noqa: E731
         ours = model.stage2_loss(params, jax.random.key(3), obs, sensors, actions)
         base = model.pi05.compute_loss(pi05_only, jax.random.key(3), obs, actions)
-        return jax.grad(loss)(bumped), ours, base
+        with_metrics = model.stage2_loss_and_metrics(params, jax.random.key(3), obs, sensors, actions)
+        return jax.grad(loss)(bumped), ours, base, with_metrics
 
     # Non-zero injections (perturbed), so that gradients reach the encoder through them.
-    grads, ours, base = run(params, perturb_injection(params), pi05_only)
+    grads, ours, base, (loss_m, metrics) = run(params, perturb_injection(params), pi05_only)
+    # The diagnostics variant: the same loss bit for bit, plus the encoder MoE's routing metrics as Stage 1
+    # reports them (expert loads of every MoE layer and stream, dropped fractions).
+    np.testing.assert_array_equal(np.asarray(loss_m), np.asarray(ours))
+    loads = {k: np.asarray(v) for k, v in metrics.items() if k.endswith("/expert_load")}
+    assert loads and all(k.startswith("moe/") for k in loads) and "route_loss" not in metrics
+    assert {k.replace("/expert_load", "/dropped_fraction") for k in loads} <= set(metrics)
+    assert float(metrics["flow_mse"]) == pytest.approx(float(np.mean(ours)))
     assert all(not np.any(np.asarray(x)) for x in jax.tree.leaves(grads["psr_decoder"]))
     for key in ("psr_encoder", "psr_injection", "PaliGemma", "action_in_proj"):
         assert float(optax.tree.norm(grads[key])) > 0, key
