@@ -184,3 +184,8 @@ def test_expected_failures_are_one_line_exit_2(env, runs, tmp_path, capsys):
     _one_line(capsys, train_argv(env, "stage2", tmp_path / "r2", "--method", "forcvla"), "forcvla",
               "Did you mean 'forcevla'")
     assert not (tmp_path / "r1").exists() and not (tmp_path / "r2").exists()
+    # resuming a run with another method is the usual config mismatch
+    before = (runs["forcevla"] / "config.json").read_text()
+    _one_line(capsys, train_argv(env, "stage2", runs["forcevla"], "--method", "pi05"),
+              "method: 'forcevla' (checkpoint) != 'pi05' (now)")
+    assert (runs["forcevla"] / "config.json").read_text() == before

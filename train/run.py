@@ -215,7 +215,7 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
             if diff:
                 raise TrainError(f"--out {out}: config differs from the run's {saved}: {'; '.join(diff[:5])}"
                                  + (f" (and {len(diff) - 5} more)" if len(diff) > 5 else "")
-                                 + "; pass the same --set values, or --fresh to start over")
+                                 + "; pass the same --set values (and --method), or --fresh to start over")
         resume_step = existing_steps(out)[-1]
 
     mesh = sh.make_mesh(sh.MeshShape.parse(config.sharding.mesh))
