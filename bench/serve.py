@@ -9,13 +9,19 @@ loopback port; `tests/openpi_client_driver.py` drives it from the openpi-client 
 three 32 px cameras. The bare latency is `PSRPolicy.sample_batch` at batch 1 (the very program the
 server runs for a lone request) on a prepared request in this process, timed in rounds interleaved with
 the 1-client run. Then the 16-client run is repeated against a server with `--batching greedy`.
+Before the server starts, the bare `sample_batch` call is timed at B = 1, 2, 4, 8, 16 (B copies of the
+prepared request), side by side in interleaved rounds with the same call of a policy whose `Pi05` runs
+the whole batch at once on CPU (`cpu_sample_chunk_bytes=None`: the program before SigLIP and the prefix
+attention were chunked per example).
 
 Keys: latency_p50_ms_c1, latency_p99_ms_c4 (client-side `infer` time), overhead_ratio_c1 (p50 served /
 bare; `_vs_server_model_ms`: over the model call the server timed for the same requests), throughput_rps_c16 (requests / wall second, 16 clients), bare_latency_ms, bare_rps (1 / bare:
 a server running one request at a time at best), throughput_ratio_c16 (the 16-client rate over 1 / the
 bare latency timed right before and after that run), per client count p50/p99/rps and the batch sizes the
-server formed, the server's measured call time per batch size, greedy's c16 numbers, and the host's
-load average before and after (the machine may be shared: compare only ratios measured in one run).
+server formed, the server's measured call time per batch size, greedy's c16 numbers, bare_batch_ms /
+bare_batch_ms_unchunked (the bare call per batch size B, ms, with and without the CPU chunking) and
+bare_batch_ms_per_request, and the host's load average before and after (the machine may be shared:
+compare only ratios measured in one run).
 """
 
 from __future__ import annotations
@@ -113,6 +119,34 @@ def bare_latency(policy, batch, key, repeats: int) -> list[float]:
     return times
 
 
+def batch_call_ms(policies: dict[str, object], batch, key, sizes=(1, 2, 4, 8, 16), rounds: int = 3) -> dict:
+    """Median `sample_batch` time (ms) of each policy at each batch size (B copies of one prepared
+    request, its keys folded from `key`), in interleaved rounds so that load changes hit all alike."""
+    import jax
+
+    times = {name: {b: [] for b in sizes} for name in policies}
+    for b in sizes:  # compile (or load from the cache) and warm
+        for policy in policies.values():
+            policy.sample_batch([batch] * b, [jax.random.fold_in(key, i) for i in range(b)])
+    for _ in range(rounds):
+        for b in sizes:
+            for name, policy in policies.items():
+                keys = [jax.random.fold_in(key, i) for i in range(b)]
+                t0 = time.perf_counter()
+                policy.sample_batch([batch] * b, keys)
+                times[name][b].append((time.perf_counter() - t0) * 1e3)
+    return {name: {str(b): statistics.median(t) for b, t in per.items()} for name, per in times.items()}
+
+
+def unchunked(policy):
+    """`policy` with its `Pi05` running the whole batch at once on CPU, as before the chunking (set before
+    its first call: the sampling programs read `model.pi05` when they are traced)."""
+    import dataclasses
+
+    policy.model.__dict__["pi05"] = dataclasses.replace(policy.model.pi05, cpu_sample_chunk_bytes=None)
+    return policy
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", help="write the results as JSON to this file")
@@ -148,6 +182,11 @@ def main() -> None:
         policy = load_policy(root)
         batch, key = policy.fork().prepare(observations[0])
         bare_latency(policy, batch, key, 2)  # compile (or load from the cache) and warm
+        print("  the bare call at B = 1, 2, 4, 8, 16, chunked on CPU vs whole batch (interleaved)", flush=True)
+        load_batch = os.getloadavg()
+        batch_ms = batch_call_ms({"chunked": policy, "unchunked": unchunked(load_policy(root))}, batch, key)
+        load_batch = [load_batch, os.getloadavg()]
+        print(f"    {json.dumps(batch_ms)}", flush=True)
         proc, port, log = start_server(root, args.max_batch, "measured")
         try:
             # 1 client, interleaved with the bare call: rounds of (3 bare calls, one client connection
@@ -208,6 +247,10 @@ def main() -> None:
         "throughput_ratio_c16": runs[16]["rps"] * statistics.median(bare_c16) / 1e3,
         "runs": {f"c{c}": r for c, r in runs.items()},
         "server_batch_call_ms": call_ms,
+        "bare_batch_ms": batch_ms["chunked"],
+        "bare_batch_ms_unchunked": batch_ms["unchunked"],
+        "bare_batch_ms_per_request": {name: {b: ms / int(b) for b, ms in per.items()} for name, per in batch_ms.items()},
+        "bare_batch_load_avg": load_batch,
         "greedy_c16": greedy,
         "policy": {"dir": str(args.policy) if args.policy else "sim_tiny (built)", "history": policy.window_config.history,
                    "action_horizon": policy.window_config.action_horizon, "max_batch": args.max_batch,

@@ -117,6 +117,16 @@ def apply_rope(x: Float[Array, "B T N H"], positions: Int[Array, "B T"]) -> Floa
     return jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], axis=-1).astype(x.dtype)
 
 
+def _attention_core(
+    q: Float[Array, "B K G T H"], k: Float[Array, "B K S H"], v: Float[Array, "B K S H"], mask: Bool[Array, "B T S"], dtype
+) -> Float[Array, "B K G T H"]:
+    """softmax(q k^T, masked) v: logits and softmax in float32, the result in `dtype`."""
+    logits = jnp.einsum("BKGTH,BKSH->BKGTS", q, k, preferred_element_type=jnp.float32)
+    masked = jnp.where(mask[:, None, None, :, :], logits, MASKED_LOGIT)
+    probs = jax.nn.softmax(masked, axis=-1).astype(dtype)
+    return jnp.einsum("BKGTS,BKSH->BKGTH", probs, v)
+
+
 def _residual(x, y, gate):
     return x + y if gate is None else x + y * gate
 
@@ -143,6 +153,12 @@ class GemmaMixture:
     vocab_size: int
     embed_dtype: str = "float32"  # activation dtype
     remat: bool = True  # recompute each layer in the backward pass (openpi: nothing_saveable)
+    # On CPU, an attention whose float32 logits over the whole batch would exceed this many bytes runs
+    # over the batch in chunks of examples (`lax.map`) whose logits fit: the same products, but XLA on
+    # CPU gives a batched attention's logits (and its fused softmax-matmul's scratch) fresh memory on every
+    # call, and past a few tens of MB the page faults make a batch of B cost more than B single calls.
+    # None (the default): always the whole batch in one call, as openpi.
+    cpu_attention_chunk_bytes: int | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "configs", tuple(self.configs))
@@ -260,10 +276,15 @@ class GemmaMixture:
         # as openpi's "BTKGH,BSKH->BKGTS", but XLA on CPU runs these batch-leading layouts faster.
         q = q.reshape(b, t, cfg0.num_kv_heads, n // cfg0.num_kv_heads, h).transpose(0, 2, 3, 1, 4)  # B K G T H
         k, v = k.transpose(0, 2, 1, 3), v.transpose(0, 2, 1, 3)  # B K S H
-        logits = jnp.einsum("BKGTH,BKSH->BKGTS", q, k, preferred_element_type=jnp.float32)
-        masked = jnp.where(mask[:, None, None, :, :], logits, MASKED_LOGIT)
-        probs = jax.nn.softmax(masked, axis=-1).astype(dtype)
-        encoded = jnp.einsum("BKGTS,BKSH->BKGTH", probs, v)
+        rows = self._attention_rows(b, n * t * k.shape[2])
+        if rows < b:
+            encoded = jax.lax.platform_dependent(
+                q, k, v, mask,
+                cpu=lambda *a: jax.lax.map(lambda r: _attention_core(*(x[None] for x in r), dtype)[0], a, batch_size=rows),
+                default=lambda *a: _attention_core(*a, dtype),
+            )
+        else:
+            encoded = _attention_core(q, k, v, mask, dtype)
         encoded = encoded.transpose(0, 3, 1, 2, 4).reshape(b, t, n, h)  # B T N H
 
         outs, start = [], 0
@@ -276,6 +297,13 @@ class GemmaMixture:
             outs.append(jnp.einsum("BTNH,NHD->BTD", encoded[:, start:end], w))
             start = end
         return outs, new_kv
+
+    def _attention_rows(self, batch: int, logits_per_example: int) -> int:
+        """Examples per attention call on CPU: the whole batch, or as many as fit the chunk budget."""
+        budget = self.cpu_attention_chunk_bytes
+        if budget is None or batch * logits_per_example * 4 <= budget:
+            return batch
+        return max(1, budget // (logits_per_example * 4))
 
     def _layer(self, lp: Params, xs, kv_cache, positions, mask, conds):
         """One transformer block: pre-norm attention and pre-norm MLP, each with a (gated) residual."""

@@ -54,6 +54,9 @@ TIME_MAX_PERIOD = 4.0
 # Flow-matching time distribution of the loss: Beta(1.5, 1) squeezed into [0.001, 1].
 TIME_BETA = (1.5, 1.0)
 TIME_SCALE, TIME_OFFSET = 0.999, 0.001
+# `sample_actions` on CPU: the prefix attention runs in chunks of examples whose float32 logits fit
+# this many bytes (`GemmaMixture.cpu_attention_chunk_bytes`) and SigLIP one example's cameras at a time.
+CPU_SAMPLE_CHUNK_BYTES = 16 * 2**20
 
 HookFactory = Callable[["Prefix"], ExpertHook]
 # output_hook(action-expert final output (B, S, E)) -> same shape and dtype, applied before action_out_proj.
@@ -140,10 +143,19 @@ def _init_linear(rng: jax.Array, d_in: int, d_out: int, dtype: Any) -> Params:
 
 @dataclasses.dataclass(frozen=True)
 class Pi05:
-    """pi0.5 as openpi computes it. `remat` recomputes layers in the backward pass (as openpi does)."""
+    """pi0.5 as openpi computes it. `remat` recomputes layers in the backward pass (as openpi does).
+
+    `cpu_sample_chunk_bytes`: how `sample_actions` runs its prefix pass on CPU for a batch of several
+    examples: SigLIP one example (its cameras) at a time and the prefix attention in chunks of examples
+    whose float32 logits fit this many bytes, each a `lax.map` over the batch. The same products per
+    example, only fewer at once: XLA on CPU gives each large temporary fresh, page-faulting memory on
+    every call, so without it a batch of 16 costs more than 16 single calls. None: the whole batch at
+    once. Other platforms, and the training functions, always run the whole batch at once.
+    """
 
     config: Pi05Config
     remat: bool = True
+    cpu_sample_chunk_bytes: int | None = CPU_SAMPLE_CHUNK_BYTES
 
     # ---------------------------------------------------------------------------------------------
     # Components and parameters
@@ -158,6 +170,11 @@ class Pi05:
             embed_dtype=c.dtype,
             remat=self.remat,
         )
+
+    @functools.cached_property
+    def _sample_llm(self) -> GemmaMixture:
+        """`llm` as `sample_actions` runs it (the prefix attention chunked on CPU)."""
+        return dataclasses.replace(self.llm, cpu_attention_chunk_bytes=self.cpu_sample_chunk_bytes)
 
     @functools.cached_property
     def img(self) -> Siglip:
@@ -188,27 +205,50 @@ class Pi05:
     # ---------------------------------------------------------------------------------------------
     # Embedding
 
-    def embed_images(self, params: Params, obs: Observation) -> tuple[Float[Array, "B C N W"], Bool[Array, "B C"]]:
+    def embed_images(
+        self, params: Params, obs: Observation, *, cpu_per_example: bool = False
+    ) -> tuple[Float[Array, "B C N W"], Bool[Array, "B C"]]:
         """SigLIP tokens of every camera in one batched pass, and the camera masks.
 
-        `obs` must already be preprocessed (`preprocess_observation`).
+        `obs` must already be preprocessed (`preprocess_observation`). `cpu_per_example`: on CPU, one
+        pass per example (over its cameras) in a `lax.map` instead (see `cpu_sample_chunk_bytes`).
         """
         keys = self.config.image_keys
         images = jnp.stack([obs.images[k] for k in keys], axis=0)  # C B h w 3
         c, b = images.shape[:2]
-        tokens = self.img.apply({"params": params["PaliGemma"]["img"]}, images.reshape(c * b, *images.shape[2:]))
-        tokens = tokens.reshape(c, b, *tokens.shape[1:]).swapaxes(0, 1)  # B C N W
+        img_params = {"params": params["PaliGemma"]["img"]}
+
+        def encode(images):  # C B h w 3 -> B C N W
+            c, b = images.shape[:2]
+            tokens = self.img.apply(img_params, images.reshape(c * b, *images.shape[2:]))
+            return tokens.reshape(c, b, *tokens.shape[1:]).swapaxes(0, 1)
+
+        if cpu_per_example and b > 1:
+            tokens = jax.lax.platform_dependent(
+                images,
+                cpu=lambda x: jax.lax.map(lambda e: encode(e[:, None])[0], x.swapaxes(0, 1)),
+                default=encode,
+            )
+        else:
+            tokens = encode(images)
         masks = jnp.stack([obs.image_masks[k] for k in keys], axis=1)  # B C
         return tokens, masks
 
     def embed_prefix(
-        self, params: Params, obs: Observation, *, image_tokens: tuple[Array, Array] | None = None
+        self,
+        params: Params,
+        obs: Observation,
+        *,
+        image_tokens: tuple[Array, Array] | None = None,
+        cpu_per_example: bool = False,
     ) -> Prefix:
         """Image tokens of each camera then the prompt embedding, with validity and autoregressive masks.
 
         `obs` must already be preprocessed. `image_tokens` = precomputed `embed_images(params, obs)`.
         """
-        tokens_img, masks_img = self.embed_images(params, obs) if image_tokens is None else image_tokens
+        if image_tokens is None:
+            image_tokens = self.embed_images(params, obs, cpu_per_example=cpu_per_example)
+        tokens_img, masks_img = image_tokens
         b, c, n, w = tokens_img.shape
         parts = [tokens_img.reshape(b, c * n, w)]
         valid = [jnp.repeat(masks_img, n, axis=1)]
@@ -286,16 +326,20 @@ class Pi05:
             prefix_out=prefix_out, suffix_out=suffix_out, v_t=v_t, suffix=suffix, attn_mask=attn_mask, positions=positions
         )
 
-    def prefix_forward(self, params: Params, prefix: Prefix) -> tuple[Float[Array, "B P W"], KVCache]:
-        """PaliGemma's final-normed output over the prefix, and the KV cache of the same pass."""
+    def prefix_forward(
+        self, params: Params, prefix: Prefix, *, sampling: bool = False
+    ) -> tuple[Float[Array, "B P W"], KVCache]:
+        """PaliGemma's final-normed output over the prefix, and the KV cache of the same pass
+        (`sampling`: attention chunked on CPU as `sample_actions` runs it)."""
         attn_mask = make_attn_mask(prefix.input_mask, prefix.ar_mask)
         positions = jnp.cumsum(prefix.input_mask, axis=1) - 1
-        (prefix_out, _), kv_cache = self.llm(params["PaliGemma"]["llm"], [prefix.tokens, None], positions, attn_mask)
+        llm = self._sample_llm if sampling else self.llm
+        (prefix_out, _), kv_cache = llm(params["PaliGemma"]["llm"], [prefix.tokens, None], positions, attn_mask)
         return prefix_out, kv_cache
 
-    def prefix_kv_cache(self, params: Params, prefix: Prefix) -> KVCache:
+    def prefix_kv_cache(self, params: Params, prefix: Prefix, *, sampling: bool = False) -> KVCache:
         """(k, v) of every prefix token at every layer: (L, B, P, K, H) each, k after RoPE."""
-        return self.prefix_forward(params, prefix)[1]
+        return self.prefix_forward(params, prefix, sampling=sampling)[1]
 
     def velocity_cached(
         self,
@@ -331,9 +375,9 @@ class Pi05:
     # ---------------------------------------------------------------------------------------------
     # Public model functions (observations are validated and preprocessed here)
 
-    def _prefix_and_hook(self, params, obs, hook_factory, *, rng=None, train=False):
+    def _prefix_and_hook(self, params, obs, hook_factory, *, rng=None, train=False, sampling=False):
         obs = preprocess_observation(obs, self.config, rng=rng, train=train)
-        prefix = self.embed_prefix(params, obs)
+        prefix = self.embed_prefix(params, obs, cpu_per_example=sampling and self.cpu_sample_chunk_bytes is not None)
         hook = None if hook_factory is None else hook_factory(prefix)
         return prefix, hook
 
@@ -433,7 +477,8 @@ class Pi05:
 
         The prefix (and `hook_factory(prefix)`) is computed once; each of the `num_steps` steps runs
         only the suffix against the cached prefix keys/values. `hook_per_step=True` calls the factory
-        inside every step instead (only to measure what computing it once saves).
+        inside every step instead (only to measure what computing it once saves). On CPU the prefix
+        pass of a batch runs in chunks of examples (`cpu_sample_chunk_bytes`).
         """
         if not isinstance(num_steps, int) or num_steps < 1:
             raise ValueError(f"num_steps must be a positive int, got {num_steps!r}")
@@ -442,12 +487,12 @@ class Pi05:
         if noise is None:
             noise = jax.random.normal(rng, (b, c.action_horizon, c.action_dim))
         self._check_actions("noise", noise)
-        prefix, hook = self._prefix_and_hook(params, obs, None if hook_per_step else hook_factory)
+        prefix, hook = self._prefix_and_hook(params, obs, None if hook_per_step else hook_factory, sampling=True)
         if output_hook_factory is None:
-            kv_cache = self.prefix_kv_cache(params, prefix)
+            kv_cache = self.prefix_kv_cache(params, prefix, sampling=True)
             output_hook = None
         else:
-            prefix_out, kv_cache = self.prefix_forward(params, prefix)
+            prefix_out, kv_cache = self.prefix_forward(params, prefix, sampling=True)
             output_hook = output_hook_factory(prefix, prefix_out)
         dt = -1.0 / num_steps
 

@@ -445,3 +445,21 @@ def test_training_augmentation():
     losses = jax.jit(lambda p, o, a: (model.compute_loss(p, rng, o, a, train=True), model.compute_loss(p, rng, o, a)))
     train_loss, eval_loss = losses(params, obs, actions)
     assert np.all(np.isfinite(train_loss)) and np.abs(np.asarray(train_loss) - np.asarray(eval_loss)).max() > 1e-4
+
+
+def test_sample_actions_chunked_on_cpu_computes_the_whole_batch_result(fx):
+    """On CPU `sample_actions` runs SigLIP one example at a time and the prefix attention in chunks of
+    examples (`Pi05.cpu_sample_chunk_bytes`; the fixture's batch of 2 is over the budget): the same actions
+    as the whole batch at once, from less temporary memory (what keeps a served batch cheaper per request)."""
+    model, params, ref = fx["model"], fx["params"], fx["ref"]
+    assert model._sample_llm._attention_rows(2, 4 * 816 * 816) == 1
+    args = (params, fx["obs"], ref["noise"])
+    compiled = {}
+    for name, m in (("chunked", model), ("whole", dataclasses.replace(model, cpu_sample_chunk_bytes=None))):
+        compiled[name] = jax.jit(lambda p, o, n, m=m: m.sample_actions(p, None, o, noise=n)).lower(*args).compile()
+    chunked, whole = (np.asarray(compiled[k](*args)) for k in ("chunked", "whole"))
+    scale = np.abs(ref["sample_actions"]).max()
+    np.testing.assert_allclose(chunked, whole, rtol=0, atol=1e-5 * scale)
+    np.testing.assert_allclose(chunked, ref["sample_actions"], rtol=0, atol=1e-5 * scale)
+    temp = {k: c.memory_analysis().temp_size_in_bytes for k, c in compiled.items()}
+    assert temp["chunked"] < temp["whole"], temp

@@ -11,10 +11,11 @@ server accepts a connection, so no request pays a compile.
 How many to take (`plan`): with `batching="measured"` (the default) the group that starts the fastest
 way to serve all n waiting requests, by the call times measured at warm-up and then kept up to date by
 every call (a moving average, so a wrong estimate, e.g. from a load spike at start-up, corrects itself
-after a few calls); with `"greedy"`, all of them (up to `max_batch`). The two differ where a batched call costs more than separate ones: XLA's CPU
-backend runs the batched attention matmuls (dot_general with a batch dimension) tens of times slower
-per FLOP than the batch-1 GEMM, so on a CPU "measured" serves one request per call, while on an
-accelerator it batches.
+after a few calls); with `"greedy"`, all of them (up to `max_batch`). The two differ where a batched
+call costs more than separate ones. On a CPU that was the case until the prefix pass was chunked per
+example (`Pi05.cpu_sample_chunk_bytes`: XLA gave a batch's large attention and SigLIP temporaries fresh,
+page-faulting memory on every call, so a batch of 16 cost more than 16 single calls); now a batch is
+cheaper per request there too, and "measured" batches on a CPU as on an accelerator.
 """
 
 from __future__ import annotations
