@@ -156,7 +156,7 @@ def test_wire_codec_is_openpis_encoding_and_refuses_unsafe_frames():
 def test_batch_plan_batches_only_where_it_pays():
     assert batch_sizes(1) == (1,) and batch_sizes(2) == (1, 2) and batch_sizes(6) == (1, 2, 4, 6)
     assert batch_sizes(16) == (1, 2, 4, 8, 16)
-    cpu = {1: 60.0, 2: 300.0, 4: 900.0}  # batched calls slower than separate ones (XLA CPU, measured)
+    cpu = {1: 60.0, 2: 300.0, 4: 900.0}  # batched calls slower than separate ones (XLA CPU before the chunking)
     assert [plan(n, cpu) for n in (1, 2, 3, 4)] == [1, 1, 1, 1]
     accel = {1: 10.0, 2: 11.0, 4: 12.0}
     assert [plan(n, accel) for n in (1, 2, 3, 4)] == [1, 2, 3, 4]  # 3 waiting: one padded call of 4
