@@ -19,9 +19,10 @@ bare; `_vs_server_model_ms`: over the model call the server timed for the same r
 a server running one request at a time at best), throughput_ratio_c16 (the 16-client rate over 1 / the
 bare latency timed right before and after that run), per client count p50/p99/rps and the batch sizes the
 server formed, the server's measured call time per batch size, greedy's c16 numbers, bare_batch_ms /
-bare_batch_ms_unchunked (the bare call per batch size B, ms, with and without the CPU chunking) and
-bare_batch_ms_per_request, and the host's load average before and after (the machine may be shared:
-compare only ratios measured in one run).
+bare_batch_ms_unchunked (the bare call per batch size B, median ms, with and without the CPU chunking),
+bare_batch_ms_fastest (the fastest round of both), bare_batch_ms_per_request (both divided by B), and
+the host's load average before and after (the machine may be shared: compare only ratios measured in
+one run).
 """
 
 from __future__ import annotations
@@ -119,9 +120,12 @@ def bare_latency(policy, batch, key, repeats: int) -> list[float]:
     return times
 
 
-def batch_call_ms(policies: dict[str, object], batch, key, sizes=(1, 2, 4, 8, 16), rounds: int = 3) -> dict:
-    """Median `sample_batch` time (ms) of each policy at each batch size (B copies of one prepared
-    request, its keys folded from `key`), in interleaved rounds so that load changes hit all alike."""
+def batch_call_ms(policies: dict[str, object], batch, key, sizes=(1, 2, 4, 8, 16), rounds: int = 4) -> dict:
+    """{"median": ..., "fastest": ...}: `sample_batch` time (ms) of each policy at each batch size (B copies
+    of one prepared request, its keys folded from `key`), in interleaved rounds so that load changes hit
+    all alike; the fastest of the rounds is the least disturbed by a shared machine's load spikes. Each
+    timed call follows an untimed one of the same program: a call right after another program's pays for
+    that program's memory (after the whole-batch B = 16 program, the next one re-faults its pages)."""
     import jax
 
     times = {name: {b: [] for b in sizes} for name in policies}
@@ -132,10 +136,12 @@ def batch_call_ms(policies: dict[str, object], batch, key, sizes=(1, 2, 4, 8, 16
         for b in sizes:
             for name, policy in policies.items():
                 keys = [jax.random.fold_in(key, i) for i in range(b)]
+                policy.sample_batch([batch] * b, keys)
                 t0 = time.perf_counter()
                 policy.sample_batch([batch] * b, keys)
                 times[name][b].append((time.perf_counter() - t0) * 1e3)
-    return {name: {str(b): statistics.median(t) for b, t in per.items()} for name, per in times.items()}
+    return {stat: {name: {str(b): f(t) for b, t in per.items()} for name, per in times.items()}
+            for stat, f in (("median", statistics.median), ("fastest", min))}
 
 
 def unchunked(policy):
@@ -247,9 +253,11 @@ def main() -> None:
         "throughput_ratio_c16": runs[16]["rps"] * statistics.median(bare_c16) / 1e3,
         "runs": {f"c{c}": r for c, r in runs.items()},
         "server_batch_call_ms": call_ms,
-        "bare_batch_ms": batch_ms["chunked"],
-        "bare_batch_ms_unchunked": batch_ms["unchunked"],
-        "bare_batch_ms_per_request": {name: {b: ms / int(b) for b, ms in per.items()} for name, per in batch_ms.items()},
+        "bare_batch_ms": batch_ms["median"]["chunked"],
+        "bare_batch_ms_unchunked": batch_ms["median"]["unchunked"],
+        "bare_batch_ms_fastest": batch_ms["fastest"],
+        "bare_batch_ms_per_request": {stat: {name: {b: ms / int(b) for b, ms in per.items()} for name, per in d.items()}
+                                      for stat, d in batch_ms.items()},
         "bare_batch_load_avg": load_batch,
         "greedy_c16": greedy,
         "policy": {"dir": str(args.policy) if args.policy else "sim_tiny (built)", "history": policy.window_config.history,
