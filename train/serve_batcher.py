@@ -14,8 +14,8 @@ every call (a moving average, so a wrong estimate, e.g. from a load spike at sta
 after a few calls); with `"greedy"`, all of them (up to `max_batch`). The two differ where a batched
 call costs more than separate ones. On a CPU that was the case until the prefix pass was chunked per
 example (`Pi05.cpu_sample_chunk_bytes`: XLA gave a batch's large attention and SigLIP temporaries fresh,
-page-faulting memory on every call, so a batch of 16 cost more than 16 single calls); now a batch is
-cheaper per request there too, and "measured" batches on a CPU as on an accelerator.
+page-faulting memory on every call, so a batch of 16 cost twice what 16 single calls cost); now a batch
+costs about what its requests cost alone there, and "measured" batches where the timings say it pays.
 """
 
 from __future__ import annotations
