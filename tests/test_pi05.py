@@ -450,7 +450,8 @@ def test_training_augmentation():
 def test_sample_actions_chunked_on_cpu_computes_the_whole_batch_result(fx):
     """On CPU `sample_actions` runs SigLIP one example at a time and the prefix attention in chunks of
     examples (`Pi05.cpu_sample_chunk_bytes`; the fixture's batch of 2 is over the budget): the same actions
-    as the whole batch at once, from less temporary memory (what keeps a served batch cheaper per request)."""
+    as the whole batch at once, from less temporary memory (what keeps a served batch from costing more
+    per request than a lone call)."""
     model, params, ref = fx["model"], fx["params"], fx["ref"]
     assert model._sample_llm._attention_rows(2, 4 * 816 * 816) == 1
     args = (params, fx["obs"], ref["noise"])
