@@ -172,12 +172,7 @@ def stage1_predictions(model: Any, params: Any, obs: Any, sensors: Any) -> Any:
     obs = preprocess_observation(obs, model.config.pi05)
     tokens, masks = model.pi05.embed_images(params, obs)
     encoded = model.encode(params, tokens, masks, sensors)
-    pred = model.decoder.apply({"params": params["psr_decoder"]}, encoded.z, encoded.z_mask)
-    if model.config.psr.decoder.residual:  # the residual head predicts changes from the last observed frame
-        from psr_jax.losses import add_last_observed
-
-        pred = add_last_observed(pred, sensors.ft_history, sensors.joint_effort_history, sensors.history_mask)
-    return pred
+    return model.predict(params, encoded, sensors)  # residual heads: changes from the last observed frame
 
 
 def evaluate_stage1(

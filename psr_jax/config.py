@@ -68,10 +68,20 @@ class DecoderConfig:
     # `PSRVLA.stage1_loss`, `losses.add_last_observed`) and start at zero, so at init they equal the
     # persistence baseline; the displacement head predicts the (normalized) displacement as is.
     residual: bool = False
+    # Our choice (off by default; needs `residual`): the residual F/T and effort heads also add a learned
+    # linear filter of the history's changes from the last observed frame, one weight per (future step,
+    # history frame) shared by the target's channels, zero at init (still exactly persistence then).
+    # The weights are `history_filter_scale` x a parameter, so that Adam moves them at that multiple of
+    # the learning rate (the optimal weights are O(0.1-0.3); the decoder's own rate would take ~1k steps).
+    history_filter: bool = False
+    history_filter_scale: float = 10.0
 
     def __post_init__(self) -> None:
         for name in ("width", "num_layers", "num_heads", "head_dim", "mlp_ratio"):
             _require(getattr(self, name) >= 1, f"decoder.{name} must be >= 1, got {getattr(self, name)}")
+        _require(not self.history_filter or self.residual, "decoder.history_filter needs decoder.residual")
+        _require(self.history_filter_scale > 0, f"decoder.history_filter_scale must be > 0, got "
+                 f"{self.history_filter_scale}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -16,6 +16,7 @@ No separate loss is attached to any z_i: the shared decoder supervises the whole
 
 Einsum legend:
     l  levels (encoder layers)   b  batch   n  tokens per level   d  encoder width   e  decoder width
+    p  future steps   h  history frames   c  channels (history_filter)
 """
 
 from __future__ import annotations
@@ -49,8 +50,14 @@ class PredictionDecoder(nn.Module):
 
     @nn.compact
     def __call__(
-        self, z: Float[ArrayLike, "L B N D"], z_mask: Bool[ArrayLike, "B N"], *, deterministic: bool = True
+        self,
+        z: Float[ArrayLike, "L B N D"],
+        z_mask: Bool[ArrayLike, "B N"],
+        *,
+        deterministic: bool = True,
+        history: tuple[Float[ArrayLike, "b h c_ft"], Float[ArrayLike, "b h c_eff"], Bool[ArrayLike, "b h"]] | None = None,
     ) -> Predictions:
+        """`history` = (ft_history, joint_effort_history, history_mask), needed with `decoder.history_filter`."""
         cfg, dec, dt = self.config, self.config.decoder, self.config.compute_dtype
         b = getattr(z, "shape", (None, None))[1]
         check_array("z", z, {"L": cfg.num_layers, "B": b, "N": cfg.num_tokens, "D": cfg.width}, "float")
@@ -93,8 +100,31 @@ class PredictionDecoder(nn.Module):
         # DecoderConfig.residual: the F/T and effort heads emit changes from the last observed frame,
         # zero at init (the caller adds the frame back: `losses.add_last_observed`).
         res = dec.residual
+        future_ft = head("ft_head", cfg.ft_channels, q[:, :p], res)
+        future_effort = head("effort_head", cfg.effort_channels, q[:, p : 2 * p], res)
+        if dec.history_filter:
+            # DecoderConfig.history_filter: + sum_j w[p, j] (x_j - x_last) over the valid history frames j.
+            if history is None:
+                raise ValueError("decoder.history_filter: the decoder needs history=(ft, effort, history_mask)")
+            ft_h, eff_h, h_mask = (jnp.asarray(x) for x in history)
+            check_array("history_mask", h_mask, {"b": b, "h": cfg.history}, "bool")
+            w_ft = self.param("ft_history_filter", nn.initializers.zeros, (p, cfg.history), jnp.float32)
+            w_eff = self.param("effort_history_filter", nn.initializers.zeros, (p, cfg.history), jnp.float32)
+            future_ft = future_ft + history_filter(w_ft * dec.history_filter_scale, ft_h, h_mask)
+            future_effort = future_effort + history_filter(w_eff * dec.history_filter_scale, eff_h, h_mask)
         return Predictions(
-            future_ft=head("ft_head", cfg.ft_channels, q[:, :p], res),
-            future_effort=head("effort_head", cfg.effort_channels, q[:, p : 2 * p], res),
+            future_ft=future_ft,
+            future_effort=future_effort,
             displacement=head("displacement_head", 1, q[:, 2 * p :])[..., 0],
         )
+
+
+def history_filter(
+    weights: Float[ArrayLike, "p h"], values: Float[ArrayLike, "b h c"], history_mask: Bool[ArrayLike, "b h"]
+) -> Float[Array, "b p c"]:
+    """sum_j weights[p, j] (values[:, j] - last observed) over the frames j with history_mask True."""
+    from psr_jax.losses import last_observed
+
+    values, history_mask = jnp.asarray(values, jnp.float32), jnp.asarray(history_mask)
+    change = jnp.where(history_mask[..., None], values - last_observed(values, history_mask)[:, None], 0.0)
+    return jnp.einsum("ph,bhc->bpc", jnp.asarray(weights, jnp.float32), change)

@@ -38,7 +38,7 @@ from openpi_bridge.pi05 import Pi05, Prefix
 from psr_jax import partition
 from psr_jax.checks import check_array
 from psr_jax.config import PSRConfig, get_config
-from psr_jax.decoder import PredictionDecoder
+from psr_jax.decoder import PredictionDecoder, Predictions
 from psr_jax.encoder import EncoderOutput, PSREncoder
 from psr_jax.injection import InjectionBlocks, InjectionCache, InjectionConfig, injection_sites
 from psr_jax.losses import add_last_observed, check_targets
@@ -367,7 +367,7 @@ class PSRVLA:
             k_enc, tokens, masks, s.ft_history, s.joint_state_history, s.joint_effort_history, s.history_mask, s.joint_mask
         )["params"]
         inj = self.injection.init(k_inj, z, z_mask, h)["params"]
-        dec = self.decoder.init(k_dec, z, z_mask)["params"]
+        dec = self.decoder.init(k_dec, z, z_mask, history=(s.ft_history, s.joint_effort_history, s.history_mask))["params"]
         return {"psr_encoder": enc, "psr_injection": inj, "psr_decoder": dec}
 
     def init(self, rng: jax.Array, pi05_params: Params | None = None) -> Params:
@@ -469,12 +469,22 @@ class PSRVLA:
         tokens, masks = self.pi05.embed_images(frozen_pi05, obs)
         k_enc, k_dec = jax.random.split(dropout_key(rng)) if train else (None, None)
         encoded = self.encode(params, jax.lax.stop_gradient(tokens), masks, sensors, deterministic=not train, dropout_rng=k_enc)
-        pred = self.decoder.apply({"params": params["psr_decoder"]}, encoded.z, encoded.z_mask, deterministic=not train,
-                                  rngs=None if k_dec is None else {"dropout": k_dec})
-        if c.decoder.residual:
-            pred = add_last_observed(pred, sensors.ft_history, sensors.joint_effort_history, sensors.history_mask)
+        pred = self.predict(params, encoded, sensors, dropout_rng=k_dec)
         loss, metrics = prediction_loss(pred, targets, encoded.route_loss, self.config.psr)
         return loss, {**metrics, **{k: v for k, v in encoded.metrics.items() if k != "route_loss"}}
+
+    def predict(self, params: Params, encoded: EncoderOutput, sensors: SensorHistory, *,
+                dropout_rng: jax.Array | None = None) -> Predictions:
+        """The prediction decoder's Stage-1 targets from Z (normalized space); with `decoder.residual` the F/T
+        and effort heads' changes are added to the last observed frame. `dropout_rng`: the decoder's dropout
+        (training); None is deterministic."""
+        history = (sensors.ft_history, sensors.joint_effort_history, sensors.history_mask)
+        pred = self.decoder.apply({"params": params["psr_decoder"]}, encoded.z, encoded.z_mask,
+                                  deterministic=dropout_rng is None, history=history,
+                                  rngs=None if dropout_rng is None else {"dropout": dropout_rng})
+        if self.config.psr.decoder.residual:
+            pred = add_last_observed(pred, *history)
+        return pred
 
     # ---- Stage 2 and inference ----
 

@@ -109,3 +109,42 @@ def test_residual_heads_start_at_persistence():
     np.testing.assert_array_equal(np.asarray(full.displacement), np.asarray(pred.displacement))
     plain = PredictionDecoder(base).init(jax.random.key(0), z, z_mask)
     assert np.abs(np.asarray(plain["params"]["ft_head"]["kernel"])).max() > 0  # default: unchanged
+
+
+def test_history_filter_starts_at_persistence_and_filters_the_history():
+    """DecoderConfig.history_filter: zero weights at init (exactly persistence with `add_last_observed`);
+    weights w[p, j] add sum_j w[p, j] (x_j - x_last) over the valid history frames, here the mean of the
+    last two frames at one future step; masked frames add nothing; without the history it says so."""
+    import dataclasses
+
+    from psr_jax import losses
+
+    base = get_config("tiny")
+    cfg = base.replace(decoder=dataclasses.replace(base.decoder, residual=True, history_filter=True))
+    dec = PredictionDecoder(cfg)
+    rng = np.random.default_rng(2)
+    z = rng.normal(size=(cfg.num_layers, B, cfg.num_tokens, cfg.width)).astype(np.float32)
+    z_mask = np.ones((B, cfg.num_tokens), bool)
+    ft_h = rng.normal(size=(B, cfg.history, cfg.ft_channels)).astype(np.float32)
+    eff_h = rng.normal(size=(B, cfg.history, cfg.effort_channels)).astype(np.float32)
+    mask = np.ones((B, cfg.history), bool)
+    mask[1, -1] = False  # example 1's last observed frame is h-2, and its frame h-3 is its previous one
+    history = (ft_h, eff_h, mask)
+    params = dec.init(jax.random.key(0), z, z_mask, history=history)["params"]
+    assert params["ft_history_filter"].shape == (cfg.horizon, cfg.history)
+    assert params["effort_history_filter"].shape == (cfg.horizon, cfg.history)
+    full = losses.add_last_observed(dec.apply({"params": params}, z, z_mask, history=history), *history)
+    persist = losses.persistence_baseline(ft_h, eff_h, mask, cfg.horizon, np.zeros((B, cfg.action_dim), np.float32))
+    np.testing.assert_array_equal(np.asarray(full.future_ft), np.asarray(persist.future_ft))
+    np.testing.assert_array_equal(np.asarray(full.future_effort), np.asarray(persist.future_effort))
+
+    w = np.zeros((cfg.horizon, cfg.history), np.float32)
+    w[3, -2] = 0.5 / cfg.decoder.history_filter_scale  # step 3: + 0.5 (frame h-2 - last)
+    params = {**params, "ft_history_filter": jnp.asarray(w)}
+    full = losses.add_last_observed(dec.apply({"params": params}, z, z_mask, history=history), *history)
+    ft = np.asarray(full.future_ft)
+    np.testing.assert_allclose(ft[0, 3], 0.5 * (ft_h[0, -1] + ft_h[0, -2]), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(ft[1, 3], ft_h[1, -2], rtol=1e-6, atol=1e-6)  # frame h-2 is example 1's last
+    np.testing.assert_array_equal(np.delete(ft, 3, axis=1), np.delete(np.asarray(persist.future_ft), 3, axis=1))
+    with pytest.raises(ValueError, match="history_filter"):
+        dec.apply({"params": params}, z, z_mask)
