@@ -217,3 +217,19 @@ def test_psr_demo_smoke_end_to_end(tmp_path):
     lo, hi = on_disk["closed_loop"]["psr_vla"]["wilson95"]
     assert 0.0 <= lo <= hi <= 1.0
     assert summary["total_wall_s"] == pytest.approx(on_disk["total_wall_s"])
+
+
+def test_sim_tiny_demo_stages_share_the_decoder_heads(tmp_path):
+    """The default demo's two commands resolve to TrainConfigs whose PSR parts agree (Stage 2's --init reads
+    the Stage-1 decoder, so its head options must match), with the residual heads and their history filter."""
+    from psr_eval import cli
+    from psr_train.run import config_from_args
+
+    cfg = demo.demo_preset("sim_tiny")
+    configs = {stage: config_from_args(cli.build_parser().parse_args(demo.stage_argv(stage, cfg, tmp_path,
+                                                                                      demo.DEFAULT_FIXTURE)))
+               for stage in ("stage1", "stage2")}
+    assert configs["stage1"].psr == configs["stage2"].psr
+    assert configs["stage1"].psr.decoder.residual and configs["stage1"].psr.decoder.history_filter
+    assert configs["stage1"].steps == cfg.steps_stage1 and configs["stage2"].steps == cfg.steps_stage2
+    assert configs["stage2"].data.eval_batches == cfg.eval_batches

@@ -51,18 +51,26 @@ class DemoConfig:
     image_size: int = 64  # camera pixels in the dataset (resized with padding to pi0.5's 224)
     data_seed: int = 0  # demonstration i uses seed data_seed + i
     steps_stage1: int = 300
-    steps_stage2: int = 80
+    steps_stage2: int = 160
     # Extra `--set KEY=VALUE` of each stage (on top of the sim_tiny preset): learning rates, schedule,
     # batch, PSR sizes, e.g. ("optimizer.peak_lr=1e-3", "psr.decoder.residual=true").
-    # Stage 1: the residual head (F/T and effort heads predict the change from the last observed frame,
-    # identity = persistence at init; psr_jax DecoderConfig.residual) at 3e-4, measured to beat persistence
-    # on all three held-out targets with 24 episodes and 300 steps (higher rates overfit F/T).
+    # Both stages: the residual heads (F/T and effort predict the change from the last observed frame,
+    # identity = persistence at init) plus their learned history filter (psr_jax DecoderConfig.residual,
+    # .history_filter; head parameterization only, the targets are the paper's). Stage 2 repeats the two
+    # so that its --init reads the Stage-1 decoder of the same shapes (Stage 2 does not use it).
+    # Measured (24 episodes, 300 steps at 3e-4, 128 held-out windows): held-out MSE / persistence F/T 0.88,
+    # effort 0.68, displacement 0.77 (data seed 500: 0.89, 0.69, 0.79); the residual heads alone (4 batches):
+    # F/T 1.01 (misses), effort 0.99.
     set_stage1: tuple[str, ...] = ("optimizer.peak_lr=3e-4", "optimizer.decay_lr=3e-5", "optimizer.warmup_steps=20",
-                                   "psr.decoder.residual=true")
-    # Measured (16 episodes, 2 CPU cores): 60 steps at 3e-4 -> held-out action MSE 1.47, 80 at 1e-3 -> 1.13
-    # (pi0.5 alone 2.31, zero action 0.50): the embedded pi0.5 is a random init, it needs more steps.
-    set_stage2: tuple[str, ...] = ("optimizer.peak_lr=1e-3", "optimizer.decay_lr=1e-4", "optimizer.warmup_steps=5")
-    eval_batches: int = 4  # held-out batches of 8 windows per evaluation
+                                   "psr.decoder.residual=true", "psr.decoder.history_filter=true")
+    # Stage 2: the embedded pi0.5 is a random init whose width-32 action expert must first learn to pass
+    # x_t through (the flow's velocity is ~ (x_t - a) / t); at 1e-3 it had not after 80 steps (held-out
+    # action MSE 1.10, the sample still ~0.9 x the noise; zero action 0.45); at 1e-2 the loss falls from
+    # step ~40 on: held-out action MSE 1.06 / 0.64 / 0.46 at steps 40 / 80 / 120 of a 120-step cosine, so
+    # 160 steps (10 Euler steps: 1 step gives 0.54, 3 give 0.46 at step 120).
+    set_stage2: tuple[str, ...] = ("optimizer.peak_lr=1e-2", "optimizer.decay_lr=1e-3", "optimizer.warmup_steps=10",
+                                   "psr.decoder.residual=true", "psr.decoder.history_filter=true")
+    eval_batches: int = 8  # held-out batches of 8 windows per evaluation (both stages; 64 windows)
     eval_episodes: int = 2  # closed-loop episodes
     replan_interval: int = 5
     eval_seed: int = 1000  # closed-loop episode i uses eval_seed + i (not a training seed)
