@@ -1,7 +1,7 @@
 """`psr demo`: the main job, composed of the real programs on the `sim_tiny` preset, on a CPU in minutes.
 
-    psr demo [--out DIR] [--preset sim_tiny|smoke] [--episodes N] [--steps-stage1 N] [--steps-stage2 N]
-             [--set1 KEY=VALUE ...] [--set2 KEY=VALUE ...]
+    psr demo [--out DIR] [--preset sim_tiny|smoke] [--episodes N] [--data-seed S] [--steps-stage1 N]
+             [--steps-stage2 N] [--set1 KEY=VALUE ...] [--set2 KEY=VALUE ...]
 
   1 data         psr sim generate --task T --episodes N --out DIR/dataset (train / held-out split by episode)
   2 Stage 1      psr train stage1 --preset sim_tiny --data DIR/dataset --out DIR/stage1   (pi0.5 frozen, Eq. (1))
@@ -259,10 +259,18 @@ def _positive(value: str) -> int:
     return n
 
 
+def _nonnegative(value: str) -> int:
+    n = int(value)
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value}")
+    return n
+
+
 _FLAGS: tuple[tuple[str, str, Any], ...] = (
     ("--steps-stage1", "steps_stage1", _positive),
     ("--steps-stage2", "steps_stage2", _positive),
     ("--episodes", "episodes", _positive),
+    ("--data-seed", "data_seed", _nonnegative),
     ("--image-size", "image_size", _positive),
     ("--eval-episodes", "eval_episodes", _positive),
     ("--replan-interval", "replan_interval", _positive),
