@@ -233,5 +233,6 @@ def test_sim_tiny_demo_stages_share_the_decoder_heads(tmp_path):
     assert configs["stage1"].psr.decoder.residual and configs["stage1"].psr.decoder.history_filter
     assert configs["stage1"].steps == cfg.steps_stage1 and configs["stage2"].steps == cfg.steps_stage2
     assert configs["stage2"].data.eval_batches == cfg.eval_batches
+    assert configs["stage1"].data.eval_batches == cfg.eval_batches_stage1
     args = cli.build_parser().parse_args(["demo", "--data-seed", "500"])
     assert args.data_seed == 500 and demo.demo_preset("sim_tiny", data_seed=args.data_seed).data_seed == 500

@@ -70,15 +70,17 @@ class DemoConfig:
     # 160 steps (10 Euler steps: 1 step gives 0.54, 3 give 0.46 at step 120).
     set_stage2: tuple[str, ...] = ("optimizer.peak_lr=1e-2", "optimizer.decay_lr=1e-3", "optimizer.warmup_steps=10",
                                    "psr.decoder.residual=true", "psr.decoder.history_filter=true")
-    eval_batches: int = 8  # held-out batches of 8 windows per evaluation (both stages; 64 windows)
+    eval_batches: int = 8  # Stage-2 held-out batches of 8 windows per evaluation (64 windows)
+    # Stage-1 held-out batches (cheap): 128 windows; on data seed 500 the first 64 gave F/T 0.95, 128 gave 0.89
+    eval_batches_stage1: int = 16
     eval_episodes: int = 2  # closed-loop episodes
     replan_interval: int = 5
     eval_seed: int = 1000  # closed-loop episode i uses eval_seed + i (not a training seed)
     eval_max_steps: int | None = None  # None: the task's own limit
 
     def __post_init__(self) -> None:
-        for name in ("episodes", "image_size", "steps_stage1", "steps_stage2", "eval_batches", "eval_episodes",
-                     "replan_interval"):
+        for name in ("episodes", "image_size", "steps_stage1", "steps_stage2", "eval_batches", "eval_batches_stage1",
+                     "eval_episodes", "replan_interval"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DemoConfig.{name} must be >= 1, got {getattr(self, name)}")
         held = int(math.floor(self.episodes * self.heldout_fraction + 0.5))
@@ -94,7 +96,8 @@ PRESETS: Mapping[str, Callable[[], DemoConfig]] = {
     "sim_tiny": DemoConfig,
     # Seconds of training for tests: every stage runs with a few steps.
     "smoke": lambda: DemoConfig(episodes=4, image_size=32, steps_stage1=3, steps_stage2=2, eval_batches=1,
-                                eval_episodes=1, eval_max_steps=10, set_stage1=("data.prefetch=0", "optimizer.warmup_steps=1"),
+                                eval_batches_stage1=1, eval_episodes=1, eval_max_steps=10,
+                                set_stage1=("data.prefetch=0", "optimizer.warmup_steps=1"),
                                 set_stage2=("data.prefetch=0", "optimizer.warmup_steps=1", "eval_flow_steps=2")),
 }
 PRESETS = {**PRESETS, "default": PRESETS["sim_tiny"]}
@@ -125,9 +128,10 @@ def read_metrics(run_dir: pathlib.Path) -> tuple[list[dict[str, Any]], list[dict
 def stage_argv(stage: str, c: DemoConfig, out: pathlib.Path, fixture: pathlib.Path) -> list[str]:
     """The `psr train ...` command line of one stage."""
     steps = c.steps_stage1 if stage == "stage1" else c.steps_stage2
+    eval_batches = c.eval_batches_stage1 if stage == "stage1" else c.eval_batches
     argv = ["train", stage, "--preset", "sim_tiny", "--data", str(out / "dataset"), "--pi05", str(fixture / "params"),
             "--out", str(out / stage), "--steps", str(steps), "--fresh", "--eval-every", "0",
-            "--save-every", str(steps), "--set", f"data.eval_batches={c.eval_batches}",
+            "--save-every", str(steps), "--set", f"data.eval_batches={eval_batches}",
             "--set", f"optimizer.decay_steps={max(steps, 2)}"]
     if stage == "stage2":
         argv += ["--init", str(out / "stage1")]
