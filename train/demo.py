@@ -1,7 +1,7 @@
 """`psr demo`: the main job, composed of the real programs on the `sim_tiny` preset, on a CPU in minutes.
 
-    psr demo [--out DIR] [--preset sim_tiny|smoke] [--episodes N] [--steps-stage1 N] [--steps-stage2 N]
-             [--set1 KEY=VALUE ...] [--set2 KEY=VALUE ...]
+    psr demo [--out DIR] [--preset sim_tiny|smoke] [--episodes N] [--data-seed S] [--steps-stage1 N]
+             [--steps-stage2 N] [--set1 KEY=VALUE ...] [--set2 KEY=VALUE ...]
 
   1 data         psr sim generate --task T --episodes N --out DIR/dataset (train / held-out split by episode)
   2 Stage 1      psr train stage1 --preset sim_tiny --data DIR/dataset --out DIR/stage1   (pi0.5 frozen, Eq. (1))
@@ -51,26 +51,36 @@ class DemoConfig:
     image_size: int = 64  # camera pixels in the dataset (resized with padding to pi0.5's 224)
     data_seed: int = 0  # demonstration i uses seed data_seed + i
     steps_stage1: int = 300
-    steps_stage2: int = 80
+    steps_stage2: int = 160
     # Extra `--set KEY=VALUE` of each stage (on top of the sim_tiny preset): learning rates, schedule,
     # batch, PSR sizes, e.g. ("optimizer.peak_lr=1e-3", "psr.decoder.residual=true").
-    # Stage 1: the residual head (F/T and effort heads predict the change from the last observed frame,
-    # identity = persistence at init; psr_jax DecoderConfig.residual) at 3e-4, measured to beat persistence
-    # on all three held-out targets with 24 episodes and 300 steps (higher rates overfit F/T).
+    # Both stages: the residual heads (F/T and effort predict the change from the last observed frame,
+    # identity = persistence at init) plus their learned history filter (psr_jax DecoderConfig.residual,
+    # .history_filter; head parameterization only, the targets are the paper's). Stage 2 repeats the two
+    # so that its --init reads the Stage-1 decoder of the same shapes (Stage 2 does not use it).
+    # Measured (24 episodes, 300 steps at 3e-4, 128 held-out windows): held-out MSE / persistence F/T 0.88,
+    # effort 0.68, displacement 0.77 (data seed 500: 0.89, 0.69, 0.79); the residual heads alone (4 batches):
+    # F/T 1.01 (misses), effort 0.99.
     set_stage1: tuple[str, ...] = ("optimizer.peak_lr=3e-4", "optimizer.decay_lr=3e-5", "optimizer.warmup_steps=20",
-                                   "psr.decoder.residual=true")
-    # Measured (16 episodes, 2 CPU cores): 60 steps at 3e-4 -> held-out action MSE 1.47, 80 at 1e-3 -> 1.13
-    # (pi0.5 alone 2.31, zero action 0.50): the embedded pi0.5 is a random init, it needs more steps.
-    set_stage2: tuple[str, ...] = ("optimizer.peak_lr=1e-3", "optimizer.decay_lr=1e-4", "optimizer.warmup_steps=5")
-    eval_batches: int = 4  # held-out batches of 8 windows per evaluation
+                                   "psr.decoder.residual=true", "psr.decoder.history_filter=true")
+    # Stage 2: the embedded pi0.5 is a random init whose width-32 action expert must first learn to pass
+    # x_t through (the flow's velocity is ~ (x_t - a) / t); at 1e-3 it had not after 80 steps (held-out
+    # action MSE 1.10, the sample still ~0.9 x the noise; zero action 0.45); at 1e-2 the loss falls from
+    # step ~40 on: held-out action MSE 1.06 / 0.64 / 0.46 at steps 40 / 80 / 120 of a 120-step cosine, so
+    # 160 steps (10 Euler steps: 1 step gives 0.54, 3 give 0.46 at step 120).
+    set_stage2: tuple[str, ...] = ("optimizer.peak_lr=1e-2", "optimizer.decay_lr=1e-3", "optimizer.warmup_steps=10",
+                                   "psr.decoder.residual=true", "psr.decoder.history_filter=true")
+    eval_batches: int = 8  # Stage-2 held-out batches of 8 windows per evaluation (64 windows)
+    # Stage-1 held-out batches (cheap): 128 windows; on data seed 500 the first 64 gave F/T 0.95, 128 gave 0.89
+    eval_batches_stage1: int = 16
     eval_episodes: int = 2  # closed-loop episodes
     replan_interval: int = 5
     eval_seed: int = 1000  # closed-loop episode i uses eval_seed + i (not a training seed)
     eval_max_steps: int | None = None  # None: the task's own limit
 
     def __post_init__(self) -> None:
-        for name in ("episodes", "image_size", "steps_stage1", "steps_stage2", "eval_batches", "eval_episodes",
-                     "replan_interval"):
+        for name in ("episodes", "image_size", "steps_stage1", "steps_stage2", "eval_batches", "eval_batches_stage1",
+                     "eval_episodes", "replan_interval"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DemoConfig.{name} must be >= 1, got {getattr(self, name)}")
         held = int(math.floor(self.episodes * self.heldout_fraction + 0.5))
@@ -86,7 +96,8 @@ PRESETS: Mapping[str, Callable[[], DemoConfig]] = {
     "sim_tiny": DemoConfig,
     # Seconds of training for tests: every stage runs with a few steps.
     "smoke": lambda: DemoConfig(episodes=4, image_size=32, steps_stage1=3, steps_stage2=2, eval_batches=1,
-                                eval_episodes=1, eval_max_steps=10, set_stage1=("data.prefetch=0", "optimizer.warmup_steps=1"),
+                                eval_batches_stage1=1, eval_episodes=1, eval_max_steps=10,
+                                set_stage1=("data.prefetch=0", "optimizer.warmup_steps=1"),
                                 set_stage2=("data.prefetch=0", "optimizer.warmup_steps=1", "eval_flow_steps=2")),
 }
 PRESETS = {**PRESETS, "default": PRESETS["sim_tiny"]}
@@ -117,9 +128,10 @@ def read_metrics(run_dir: pathlib.Path) -> tuple[list[dict[str, Any]], list[dict
 def stage_argv(stage: str, c: DemoConfig, out: pathlib.Path, fixture: pathlib.Path) -> list[str]:
     """The `psr train ...` command line of one stage."""
     steps = c.steps_stage1 if stage == "stage1" else c.steps_stage2
+    eval_batches = c.eval_batches_stage1 if stage == "stage1" else c.eval_batches
     argv = ["train", stage, "--preset", "sim_tiny", "--data", str(out / "dataset"), "--pi05", str(fixture / "params"),
             "--out", str(out / stage), "--steps", str(steps), "--fresh", "--eval-every", "0",
-            "--save-every", str(steps), "--set", f"data.eval_batches={c.eval_batches}",
+            "--save-every", str(steps), "--set", f"data.eval_batches={eval_batches}",
             "--set", f"optimizer.decay_steps={max(steps, 2)}"]
     if stage == "stage2":
         argv += ["--init", str(out / "stage1")]
@@ -251,10 +263,18 @@ def _positive(value: str) -> int:
     return n
 
 
+def _nonnegative(value: str) -> int:
+    n = int(value)
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value}")
+    return n
+
+
 _FLAGS: tuple[tuple[str, str, Any], ...] = (
     ("--steps-stage1", "steps_stage1", _positive),
     ("--steps-stage2", "steps_stage2", _positive),
     ("--episodes", "episodes", _positive),
+    ("--data-seed", "data_seed", _nonnegative),
     ("--image-size", "image_size", _positive),
     ("--eval-episodes", "eval_episodes", _positive),
     ("--replan-interval", "replan_interval", _positive),
