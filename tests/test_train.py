@@ -272,7 +272,8 @@ def _free_port() -> int:
 
 
 @pytest.mark.slow
-def test_two_processes_of_four_devices_equal_one_process_of_eight(setup, runs):
+def test_two_processes_of_four_devices_equal_one_process_of_eight(setup, runs_s1_8):
+    """Stage 1 (the stage whose 8-device run is in the default suite) as 2 processes x 4 devices."""
     out = setup["root"] / "two_processes"
     port = _free_port()
     procs = [psr_subprocess(argv(setup, "stage1", out, "--mesh", "batch=2,fsdp=4", "--coordinator",
@@ -280,7 +281,7 @@ def test_two_processes_of_four_devices_equal_one_process_of_eight(setup, runs):
              for i in range(2)]
     for p in procs:
         _finish(p)
-    np.testing.assert_allclose(losses(out), losses(runs["s1_8"]), rtol=1e-5)
+    np.testing.assert_allclose(losses(out), losses(runs_s1_8["s1_8"]), rtol=1e-5)
 
 
 # ------------------------------------------------------------------------------------------ errors
