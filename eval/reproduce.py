@@ -349,11 +349,14 @@ def collect(budget: Budget, tasks: Sequence[str], out: pathlib.Path, steps: Sequ
     table_i = success_table(counts)
     table_ii = {a: {t: {"mse": runs[t][a]["actions"]["mse"], "l1": runs[t][a]["actions"]["l1"]} for t in tasks}
                 for a in ABLATION_ROWS}
-    walls = {}
+    walls, spans = {}, []
     for step in steps:
         rec = _record_path(out, step)
         if rec.exists():
-            walls[f"{step.task} {step.name}"] = json.loads(rec.read_text()).get("wall_s")
+            done = json.loads(rec.read_text())
+            walls[f"{step.task} {step.name}"] = done.get("wall_s")
+            if done.get("finished") is not None and done.get("wall_s") is not None:
+                spans.append((done["finished"] - done["wall_s"], done["finished"]))
     return {
         "format_version": FORMAT_VERSION,
         "budget": budget.to_json(),
@@ -369,6 +372,9 @@ def collect(budget: Budget, tasks: Sequence[str], out: pathlib.Path, steps: Sequ
         "spread": spread(table_i, tasks),
         "step_wall_s": walls,
         "total_step_wall_s": float(sum(w for w in walls.values() if w is not None)),
+        # First step's start to last step's end (less than the sum when steps ran in parallel processes,
+        # more when a rerun resumed later).
+        "wall_clock_span_s": float(max(e for _, e in spans) - min(b for b, _ in spans)) if spans else None,
     }
 
 
@@ -417,12 +423,15 @@ def write_report(results: Mapping[str, Any], out: pathlib.Path) -> list[pathlib.
              f"per task ({b['heldout_fraction']:.0%} held out by episode); Stage 1 {b['steps_stage1']} steps, every "
              f"Stage-2 run {b['steps_stage2']} steps. Closed loop: {b['trials']} episodes per method and task on seeds "
              f"{b['eval_seed']}..{b['eval_seed'] + b['trials'] - 1} (fixed before evaluation, every trial counted), "
-             f"replanning every {b['replan_interval']} actions. Step wall time in total: "
-             f"{results['total_step_wall_s'] / 60:.1f} min.", "",
+             f"replanning every {b['replan_interval']} actions. Wall clock from the first step's start to the last "
+             f"step's end: {_minutes(results.get('wall_clock_span_s'))}; sum of the steps' wall times "
+             f"{results['total_step_wall_s'] / 60:.1f} min (steps of several `psr reproduce` processes may overlap).",
+             "",
              "## Table I: closed-loop success (95% Wilson intervals)", "", report.table_i(results["table_i"]), "",
              "Reference policies on the same seeds (not learned: the scripted expert with privileged perception, "
              "and the same expert without force feedback):", "",
              report.table_i(results["references"]["table"]), "",
+             *(f"- {line}" for line in report.separations(results["references"]["table"])), "",
              "Which comparisons separate (overall, non-overlapping Wilson intervals):", "",
              *(f"- {line}" for line in report.separations(results["table_i"])), "",
              _spread_text(results), "",
@@ -436,6 +445,10 @@ def write_report(results: Mapping[str, Any], out: pathlib.Path) -> list[pathlib.
     return figs
 
 
+def _minutes(seconds: float | None) -> str:
+    return "unknown" if seconds is None else f"{seconds / 60:.1f} min"
+
+
 def _spread_text(results: Mapping[str, Any]) -> str:
     s = results["spread"]
     parts = [f"{t}: {v}" for t, v in s["per_task"].items()]
@@ -443,6 +456,11 @@ def _spread_text(results: Mapping[str, Any]) -> str:
     if not s["any_separated"]:
         text += (" No pair of methods separates at this budget: the comparison cannot rank the methods here "
                  "(a comparison is only as good as its spread).")
+    if all(v == "all fail" for v in s["per_task"].values()):
+        text += (" Every learned method fails every episode while the reference policies above show what the "
+                 "tasks allow on the same seeds: the floor is the learned policies' training budget, not the "
+                 "suite; a budget that trains them further (or a real pi0.5 checkpoint, `--pi05`) is what can "
+                 "separate them.")
     return text
 
 
