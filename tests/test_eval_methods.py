@@ -13,35 +13,17 @@ from __future__ import annotations
 import json
 import pathlib
 
-import jax
 import numpy as np
 import pytest
 from psr_eval import cli
-from test_train import SMALL_PI05, small_overrides
-
-from openpi_bridge.checkpoint import save_params
-from openpi_bridge.pi05 import Pi05
+from test_train import SMALL_PI05, small_training_setup
 
 STEPS = 2
 
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
-    from psr_train.prompts import prompt_sentences, train_tokenizer
-
-    from psr_jax.data.normalization import TaskNormalizer
-    from psr_jax.data.rlds import TRAIN, RLDSDataset
-
-    root = tmp_path_factory.mktemp("methods")
-    data = root / "dataset"
-    assert cli.main(["sim", "generate", "--task", "plug_insertion", "--episodes", "4", "--out", str(data),
-                     "--image-size", "32", "--heldout-fraction", "0.25"]) == 0
-    pi05_dir = root / "ckpt" / "params"
-    save_params(pi05_dir, jax.device_get(jax.jit(Pi05(SMALL_PI05).init)(jax.random.key(0))))
-    ds = RLDSDataset(data)
-    tok = train_tokenizer(prompt_sentences(ds.episodes(TRAIN), TaskNormalizer({t: ds.norm_stats(t) for t in ds.tasks})),
-                          root / "tok" / "spm", 512)
-    return {"root": root, "data": data, "pi05": pi05_dir, "sets": small_overrides(tok), "ds": ds}
+    return small_training_setup(tmp_path_factory.mktemp("methods"))
 
 
 def train_argv(env, stage: str, out: pathlib.Path, *extra: str) -> list[str]:

@@ -59,24 +59,29 @@ def small_overrides(tokenizer: pathlib.Path) -> list[str]:
     ]
 
 
-@pytest.fixture(scope="session")
-def setup(tmp_path_factory):
-    """The dataset, the small pi0.5 checkpoint, a tokenizer, the common --set list."""
-    root = tmp_path_factory.mktemp("train")
-    data = root / "dataset"
-    assert cli.main(["sim", "generate", "--task", "plug_insertion", "--episodes", "4", "--out", str(data),
-                     "--image-size", "32", "--heldout-fraction", "0.25"]) == 0
-    pi05_dir = root / "pi05" / "params"
-    save_params(pi05_dir, jax.device_get(jax.jit(Pi05(SMALL_PI05).init)(jax.random.key(0))))
+def small_training_setup(root: pathlib.Path) -> dict:
+    """In `root`: a 4-episode dataset, the small pi0.5 checkpoint, a tokenizer, the common --set list
+    (shared with the other training-program tests)."""
     from psr_train.prompts import prompt_sentences, train_tokenizer
 
     from psr_jax.data.normalization import TaskNormalizer
     from psr_jax.data.rlds import TRAIN, RLDSDataset
 
+    data = root / "dataset"
+    assert cli.main(["sim", "generate", "--task", "plug_insertion", "--episodes", "4", "--out", str(data),
+                     "--image-size", "32", "--heldout-fraction", "0.25"]) == 0
+    pi05_dir = root / "pi05" / "params"
+    save_params(pi05_dir, jax.device_get(jax.jit(Pi05(SMALL_PI05).init)(jax.random.key(0))))
     ds = RLDSDataset(data)
     tok = train_tokenizer(prompt_sentences(ds.episodes(TRAIN), TaskNormalizer({t: ds.norm_stats(t) for t in ds.tasks})),
                           root / "tok" / "spm", 512)
-    return {"root": root, "data": data, "pi05": pi05_dir, "sets": small_overrides(tok)}
+    return {"root": root, "data": data, "pi05": pi05_dir, "sets": small_overrides(tok), "ds": ds}
+
+
+@pytest.fixture(scope="session")
+def setup(tmp_path_factory):
+    """The dataset, the small pi0.5 checkpoint, a tokenizer, the common --set list."""
+    return small_training_setup(tmp_path_factory.mktemp("train"))
 
 
 def argv(setup, stage: str, out: pathlib.Path, *extra: str) -> list[str]:
