@@ -26,7 +26,12 @@ normalized action space. The windows are cut with the policy's own normalizer, t
 (`psr_train.policy.load_policy`), so any method's policy is evaluated as it is served. FILE:
 
     {"policy", "method", "data", "split", "episodes", "windows", "stride", "seed", "num_steps",
-     "mse", "l1", "count", "zero_action": {"mse", "l1", "count"}}
+     "mse", "l1", "count", "zero_action": {"mse", "l1", "count"},
+     "raw": {"rmse": [J], "count"}}
+
+`raw.rmse` is the error per action channel in the robot's own units (the policy's normalizer undoes the
+normalization of both chunks; every step inside the episode counts): what a closed loop feels, e.g.
+radians of a joint-position target next to a task's error budget (`psr sim eval --action-noise`).
 
 Batches have a fixed size (the last one is completed with copies whose masks are all False, so they count
 nothing): one compiled program per command.
@@ -301,13 +306,14 @@ def eval_actions(policy_dir: str, data: str, out: str, *, split: str = "heldout"
             f"(compiling the sampler first) ...")
         res = offline.evaluate_actions(policy.model, policy.params,
                                        fixed_batches(loader, rows, batch_size, ("action_pad_mask",)),
-                                       seed=seed, num_steps=steps)
+                                       seed=seed, num_steps=steps,
+                                       to_raw=lambda a: policy.normalizer.unnormalize_actions(manifest["task"], a))
     finally:
         loader.close()
     report = {"policy": str(p.resolve()), "method": method_name(policy.model),
               "data": str(pathlib.Path(data).expanduser().resolve()), "split": split, "episodes": episodes,
               "windows": len(rows), "stride": stride, "seed": seed, "num_steps": steps, **res["model"],
-              "zero_action": res["zero_action"]}
+              "zero_action": res["zero_action"], "raw": res["raw"]}
     out_file.parent.mkdir(parents=True, exist_ok=True)
     out_file.write_text(json.dumps(report, indent=1) + "\n")
     log(f"psr eval actions: MSE {report['mse']:.5f}  L1 {report['l1']:.5f} over {report['count']:.0f} elements "

@@ -101,26 +101,49 @@ def evaluate_actions(
     num_steps: int = 10,
     inputs: Callable[[Mapping[str, Any]], tuple[Any, Any]] = _model_inputs,
     progress: Callable[[int], None] | None = None,
+    to_raw: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> dict[str, Any]:
     """Held-out action MSE / L1 of `model.sample_actions` (any method) and of the all-zero action.
 
     {"model": {"mse", "l1", "count"}, "zero_action": {...}, "batches": n, "seed": seed, "num_steps": ...}.
-    One jitted program serves every batch of the same shape.
+    With `to_raw` (normalized [B, k, A] -> the robot's units [B, k, J]) also "raw": {"rmse": [J] per channel,
+    "count": steps per channel} over the same steps (`raw_channel_rmse`). One jitted program serves every
+    batch of the same shape.
     """
     import jax
 
     sample = jax.jit(lambda p, rng, obs, sensors: model.sample_actions(p, rng, obs, sensors, num_steps=num_steps))
     key = jax.random.key(seed)
     ours, zero, n = ErrorSums(), ErrorSums(), 0
+    raw_se, raw_count = None, 0.0
     for i, batch in enumerate(batches):
         obs, sensors = inputs(batch)
         pred = np.asarray(jax.device_get(sample(params, jax.random.fold_in(key, i), obs, sensors)))
         ours = ours + batch_action_error_sums(pred, batch)
         zero = zero + batch_action_error_sums(np.zeros_like(pred), batch)
+        if to_raw is not None:
+            se, count = raw_channel_se(to_raw(pred), to_raw(np.asarray(batch["actions"])), batch["action_pad_mask"])
+            raw_se, raw_count = se if raw_se is None else raw_se + se, raw_count + count
         n += 1
         if progress is not None:
             progress(n)
-    return {"model": ours.to_json(), "zero_action": zero.to_json(), "batches": n, "seed": seed, "num_steps": num_steps}
+    out = {"model": ours.to_json(), "zero_action": zero.to_json(), "batches": n, "seed": seed, "num_steps": num_steps}
+    if raw_se is not None:
+        out["raw"] = {"rmse": np.sqrt(raw_se / max(raw_count, 1.0)).tolist(), "count": raw_count}
+    return out
+
+
+def raw_channel_se(pred: Any, target: Any, action_pad_mask: Any) -> tuple[np.ndarray, float]:
+    """Per-channel sum of squared errors of raw (unnormalized) chunks pred, target [B, k, J] over the steps
+    inside the episode (`action_pad_mask` [B, k]), and that step count (the same for every channel)."""
+    pred, target = np.asarray(pred, np.float64), np.asarray(target, np.float64)
+    if pred.ndim != 3:
+        raise ValueError(f"pred: expected shape [B, k, J], got {list(pred.shape)}")
+    _check("target", target, pred.shape)
+    steps = np.asarray(action_pad_mask, bool)
+    _check("action_pad_mask", steps, pred.shape[:2])
+    err = np.where(steps[:, :, None], pred - target, 0.0)
+    return np.sum(err**2, axis=(0, 1)), float(np.sum(steps))
 
 
 # -------------------------------------------------------------------------------------------------

@@ -11,9 +11,12 @@ For every task, in this order (each step is the `psr` command itself, run in thi
   <run>/actions   psr eval actions                      action MSE / L1 over complete held-out episodes
   <run>/closed    psr sim eval --policy <run>/policy    `trials` episodes per method on one fixed seed schedule
   reference/*     psr sim eval --policy scripted|blind  what the task allows (privileged expert) and a floor
+  reference/scripted_noise_<s>mrad                      the expert with known arm-joint target errors
+                  psr sim eval --action-noise           (the error budget, Budget.action_noise_mrad)
 
 then DIR/results.json, DIR/report.md (Table I: closed-loop successes with 95% Wilson intervals; Table II: the
-ablations' action MSE / L1; the Stage-1 table) and PNG bar charts.
+ablations' action MSE / L1; the Stage-1 table; the error budget next to every learned run's held-out
+arm-joint RMSE in radians) and PNG bar charts.
 
 Resume. Each finished step leaves DIR/<task>/steps/<step>.json (its command, wall time, load); a rerun
 skips every step whose record holds the same command, so an interrupted reproduction continues where it
@@ -72,11 +75,17 @@ class Budget:
     eval_stride: int = 1  # offline action error: a window at every stride-th step of each held-out episode
     data_seed: int = 0
     eval_seed: int = 10_000  # closed-loop episode i uses eval_seed + i, far from the demonstrations' seeds
+    # The tasks' error budget: the scripted expert on the same seeds with an N(0, sigma^2) offset on every
+    # arm-joint target, one draw per replan interval (`psr sim eval --action-noise`), for each sigma in
+    # milliradians; set next to every learned run's held-out arm-joint RMSE (`psr eval actions`, raw units).
+    action_noise_mrad: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         for f in ("episodes", "image_size", "steps_stage1", "steps_stage2", "trials", "replan_interval", "eval_stride"):
             if getattr(self, f) < 1:
                 raise ConfigError(f"budget {self.name}: {f} must be >= 1, got {getattr(self, f)}")
+        if any(not (math.isfinite(x) and x > 0) for x in self.action_noise_mrad):
+            raise ConfigError(f"budget {self.name}: action_noise_mrad must be finite and > 0, got {self.action_noise_mrad}")
 
     def seeds(self) -> list[int]:
         return [self.eval_seed + i for i in range(self.trials)]
@@ -91,17 +100,23 @@ _NO_TRAIN_EVAL = ("data.eval_batches=0",)
 
 
 def _cpu() -> Budget:
-    """Two tasks within 2 hours on 2 CPU cores (16 Stage-2 runs and 160 learned closed-loop episodes share
-    them): the demo's data and Stage-1 recipe (24 episodes at 64 px; 300 steps at 3e-4 with the residual
-    head) and its Stage-2 rates (1e-3 peak) for 40 steps per run. Written out, not read from `psr demo`'s
-    defaults, so that a finished reproduction stays valid when the demo is retuned."""
+    """Two tasks within 2 hours on 2 CPU cores, one `psr reproduce` process per task (16 Stage-2 runs and 160
+    learned closed-loop episodes share them): the demo's data and Stage-1 recipe (24 episodes at 64 px; 300
+    steps at 3e-4, residual heads with the history filter) and its Stage-2 rate (1e-2 peak, cosine to 1e-3)
+    for 120 steps per run (the demo trains 160). Written out, not read from `psr demo`'s defaults, so that a
+    finished reproduction stays valid when the demo is retuned.
+
+    History: at 1e-3 for 40 steps (the first cpu reproduction) every learned run's held-out action MSE was
+    1.17-1.48, worse than the zero action (0.40-0.44), and every learned closed-loop episode failed (159 of
+    160 by the force limit); the error budget (`action_noise_mrad`) measures why."""
+    decoder = ("psr.decoder.residual=true", "psr.decoder.history_filter=true")
     return Budget(name="cpu", preset="sim_tiny", episodes=24, heldout_fraction=0.25, image_size=64, steps_stage1=300,
-                  steps_stage2=40,
+                  steps_stage2=120,
                   set_stage1=("optimizer.peak_lr=3e-4", "optimizer.decay_lr=3e-5", "optimizer.warmup_steps=20",
-                              "psr.decoder.residual=true", *_NO_TRAIN_EVAL),
-                  set_stage2=("optimizer.peak_lr=1e-3", "optimizer.decay_lr=1e-4", "optimizer.warmup_steps=5",
-                              *_NO_TRAIN_EVAL),
-                  trials=20, replan_interval=10, eval_stride=15)
+                              *decoder, *_NO_TRAIN_EVAL),
+                  set_stage2=("optimizer.peak_lr=1e-2", "optimizer.decay_lr=1e-3", "optimizer.warmup_steps=10",
+                              *decoder, *_NO_TRAIN_EVAL),
+                  trials=20, replan_interval=10, eval_stride=20, action_noise_mrad=(2.0, 5.0, 10.0, 20.0))
 
 
 def _smoke() -> Budget:
@@ -109,13 +124,14 @@ def _smoke() -> Budget:
     quick = ("data.prefetch=0", "optimizer.warmup_steps=1", "data.eval_batches=0")
     return Budget(name="smoke", preset="sim_tiny", episodes=4, heldout_fraction=0.25, image_size=32, steps_stage1=3,
                   steps_stage2=2, set_stage1=quick, set_stage2=(*quick, "eval_flow_steps=2"), trials=2,
-                  replan_interval=10, max_sim_steps=10, eval_stride=25)
+                  replan_interval=10, max_sim_steps=10, eval_stride=25, action_noise_mrad=(5.0,))
 
 
 def _paper() -> Budget:
     """The paper's step counts (Stage 1 10k, Stage 2 30k at batch 32) for a GPU cluster; needs --pi05."""
     return Budget(name="paper", preset="paper", episodes=200, heldout_fraction=0.1, image_size=224, steps_stage1=10_000,
-                  steps_stage2=30_000, trials=20, replan_interval=10, eval_stride=1)
+                  steps_stage2=30_000, trials=20, replan_interval=10, eval_stride=1,
+                  action_noise_mrad=(2.0, 5.0, 10.0, 20.0))
 
 
 BUDGETS: Mapping[str, Callable[[], Budget]] = {"smoke": _smoke, "cpu": _cpu, "paper": _paper}
@@ -214,7 +230,16 @@ def plan(budget: Budget, tasks: Sequence[str], out: pathlib.Path, pi05: str | No
                                                                            run_dir / "closed_loop.json")))
         for ref in REFERENCES:
             steps.append(Step(task, f"reference/{ref}", _sim_eval(b, task, ref, root / "reference" / f"{ref}.json")))
+        for sigma in b.action_noise_mrad:
+            name = noise_reference(sigma)
+            steps.append(Step(task, f"reference/{name}", (*_sim_eval(b, task, "scripted", root / "reference" / f"{name}.json"),
+                                                           "--action-noise", f"{sigma / 1e3:g}")))
     return steps
+
+
+def noise_reference(sigma_mrad: float) -> str:
+    """The error-budget reference's name, e.g. scripted_noise_5mrad."""
+    return f"scripted_noise_{sigma_mrad:g}mrad"
 
 
 def _train(b: Budget, data: str, pi05_flag: Sequence[str], stage: str, run_dir: pathlib.Path, steps: int,
@@ -329,6 +354,7 @@ def collect(budget: Budget, tasks: Sequence[str], out: pathlib.Path, steps: Sequ
                 "actions": {k: actions[k] for k in ("mse", "l1", "count", "episodes", "windows", "stride", "seed")
                             if k in actions},
                 "zero_action": actions.get("zero_action"),
+                "arm_rmse_rad": _arm_rmse(actions),
             }
             if r.closed_loop:
                 closed = _read(run_dir / "closed_loop.json")
@@ -346,6 +372,11 @@ def collect(budget: Budget, tasks: Sequence[str], out: pathlib.Path, steps: Sequ
             ref_counts[ref][task] = (wins, len(closed["trials"]))
             references[task][ref] = {"successes": wins, "trials": len(closed["trials"]),
                                      "failures": _failure_counts(closed["trials"])}
+    noise_counts: dict[str, dict[str, tuple[int, int]]] = {f"{x:g} mrad": {} for x in budget.action_noise_mrad}
+    for task in tasks:
+        for sigma in budget.action_noise_mrad:
+            closed = _read(out / task / "reference" / f"{noise_reference(sigma)}.json")
+            noise_counts[f"{sigma:g} mrad"][task] = (sum(bool(t["success"]) for t in closed["trials"]), len(closed["trials"]))
     table_i = success_table(counts)
     table_ii = {a: {t: {"mse": runs[t][a]["actions"]["mse"], "l1": runs[t][a]["actions"]["l1"]} for t in tasks}
                 for a in ABLATION_ROWS}
@@ -368,6 +399,8 @@ def collect(budget: Budget, tasks: Sequence[str], out: pathlib.Path, steps: Sequ
         "table_i": table_i,
         "references": {"table": success_table(ref_counts), "by_task": references},
         "table_ii": table_ii,
+        "error_budget": {"sigma_mrad": list(budget.action_noise_mrad), "table": success_table(noise_counts)
+                         if noise_counts else {}},
         "stage1": stage1,
         "spread": spread(table_i, tasks),
         "step_wall_s": walls,
@@ -376,6 +409,16 @@ def collect(budget: Budget, tasks: Sequence[str], out: pathlib.Path, steps: Sequ
         # more when a rerun resumed later).
         "wall_clock_span_s": float(max(e for _, e in spans) - min(b for b, _ in spans)) if spans else None,
     }
+
+
+def _arm_rmse(actions: Mapping[str, Any]) -> float | None:
+    """The held-out RMS error over the sim's arm-joint channels, radians (None when the file has no `raw`)."""
+    from psr_eval.sim.action_noise import ARM_CHANNELS
+
+    rmse = (actions.get("raw") or {}).get("rmse")
+    if not rmse or len(rmse) <= max(ARM_CHANNELS):
+        return None
+    return float(math.sqrt(sum(rmse[c] ** 2 for c in ARM_CHANNELS) / len(ARM_CHANNELS)))
 
 
 def _failure_counts(trials: Sequence[Mapping[str, Any]]) -> dict[str, int]:
@@ -435,6 +478,7 @@ def write_report(results: Mapping[str, Any], out: pathlib.Path) -> list[pathlib.
              "Which comparisons separate (overall, non-overlapping Wilson intervals):", "",
              *(f"- {line}" for line in report.separations(results["table_i"])), "",
              _spread_text(results), "",
+             *_error_budget_text(results),
              "## Table II: PSR-VLA ablations, held-out action error (normalized action space, action-mask dims)", "",
              report.table_ii(results["table_ii"]), "",
              "All runs (every method), held-out action MSE / L1 next to the zero action:", "",
@@ -458,10 +502,27 @@ def _spread_text(results: Mapping[str, Any]) -> str:
                  "(a comparison is only as good as its spread).")
     if all(v == "all fail" for v in s["per_task"].values()):
         text += (" Every learned method fails every episode while the reference policies above show what the "
-                 "tasks allow on the same seeds: the floor is the learned policies' training budget, not the "
-                 "suite; a budget that trains them further (or a real pi0.5 checkpoint, `--pi05`) is what can "
-                 "separate them.")
+                 "tasks allow on the same seeds; the error budget below says how far the learned policies' "
+                 "targets are from what the tasks tolerate.")
     return text
+
+
+def _error_budget_text(results: Mapping[str, Any]) -> list[str]:
+    """The error-budget section: the expert under known arm-joint target errors next to the learned runs'."""
+    from psr_eval import report
+
+    eb = results.get("error_budget") or {}
+    if not eb.get("table"):
+        return []
+    rmse = {f"{t} {m}": results["runs"][t][m].get("arm_rmse_rad") for t in results["tasks"] for m in results["methods"]}
+    known = [f"{k} {v * 1e3:.0f} mrad" for k, v in rmse.items() if v is not None]
+    return ["## Error budget: how much action error the tasks tolerate", "",
+            "The scripted expert on the same seeds with an N(0, sigma^2) offset on every arm-joint target, one draw "
+            f"per {results['budget']['replan_interval']} steps (what a chunked policy's error looks like; "
+            "`psr sim eval --action-noise`):", "",
+            report.table_i(eb["table"]), "",
+            "Held-out arm-joint RMSE of each learned method's targets, in the same units (`psr eval actions`, "
+            "`raw.rmse`): " + ("; ".join(known) if known else "not recorded") + ".", ""]
 
 
 def _all_runs_table(results: Mapping[str, Any]) -> str:
@@ -472,10 +533,13 @@ def _all_runs_table(results: Mapping[str, Any]) -> str:
         for name, r in runs.items():
             z = r.get("zero_action") or {}
             params = (r.get("num_params") or {}).get("total")
+            arm = r.get("arm_rmse_rad")
             rows.append([task, name, r["method"], r["ablation"] or "-", f"{r['actions']['mse']:.4f}",
                          f"{r['actions']['l1']:.4f}", f"{z.get('mse', math.nan):.4f}",
+                         f"{arm * 1e3:.1f}" if arm is not None else "-",
                          f"{params:,}" if isinstance(params, int) else "-"])
-    return _table(["task", "run", "method", "ablation", "MSE", "L1", "zero-action MSE", "parameters"], rows)
+    return _table(["task", "run", "method", "ablation", "MSE", "L1", "zero-action MSE", "arm RMSE (mrad)",
+                   "parameters"], rows)
 
 
 def reproduce(budget: Budget, tasks: Sequence[str], out: str | os.PathLike, *, pi05: str | None = None,

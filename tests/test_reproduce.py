@@ -55,10 +55,19 @@ def test_plan_trains_every_method_and_ablation_under_one_stage2_budget(tmp_path)
 
     # One seed schedule, fixed before evaluation, the same for every method and reference on a task.
     evals = [s for s in steps if s.argv[:2] == ("sim", "eval")]
-    assert len(evals) == 2 * (4 + 2)
+    assert budget.action_noise_mrad == (2.0, 5.0, 10.0, 20.0)
+    assert len(evals) == 2 * (4 + 2 + 4)
     for s in evals:
         f = _train_flags(s.argv)
         assert f["--seed"] == [str(budget.eval_seed)] and f["--episodes"] == ["20"]
+        assert f["--replan-interval"] == [str(budget.replan_interval)]
+    # The error budget: the scripted expert with a known arm-joint target error (radians on the command line).
+    noisy = {(s.task, s.name): _train_flags(s.argv) for s in evals if "--action-noise" in s.argv}
+    for task in ("plug_insertion", "press_fit_assembly"):
+        for sigma, rad in ((2.0, "0.002"), (5.0, "0.005"), (10.0, "0.01"), (20.0, "0.02")):
+            f = noisy[(task, f"reference/scripted_noise_{sigma:g}mrad")]
+            assert f["--policy"] == ["scripted"] and f["--action-noise"] == [rad]
+    assert len(noisy) == 8
     assert budget.seeds() == list(range(budget.eval_seed, budget.eval_seed + 20))
     # The held-out episodes are far from the evaluation seeds (demonstrations use data_seed + attempt).
     assert budget.eval_seed - budget.data_seed > 100 * budget.episodes

@@ -5,11 +5,13 @@
         an RLDS dataset with its per-task norm stats through `psr_jax.data.rlds.write_dataset`
         (atomic: an interrupted run leaves nothing at DIR).
     psr sim eval --task T --policy scripted|blind|PATH --episodes N [--seed S] [--video DIR] [--out FILE]
-                 [--max-steps N]
+                 [--max-steps N] [--action-noise SIGMA]
         Success rate with a 95% Wilson interval; `--out` writes
         {"task", "policy", "success_rate", "wilson95": [lo, hi], "trials": [...]}. PATH is a trained PSR-VLA
         policy directory (`psr_train.policy.save_policy`, e.g. `psr demo`'s OUT/policy); it must have been
-        trained for --task.
+        trained for --task. `--action-noise SIGMA` adds an N(0, SIGMA^2) offset (radians) to every arm-joint
+        target, redrawn every --replan-interval steps (`psr_eval.sim.action_noise`): with `scripted`, the
+        task's error budget.
     psr sim snapshot --task T --out DIR [--seed S] [--step N] [--image-size P]
         One PNG per camera after N expert steps (the docs' pictures).
 """
@@ -103,6 +105,10 @@ def _eval(args: argparse.Namespace) -> int:
     with SimEnv(args.task, config) as env:
         if policy is None:
             policy = load_policy(args.policy, env)
+        if args.action_noise is not None:
+            from psr_eval.sim.action_noise import ActionNoise
+
+            policy = ActionNoise(policy, args.action_noise, period=args.replan_interval)
         bar = tqdm(total=args.episodes, desc=f"eval {args.task} [{args.policy}]", unit="ep", file=sys.stderr)
         wins = [0]
 
@@ -114,7 +120,8 @@ def _eval(args: argparse.Namespace) -> int:
         try:
             result = evaluate(
                 env, policy, episodes=args.episodes, seed=args.seed, replan_interval=args.replan_interval,
-                policy_name=args.policy, video_dir=args.video, progress=progress,
+                policy_name=args.policy if args.action_noise is None else f"{args.policy}+noise{args.action_noise * 1e3:g}mrad",
+                video_dir=args.video, progress=progress,
             )
         finally:
             bar.close()
@@ -145,6 +152,16 @@ def _positive(value: str) -> int:
     return n
 
 
+def _nonnegative_float(value: str) -> float:
+    try:
+        x = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {value!r}") from None
+    if not (x >= 0 and x < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {value!r}")
+    return x
+
+
 def register(subparsers: Any) -> None:
     sim = subparsers.add_parser("sim", help="simulation suite: generate demonstrations, evaluate policies")
     sub = sim.add_subparsers(dest="sim_command", required=True)
@@ -170,6 +187,8 @@ def register(subparsers: Any) -> None:
     ev.add_argument("--video", default=None, help="directory for one video per episode")
     ev.add_argument("--out", default=None, help="JSON file for the result")
     ev.add_argument("--max-steps", type=_positive, default=None, help="episode step limit (default: the task's)")
+    ev.add_argument("--action-noise", type=_nonnegative_float, default=None, metavar="SIGMA",
+                    help="add N(0, SIGMA^2) radians to every arm-joint target, one draw per --replan-interval steps")
     ev.set_defaults(func=_eval)
 
     snap = sub.add_parser("snapshot", help="one PNG per camera of a task mid-episode (expert acting)")
