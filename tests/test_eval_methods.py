@@ -105,11 +105,20 @@ def test_eval_actions_is_repeatable_and_counts_every_valid_element_once(env, run
     a, b = (json.loads((tmp_path / f).read_text()) for f in ("a.json", "b.json"))
     assert a == b
     assert set(a) == {"policy", "method", "data", "split", "episodes", "windows", "stride", "seed", "num_steps",
-                      "mse", "l1", "count", "zero_action"}
+                      "mse", "l1", "count", "zero_action", "raw"}
     windows, count = _hand_count(env["ds"], "heldout", 3, SMALL_PI05.action_horizon)
     assert (a["method"], a["split"], a["stride"], a["seed"], a["episodes"]) == ("forcevla", "heldout", 3, 1, 1)
     assert a["windows"] == windows and a["count"] == count == a["zero_action"]["count"]
     assert np.isfinite(a["mse"]) and a["mse"] >= 0 and a["l1"] > 0 and a["zero_action"]["mse"] > 0
+    # Raw units: quantile normalization is affine per channel (raw = (x + 1) / 2 (q99 - q01 + 1e-6) + q01), so
+    # the normalized MSE over the J action channels is the mean of (raw rmse / half-range)^2 over channels.
+    from psr_train.policy import load_policy, read_policy_manifest
+
+    stats = load_policy(policy).normalizer.task_stats(read_policy_manifest(policy)["task"])["actions"]
+    half = (np.asarray(stats.q99, np.float64) - np.asarray(stats.q01, np.float64) + 1e-6) / 2
+    rmse = np.asarray(a["raw"]["rmse"])
+    assert rmse.shape == half.shape and a["raw"]["count"] * len(rmse) == a["count"]
+    assert np.mean((rmse / half) ** 2) == pytest.approx(a["mse"], rel=1e-4)
 
 
 def test_eval_stage1_writes_the_three_targets_and_plots(env, runs, tmp_path):

@@ -43,6 +43,17 @@ def test_action_errors_hand_computed():
         offline.action_error_sums(actions, actions, action_mask, pad[:, :2])
 
 
+def test_raw_channel_errors_hand_computed():
+    """Per channel over the valid steps only (every channel counts: the raw layout has no action mask)."""
+    actions, _, pad = _action_example()
+    target = np.nan_to_num(actions)
+    se, count = offline.raw_channel_se(np.zeros_like(target), target, pad)
+    # Valid steps: (0, 0), (0, 1), (1, 0) -> channel 0: 1 + 9 + 1 = 11, channel 1: 4 + 16 + 0 = 20.
+    assert se.tolist() == [11.0, 20.0] and count == 3.0
+    with pytest.raises(ValueError, match="target: expected shape \\[2, 3, 2\\], got \\[2, 3, 1\\]"):
+        offline.raw_channel_se(target, target[..., :1], pad)
+
+
 def test_stage1_against_persistence_hand_computed():
     """B=1, p=2, one F/T and one effort channel, A=2; step 1 and displacement dim 1 are masked out."""
     history = {
@@ -144,6 +155,16 @@ def test_stage1_window_plots(tmp_path):
     np.testing.assert_allclose(plots.unnormalize(np.array([-1.0, 1.0]), two, "ft"), [-10.0, 4.0], atol=1e-4)
 
 
+class _ZeroModel:
+    """A model whose sampled chunk is all zeros (of the given shape)."""
+
+    def __init__(self, shape):
+        self.shape = shape
+
+    def sample_actions(self, params, rng, obs, sensors, *, num_steps):
+        return jax.numpy.zeros(self.shape)
+
+
 def test_evaluate_actions_is_reproducible():
     """Two runs with the same seed agree exactly; the zero action's error is the masked target energy."""
     vla = tiny_config_for(small_pi05())
@@ -161,6 +182,20 @@ def test_evaluate_actions_is_reproducible():
     assert a["zero_action"]["count"] == 2 * valid.sum()
     assert a["zero_action"]["mse"] == pytest.approx(float(np.sum(np.where(valid, actions, 0.0) ** 2) / valid.sum()), rel=1e-6)
     assert a["model"]["mse"] != run(1)["model"]["mse"]  # the seed is the flow noise
+    assert "raw" not in a
+    # In raw units (an affine to_raw, here 3 channels scaled by 2, 4, 0.5): per channel rmse = scale x the
+    # normalized rmse over the valid steps, which the zero action's error pins down exactly.
+    scale = np.array([2.0, 4.0, 0.5])
+    raw = offline.evaluate_actions(model, params, [batch, batch], seed=0, num_steps=2,
+                                   inputs=lambda b: (b["obs"], b["sensors"]),
+                                   to_raw=lambda x: np.asarray(x)[..., :3] * scale + 1.0)
+    assert raw["model"] == a["model"] and raw["raw"]["count"] == 2 * pad.sum()
+    zero_raw = offline.evaluate_actions(_ZeroModel(np.shape(actions)), params, [batch, batch], seed=0, num_steps=2,
+                                        inputs=lambda b: (b["obs"], b["sensors"]),
+                                        to_raw=lambda x: np.asarray(x)[..., :3] * scale + 1.0)
+    steps = pad[:, :, None]
+    want = scale * np.sqrt(np.sum(np.where(steps, np.asarray(actions)[..., :3], 0.0) ** 2, axis=(0, 1)) / pad.sum())
+    np.testing.assert_allclose(zero_raw["raw"]["rmse"], want, rtol=1e-6)
 
 
 def test_report_tables():
