@@ -103,7 +103,8 @@ def _cpu() -> Budget:
     """Two tasks within 2 hours on 2 CPU cores, one `psr reproduce` process per task (16 Stage-2 runs and 160
     learned closed-loop episodes share them): the demo's data and Stage-1 recipe (24 episodes at 64 px; 300
     steps at 3e-4, residual heads with the history filter) and its Stage-2 rate (1e-2 peak, cosine to 1e-3)
-    for 160 steps per run, as the demo trains. Written out, not read from `psr demo`'s defaults, so that a
+    for 120 steps per run at batch 4 (the demo: 160 at batch 8; at batch 8 two processes ran 7 s a step, 16
+    runs x 160 steps would take 2.5 hours). Written out, not read from `psr demo`'s defaults, so that a
     finished reproduction stays valid when the demo is retuned.
 
     History: at 1e-3 for 40 steps (the first cpu reproduction) every learned run's held-out action MSE was
@@ -111,11 +112,11 @@ def _cpu() -> Budget:
     160 by the force limit); the error budget (`action_noise_mrad`) measures why."""
     decoder = ("psr.decoder.residual=true", "psr.decoder.history_filter=true")
     return Budget(name="cpu", preset="sim_tiny", episodes=24, heldout_fraction=0.25, image_size=64, steps_stage1=300,
-                  steps_stage2=160,
+                  steps_stage2=120,
                   set_stage1=("optimizer.peak_lr=3e-4", "optimizer.decay_lr=3e-5", "optimizer.warmup_steps=20",
                               *decoder, *_NO_TRAIN_EVAL),
                   set_stage2=("optimizer.peak_lr=1e-2", "optimizer.decay_lr=1e-3", "optimizer.warmup_steps=10",
-                              *decoder, *_NO_TRAIN_EVAL),
+                              "data.batch_size=4", *decoder, *_NO_TRAIN_EVAL),
                   trials=20, replan_interval=10, eval_stride=20, action_noise_mrad=(2.0, 5.0, 10.0, 20.0))
 
 
