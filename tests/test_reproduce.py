@@ -186,3 +186,57 @@ def test_smoke_reproduction_writes_every_table_and_resumes(tmp_path):
     assert "Table I" in report and "Table II" in report and "Stage 1" in report
     for png in ("success_rates.png", "ablations.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def _fake_outputs(out: pathlib.Path, budget, task: str, wins: dict[str, int]) -> None:
+    """The files every finished step of `task` leaves (what collect reads), with chosen numbers."""
+    def write(path: pathlib.Path, obj) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(obj))
+
+    def trials(n_win: int, failure: str = "peak force 25.0 N > limit 20 N"):
+        return {"success_rate": n_win / budget.trials, "wilson95": [0.0, 1.0],
+                "trials": [{"seed": s, "success": i < n_win, "failure": None if i < n_win else failure}
+                           for i, s in enumerate(budget.seeds())]}
+
+    root = out / task
+    write(root / "stage1_eval" / "stage1.json", {"targets": {t: {"mse": 1.0, "persistence_mse": 2.0,
+                                                                 "relative_reduction": 0.5} for t in
+                                                             ("ft", "effort", "displacement")}})
+    for i, r in enumerate(rp.RUNS):
+        run = root / r.name
+        write(run / "result.json", {"num_params": {"total": 10 + i}, "steps": budget.steps_stage2})
+        # Arm channels 0-5 and 7-12 at 0.03 rad, grippers at 0.5 (they must not count): arm RMSE 30 mrad.
+        rmse = [0.5 if c in (6, 13) else 0.03 for c in range(14)]
+        write(run / "actions.json", {"mse": 0.2 + i / 100, "l1": 0.3, "count": 100, "episodes": 2, "windows": 5,
+                                     "stride": 20, "seed": 0, "zero_action": {"mse": 0.45, "l1": 0.6, "count": 100},
+                                     "raw": {"rmse": rmse, "count": 50}})
+        if r.closed_loop:
+            write(run / "closed_loop.json", trials(wins.get(r.name, 0)))
+    for ref, n in (("scripted", budget.trials), ("blind", budget.trials // 2)):
+        write(root / "reference" / f"{ref}.json", trials(n, "timeout"))
+    for sigma, n in zip(budget.action_noise_mrad, (20, 18, 3, 0)):
+        write(root / "reference" / f"{rp.noise_reference(sigma)}.json", trials(n))
+
+
+def test_collect_and_report_carry_the_error_budget_and_arm_rmse(tmp_path):
+    budget = rp.get_budget("cpu")
+    tasks = ["plug_insertion", "press_fit_assembly"]
+    for task in tasks:
+        _fake_outputs(tmp_path, budget, task, {"psr_vla": 2})
+    steps = rp.plan(budget, tasks, tmp_path, None)
+    results = rp.collect(budget, tasks, tmp_path, steps)
+    eb = results["error_budget"]
+    assert eb["sigma_mrad"] == [2.0, 5.0, 10.0, 20.0]
+    assert [eb["table"][k]["overall"]["successes"] for k in ("2 mrad", "5 mrad", "10 mrad", "20 mrad")] == [40, 36, 6, 0]
+    assert eb["table"]["5 mrad"]["plug_insertion"]["trials"] == 20
+    for task in tasks:
+        for run in results["runs"][task].values():
+            assert run["arm_rmse_rad"] == pytest.approx(0.03)  # the grippers' 0.5 is left out
+    assert results["table_i"]["psr_vla"]["overall"]["successes"] == 4
+    assert results["runs"]["plug_insertion"]["psr_vla"]["closed_loop"]["failures"] == {"force limit": 18}
+    results["this_invocation"] = {"ran": 0, "skipped": len(steps), "wall_s": 0.0}
+    rp.write_report(results, tmp_path)
+    report = (tmp_path / "report.md").read_text()
+    assert "## Error budget" in report and "| 5 mrad | 18/20 (90.0%" in report
+    assert "plug_insertion psr_vla 30 mrad" in report and "arm RMSE (mrad)" in report
