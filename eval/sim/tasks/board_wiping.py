@@ -80,15 +80,16 @@ class BoardWiping(Task):
 
     def scene(self) -> TaskScene:
         # The pad's working face is the cap of a 4 cm sphere (invisible; analytic sphere-box contact),
-        # the visible pad a flattened ellipsoid around that cap. The felt is soft (solref 50 ms, and
-        # solmix makes the pad's contact parameters win over the board's): with a stiff contact, the
-        # sliding pad hops at ~100 Hz (friction couples through the joint-space stiffness).
+        # the visible pad a flattened ellipsoid around that cap. The felt is soft (solref 50 ms; priority 1
+        # makes the pad's contact parameters win over the board's, with the board's friction 0.4 written on
+        # the pad): with a stiff contact, the sliding pad hops at ~100 Hz (friction couples through the
+        # joint-space stiffness). Priority, not solmix: MuJoCo 4 removed the solmix attribute.
         eraser = ToolSpec(
             geoms=(
                 '<geom class="visual" type="box" pos="0.108 0 0" size="0.006 0.032 0.032" rgba="0.15 0.2 0.45 1"/>'
                 '<geom class="visual" type="ellipsoid" pos="0.12 0 0" size="0.01 0.03 0.03" rgba="0.9 0.9 0.8 1"/>'
                 '<geom name="{side}_pad" class="tool" type="sphere" pos="0.09 0 0" size="0.04" mass="0.03" group="3" '
-                'rgba="0.9 0.9 0.8 0" friction="0.3 0.005 0.0001" solref="0.05 1" solmix="1000"/>'
+                'rgba="0.9 0.9 0.8 0" friction="0.4 0.005 0.0001" solref="0.05 1" priority="1"/>'
             ),
             tcp=0.130,
         )
