@@ -107,7 +107,7 @@ def evaluate_actions(
 
     {"model": {"mse", "l1", "count"}, "zero_action": {...}, "batches": n, "seed": seed, "num_steps": ...}.
     With `to_raw` (normalized [B, k, A] -> the robot's units [B, k, J]) also "raw": {"rmse": [J] per channel,
-    "count": steps per channel} over the same steps (`raw_channel_rmse`). One jitted program serves every
+    "count": steps per channel} over the same steps (`raw_channel_se`). One jitted program serves every
     batch of the same shape.
     """
     import jax

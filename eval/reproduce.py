@@ -340,6 +340,7 @@ def collect(budget: Budget, tasks: Sequence[str], out: pathlib.Path, steps: Sequ
     references: dict[str, dict[str, Any]] = {}
     counts: dict[str, dict[str, tuple[int, int]]] = {m: {} for m in METHOD_ROWS}
     ref_counts: dict[str, dict[str, tuple[int, int]]] = {r: {} for r in REFERENCES}
+    noise_counts: dict[str, dict[str, tuple[int, int]]] = {f"{x:g} mrad": {} for x in budget.action_noise_mrad}
     for task in tasks:
         root = out / task
         stage1[task] = _read(root / "stage1_eval" / "stage1.json")["targets"]
@@ -373,10 +374,8 @@ def collect(budget: Budget, tasks: Sequence[str], out: pathlib.Path, steps: Sequ
             ref_counts[ref][task] = (wins, len(closed["trials"]))
             references[task][ref] = {"successes": wins, "trials": len(closed["trials"]),
                                      "failures": _failure_counts(closed["trials"])}
-    noise_counts: dict[str, dict[str, tuple[int, int]]] = {f"{x:g} mrad": {} for x in budget.action_noise_mrad}
-    for task in tasks:
         for sigma in budget.action_noise_mrad:
-            closed = _read(out / task / "reference" / f"{noise_reference(sigma)}.json")
+            closed = _read(root / "reference" / f"{noise_reference(sigma)}.json")
             noise_counts[f"{sigma:g} mrad"][task] = (sum(bool(t["success"]) for t in closed["trials"]), len(closed["trials"]))
     table_i = success_table(counts)
     table_ii = {a: {t: {"mse": runs[t][a]["actions"]["mse"], "l1": runs[t][a]["actions"]["l1"]} for t in tasks}

@@ -215,7 +215,7 @@ def _fake_outputs(out: pathlib.Path, budget, task: str, wins: dict[str, int]) ->
             write(run / "closed_loop.json", trials(wins.get(r.name, 0)))
     for ref, n in (("scripted", budget.trials), ("blind", budget.trials // 2)):
         write(root / "reference" / f"{ref}.json", trials(n, "timeout"))
-    for sigma, n in zip(budget.action_noise_mrad, (20, 18, 3, 0)):
+    for sigma, n in zip(budget.action_noise_mrad, (20, 18, 3, 0), strict=True):
         write(root / "reference" / f"{rp.noise_reference(sigma)}.json", trials(n))
 
 

@@ -8,7 +8,7 @@ The offsets of an episode are a function of its seed alone, so two runs of the s
 
 Run on the scripted expert (`psr sim eval --policy scripted --action-noise SIGMA`), the success rate as a
 function of sigma is the task's error budget: next to a learned policy's held-out arm-joint RMSE in
-radians (`psr eval actions`, `raw.arm_rmse`), it says whether that policy can succeed at all.
+radians (`psr eval actions` `raw.rmse`; `arm_rmse_rad` in `psr reproduce`'s results), it says whether that policy can succeed at all.
 
 Control steps are counted by the calls `rollout` makes: one `infer` or one `observe` per step.
 """
@@ -24,6 +24,11 @@ ARM_CHANNELS: tuple[int, ...] = tuple(i * (ARM_DOF + 1) + j for i in range(len(S
 """The arm-joint channels of the J = 14 action layout (each side: six arm joints, then its gripper)."""
 
 
+def noisy_name(base: str, sigma: float) -> str:
+    """The name an evaluation gives `base` under `sigma` radians of action noise, e.g. scripted+noise5mrad."""
+    return f"{base}+noise{sigma * 1e3:g}mrad"
+
+
 class ActionNoise:
     """`policy` with a per-period constant N(0, sigma^2) offset on its arm-joint targets (see module doc)."""
 
@@ -33,8 +38,7 @@ class ActionNoise:
         if period < 1:
             raise ValueError(f"action noise period must be >= 1 control steps, got {period}")
         self.policy, self.sigma, self.period = policy, float(sigma), int(period)
-        base = getattr(policy, "name", type(policy).__name__)
-        self.name = f"{base}+noise{self.sigma * 1e3:g}mrad"
+        self.name = noisy_name(getattr(policy, "name", type(policy).__name__), self.sigma)
         self._seed: int | None = None
         self._step = 0  # control steps run so far in this episode
 

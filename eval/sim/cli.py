@@ -105,10 +105,12 @@ def _eval(args: argparse.Namespace) -> int:
     with SimEnv(args.task, config) as env:
         if policy is None:
             policy = load_policy(args.policy, env)
+        name = args.policy
         if args.action_noise is not None:
-            from psr_eval.sim.action_noise import ActionNoise
+            from psr_eval.sim.action_noise import ActionNoise, noisy_name
 
             policy = ActionNoise(policy, args.action_noise, period=args.replan_interval)
+            name = noisy_name(args.policy, args.action_noise)
         bar = tqdm(total=args.episodes, desc=f"eval {args.task} [{args.policy}]", unit="ep", file=sys.stderr)
         wins = [0]
 
@@ -120,8 +122,7 @@ def _eval(args: argparse.Namespace) -> int:
         try:
             result = evaluate(
                 env, policy, episodes=args.episodes, seed=args.seed, replan_interval=args.replan_interval,
-                policy_name=args.policy if args.action_noise is None else f"{args.policy}+noise{args.action_noise * 1e3:g}mrad",
-                video_dir=args.video, progress=progress,
+                policy_name=name, video_dir=args.video, progress=progress,
             )
         finally:
             bar.close()
