@@ -48,7 +48,11 @@ EMBEDDED_PI05 = _REPO / "tests" / "fixtures" / "openpi_pi05_tiny_a"
 # Fields that may differ between the run that wrote a checkpoint and the one resuming it.
 RESUMABLE_FIELDS: frozenset[str] = frozenset({"steps", "save_every", "keep", "log_every", "eval_every"})
 # Fields added after runs were written: an old config.json without one had this value.
-ADDED_FIELDS: Mapping[str, Any] = types.MappingProxyType({"method": "psr_vla"})
+ADDED_FIELDS: Mapping[str, Any] = types.MappingProxyType({
+    "method": "psr_vla",
+    # written before delta actions: absolute joint targets, every input channel
+    "data.delta_action_mask": [], "data.action_space": "joint", "data.input_channel_masks": "dataset",
+})
 
 
 class ConfigError(_BaseConfigError):
@@ -117,14 +121,46 @@ class DataConfig:
     # checkpoints such as the embedded one, whose vocabulary is not PaliGemma's); written to RUN_DIR.
     tokenizer: str | None = None
     tokenizer_vocab: int = 1024  # upper bound of the trained tokenizer's pieces (<= pi05.vocab_size)
+    # Action channels learned relative to the joint state at the window's step (openpi's delta actions,
+    # psr_jax.data.delta_actions). None: the dataset's (its manifest's delta_action_mask); () absolute. A run
+    # records the resolved mask (`resolve_data`), and its policy too, so it is never executed in another space.
+    delta_action_mask: tuple[bool, ...] | None = None
+    # "joint" | "tcp_delta": what the actions are; None: the dataset's. Recorded like the mask.
+    action_space: str | None = None
+    # "dataset": mask the inputs the dataset's per-task channel config masks (an idle arm's channels);
+    # "none": every channel.
+    input_channel_masks: Literal["dataset", "none"] = "dataset"
 
     def __post_init__(self) -> None:
+        if self.delta_action_mask is not None:
+            object.__setattr__(self, "delta_action_mask", tuple(bool(b) for b in self.delta_action_mask))
+        if self.action_space is not None and self.action_space not in ("joint", "tcp_delta"):
+            raise ConfigError(f"data.action_space must be 'joint' or 'tcp_delta' (or none: the dataset's), got "
+                              f"{self.action_space!r}")
+        if self.input_channel_masks not in ("dataset", "none"):
+            raise ConfigError(f"data.input_channel_masks must be 'dataset' or 'none', got {self.input_channel_masks!r}")
         for name in ("batch_size", "num_workers", "tokenizer_vocab"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"data.{name} must be >= 1, got {getattr(self, name)}")
         if self.eval_batches < 0 or self.prefetch < 0:
             raise ConfigError(f"data.eval_batches and data.prefetch must be >= 0, got {self.eval_batches}, "
                               f"{self.prefetch}")
+
+
+def resolve_data(config: TrainConfig, dataset: Any) -> TrainConfig:
+    """`config` with `data.delta_action_mask` / `data.action_space` taken from the dataset where None: what
+    the run's config.json records (a mask as long as the dataset's actions; no True entry: ())."""
+    from psr_jax.data.delta_actions import resolve_mask
+
+    d = config.data
+    given = dataset.delta_action_mask if d.delta_action_mask is None else d.delta_action_mask
+    try:
+        mask = resolve_mask(given, dataset.spec.action_dim, dataset.spec.joint_dim, where="data.delta_action_mask")
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    data = dataclasses.replace(d, delta_action_mask=tuple(mask.tolist()) if mask.any() else (),
+                               action_space=dataset.action_space if d.action_space is None else d.action_space)
+    return dataclasses.replace(config, data=data)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -15,7 +15,12 @@ turns each into exactly the model input a training window holds, by the data pip
 
 then runs the model's `sample_actions` (jitted once; PSR-VLA's Z computed once per call, Sec. III-D; a
 baseline's head once per call likewise) and maps the
-normalized chunk float32[1, k, A] back to raw joint targets float32[k, J] (`unnormalize_actions`).
+normalized chunk float32[1, k, A] back to raw joint targets float32[k, J] (`unnormalize_actions`). A policy
+trained on delta actions (`delta_action_mask`, openpi's convention, `psr_jax.data.delta_actions`) predicts
+its masked channels relative to the joint state of the observation it was asked with; `finish` adds that
+raw state back, so every caller (`psr serve`, `psr sim eval`, `psr eval actions`) gets absolute targets.
+The inputs its task's channel config masks (`input_masks`, an idle arm's channels) are masked as in
+training.
 
 History between replans: with a replan interval r > 1 the evaluator asks for a chunk only every r steps;
 it tells the policy every other observation through `observe(observation)`, so the ring buffer holds
@@ -32,7 +37,11 @@ A trained policy on disk (`save_policy` writes it, `load_policy` reads it back a
                                               "task": T,
                                               "window_config": {WindowConfig fields}, "num_steps": flow steps,
                                               "tokenizer": {"max_len": L, "vocab_size": V},
-                                              "rng": {"impl": ..., "key_data": [...]} | null}
+                                              "rng": {"impl": ..., "key_data": [...]} | null,
+                                              "delta_action_mask": [bool] * J_action,
+                                              "action_space": "joint" | "tcp_delta",
+                                              "input_channel_masks": {ft, joint_state,
+                                                  joint_effort: [bool]} | null}
     DIR/params/                              openpi_bridge.checkpoint.save_params of the served parameters
                                               (no psr_decoder); the pi0.5 keys keep openpi's layout, so
                                               openpi's restore_params reads that part
@@ -44,6 +53,9 @@ leaves no half policy at DIR. `method` names the model (pi05, forcevla, forcevla
 `psr_jax.methods.method_from_dict` rebuilds it); a policy.json without it (written before the baselines)
 is PSR-VLA's, whose "config" is `psr_vla.config_to_dict`. `rng` is the key of the flow-matching noise (call n draws from
 fold_in(rng, n)): with it an evaluation of the loaded policy repeats the saving run's draws exactly.
+`delta_action_mask` (absent: all False, absolute targets; kept out of "window_config", whose field it
+fills on load), `action_space` (absent: "joint") and `input_channel_masks` (absent: none) were added with
+delta actions; a policy written before them loads as the absolute, every-channel policy it was.
 
 Shape letters: B batch, h history, k action horizon, A model action dim, J robot joints.
 """
@@ -71,10 +83,25 @@ from openpi_bridge.errors import ConfigError, ExpectedError
 from openpi_bridge.norm_stats import NormStats, load_norm_stats, save_norm_stats
 from openpi_bridge.observation import Observation
 from openpi_bridge.tokenizer import PaligemmaTokenizer
+from psr_jax.data.delta_actions import (
+    DEFAULT_ACTION_SPACE,
+    check_action_space,
+    is_delta,
+    resolve_mask,
+    to_absolute,
+)
 from psr_jax.data.loader import stack_windows
 from psr_jax.data.normalization import NORM_KEYS, TaskNormalizer
 from psr_jax.data.schema import CHANNEL_MASK_KEYS, TARGET_KEYS
-from psr_jax.data.windowing import EpisodeStreams, WindowConfig, image_window, sensor_window, tokenize
+from psr_jax.data.windowing import (
+    INPUT_MASK_FIELDS,
+    EpisodeStreams,
+    WindowConfig,
+    image_window,
+    input_mask,
+    sensor_window,
+    tokenize,
+)
 from psr_jax.methods import DEFAULT_METHOD, SensorSpec, method_from_dict, method_to_dict
 from psr_jax.methods.base import validate_method_inputs
 from psr_jax.psr_vla import PSRVLA, SensorHistory, validate_inputs
@@ -178,6 +205,10 @@ class PSRPolicy:
       rng: the flow-matching noise of call n is drawn from `fold_in(rng, n)` (default `key(0)`); pass a key
         of the same implementation as the other callers of a shared `sample_fn`, or it compiles again.
       name: the policy's name in reports (default: the method's name).
+      action_space: what its actions are ("joint" | "tcp_delta"), as the dataset it was trained on said.
+      input_masks: the task's channel config, {ft | joint_state | joint_effort: bool[C]} (None: every channel).
+
+    The delta mask is `window_config.delta_action_mask` (`.delta_action_mask`: bool[J_action]).
     """
 
     def __init__(
@@ -193,6 +224,8 @@ class PSRPolicy:
         num_steps: int = 10,
         rng: jax.Array | None = None,
         name: str | None = None,
+        action_space: str = DEFAULT_ACTION_SPACE,
+        input_masks: Mapping[str, Any] | None = None,
     ):
         spec = sensor_spec(model)
         expected = {"action_dim": model.config.pi05.action_dim}
@@ -205,6 +238,18 @@ class PSRPolicy:
             raise ConfigError(f"window_config.image_size {window_config.image_size} != the model's image resolution "
                              f"{model.config.pi05.image_resolution}")
         normalizer.task_stats(task)  # fails now, naming the task, if the stats lack it
+        self.action_space = check_action_space(action_space, where="policy action_space")
+        self.input_masks = None if input_masks is None else {f: np.asarray(m, bool) for f, m in input_masks.items()}
+        unknown = sorted(set(self.input_masks or {}) - set(INPUT_MASK_FIELDS))
+        if unknown:
+            raise ConfigError(f"input_masks: unknown streams {unknown}; expected some of {list(INPUT_MASK_FIELDS)}")
+        a_raw = normalizer.task_stats(task)["actions"].num_channels
+        try:
+            self.delta_action_mask = resolve_mask(window_config.delta_action_mask, a_raw)
+        except ValueError as e:
+            raise ConfigError(f"window_config.{e}") from None
+        # the (un)normalization stats of the actions: fails now if a delta policy lacks its delta stats
+        self.action_stats = normalizer.action_stats(task, self.delta_action_mask, window_config.action_horizon)
         self.model, self.params = model, served_params(params)
         self.normalizer, self.task, self.tokenizer, self.window_config = normalizer, task, tokenizer, window_config
         self.name = method_name(model) if name is None else name
@@ -257,6 +302,7 @@ class PSRPolicy:
                 raise ValueError(f"observation[{field!r}] has {frame[field].shape[0]} channels, the model takes {dim}")
             frame[field] = np.pad(frame[field], (0, dim - frame[field].shape[0]))
         frame["num_joints"] = np.asarray(observation["joint_state"]).shape[0]
+        frame["raw_joint_state"] = np.asarray(observation["joint_state"], np.float32)  # delta actions' origin
         return frame
 
     def observe(self, observation: Mapping[str, Any]) -> None:
@@ -277,10 +323,11 @@ class PSRPolicy:
             joint_state=np.stack([f["joint_state"] for f in frames]),
             joint_effort=np.stack([f["joint_effort"] for f in frames]),
             actions=np.zeros((n, a), np.float32),  # unknown at serving time; the window's action keys are unused
-            joint_mask=np.arange(a) < j,
+            joint_mask=input_mask(self.input_masks, "joint_state", j, a),
             action_mask=np.arange(a) < self.normalizer.task_stats(self.task)["actions"].num_channels,
-            ft_mask=np.arange(frames[-1]["ft"].shape[0]) < frames[-1]["num_channels"]["ft"],
-            effort_mask=np.arange(frames[-1]["joint_effort"].shape[0]) < frames[-1]["num_channels"]["joint_effort"],
+            ft_mask=input_mask(self.input_masks, "ft", frames[-1]["num_channels"]["ft"], frames[-1]["ft"].shape[0]),
+            effort_mask=input_mask(self.input_masks, "joint_effort", frames[-1]["num_channels"]["joint_effort"],
+                                   frames[-1]["joint_effort"].shape[0]),
         )
         # The buffer holds at most h frames, so at its newest frame the window's history is exactly the
         # buffer, and frames before the episode start (a buffer shorter than h) are masked.
@@ -320,9 +367,27 @@ class PSRPolicy:
         obs, sensors = model_inputs(jax.tree.map(lambda *xs: np.concatenate(xs), *batches))
         return np.asarray(jax.device_get(self._batch_sample(self.params, list(keys), obs, sensors)))
 
+    def current_joint_state(self) -> Float[np.ndarray, " J"]:
+        """The raw joint state of the newest observation (the state a chunk asked for now starts from)."""
+        if not self._history.frames:
+            raise RuntimeError("PSRPolicy: no observation in the history yet (call infer or observe first)")
+        return self._history.frames[-1]["raw_joint_state"]
+
+    def to_raw(self, normalized: Float[np.ndarray, "... k A"],
+               state: Float[np.ndarray, "... J"] | None = None) -> Float[np.ndarray, "... k J_action"]:
+        """Normalized chunks -> absolute raw targets: unnormalized with the policy's action stats, then, on
+        the delta channels, the raw joint state the chunk starts from added (`state`: default the newest
+        observation's)."""
+        raw = np.asarray(self.normalizer.unnormalize_actions(self.task, normalized, delta_mask=self.delta_action_mask,
+                                                             horizon=self.window_config.action_horizon))
+        if not is_delta(self.delta_action_mask):
+            return raw
+        s = self.current_joint_state() if state is None else np.asarray(state)
+        return to_absolute(raw, s, self.delta_action_mask).astype(np.float32)
+
     def finish(self, normalized: Float[np.ndarray, "k A"]) -> dict[str, Float[np.ndarray, "k J"]]:
-        """One normalized chunk back to raw joint targets: `infer`'s reply."""
-        return {"actions": self.normalizer.unnormalize_actions(self.task, normalized)}
+        """One normalized chunk back to raw absolute joint targets: `infer`'s reply."""
+        return {"actions": self.to_raw(normalized)}
 
     def infer(self, observation: Mapping[str, Any]) -> dict[str, Float[np.ndarray, "k J"]]:
         batch, rng = self.prepare(observation)
@@ -339,7 +404,9 @@ PARAMS_DIR = "params"
 NORM_STATS_DIR = "norm_stats"
 TOKENIZER_FILE = "tokenizer.model"
 _MANIFEST_KEYS = ("format", "format_version", "config", "task", "window_config", "num_steps", "tokenizer", "rng")
-_OPTIONAL_MANIFEST_KEYS = ("method",)  # absent in policies written before the baselines: psr_vla
+_OPTIONAL_MANIFEST_KEYS = ("method",  # absent in policies written before the baselines: psr_vla
+                           # absent in policies written before delta actions: absolute, "joint", every input
+                           "delta_action_mask", "action_space", "input_channel_masks")
 
 
 class PolicyFormatError(ExpectedError, ValueError):
@@ -389,7 +456,9 @@ def _key_from_json(d: Mapping[str, Any] | None) -> jax.Array | None:
 
 
 def _window_config_to_json(cfg: WindowConfig) -> dict[str, Any]:
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()}
+    """The window config without `delta_action_mask` (policy.json keeps that at the top level)."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()
+            if k != "delta_action_mask"}
 
 
 def _window_config_from_json(d: Mapping[str, Any], where: str) -> WindowConfig:
@@ -416,6 +485,8 @@ def save_policy(
     num_steps: int,
     rng: jax.Array | None = None,
     overwrite: bool = False,
+    action_space: str = DEFAULT_ACTION_SPACE,
+    input_masks: Mapping[str, Any] | None = None,
 ) -> pathlib.Path:
     """Write a trained policy to `directory` (layout in the module docstring); returns its absolute path.
 
@@ -437,14 +508,18 @@ def save_policy(
         raise ValueError(f"save_policy: tokenizer {tokenizer.model_path} has {tokenizer.vocab_size} pieces, the model "
                          f"embeds {model.config.pi05.vocab_size}")
     # The serving checks (window vs model sizes, stats for the task), without compiling anything.
-    PSRPolicy(model, served, normalizer=TaskNormalizer({task: stats}), task=task, tokenizer=tokenizer.tokenize,
-              window_config=window_config)
+    checked = PSRPolicy(model, served, normalizer=TaskNormalizer({task: stats}), task=task,
+                        tokenizer=tokenizer.tokenize, window_config=window_config, action_space=action_space,
+                        input_masks=input_masks)
     described = method_to_dict(model)
     manifest = {
         "format": POLICY_FORMAT, "format_version": POLICY_FORMAT_VERSION, "method": described["method"],
         "config": described["config"],
         "task": task, "window_config": _window_config_to_json(window_config), "num_steps": num_steps,
         "tokenizer": {"max_len": tokenizer.max_len, "vocab_size": tokenizer.vocab_size}, "rng": _key_to_json(rng),
+        "delta_action_mask": checked.delta_action_mask.tolist(), "action_space": checked.action_space,
+        "input_channel_masks": None if checked.input_masks is None
+        else {f: m.tolist() for f, m in checked.input_masks.items()},
     }
     root.parent.mkdir(parents=True, exist_ok=True)
     tmp = root.with_name(f".{root.name}.tmp-{uuid.uuid4().hex[:12]}")
@@ -522,6 +597,7 @@ def load_policy(
         raise PolicyFormatError(f"{where}: {e}") from e
     config = model.config
     window_config = _window_config_from_json(manifest["window_config"], where)
+    window_config = window_config.replace(delta_action_mask=tuple(manifest.get("delta_action_mask") or ()))
     for path in (root / PARAMS_DIR, root / NORM_STATS_DIR / manifest["task"], root / TOKENIZER_FILE):
         if not path.exists():
             raise FileNotFoundError(f"policy directory {root} is incomplete: {path} is missing")
@@ -533,4 +609,5 @@ def load_policy(
         tokenizer=tokenizer.tokenize, window_config=window_config, sample_fn=sample_fn,
         num_steps=int(manifest["num_steps"]) if num_steps is None else num_steps,
         rng=_key_from_json(manifest["rng"]) if rng is None else rng, name=name,
+        action_space=manifest.get("action_space", DEFAULT_ACTION_SPACE), input_masks=manifest.get("input_channel_masks"),
     )

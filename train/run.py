@@ -36,10 +36,9 @@ import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
+from openpi_bridge.errors import ExpectedError
 from psr_train import config as cfg_lib
 from psr_train.config import STAGES, TrainConfig
-
-from openpi_bridge.errors import ExpectedError
 
 STAGE_TITLE = {"stage1": "Stage-1", "stage2": "Stage-2"}
 PSR_PARAMS = "psr_params"  # Stage 1's trained encoder + decoder (openpi_bridge.checkpoint layout)
@@ -157,9 +156,8 @@ def _distributed(args: argparse.Namespace) -> None:
 
 
 def _train_tokenizer(ds, normalizer, out_path: pathlib.Path, vocab: int) -> pathlib.Path:
-    from psr_train.prompts import prompt_sentences, train_tokenizer
-
     from psr_jax.data.rlds import TRAIN
+    from psr_train.prompts import prompt_sentences, train_tokenizer
 
     return train_tokenizer(prompt_sentences(ds.episodes(TRAIN), normalizer), out_path.with_suffix(""), vocab)
 
@@ -171,9 +169,6 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
     import jax.numpy as jnp
     import numpy as np
     from jax.experimental import multihost_utils
-    from psr_train import evaluation, logs
-    from psr_train import step as step_lib
-    from psr_train.checkpoints import CheckpointError, RunCheckpoints, existing_steps
 
     from openpi_bridge.checkpoint import (
         CheckpointFormatError,
@@ -190,6 +185,9 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
     from psr_jax.data.rlds import HELDOUT, TRAIN
     from psr_jax.data.windowing import WindowConfig
     from psr_jax.methods import count_params, get_method
+    from psr_train import evaluation, logs
+    from psr_train import step as step_lib
+    from psr_train.checkpoints import CheckpointError, RunCheckpoints, existing_steps
 
     t_start = time.perf_counter()
     main = jax.process_index() == 0
@@ -200,6 +198,7 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
     # ---------------------------------------------------------------- checks (nothing written yet)
     mode = _run_state(out, fresh)
     ds = _check_dataset(paths.data, config)
+    config = cfg_lib.resolve_data(config, ds)  # the dataset's delta mask / action space, as config.json records
     if paths.init is not None and config.method != "psr_vla":
         raise TrainError(f"--init {paths.init}: method {config.method!r} has no PSR encoder to initialise from a "
                          f"Stage-1 run; omit --init (or pass --init none)")
@@ -322,16 +321,20 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
     state_sharding = state_sharding.replace(rng=sh.replicated(mesh))
 
     # ---------------------------------------------------------------- data
-    window_config = WindowConfig.from_psr(config.psr, image_size=config.pi05.image_resolution)
     d = config.data
+    window_config = WindowConfig.from_psr(config.psr, image_size=config.pi05.image_resolution,
+                                          delta_action_mask=d.delta_action_mask)
+    input_masks = {t: ds.input_channel_masks(t) for t in ds.tasks} if d.input_channel_masks == "dataset" else None
     try:
         loader = WindowLoader(ds, window_config, LoaderConfig(batch_size=d.batch_size, seed=d.seed, split=TRAIN,
                                                               prefetch=d.prefetch, num_workers=d.num_workers),
-                              normalizer=normalizer, tokenizer=tokenizer.tokenize, mesh=mesh)
+                              normalizer=normalizer, tokenizer=tokenizer.tokenize, mesh=mesh, input_masks=input_masks)
+        normalizer = loader.normalizer  # with the stats the loader computed (delta actions: the policy needs them)
         held_loader = WindowLoader(ds, window_config, LoaderConfig(batch_size=d.batch_size, seed=d.seed + 1,
                                                                    split=HELDOUT, prefetch=0,
                                                                    num_workers=d.num_workers),
-                                   normalizer=normalizer, tokenizer=tokenizer.tokenize, mesh=mesh)
+                                   normalizer=normalizer, tokenizer=tokenizer.tokenize, mesh=mesh,
+                                   input_masks=input_masks)
     except (ValueError, KeyError) as e:
         raise TrainError(f"--data {paths.data}: {_one_line(e)}") from None
     n_eval = min(d.eval_batches, held_loader.batches_per_epoch)
@@ -489,8 +492,9 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
                                     else np.asarray(x), v) for k, v in full.items()}
             task = ds.tasks[0]
             save_policy(out / POLICY, model=model, params=full, task=task,
-                        norm_stats_dir_or_stats=ds.norm_stats(task), tokenizer_model_path=out / TOKENIZER,
+                        norm_stats_dir_or_stats=normalizer.task_stats(task), tokenizer_model_path=out / TOKENIZER,
                         window_config=window_config, num_steps=config.eval_flow_steps,
+                        action_space=d.action_space, input_masks=(input_masks or {}).get(task),
                         rng=jax.random.fold_in(k_eval, 10**6), overwrite=True)
             result["policy"] = str(out / POLICY)
         if main:

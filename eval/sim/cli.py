@@ -31,7 +31,7 @@ from openpi_bridge.errors import ConfigError
 
 
 def _generate(args: argparse.Namespace) -> int:
-    from psr_eval.sim.generate import expert_episodes
+    from psr_eval.sim.generate import dataset_fields, expert_episodes
     from tqdm import tqdm
 
     from psr_jax.data.rlds import write_dataset
@@ -56,7 +56,7 @@ def _generate(args: argparse.Namespace) -> int:
     try:
         out = write_dataset(
             args.out, episodes, name=f"psr_sim_{args.task}", heldout_fraction=args.heldout_fraction,
-            overwrite=args.overwrite,
+            overwrite=args.overwrite, **dataset_fields(args.task, getattr(args, "action_space", "joint")),
         )
     finally:
         bar.close()

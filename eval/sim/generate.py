@@ -13,6 +13,15 @@ One episode (T control steps; the layout `psr_jax.data.episode` validates):
 Step t pairs the observation seen before acting with the action taken; the observation after the last
 action is not stored (RLDS convention).
 
+What the dataset manifest records beside the episodes (`dataset_fields`, passed to `write_dataset`):
+    delta_action_mask     bool[J]: joint-space data is learned as openpi's delta actions, arm joints
+                          relative to the state the chunk starts from, grippers absolute; all False for
+                          tool-tip data (`action_space` "tcp_delta", whose actions are deltas already)
+    action_space          "joint" | "tcp_delta"
+    input_channel_masks   {task: {ft, joint_state, joint_effort: bool[C]}}: the task's channel config,
+                          the channels of an arm the task does not use (`Task.active_sides`) masked as
+                          inputs, since they only fingerprint an episode; the data keeps them
+
 Seeds: the i-th attempt uses seed + i. By default only successful demonstrations are kept (a failed
 attempt is skipped and the next seed tried), so the kept seeds may have gaps.
 """
@@ -26,7 +35,29 @@ import numpy as np
 from psr_eval.sim.env import SimConfig, SimEnv
 from psr_eval.sim.evaluate import Recording, Trial, rollout
 from psr_eval.sim.experts import make_scripted_policy
-from psr_eval.sim.robot import CAMERAS
+from psr_eval.sim.robot import ARM_DOF, CAMERAS, SIDES
+from psr_eval.sim.tasks import get_task
+
+FT_PER_SIDE = 6  # force + torque of one wrist sensor, in SIDES order (env.py)
+
+
+def arm_joint_mask() -> np.ndarray:
+    """bool[J]: True on the arm joints, False on the grippers (joint order of `robot.joint_names`)."""
+    return np.array(([True] * ARM_DOF + [False]) * len(SIDES))
+
+
+def input_channel_masks(task: str) -> dict[str, list[bool]]:
+    """The task's channel config: {ft, joint_state, joint_effort: bool[C]}, False on the idle arms."""
+    active = get_task(task).active_sides
+    per_side = {"ft": FT_PER_SIDE, "joint_state": ARM_DOF + 1, "joint_effort": ARM_DOF + 1}
+    return {field: [side in active for side in SIDES for _ in range(n)] for field, n in per_side.items()}
+
+
+def dataset_fields(task: str, action_space: str = "joint") -> dict[str, Any]:
+    """The manifest fields of a generated dataset (module docstring), as `write_dataset` keywords."""
+    mask = arm_joint_mask() if action_space == "joint" else np.zeros(len(arm_joint_mask()), bool)
+    return {"delta_action_mask": mask.tolist(), "action_space": action_space,
+            "input_channel_masks": {task: input_channel_masks(task)}}
 
 
 def episode_dict(env: SimEnv, trial: Trial, rec: Recording) -> dict[str, Any]:

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from psr_jax.data.delta_actions import is_delta
 from psr_jax.data.episode import Episode
 from psr_jax.data.normalization import TaskNormalizer
 from psr_jax.data.rlds import TRAIN, RLDSDataset
@@ -89,7 +90,10 @@ class WindowLoader:
         data_axes: str | tuple[str, ...] = ("batch", "fsdp"),
         process_index: int | None = None,
         process_count: int | None = None,
+        input_masks: Mapping[str, Mapping[str, Any] | None] | None = None,
     ):
+        """`input_masks`: {task: {ft | joint_state | joint_effort: bool[C]}}, the inputs each task's windows
+        mask (its channel config, e.g. `dataset.input_channel_masks(task)`); None: every real channel."""
         import jax
 
         self.dataset, self.window_config, self.config = dataset, window_config, config
@@ -99,6 +103,12 @@ class WindowLoader:
             # The dataset stores displacement stats for its own horizons; other p: from the TRAIN split
             # (whichever split this loader reads), as the stored ones were.
             self.normalizer = self.normalizer.with_displacement_stats(dataset.episodes(TRAIN), p)
+        k = window_config.action_horizon
+        if is_delta(window_config.delta_action_mask) and not all(
+                self.normalizer.has_delta_stats(t, k) for t in dataset.tasks if t in self.normalizer.stats):
+            # delta-action stats for this k: from the TRAIN split too (delta_actions.py)
+            self.normalizer = self.normalizer.with_delta_stats(dataset.episodes(TRAIN), k)
+        self.input_masks = dict(input_masks or {})
         self._tokenizer = tokenizer
         # cameras the model takes but the dataset lacks (an import without a wrist camera): masked in every window
         self._absent_cameras = frozenset(window_config.cameras) - frozenset(dataset.spec.cameras)
@@ -117,7 +127,7 @@ class WindowLoader:
         index = []
         for i in range(len(dataset.entries(config.split))):
             ep: Episode = dataset.episode(config.split, i)
-            self._streams.append(prepare_episode(ep, self.normalizer, window_config))
+            self._streams.append(prepare_episode(ep, self.normalizer, window_config, self.input_masks.get(ep.task)))
             index.extend((i, int(t)) for t in window_starts(ep.num_steps, window_config))
         self.index = np.asarray(index, dtype=np.int64).reshape(-1, 2)  # (episode, t) per window
         self.batches_per_epoch = len(self.index) // config.batch_size

@@ -19,17 +19,24 @@ the prediction horizon p, hence p in the key: `write_dataset` stores them for it
 training split (`with_displacement_stats`); a normalizer without the key for the window's p refuses to
 cut windows (an error naming the key), so a target is never normalized with another horizon's numbers.
 The persistence baseline's "zero displacement" is normalize(0) in that same space (`displacement_zero`).
+
+Delta actions (`delta_actions.py`) follow the same pattern: the stats of a[t+i] - s[t] over the training
+split's chunks of horizon k under the extra key `actions_delta_k{k}`; `action_stats(task, mask, k)` is the
+per-channel choice between them and the absolute `actions` stats that a window's targets and a policy's
+outputs are (un)normalized with.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Iterable, Mapping
+from typing import Any
 
 import numpy as np
 from jaxtyping import Float
 
 from openpi_bridge.norm_stats import NormStats, compute_norm_stats, quantile_normalize, quantile_unnormalize
+from psr_jax.data.delta_actions import compute_delta_stats, delta_key, effective_action_stats, is_delta
 from psr_jax.data.episode import Episode, EpisodeError
 
 
@@ -131,9 +138,46 @@ class TaskNormalizer:
             new[task][displacement_key(p)] = compute_displacement_stats(ss, p, task=task)
         return TaskNormalizer(new)
 
-    def unnormalize_actions(self, task: str, actions: Float[np.ndarray, "... a"]) -> Float[np.ndarray, "... a_raw"]:
-        """A model's normalized action chunk (padded to the model's dimension A) back to raw robot actions."""
-        stats = self.task_stats(task)["actions"]
+    def has_delta_stats(self, task: str, k: int) -> bool:
+        return delta_key(k) in self.task_stats(task)
+
+    def action_stats(self, task: str, delta_mask: Any = None, horizon: int | None = None, *,
+                     episode: str = "?") -> NormStats:
+        """The stats actions are (un)normalized with: the absolute `actions` stats, or, with a delta mask
+        (any True), per channel the delta stats `actions_delta_k{horizon}` where the mask is True."""
+        stats = self.task_stats(task, episode=episode)
+        if not is_delta(delta_mask):
+            return stats["actions"]
+        if horizon is None:
+            raise ValueError("action_stats: a delta mask needs the action horizon k (its stats depend on k)")
+        key = delta_key(horizon)
+        if key not in stats:
+            have = sorted(k for k in stats if k.startswith("actions_delta_k"))
+            raise EpisodeError(episode, f"norm_stats/{task}/{key}",
+                               f"no delta-action stats for action horizon k={horizon} (have {have or 'none'}); compute "
+                               f"them from the training split: TaskNormalizer.with_delta_stats(episodes, {horizon}), "
+                               f"or psr data stats DIR --recompute")
+        return effective_action_stats(stats["actions"], stats[key], delta_mask)
+
+    def with_delta_stats(self, episodes: Iterable[Episode], k: int) -> TaskNormalizer:
+        """A copy with `actions_delta_k{k}` computed from `episodes` (pass the TRAINING split) for each task
+        met among them; stats already present for k are kept."""
+        pairs: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+        for ep in episodes:
+            if not self.has_delta_stats(ep.task, k):
+                pairs.setdefault(ep.task, []).append((np.asarray(ep.action), np.asarray(ep.joint_state)))
+        if not pairs:
+            return self
+        new = {t: dict(s) for t, s in self.stats.items()}
+        for task, ps in pairs.items():
+            new[task][delta_key(k)] = compute_delta_stats(ps, k, task=task)
+        return TaskNormalizer(new)
+
+    def unnormalize_actions(self, task: str, actions: Float[np.ndarray, "... a"], *, delta_mask: Any = None,
+                            horizon: int | None = None) -> Float[np.ndarray, "... a_raw"]:
+        """A model's normalized action chunk (padded to the model's dimension A) back to raw robot actions
+        (in the model's action space: deltas on the channels of `delta_mask`, see `delta_actions.to_absolute`)."""
+        stats = self.action_stats(task, delta_mask, horizon)
         a_raw = stats.num_channels
         if actions.shape[-1] < a_raw:
             raise ValueError(f"actions: expected at least {a_raw} channels (task {task!r}), got shape {list(actions.shape)}")

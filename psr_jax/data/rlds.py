@@ -8,6 +8,12 @@ Layout of a dataset written by `write_dataset(out_dir, ...)` (a tfds "builder di
     out_dir/psr_dataset.json                             the manifest: the split of every episode, the spec
     out_dir/norm_stats/<task>/norm_stats.json            openpi layout; training split of that task only,
                                                          plus `displacement_p{p}` per `displacement_horizons`
+                                                         and `actions_delta_k{k}` per `delta_action_horizons`
+
+The manifest also says how the actions are learned and which inputs count (`RLDSDataset` exposes them):
+`delta_action_mask` bool[A_raw] (absent: all False, absolute targets; `delta_actions.py`), `action_space`
+"joint" | "tcp_delta" (absent: "joint"), `input_channel_masks` {task: {ft, joint_state, joint_effort:
+bool[C]}} (absent: every channel; a task's channel config, see `windowing.prepare_episode`).
 
 Each record is one RLDS episode (`episode.py` lists the keys): `steps` is a `tfds.features.Dataset` of
 per-step dicts, images are uint8 `Tensor` features (zlib-compressed bytes; `tfds.features.Image` cannot
@@ -42,6 +48,14 @@ import numpy as np
 
 from openpi_bridge.errors import ExpectedError
 from openpi_bridge.norm_stats import NormStats, compute_norm_stats, load_norm_stats, save_norm_stats
+from psr_jax.data.delta_actions import (
+    DEFAULT_ACTION_SPACE,
+    check_action_space,
+    chunk_deltas,
+    compute_delta_stats,
+    delta_key,
+    resolve_mask,
+)
 from psr_jax.data.episode import Episode, EpisodeError, EpisodeSpec
 from psr_jax.data.normalization import (
     NORM_KEYS,
@@ -146,6 +160,7 @@ class _Stream:
         self.sketches = sketches  # streaming norm stats instead of train_values (bounded memory)
         self.train_states: dict[str, list[np.ndarray]] = {}  # task -> joint states (displacement stats)
         self.displacement_horizons: tuple[int, ...] = ()  # sketched displacement stats for these p
+        self.delta_action_horizons: tuple[int, ...] = ()  # sketched delta-action stats for these k
         self._per_task: dict[str, int] = {}
         self._n_split = {TRAIN: 0, HELDOUT: 0}
 
@@ -197,6 +212,8 @@ class _Stream:
                 for p in self.displacement_horizons:
                     if ep.num_steps > p:
                         self.sketches.add(ep.task, displacement_key(p), terminal_displacements(ep.joint_state, p))
+                for k in self.delta_action_horizons:
+                    self.sketches.add(ep.task, delta_key(k), chunk_deltas(ep.action, ep.joint_state, k))
                 yield self._n_split[TRAIN] - 1, _record(ep)
                 continue
             values = self.train_values.setdefault(ep.task, {k: [] for k in NORM_KEYS.values()})
@@ -297,6 +314,23 @@ def _spec_json(spec: EpisodeSpec) -> dict[str, Any]:
             "effort_channels": spec.effort_channels, "action_dim": spec.action_dim, "image_size": list(spec.image_size)}
 
 
+def _input_masks_json(masks: Mapping[str, Mapping[str, Collection[bool]]], spec: EpisodeSpec) -> dict[str, Any]:
+    width = {"ft": spec.ft_channels, "joint_state": spec.joint_dim, "joint_effort": spec.effort_channels}
+    out: dict[str, Any] = {}
+    for task, per_field in masks.items():
+        unknown = sorted(set(per_field) - set(width))
+        if unknown:
+            raise ValueError(f"input_channel_masks[{task!r}]: unknown streams {unknown}; expected some of {sorted(width)}")
+        out[task] = {}
+        for field, m in per_field.items():
+            m = [bool(b) for b in m]
+            if len(m) != width[field]:
+                raise ValueError(f"input_channel_masks[{task!r}][{field!r}]: {len(m)} entries, the episodes have "
+                                 f"{width[field]} channels")
+            out[task][field] = m
+    return out
+
+
 def write_dataset(
     out_dir: str | os.PathLike,
     episodes: Iterable[Episode | Mapping[str, Any]],
@@ -311,6 +345,10 @@ def write_dataset(
     quantile_sketch_k: int | None = None,
     manifest_extra: Callable[[], Mapping[str, Any]] | None = None,
     displacement_horizons: Collection[int] = (30,),
+    delta_action_mask: Collection[bool] | None = None,
+    action_space: str = DEFAULT_ACTION_SPACE,
+    input_channel_masks: Mapping[str, Mapping[str, Collection[bool]]] | None = None,
+    delta_action_horizons: Collection[int] = (10, 30),
 ) -> pathlib.Path:
     """Writes `episodes` (Episodes or their RLDS dicts, any iterable, consumed once) as an RLDS dataset.
 
@@ -329,12 +367,20 @@ def write_dataset(
       displacement_horizons: prediction horizons p whose terminal-displacement stats are stored (key
         `displacement_p{p}`; default the paper's p = 30; skipped where episodes are too short for 2
         windows); a loader with a p not stored computes its own from the training split.
+      delta_action_mask: bool[A_raw], the action channels learned relative to the joint state (openpi's
+        delta actions; `delta_actions.py`); None: all False (absolute). Recorded in the manifest.
+      action_space: "joint" (joint-position targets) or "tcp_delta" (tool-tip deltas); recorded.
+      input_channel_masks: {task: {"ft" | "joint_state" | "joint_effort": bool[C]}}, the channels each
+        task's windows mask as inputs (its channel config); recorded, nothing in the data changes.
+      delta_action_horizons: action horizons k whose delta-action stats are stored (`actions_delta_k{k}`,
+        every channel's, whatever the mask); a loader with another k computes its own.
     Returns:
       The dataset directory. Norm stats per task (training split) are in `out_dir/norm_stats/<task>/`.
     """
     import tensorflow_datasets as tfds
 
     out = pathlib.Path(out_dir).absolute()
+    check_action_space(action_space, where="write_dataset: action_space")
     if not re.fullmatch(r"[a-z][a-z0-9_]*", name):
         raise ValueError(f"dataset name must be snake_case ([a-z][a-z0-9_]*), got {name!r}")
     if out.exists() and not overwrite:
@@ -352,6 +398,7 @@ def write_dataset(
         sketches = None if quantile_sketch_k is None else TaskSketches(quantile_sketch_k)
         stream = _Stream(episodes, spec, heldout_fraction, heldout_seeds, spool, sketches)
         stream.displacement_horizons = tuple(displacement_horizons)
+        stream.delta_action_horizons = tuple(delta_action_horizons)
         builder = _builder_class(name)(stream=stream, image_encoding=image_encoding, data_dir=str(tmp / "tfds"), file_format=file_format)
         # tfds prints "Downloading and preparing ..." with the temporary path on stdout; progress is the
         # caller's to report (wrap the episode iterator in tqdm), so both are kept off the console.
@@ -369,6 +416,9 @@ def write_dataset(
                 for p in displacement_horizons:
                     if sum(max(len(x) - p, 0) for x in stream.train_states[task]) >= 2:  # else: absent, see above
                         stats[displacement_key(p)] = compute_displacement_stats(stream.train_states[task], p, task=task)
+                pairs = list(zip(stream.train_values[task]["actions"], stream.train_states[task], strict=True))
+                for k in delta_action_horizons:
+                    stats[delta_key(k)] = compute_delta_stats(pairs, k, task=task)
             rel = pathlib.Path(NORM_STATS_DIR) / task
             save_norm_stats(built / rel, stats)
             stats_paths[task] = str(rel / "norm_stats.json")
@@ -381,7 +431,12 @@ def write_dataset(
             "split_rule": {"heldout_fraction": heldout_fraction,
                            "heldout_seeds": None if heldout_seeds is None else sorted(int(s) for s in heldout_seeds)},
             "norm_stats": stats_paths, "episodes": stream.entries,
+            "delta_action_mask": resolve_mask(delta_action_mask, stream.spec.action_dim, stream.spec.joint_dim,
+                                              where="write_dataset: delta_action_mask").tolist(),
+            "action_space": action_space,
         }
+        if input_channel_masks is not None:
+            manifest["input_channel_masks"] = _input_masks_json(input_channel_masks, stream.spec)
         if manifest_extra is not None:
             manifest |= dict(manifest_extra())
         (built / MANIFEST).write_text(json.dumps(manifest, indent=2))
@@ -540,6 +595,27 @@ class RLDSDataset:
         for s in (split,) if split else self.splits:
             for i in range(len(self.entries(s))):
                 yield self.episode(s, i)
+
+    @property
+    def delta_action_mask(self) -> np.ndarray:
+        """bool[A_raw]: the action channels learned relative to the joint state (absent: all False)."""
+        try:
+            return resolve_mask(self.manifest.get("delta_action_mask"), self.spec.action_dim, self.spec.joint_dim)
+        except ValueError as e:
+            raise DatasetError(f"{self.path / MANIFEST}: {e}") from None
+
+    @property
+    def action_space(self) -> str:
+        """"joint" | "tcp_delta" (absent: "joint")."""
+        try:
+            return check_action_space(self.manifest.get("action_space", DEFAULT_ACTION_SPACE))
+        except ValueError as e:
+            raise DatasetError(f"{self.path / MANIFEST}: {e}") from None
+
+    def input_channel_masks(self, task: str) -> dict[str, np.ndarray] | None:
+        """The task's channel config {ft, joint_state, joint_effort: bool[C]} (None: every channel)."""
+        masks = self.manifest.get("input_channel_masks", {}).get(task)
+        return None if masks is None else {f: np.asarray(m, bool) for f, m in masks.items()}
 
     def norm_stats(self, task: str) -> dict[str, NormStats]:
         rel = self.manifest["norm_stats"].get(task)

@@ -20,6 +20,16 @@ Effort is padded with zeros to `effort_dim` and F/T to `ft_dim` when those are s
 dataset without efforts: all False, the whole stream masked), so the Stage-1 loss and the encoder ignore
 the padded ones.
 
+Delta actions (`WindowConfig.delta_action_mask`, `delta_actions.py`, openpi's convention): on the masked
+channels the chunk is a[t+i] - s_t, s_t the raw joint state at the window's step t (the state the chunk
+starts from), taken in raw units and then normalized with the task's delta stats for k; the other
+channels (grippers) stay absolute. An empty / all-False mask is the absolute targets, as before.
+
+Input channel masks (`prepare_episode(..., input_masks=...)`, a task's channel config in the dataset
+manifest): channels that only fingerprint an episode (an idle arm's joint state, effort and F/T) are
+masked like padded ones (False in `joint_mask` / `effort_mask` / `ft_mask`), so every consumer ignores
+them bit for bit; the data stays as recorded.
+
 Normalization happens once per episode (`normalization.TaskNormalizer`) before any window is cut, so the
 history, targets and actions of a window share the very same per-task q01/q99.
 
@@ -40,6 +50,8 @@ from typing import Any, Literal
 import numpy as np
 from jaxtyping import Bool, Float, UInt8
 
+from openpi_bridge.norm_stats import NormStats, quantile_normalize
+from psr_jax.data.delta_actions import is_delta, resolve_mask, to_delta
 from psr_jax.data.episode import Episode, EpisodeError
 from psr_jax.data.images import resize_with_pad, to_model_range
 from psr_jax.data.normalization import TaskNormalizer
@@ -65,8 +77,12 @@ class WindowConfig:
     # Shortest usable episode; None: max(k, p + 1), so that the window at t = 0 has a full action chunk
     # and a full future. Shorter episodes are an error (naming the episode), never skipped quietly.
     min_episode_steps: int | None = None
+    # Action channels predicted relative to the joint state at t (delta_actions.py); () or all False:
+    # absolute targets. Shorter than the action dim: padded with False.
+    delta_action_mask: tuple[bool, ...] = ()
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "delta_action_mask", tuple(bool(b) for b in self.delta_action_mask))
         for name in ("history", "action_horizon", "prediction_horizon", "action_dim"):
             if getattr(self, name) < 1:
                 raise ValueError(f"WindowConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -113,6 +129,33 @@ def get_window_config(name: str, **overrides: Any) -> WindowConfig:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
+class DeltaTargets:
+    """What a window needs to cut delta-action targets: the raw actions and joint state, the mask, the
+    per-channel stats the deltas are normalized with (`TaskNormalizer.action_stats`)."""
+
+    mask: Bool[np.ndarray, " a_raw"]
+    actions: Float[np.ndarray, "t a_raw"]
+    joint_state: Float[np.ndarray, "t j"]
+    stats: NormStats
+
+
+INPUT_MASK_FIELDS: tuple[str, str, str] = ("ft", "joint_state", "joint_effort")
+"""The streams an input channel mask (a task's channel config) may cover, by episode field name."""
+
+
+def input_mask(masks: Mapping[str, Any] | None, field: str, n: int, width: int) -> Bool[np.ndarray, " w"]:
+    """bool[width]: the first n channels real, and among them those the channel config keeps (all if none)."""
+    out = np.arange(width) < n
+    given = None if masks is None else masks.get(field)
+    if given is not None:
+        g = np.asarray(list(given), bool)
+        if g.shape[0] != n:
+            raise ValueError(f"input channel mask {field!r}: {g.shape[0]} entries for {n} channels")
+        out[:n] &= g
+    return out
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
 class EpisodeStreams:
     """An episode's normalized, dimension-padded sensor streams: everything a window needs but images."""
 
@@ -131,6 +174,7 @@ class EpisodeStreams:
     # only histories are needed (a served policy), then windows carry no displacement keys.
     displacement: Float[np.ndarray, "t a"] | None = None
     displacement_zero: Float[np.ndarray, " a"] | None = None
+    delta: DeltaTargets | None = None  # delta-action targets: cut per window from the raw streams
 
     @property
     def num_steps(self) -> int:
@@ -143,8 +187,12 @@ def _pad_dim(x: np.ndarray, dim: int, key: str, name: str, what: str) -> np.ndar
     return np.pad(x, [(0, 0), (0, dim - x.shape[-1])]).astype(np.float32)
 
 
-def prepare_episode(episode: Episode, normalizer: TaskNormalizer, config: WindowConfig) -> EpisodeStreams:
-    """Normalizes an episode with its task's stats and pads joints/actions to A (checks its length)."""
+def prepare_episode(episode: Episode, normalizer: TaskNormalizer, config: WindowConfig,
+                    input_masks: Mapping[str, Any] | None = None) -> EpisodeStreams:
+    """Normalizes an episode with its task's stats and pads joints/actions to A (checks its length).
+
+    `input_masks` ({field: bool[C]} for fields of `INPUT_MASK_FIELDS`, e.g. the task's channel config):
+    channels to mask as inputs (see the module docstring); None: every real channel."""
     n = episode.num_steps
     if n < config.required_steps:
         raise EpisodeError(episode.name, "steps",
@@ -166,6 +214,14 @@ def prepare_episode(episode: Episode, normalizer: TaskNormalizer, config: Window
     if config.pad == "zero":
         disp = np.where((np.arange(n) + p <= n - 1)[:, None], disp, 0.0).astype(np.float32)
     zero = normalizer.displacement_zero(episode.task, p)[None]
+    delta = None
+    if is_delta(config.delta_action_mask):
+        try:
+            mask = resolve_mask(config.delta_action_mask, a_raw, j)
+        except ValueError as e:
+            raise EpisodeError(episode.name, "steps/action", str(e)) from None
+        stats = normalizer.action_stats(episode.task, mask, config.action_horizon, episode=episode.name)
+        delta = DeltaTargets(mask, np.asarray(episode.action, np.float32), np.asarray(episode.joint_state, np.float32), stats)
     return EpisodeStreams(
         name=episode.name,
         task=episode.task,
@@ -174,13 +230,24 @@ def prepare_episode(episode: Episode, normalizer: TaskNormalizer, config: Window
         joint_state=_pad_dim(norm["joint_state"], a, "steps/observation/joint_state", episode.name, "action_dim"),
         joint_effort=effort,
         actions=_pad_dim(norm["action"], a, "steps/action", episode.name, "action_dim"),
-        joint_mask=np.arange(a) < j,
+        joint_mask=input_mask(input_masks, "joint_state", j, a),
         action_mask=np.arange(a) < a_raw,
-        ft_mask=np.arange(ft.shape[1]) < episode.ft.shape[1],
-        effort_mask=np.arange(effort.shape[1]) < episode.joint_effort.shape[1],
+        ft_mask=input_mask(input_masks, "ft", episode.ft.shape[1], ft.shape[1]),
+        effort_mask=input_mask(input_masks, "joint_effort", episode.joint_effort.shape[1], effort.shape[1]),
         displacement=_pad_dim(disp, a, "steps/observation/joint_state", episode.name, "action_dim"),
         displacement_zero=_pad_dim(zero, a, "steps/observation/joint_state", episode.name, "action_dim")[0],
+        delta=delta,
     )
+
+
+def delta_chunk(delta: DeltaTargets, t: int, idx: np.ndarray, valid: np.ndarray, width: int, pad: str) -> np.ndarray:
+    """The normalized delta-action chunk of the window at t (chunk steps idx), padded to `width` dims."""
+    raw = delta.actions[np.clip(idx, 0, delta.actions.shape[0] - 1)]
+    out = quantile_normalize(to_delta(raw, delta.joint_state[t], delta.mask), delta.stats, key="actions").astype(np.float32)
+    out = np.pad(out, [(0, 0), (0, width - out.shape[1])])
+    if pad == "zero":
+        out = np.where(valid[:, None], out, 0).astype(np.float32)
+    return out
 
 
 def _take(x: np.ndarray, idx: np.ndarray, valid: np.ndarray, pad: str) -> np.ndarray:
@@ -210,7 +277,8 @@ def sensor_window(streams: EpisodeStreams, t: int, config: WindowConfig) -> Wind
         "history_mask": hist_ok,
         "joint_mask": streams.joint_mask,
         "state": s_t,
-        "actions": _take(streams.actions, act, act_ok, config.pad),
+        "actions": (_take(streams.actions, act, act_ok, config.pad) if streams.delta is None
+                    else delta_chunk(streams.delta, t, act, act_ok, streams.actions.shape[1], config.pad)),
         "action_mask": streams.action_mask,
         "action_pad_mask": act_ok,
         "future_ft": _take(streams.ft, fut, fut_ok, config.pad),

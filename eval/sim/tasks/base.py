@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
-from typing import Any
+from typing import Any, ClassVar
 
 import mujoco
 import numpy as np
@@ -55,6 +55,9 @@ class Task(abc.ABC):
 
     name: str
     max_steps: int
+    # The arms the task works with; the others only hold their pose, so their channels (joint state,
+    # effort, F/T) only fingerprint an episode and are masked as inputs (`psr_eval.sim.generate`).
+    active_sides: ClassVar[tuple[str, ...]] = ("left", "right")
 
     @abc.abstractmethod
     def scene(self) -> TaskScene: ...

@@ -20,6 +20,7 @@ millisecond spikes of rigid-body impacts are simulation artefacts and are averag
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import mujoco
 import numpy as np
@@ -52,6 +53,7 @@ class PlugPerception:
 class PlugInsertion(Task):
     name: str = "plug_insertion"
     max_steps: int = 300  # 10 s at 30 Hz
+    active_sides: ClassVar[tuple[str, ...]] = ("right",)  # the left arm only holds its pose
     plug_radius: float = 0.0096
     plug_length: float = 0.04  # flange to tip
     clearance: float = 0.0004  # radial

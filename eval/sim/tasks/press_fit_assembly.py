@@ -26,6 +26,7 @@ before the seat or slams into it.
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import mujoco
 import numpy as np
@@ -63,6 +64,7 @@ class PressFitPerception:
 class PressFitAssembly(Task):
     name: str = "press_fit_assembly"
     max_steps: int = 330  # 11 s
+    active_sides: ClassVar[tuple[str, ...]] = ("right",)  # the left arm only holds its pose
     shaft_radius: float = 0.006
     shaft_length: float = 0.018
     shoulder_radius: float = 0.012
