@@ -36,9 +36,10 @@ import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
-from openpi_bridge.errors import ExpectedError
 from psr_train import config as cfg_lib
 from psr_train.config import STAGES, TrainConfig
+
+from openpi_bridge.errors import ExpectedError
 
 STAGE_TITLE = {"stage1": "Stage-1", "stage2": "Stage-2"}
 PSR_PARAMS = "psr_params"  # Stage 1's trained encoder + decoder (openpi_bridge.checkpoint layout)
@@ -156,8 +157,9 @@ def _distributed(args: argparse.Namespace) -> None:
 
 
 def _train_tokenizer(ds, normalizer, out_path: pathlib.Path, vocab: int) -> pathlib.Path:
-    from psr_jax.data.rlds import TRAIN
     from psr_train.prompts import prompt_sentences, train_tokenizer
+
+    from psr_jax.data.rlds import TRAIN
 
     return train_tokenizer(prompt_sentences(ds.episodes(TRAIN), normalizer), out_path.with_suffix(""), vocab)
 
@@ -169,6 +171,9 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
     import jax.numpy as jnp
     import numpy as np
     from jax.experimental import multihost_utils
+    from psr_train import evaluation, logs
+    from psr_train import step as step_lib
+    from psr_train.checkpoints import CheckpointError, RunCheckpoints, existing_steps
 
     from openpi_bridge.checkpoint import (
         CheckpointFormatError,
@@ -185,9 +190,6 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
     from psr_jax.data.rlds import HELDOUT, TRAIN
     from psr_jax.data.windowing import WindowConfig
     from psr_jax.methods import count_params, get_method
-    from psr_train import evaluation, logs
-    from psr_train import step as step_lib
-    from psr_train.checkpoints import CheckpointError, RunCheckpoints, existing_steps
 
     t_start = time.perf_counter()
     main = jax.process_index() == 0

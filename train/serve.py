@@ -84,6 +84,8 @@ class PolicyServer:
             "policy": {"name": policy.name, "dir": policy_dir, "task": policy.task},
             "action_horizon": k, "action_dim": joints,
             "actions": {"dtype": "float32", "shape": [k, joints], "units": "raw joint targets"},
+            # the space the model predicts in; replies are always absolute targets (PSRPolicy.finish)
+            "delta_action_mask": policy.delta_action_mask.tolist(), "action_space": policy.action_space,
             **self.spec.metadata(),
             "max_batch": max_batch, "batch_sizes": list(self.batcher.sizes), "batching": batching,
             "max_message_bytes": max_message_bytes, "api_key_required": api_key is not None,
