@@ -26,12 +26,16 @@ normalized action space. The windows are cut with the policy's own normalizer, t
 (`psr_train.policy.load_policy`), so any method's policy is evaluated as it is served. FILE:
 
     {"policy", "method", "data", "split", "episodes", "windows", "stride", "seed", "num_steps",
-     "mse", "l1", "count", "zero_action": {"mse", "l1", "count"},
-     "raw": {"rmse": [J], "count"}}
+     "mse", "l1", "count", "zero_action": R, "hold_state": R, "raw": {"rmse": [J], "count"},
+     "delta_action_mask": [bool], "action_space"}          R = {"mse", "l1", "count", "raw": {"rmse", "count"}}
 
-`raw.rmse` is the error per action channel in the robot's own units (the policy's normalizer undoes the
-normalization of both chunks; every step inside the episode counts): what a closed loop feels, e.g.
-radians of a joint-position target next to a task's error budget (`psr sim eval --action-noise`).
+Two references on the same elements: `zero_action`, the all-zero normalized chunk, and `hold_state`, "hold
+the current state" (the absolute target s_t at every step, i.e. a delta of 0 for a delta-action policy),
+both in the policy's normalized space. `raw.rmse` is the error per action channel in the robot's own
+units, of absolute targets (the policy's normalizer undoes the normalization of both chunks and a
+delta-action policy adds the window's joint state back; every step inside the episode counts): what a
+closed loop feels, e.g. radians of a joint-position target next to a task's error budget (`psr sim eval
+--action-noise`).
 
 Batches have a fixed size (the last one is completed with copies whose masks are all False, so they count
 nothing): one compiled program per command.
@@ -92,12 +96,13 @@ def _check_tasks(ds: Any, split: str, tasks: Sequence[str], what: str, limit: in
         raise EvalError(f"--data: {split} episodes of tasks {foreign}, but {what} has norm stats for {sorted(tasks)} only")
 
 
-def _loader(ds: Any, window_config: Any, split: str, normalizer: Any, tokenizer: Callable) -> Any:
+def _loader(ds: Any, window_config: Any, split: str, normalizer: Any, tokenizer: Callable,
+            input_masks: Any = None) -> Any:
     from psr_jax.data.loader import LoaderConfig, WindowLoader
 
     try:
         return WindowLoader(ds, window_config, LoaderConfig(batch_size=1, split=split, shuffle=False, prefetch=0),
-                            normalizer=normalizer, tokenizer=tokenizer)
+                            normalizer=normalizer, tokenizer=tokenizer, input_masks=input_masks)
     except ExpectedError:
         raise
     except (ValueError, KeyError) as e:
@@ -228,7 +233,8 @@ def eval_stage1(run: str, data: str, out: str, *, split: str = "heldout", batche
 
     tokenizer = PaligemmaTokenizer(root / TOKENIZER, max_len=config.pi05.max_token_len)
     window_config = WindowConfig.from_psr(config.psr, image_size=config.pi05.image_resolution)
-    loader = _loader(ds, window_config, split, normalizer, tokenizer.tokenize)
+    masks = {t: ds.input_channel_masks(t) for t in ds.tasks} if config.data.input_channel_masks == "dataset" else None
+    loader = _loader(ds, window_config, split, normalizer, tokenizer.tokenize, masks)  # the run's channel config
     b = config.data.batch_size
     try:
         n = loader.num_windows if batches is None else min(loader.num_windows, batches * b)
@@ -275,6 +281,33 @@ def action_rows(loader: Any, stride: int, max_episodes: int | None) -> tuple[lis
     return rows, len(episodes)
 
 
+def raw_state(policy: Any, batch: dict[str, Any]) -> np.ndarray:
+    """The raw joint state s_t of each window of a batch, float64[B, J] (its normalized `state` undone)."""
+    from openpi_bridge.norm_stats import quantile_unnormalize
+
+    stats = policy.normalizer.task_stats(policy.task)["state"]
+    return quantile_unnormalize(np.asarray(batch["state"], np.float64)[:, :stats.num_channels], stats, key="state")
+
+
+def hold_state(policy: Any, batch: dict[str, Any]) -> np.ndarray:
+    """"Hold the current state" as a normalized chunk [B, k, A] in the policy's space: the absolute target
+    s_t at every step on the action channels that have a joint state (a delta of 0 on the delta channels),
+    the normalized zero on the others."""
+    from openpi_bridge.norm_stats import quantile_normalize
+    from psr_jax.data.delta_actions import to_delta
+
+    pred_shape = np.shape(batch["actions"])
+    s = raw_state(policy, batch)
+    stats = policy.action_stats
+    n = min(stats.num_channels, s.shape[1])
+    absolute = np.zeros((pred_shape[0], pred_shape[1], stats.num_channels))
+    absolute[..., :n] = s[:, None, :n]
+    normalized = quantile_normalize(to_delta(absolute, s, policy.delta_action_mask), stats, key="actions")
+    out = np.zeros(pred_shape)
+    out[..., :n] = normalized[..., :n]
+    return out
+
+
 def eval_actions(policy_dir: str, data: str, out: str, *, split: str = "heldout", seed: int = 0, stride: int = 1,
                  max_episodes: int | None = None, batch_size: int = 8, num_steps: int | None = None,
                  log: Callable[[str], None] = _say) -> dict[str, Any]:
@@ -298,7 +331,8 @@ def eval_actions(policy_dir: str, data: str, out: str, *, split: str = "heldout"
 
     policy = load_policy(p)
     steps = int(manifest["num_steps"]) if num_steps is None else num_steps
-    loader = _loader(ds, policy.window_config, split, policy.normalizer, policy.tokenizer)
+    loader = _loader(ds, policy.window_config, split, policy.normalizer, policy.tokenizer,
+                     {policy.task: policy.input_masks})
     try:
         rows, episodes = action_rows(loader, stride, max_episodes)
         log(f"psr eval actions: {method_name(policy.model)} policy, {len(rows)} windows of {episodes} {split} "
@@ -306,18 +340,20 @@ def eval_actions(policy_dir: str, data: str, out: str, *, split: str = "heldout"
             f"(compiling the sampler first) ...")
         res = offline.evaluate_actions(policy.model, policy.params,
                                        fixed_batches(loader, rows, batch_size, ("action_pad_mask",)),
-                                       seed=seed, num_steps=steps,
-                                       to_raw=lambda a: policy.normalizer.unnormalize_actions(manifest["task"], a))
+                                       seed=seed, num_steps=steps, to_raw=lambda a, b: policy.to_raw(a, raw_state(policy, b)),
+                                       references={"hold_state": lambda b: hold_state(policy, b)})
     finally:
         loader.close()
     report = {"policy": str(p.resolve()), "method": method_name(policy.model),
               "data": str(pathlib.Path(data).expanduser().resolve()), "split": split, "episodes": episodes,
               "windows": len(rows), "stride": stride, "seed": seed, "num_steps": steps, **res["model"],
-              "zero_action": res["zero_action"], "raw": res["raw"]}
+              "zero_action": res["zero_action"], "hold_state": res["hold_state"], "raw": res["raw"],
+              "delta_action_mask": policy.delta_action_mask.tolist(), "action_space": policy.action_space}
     out_file.parent.mkdir(parents=True, exist_ok=True)
     out_file.write_text(json.dumps(report, indent=1) + "\n")
     log(f"psr eval actions: MSE {report['mse']:.5f}  L1 {report['l1']:.5f} over {report['count']:.0f} elements "
-        f"(zero action MSE {report['zero_action']['mse']:.5f}); wrote {out_file}")
+        f"(zero action MSE {report['zero_action']['mse']:.5f}, hold state {report['hold_state']['mse']:.5f}); "
+        f"wrote {out_file}")
     return report
 
 

@@ -11,6 +11,9 @@ and divided once at the end, so a batch with fewer valid elements does not weigh
     MSE = sum_valid (a_hat - a)^2 / n_valid          L1 = sum_valid |a_hat - a| / n_valid
 
 The flow noise of batch i is drawn from fold_in(key(seed), i), so two runs of the same policy agree.
+References on the same elements: the all-zero normalized action (`zero_action`) and any the caller names
+(`references`, e.g. `psr eval actions`' `hold_state`: the absolute target = the current joint state, i.e.
+delta 0), each a chunk in the same normalized space.
 
 Stage 1. Per target (F/T, effort, displacement) the masked MSE in the normalized space with the training
 masks (`psr_jax.losses.prediction_sse`: displacement over the action mask only) next to the persistence
@@ -101,35 +104,48 @@ def evaluate_actions(
     num_steps: int = 10,
     inputs: Callable[[Mapping[str, Any]], tuple[Any, Any]] = _model_inputs,
     progress: Callable[[int], None] | None = None,
-    to_raw: Callable[[np.ndarray], np.ndarray] | None = None,
+    to_raw: Callable[[np.ndarray, Mapping[str, Any]], np.ndarray] | None = None,
+    references: Mapping[str, Callable[[Mapping[str, Any]], np.ndarray]] | None = None,
 ) -> dict[str, Any]:
-    """Held-out action MSE / L1 of `model.sample_actions` (any method) and of the all-zero action.
+    """Held-out action MSE / L1 of `model.sample_actions` (any method) and of reference chunks.
 
-    {"model": {"mse", "l1", "count"}, "zero_action": {...}, "batches": n, "seed": seed, "num_steps": ...}.
-    With `to_raw` (normalized [B, k, A] -> the robot's units [B, k, J]) also "raw": {"rmse": [J] per channel,
-    "count": steps per channel} over the same steps (`raw_channel_se`). One jitted program serves every
-    batch of the same shape.
+    {"model": {"mse", "l1", "count"}, "zero_action": {...}, <reference>: {...}, "batches": n, "seed": seed,
+    "num_steps": ...}; `references` maps a name to `batch -> normalized chunk [B, k, A]`. With `to_raw`
+    (`(normalized [B, k, A], batch) -> the robot's units [B, k, J]`, absolute targets: a delta-action
+    policy adds the batch's joint state back) also "raw": {"rmse": [J] per channel, "count": steps per
+    channel} over the same steps (`raw_channel_se`), and each reference gets its own "raw". One jitted
+    program serves every batch of the same shape.
     """
     import jax
 
     sample = jax.jit(lambda p, rng, obs, sensors: model.sample_actions(p, rng, obs, sensors, num_steps=num_steps))
     key = jax.random.key(seed)
-    ours, zero, n = ErrorSums(), ErrorSums(), 0
-    raw_se, raw_count = None, 0.0
+    refs = {"zero_action": lambda b, pred: np.zeros_like(pred)}
+    refs |= {name: (lambda b, pred, f=f: np.asarray(f(b), np.float64)) for name, f in (references or {}).items()}
+    sums = {name: ErrorSums() for name in ("model", *refs)}
+    raw_se: dict[str, Any] = {name: None for name in sums}
+    raw_count, n = 0.0, 0
     for i, batch in enumerate(batches):
         obs, sensors = inputs(batch)
         pred = np.asarray(jax.device_get(sample(params, jax.random.fold_in(key, i), obs, sensors)))
-        ours = ours + batch_action_error_sums(pred, batch)
-        zero = zero + batch_action_error_sums(np.zeros_like(pred), batch)
+        chunks = {"model": pred} | {name: ref(batch, pred) for name, ref in refs.items()}
+        target_raw = None if to_raw is None else to_raw(np.asarray(batch["actions"]), batch)
+        for name, chunk in chunks.items():
+            sums[name] = sums[name] + batch_action_error_sums(chunk, batch)
+            if to_raw is not None:
+                se, count = raw_channel_se(to_raw(chunk, batch), target_raw, batch["action_pad_mask"])
+                raw_se[name] = se if raw_se[name] is None else raw_se[name] + se
         if to_raw is not None:
-            se, count = raw_channel_se(to_raw(pred), to_raw(np.asarray(batch["actions"])), batch["action_pad_mask"])
-            raw_se, raw_count = se if raw_se is None else raw_se + se, raw_count + count
+            raw_count += count
         n += 1
         if progress is not None:
             progress(n)
-    out = {"model": ours.to_json(), "zero_action": zero.to_json(), "batches": n, "seed": seed, "num_steps": num_steps}
-    if raw_se is not None:
-        out["raw"] = {"rmse": np.sqrt(raw_se / max(raw_count, 1.0)).tolist(), "count": raw_count}
+    out = {name: e.to_json() for name, e in sums.items()} | {"batches": n, "seed": seed, "num_steps": num_steps}
+    if to_raw is not None and n:
+        raw = {name: {"rmse": np.sqrt(se / max(raw_count, 1.0)).tolist(), "count": raw_count} for name, se in raw_se.items()}
+        out["raw"] = raw["model"]
+        for name in refs:
+            out[name]["raw"] = raw[name]
     return out
 
 

@@ -188,11 +188,11 @@ def test_evaluate_actions_is_reproducible():
     scale = np.array([2.0, 4.0, 0.5])
     raw = offline.evaluate_actions(model, params, [batch, batch], seed=0, num_steps=2,
                                    inputs=lambda b: (b["obs"], b["sensors"]),
-                                   to_raw=lambda x: np.asarray(x)[..., :3] * scale + 1.0)
+                                   to_raw=lambda x, b: np.asarray(x)[..., :3] * scale + 1.0)
     assert raw["model"] == a["model"] and raw["raw"]["count"] == 2 * pad.sum()
     zero_raw = offline.evaluate_actions(_ZeroModel(np.shape(actions)), params, [batch, batch], seed=0, num_steps=2,
                                         inputs=lambda b: (b["obs"], b["sensors"]),
-                                        to_raw=lambda x: np.asarray(x)[..., :3] * scale + 1.0)
+                                        to_raw=lambda x, b: np.asarray(x)[..., :3] * scale + 1.0)
     steps = pad[:, :, None]
     want = scale * np.sqrt(np.sum(np.where(steps, np.asarray(actions)[..., :3], 0.0) ** 2, axis=(0, 1)) / pad.sum())
     np.testing.assert_allclose(zero_raw["raw"]["rmse"], want, rtol=1e-6)
