@@ -43,6 +43,8 @@ from openpi_bridge.norm_stats import NormStats, compute_norm_stats
 ACTION_SPACES: tuple[str, ...] = ("joint", "tcp_delta")
 """What a dataset's actions are: joint-position targets, or tool-tip deltas solved to joints by the env."""
 DEFAULT_ACTION_SPACE = "joint"
+STORED_HORIZONS: tuple[int, ...] = (10, 30)
+"""Action horizons whose delta stats a dataset stores by default (sim_tiny's fixture k = 10, the paper's 30)."""
 
 
 def delta_key(k: int) -> str:

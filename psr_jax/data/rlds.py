@@ -50,6 +50,7 @@ from openpi_bridge.errors import ExpectedError
 from openpi_bridge.norm_stats import NormStats, compute_norm_stats, load_norm_stats, save_norm_stats
 from psr_jax.data.delta_actions import (
     DEFAULT_ACTION_SPACE,
+    STORED_HORIZONS,
     check_action_space,
     chunk_deltas,
     compute_delta_stats,
@@ -348,7 +349,7 @@ def write_dataset(
     delta_action_mask: Collection[bool] | None = None,
     action_space: str = DEFAULT_ACTION_SPACE,
     input_channel_masks: Mapping[str, Mapping[str, Collection[bool]]] | None = None,
-    delta_action_horizons: Collection[int] = (10, 30),
+    delta_action_horizons: Collection[int] = STORED_HORIZONS,
 ) -> pathlib.Path:
     """Writes `episodes` (Episodes or their RLDS dicts, any iterable, consumed once) as an RLDS dataset.
 

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from psr_jax.data.delta_actions import STORED_HORIZONS, chunk_deltas, delta_key
 from psr_jax.data.normalization import NORM_KEYS, displacement_key, terminal_displacements
 from psr_jax.data.rlds import RLDSDataset
 
@@ -82,8 +83,10 @@ def recompute_norm_stats(path: str, *, k: int | None = None) -> dict[str, str]:
 
     ds = RLDSDataset(path)
     # The terminal-displacement stats are recomputed for the horizons the old stats had (keys
-    # displacement_p{p}); a dataset written elsewhere, with none, gets the paper's p = 30.
+    # displacement_p{p}); a dataset written elsewhere, with none, gets the paper's p = 30. The same for the
+    # delta-action stats (actions_delta_k{k}; none: STORED_HORIZONS, as write_dataset stores).
     horizons: dict[str, tuple[int, ...]] = {}
+    action_horizons: dict[str, tuple[int, ...]] = {}
     for task in ds.tasks:
         try:
             old = ds.norm_stats(task)
@@ -91,6 +94,8 @@ def recompute_norm_stats(path: str, *, k: int | None = None) -> dict[str, str]:
             old = {}
         found = sorted(int(m.group(1)) for key in old if (m := re.fullmatch(r"displacement_p(\d+)", key)))
         horizons[task] = tuple(found) or (30,)
+        found = sorted(int(m.group(1)) for key in old if (m := re.fullmatch(r"actions_delta_k(\d+)", key)))
+        action_horizons[task] = tuple(found) or STORED_HORIZONS
     sketches = TaskSketches(k or DEFAULT_K)
     for ep in ds.episodes(TRAIN):
         for field, key in NORM_KEYS.items():
@@ -98,6 +103,8 @@ def recompute_norm_stats(path: str, *, k: int | None = None) -> dict[str, str]:
         for p in horizons.get(ep.task, (30,)):
             if ep.num_steps > p:
                 sketches.add(ep.task, displacement_key(p), terminal_displacements(ep.joint_state, p))
+        for k_a in action_horizons.get(ep.task, STORED_HORIZONS):
+            sketches.add(ep.task, delta_key(k_a), chunk_deltas(ep.action, ep.joint_state, k_a))
     paths = {}
     for task, stats in sorted(sketches.norm_stats().items()):
         rel = pathlib.Path(NORM_STATS_DIR) / task / "norm_stats.json"
