@@ -233,7 +233,10 @@ def import_dataset(
     out_name = name or _dataset_name(out)
     write_dataset(out, episodes(), name=out_name, heldout_fraction=heldout_fraction, overwrite=overwrite,
                   quantile_sketch_k=sketch_k, manifest_extra=extra,
-                  spec=EpisodeSpec(cameras=tuple(c for c in CAMERAS if c in mapping.cameras), ft_channels=None))
+                  spec=EpisodeSpec(cameras=tuple(c for c in CAMERAS if c in mapping.cameras), ft_channels=None),
+                  delta_action_mask=mapping.delta_action_mask, action_space=mapping.action_space,
+                  input_channel_masks=None if mapping.input_channel_masks is None
+                  else {mapping.task: mapping.input_channel_masks})
     report.seconds = time.perf_counter() - start
     return report
 

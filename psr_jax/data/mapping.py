@@ -8,8 +8,17 @@
       "ft": [{"key": "observation/force", "reduce": "mean", "axis": 0}],
       "joint_state": ["observation/state"],
       "joint_effort": [],                             # absent or []: the stream is missing (masked)
-      "action": [{"key": "action", "channels": [0, 1, 2, 3]}]
+      "action": [{"key": "action", "channels": [0, 1, 2, 3]}],
+      "delta_action_mask": [true, true, true, false],  # optional: openpi's delta actions (absent: absolute)
+      "action_space": "joint",                         # optional: "joint" (default) or "tcp_delta"
+      "input_channel_masks": {"ft": [true, ...]}       # optional: inputs to mask (the task's channel config)
     }
+
+`delta_action_mask` (bool per action channel, shorter: the rest False) says which action channels are
+learned relative to the joint state the chunk starts from (channel c relative to joint_state channel c,
+so True needs c < the joint-state channel count; `psr_jax.data.delta_actions`); the dataset records it
+and training uses it unless `--set data.delta_action_mask=...` overrides it. `input_channel_masks` holds
+per stream (ft, joint_state, joint_effort) one bool per channel after mapping (False: masked as an input).
 
 A stream is a list of sources concatenated in order along the channel axis. A source is a key, or
 {"key", "reduce", "axis", "channels"}: `reduce` ("mean", "last" or "max_abs", the value of largest
@@ -39,7 +48,8 @@ STREAMS: tuple[str, ...] = ("ft", "joint_state", "joint_effort", "action")
 """Target vector streams, in `Episode`'s names ("action" is `steps/action`)."""
 REQUIRED_STREAMS: tuple[str, ...] = ("joint_state", "action")
 REDUCTIONS: tuple[str, ...] = ("mean", "last", "max_abs")
-_TOP_KEYS = {"task", "fps", "language", "cameras", "success", *STREAMS}
+_TOP_KEYS = {"task", "fps", "language", "cameras", "success", "delta_action_mask", "action_space",
+             "input_channel_masks", *STREAMS}
 
 
 class MappingError(ValueError):
@@ -97,6 +107,9 @@ class ImportMapping:
     lerobot_task: bool = False
     fps: float | None = None
     success: bool = True
+    delta_action_mask: tuple[bool, ...] = ()  # () / all False: absolute targets
+    action_space: str = "joint"
+    input_channel_masks: Mapping[str, tuple[bool, ...]] | None = None  # stream -> bool per channel
 
     def source_keys(self) -> list[str]:
         keys = list(self.cameras.values()) + [s.key for v in self.streams.values() for s in v]
@@ -142,9 +155,23 @@ class ImportMapping:
         success = d.get("success", True)
         if not isinstance(success, bool):
             raise bad("success", f"expected true or false, got {success!r}")
+        delta = d.get("delta_action_mask", [])
+        if not isinstance(delta, list) or not all(isinstance(b, bool) for b in delta):
+            raise bad("delta_action_mask", f"expected a list of true/false, one per action channel, got {delta!r}")
+        space = d.get("action_space", "joint")
+        if space not in ("joint", "tcp_delta"):
+            raise bad("action_space", f"expected 'joint' or 'tcp_delta', got {space!r}")
+        masks = d.get("input_channel_masks")
+        if masks is not None:
+            if not isinstance(masks, Mapping) or not set(masks) <= {"ft", "joint_state", "joint_effort"} or not all(
+                    isinstance(m, list) and all(isinstance(b, bool) for b in m) for m in masks.values()):
+                raise bad("input_channel_masks", "expected {stream: [true/false per channel]} for streams among "
+                          f"ft, joint_state, joint_effort, got {masks!r}")
+            masks = {k: tuple(v) for k, v in masks.items()}
         return cls(task=task, cameras=dict(cams), streams=streams, fps=None if fps is None else float(fps),
                    language_key=lang.get("key"), language_text=lang.get("text"),
-                   lerobot_task=bool(lang.get("lerobot_task", False)), success=success)
+                   lerobot_task=bool(lang.get("lerobot_task", False)), success=success,
+                   delta_action_mask=tuple(delta), action_space=space, input_channel_masks=masks)
 
 
 def _source(e: Any, where: str, bad: Any) -> Source:
