@@ -275,3 +275,100 @@ def test_demo_policy_reproduces_its_closed_loop_trials(tmp_path, capsys):
     assert [{k: t[k] for k in ("seed", "success", "steps", "failure", "infer_calls")} for t in again["trials"]] == \
         [{k: t[k] for k in ("seed", "success", "steps", "failure", "infer_calls")} for t in ours["trials"]]
     assert again["success_rate"] == ours["success_rate"]
+
+
+# ------------------------------------------------------------------------------------------ delta actions
+
+
+def _delta_policy_parts(trained):
+    """The sim's arm-joint delta mask, the window with it, and the episode's stats with the delta stats."""
+    from psr_eval.sim.generate import arm_joint_mask
+
+    from psr_jax.data.delta_actions import compute_delta_stats, delta_key
+
+    ep, k = trained["episode"], trained["window_config"].action_horizon
+    mask = tuple(arm_joint_mask().tolist())
+    stats = {**trained["stats"], delta_key(k): compute_delta_stats([(ep.action, ep.joint_state)], k)}
+    return mask, trained["window_config"].replace(delta_action_mask=mask), stats, delta_key(k)
+
+
+def test_delta_policy_round_trips_its_mask_and_infers_absolute_targets(trained, tmp_path):
+    from psr_eval.sim.generate import input_channel_masks
+
+    from openpi_bridge.norm_stats import quantile_unnormalize
+    from psr_jax.data.delta_actions import effective_action_stats
+
+    mask, window_config, stats, key = _delta_policy_parts(trained)
+    root = save_policy(tmp_path / "delta", model=trained["model"], params=trained["params"], task=TASK,
+                       norm_stats_dir_or_stats=stats, tokenizer_model_path=trained["tok_path"],
+                       window_config=window_config, num_steps=FLOW_STEPS, rng=jax.random.key(5, impl="rbg"),
+                       action_space="joint", input_masks=input_channel_masks(TASK))
+    manifest = json.loads((root / "policy.json").read_text())
+    assert manifest["delta_action_mask"] == list(mask) and manifest["action_space"] == "joint"
+    assert manifest["input_channel_masks"] == input_channel_masks(TASK)
+    assert "delta_action_mask" not in manifest["window_config"]  # one place for it
+    loaded = load_policy(root)
+    assert loaded.window_config == window_config and loaded.delta_action_mask.tolist() == list(mask)
+    assert loaded.action_space == "joint" and loaded.input_masks["ft"].tolist() == [False] * 6 + [True] * 6
+
+    obs = trained["episode"].observation_at(5)
+    twin = loaded.fork()
+    batch, rng = twin.prepare(obs)
+    normalized = twin.sample_batch([batch], [rng])[0]
+    raw = quantile_unnormalize(normalized[:, :14], effective_action_stats(stats["actions"], stats[key], mask))
+    want = (raw.astype(np.float64) + np.where(mask, obs["joint_state"], 0.0)).astype(np.float32)  # by hand
+    got = twin.finish(normalized)["actions"]
+    np.testing.assert_array_equal(got, want)
+    grippers = [6, 13]  # absolute: exactly the absolute stats' unnormalization
+    np.testing.assert_array_equal(got[:, grippers], quantile_unnormalize(normalized[:, :14], stats["actions"])[:, grippers])
+    np.testing.assert_array_equal(loaded.fork().infer(obs)["actions"], got)  # infer: the same call 0
+    # the channel config reaches the served window: the idle (left) arm's channels are masked
+    assert not batch["ft_mask"][0, :6].any() and batch["ft_mask"][0, 6:].all()
+    assert not batch["joint_mask"][0, :7].any() and batch["joint_mask"][0, 7:14].all()
+
+
+def test_a_policy_written_before_delta_actions_loads_as_absolute(trained, tmp_path):
+    from openpi_bridge.norm_stats import quantile_unnormalize
+
+    manifest = json.loads((trained["root"] / "policy.json").read_text())
+    assert manifest["delta_action_mask"] == [False] * 14 and manifest["action_space"] == "joint"
+    assert manifest["input_channel_masks"] is None
+    old = tmp_path / "old"
+    shutil.copytree(trained["root"], old)
+    new_keys = ("delta_action_mask", "action_space", "input_channel_masks")
+    (old / "policy.json").write_text(json.dumps({k: v for k, v in manifest.items() if k not in new_keys}))
+    loaded = load_policy(old)
+    assert not loaded.delta_action_mask.any() and loaded.action_space == "joint" and loaded.input_masks is None
+    assert loaded.window_config == trained["window_config"]
+    twin = loaded.fork()
+    batch, rng = twin.prepare(trained["episode"].observation_at(3))
+    normalized = twin.sample_batch([batch], [rng])[0]
+    np.testing.assert_array_equal(twin.finish(normalized)["actions"],
+                                  quantile_unnormalize(normalized[:, :14], trained["stats"]["actions"]))
+
+
+def test_sim_eval_executes_the_absolute_targets_of_a_delta_policys_chunks(trained):
+    """A policy whose model always answers one fixed normalized delta chunk: every action the closed loop
+    executes is that chunk's element unnormalized with the delta stats plus the joint state of the
+    observation the chunk was asked with (grippers: the absolute value), computed here by hand."""
+    from psr_eval.sim.env import SimConfig, SimEnv
+    from psr_eval.sim.evaluate import rollout
+
+    from openpi_bridge.norm_stats import quantile_unnormalize
+    from psr_jax.data.delta_actions import effective_action_stats
+
+    mask, window_config, stats, key = _delta_policy_parts(trained)
+    k, a = window_config.action_horizon, trained["model"].config.pi05.action_dim
+    fixed = np.random.default_rng(0).uniform(-1, 1, (1, k, a)).astype(np.float32)
+    policy = PSRPolicy(trained["model"], trained["params"], normalizer=TaskNormalizer({TASK: stats}), task=TASK,
+                       tokenizer=PaligemmaTokenizer(trained["tok_path"], max_len=48).tokenize,
+                       window_config=window_config, sample_fn=lambda params, rng, obs, sensors: fixed)
+    replan = 3
+    with SimEnv(TASK, SimConfig(image_size=32, render=True, max_steps=7)) as env:
+        trial, rec = rollout(env, policy, 20000, replan_interval=replan, record=True)
+    raw = quantile_unnormalize(fixed[0, :, :14], effective_action_stats(stats["actions"], stats[key], mask))
+    assert len(rec.actions) == trial.steps >= 4 and policy.calls == -(-trial.steps // replan)
+    for t, action in enumerate(rec.actions):
+        start = rec.observations[t - t % replan]["joint_state"]  # the state the chunk was asked with
+        want = (raw[t % replan].astype(np.float64) + np.where(mask, start, 0.0)).astype(np.float32)
+        np.testing.assert_array_equal(action, want, err_msg=f"step {t}")

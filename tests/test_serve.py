@@ -30,6 +30,8 @@ from psr_train.policy import load_policy
 from psr_train.serve_batcher import batch_sizes, plan
 from psr_train.tiny_policy import build_tiny_policy
 
+from openpi_bridge.norm_stats import quantile_unnormalize
+
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from openpi_client_driver import client_env, ensure_client_venv  # noqa: E402  (stdlib only in this interpreter)
 
@@ -178,6 +180,9 @@ def test_metadata_and_chunks_equal_the_policys_own_infer(client_python, served, 
     (meta,), (replies,) = drive(client_python, served, tmp_path, [plan_])
     assert meta["action_horizon"] == K and meta["action_dim"] == J and meta["history"] == H
     assert meta["actions"] == {"dtype": "float32", "shape": [K, J], "units": "raw joint targets"}
+    # the tiny policy predicts delta actions (arm joints); the replies are absolute targets (checked below)
+    assert meta["delta_action_mask"] == ([True] * 6 + [False]) * 2 and meta["action_space"] == "joint"
+    assert meta["delta_action_mask"] == reference.delta_action_mask.tolist()
     assert meta["observation"]["ft"] == {"dtype": "float32", "shape": [12], "history_shape": [H, 12]}
     assert meta["observation"]["base_0_rgb"]["dtype"] == "uint8" and meta["observation"]["prompt"] == {"dtype": "str"}
     assert meta["batch_sizes"] == [1, 2] and meta["api_key_required"] is True
@@ -193,6 +198,15 @@ def test_metadata_and_chunks_equal_the_policys_own_infer(client_python, served, 
         assert timing["infer_ms"] > 0 and timing["batch_size"] == 1
         assert ("prev_total_ms" in timing) == (t > 0)
     assert not np.array_equal(actions(replies[0]), actions(replies[1]))  # the inputs (and noise) matter
+    # the first reply by hand: the model's normalized delta chunk, unnormalized with the delta stats, plus the
+    # joint state of the observation on the arm joints (grippers absolute)
+    twin = reference.fork()
+    batch, key = twin.prepare(ep.observation_at(0))
+    normalized = twin.sample_batch([batch], [key])[0]
+    raw = quantile_unnormalize(normalized[:, :J], twin.action_stats)
+    mask = np.asarray(meta["delta_action_mask"])
+    want = (raw.astype(np.float64) + np.where(mask, ep.observation_at(0)["joint_state"], 0.0)).astype(np.float32)
+    np.testing.assert_array_equal(actions(replies[0]), want)
 
 
 def test_both_history_modes_and_reset(client_python, served, reference, tmp_path):

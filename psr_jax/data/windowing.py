@@ -78,11 +78,12 @@ class WindowConfig:
     # and a full future. Shorter episodes are an error (naming the episode), never skipped quietly.
     min_episode_steps: int | None = None
     # Action channels predicted relative to the joint state at t (delta_actions.py); () or all False:
-    # absolute targets. Shorter than the action dim: padded with False.
+    # absolute targets (stored as ()). Shorter than the action dim: padded with False.
     delta_action_mask: tuple[bool, ...] = ()
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "delta_action_mask", tuple(bool(b) for b in self.delta_action_mask))
+        mask = tuple(bool(b) for b in self.delta_action_mask)
+        object.__setattr__(self, "delta_action_mask", mask if any(mask) else ())  # one form of "absolute"
         for name in ("history", "action_horizon", "prediction_horizon", "action_dim"):
             if getattr(self, name) < 1:
                 raise ValueError(f"WindowConfig.{name} must be >= 1, got {getattr(self, name)}")
