@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -163,3 +164,82 @@ def test_cli_generate_writes_a_dataset_that_reads_back(tmp_path):
     fresh = next(expert_episodes("plug_insertion", episodes=1, seed=1, image_size=24))
     np.testing.assert_array_equal(ep.action, fresh["steps"]["action"])
     np.testing.assert_array_equal(ep.images["right_wrist_0_rgb"], fresh["steps"]["observation"]["right_wrist_0_rgb"])
+
+
+def test_rollout_with_temporal_ensembling_executes_acts_weighted_mean(short_env):
+    """k = 5, R = 2, m = ln 2 (weights 1, 1/2, 1/4 oldest first): the left-gripper marks 100 c + i of chunk c
+    are averaged over the chunks covering each step."""
+    from psr_train.temporal_ensemble import EnsembleConfig, EnsembledPolicy
+
+    inner = ChunkPolicy(5)
+    trial, rec = rollout(short_env, EnsembledPolicy(inner, EnsembleConfig(math.log(2))), 0, replan_interval=2,
+                         record=True)
+    assert trial.steps == 13 and trial.infer_calls == inner.calls == 7  # queries at steps 0, 2, ..., 12
+    got = [a[6] for a in rec.actions]
+    # By hand: step 1: chunk 0 only -> 1; step 2: chunk 0 (mark 2, weight 1), chunk 1 (100, 1/2) -> 52 / 1.5;
+    # step 4: chunks 0, 1, 2 (marks 4, 102, 200) -> (4 + 51 + 50) / 1.75 = 60.
+    assert got[:2] == [0.0, 1.0]
+    np.testing.assert_allclose([got[2], got[4]], [52 / 1.5, 60.0], rtol=1e-6)  # float32 actions
+    for s in range(13):  # every step: queries q = 0, 2, ... with q <= s < q + 5, oldest first
+        marks = [100.0 * (q // 2) + s - q for q in range(0, s + 1, 2) if s < q + 5]
+        w = 0.5 ** np.arange(len(marks))
+        np.testing.assert_allclose(got[s], w @ marks / w.sum(), rtol=1e-6)
+
+
+class DriftPolicy:
+    """Moves the right arm's first joint by chunk-dependent offsets (so ensembling changes the trajectory);
+    records the joint state it was queried at."""
+
+    seen: list[float] = []
+
+    def reset(self, episode):
+        self.calls = 0
+
+    def infer(self, observation):
+        DriftPolicy.seen.append(float(observation["joint_state"][7]))
+        chunk = np.tile(observation["joint_state"].astype(np.float64), (5, 1))
+        chunk[:, 7] += 0.02 * (-1) ** self.calls * np.arange(1, 6)
+        self.calls += 1
+        return {"actions": chunk}
+
+
+def test_cli_eval_ensemble_decay_and_a_list_of_replan_intervals(tmp_path, capsys, monkeypatch):
+    from psr_eval.sim import cli as sim_cli
+    from psr_train.temporal_ensemble import EnsembleConfig
+
+    monkeypatch.setattr(sim_cli, "load_policy", lambda spec, env: DriftPolicy())
+    out = tmp_path / "r.json"
+    DriftPolicy.seen = []
+    rc = cli.main(["sim", "eval", "--task", "plug_insertion", "--policy", "scripted", "--episodes", "1",
+                   "--max-steps", "12", "--replan-interval", "2,3", "--ensemble-decay", "0.5", "--out", str(out)])
+    assert rc == 0
+    via_cli, DriftPolicy.seen = DriftPolicy.seen, []
+    res = json.loads(out.read_text())
+    assert list(res) == ["task", "policy", "replan_intervals", "results"]
+    assert res["policy"] == "scripted+ensemble0.5" and res["replan_intervals"] == [2, 3]
+    assert [r["replan_interval"] for r in res["results"]] == [2, 3]
+    assert [r["trials"][0]["infer_calls"] for r in res["results"]] == [6, 4]
+    assert list(res["results"][0])[1:] == ["task", "policy", "success_rate", "wilson95", "trials"]
+    printed = capsys.readouterr().out
+    assert "plug_insertion [scripted+ensemble0.5] R=2: 0/1" in printed and " R=3: " in printed
+    # The CLI ran the ensembled policy: the states it was queried at are the direct evaluation's, and not
+    # those without ensembling.
+    with SimEnv("plug_insertion", SimConfig(render=False, max_steps=12)) as env:
+        for replan in (2, 3):
+            evaluate(env, DriftPolicy(), episodes=1, replan_interval=replan, ensemble=EnsembleConfig(0.5))
+        direct, DriftPolicy.seen = DriftPolicy.seen, []
+        evaluate(env, DriftPolicy(), episodes=1, replan_interval=2)
+        plain = DriftPolicy.seen
+    assert via_cli == direct
+    assert plain != direct[:6]
+
+
+def test_cli_eval_a_list_of_replan_intervals_equals_separate_runs(tmp_path):
+    common = ["sim", "eval", "--task", "plug_insertion", "--policy", "scripted", "--episodes", "2", "--seed", "3",
+              "--max-steps", "60", "--action-noise", "0.01"]
+    assert cli.main([*common, "--replan-interval", "1,4", "--out", str(tmp_path / "both.json")]) == 0
+    assert cli.main([*common, "--replan-interval", "4", "--out", str(tmp_path / "four.json")]) == 0
+    both, four = (json.loads((tmp_path / f).read_text()) for f in ("both.json", "four.json"))
+    assert both["results"][1] == {"replan_interval": 4, **four}
+    with pytest.raises(SystemExit):
+        cli.build_parser().parse_args([*common, "--replan-interval", "2,0"])

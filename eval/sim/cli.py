@@ -5,13 +5,17 @@
         an RLDS dataset with its per-task norm stats through `psr_jax.data.rlds.write_dataset`
         (atomic: an interrupted run leaves nothing at DIR).
     psr sim eval --task T --policy scripted|blind|PATH --episodes N [--seed S] [--video DIR] [--out FILE]
-                 [--max-steps N] [--action-noise SIGMA]
+                 [--max-steps N] [--action-noise SIGMA] [--replan-interval R[,R2,...]] [--ensemble-decay M]
         Success rate with a 95% Wilson interval; `--out` writes
         {"task", "policy", "success_rate", "wilson95": [lo, hi], "trials": [...]}. PATH is a trained PSR-VLA
         policy directory (`psr_train.policy.save_policy`, e.g. `psr demo`'s OUT/policy); it must have been
         trained for --task. `--action-noise SIGMA` adds an N(0, SIGMA^2) offset (radians) to every arm-joint
         target, redrawn every --replan-interval steps (`psr_eval.sim.action_noise`): with `scripted`, the
-        task's error budget.
+        task's error budget. `--ensemble-decay M` executes the temporal ensemble of the overlapping chunks
+        (ACT's weights exp(-M i), i = 0 the oldest; `psr_train.temporal_ensemble`). A comma list of replan
+        intervals evaluates each on the same seeds (success against R; each as its own run would: a fresh
+        fork of the policy per R); `--out` then writes {"task", "policy", "replan_intervals": [R, ...],
+        "results": [{"replan_interval": R, <the single-run keys>}, ...]}.
     psr sim snapshot --task T --out DIR [--seed S] [--step N] [--image-size P]
         One PNG per camera after N expert steps (the docs' pictures).
 """
@@ -102,39 +106,56 @@ def _eval(args: argparse.Namespace) -> int:
     # Scripted policies do not look at images: render only for videos and for learned policies.
     config = SimConfig(image_size=args.image_size, render=args.video is not None or policy is not None,
                        max_steps=args.max_steps)
+    ensemble = None
+    if args.ensemble_decay is not None:
+        from psr_train.temporal_ensemble import EnsembleConfig
+
+        ensemble = EnsembleConfig(decay=args.ensemble_decay)
+    intervals, results = args.replan_interval, []
     with SimEnv(args.task, config) as env:
         if policy is None:
             policy = load_policy(args.policy, env)
-        name = args.policy
-        if args.action_noise is not None:
-            from psr_eval.sim.action_noise import ActionNoise, noisy_name
+        for replan in intervals:
+            # Several intervals: each from a fresh fork (history, noise counter), as its own run would start.
+            base = policy.fork() if len(intervals) > 1 and hasattr(policy, "fork") else policy
+            name = args.policy
+            if args.action_noise is not None:
+                from psr_eval.sim.action_noise import ActionNoise, noisy_name
 
-            policy = ActionNoise(policy, args.action_noise, period=args.replan_interval)
-            name = noisy_name(args.policy, args.action_noise)
-        bar = tqdm(total=args.episodes, desc=f"eval {args.task} [{args.policy}]", unit="ep", file=sys.stderr)
-        wins = [0]
+                base = ActionNoise(base, args.action_noise, period=replan)
+                name = noisy_name(args.policy, args.action_noise)
+            label = args.policy if len(intervals) == 1 else f"{args.policy}, R={replan}"
+            bar = tqdm(total=args.episodes, desc=f"eval {args.task} [{label}]", unit="ep", file=sys.stderr)
+            wins = [0]
 
-        def progress(trial):
-            wins[0] += trial.success
-            bar.update(1)
-            bar.set_postfix(success=f"{wins[0]}/{bar.n}")
+            def progress(trial, bar=bar, wins=wins):
+                wins[0] += trial.success
+                bar.update(1)
+                bar.set_postfix(success=f"{wins[0]}/{bar.n}")
 
-        try:
-            result = evaluate(
-                env, policy, episodes=args.episodes, seed=args.seed, replan_interval=args.replan_interval,
-                policy_name=name, video_dir=args.video, progress=progress,
+            try:
+                result = evaluate(
+                    env, base, episodes=args.episodes, seed=args.seed, replan_interval=replan, ensemble=ensemble,
+                    policy_name=name, video_dir=args.video, progress=progress,
+                )
+            finally:
+                bar.close()
+            results.append(result)
+            lo, hi = result.wilson95
+            at = "" if len(intervals) == 1 else f" R={replan}"
+            sys.stdout.write(
+                f"{result.task} [{result.policy}]{at}: {result.successes}/{len(result.trials)} = "
+                f"{result.success_rate:.3f} (95% Wilson [{lo:.3f}, {hi:.3f}])\n"
             )
-        finally:
-            bar.close()
-    lo, hi = result.wilson95
-    sys.stdout.write(
-        f"{result.task} [{result.policy}]: {result.successes}/{len(result.trials)} = {result.success_rate:.3f} "
-        f"(95% Wilson [{lo:.3f}, {hi:.3f}])\n"
-    )
     if args.out is not None:
         out = pathlib.Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(result.to_json(), indent=2) + "\n")
+        if len(intervals) == 1:
+            doc = results[0].to_json()
+        else:
+            doc = {"task": args.task, "policy": results[0].policy, "replan_intervals": list(intervals),
+                   "results": [{"replan_interval": r, **res.to_json()} for r, res in zip(intervals, results, strict=True)]}
+        out.write_text(json.dumps(doc, indent=2) + "\n")
     return 0
 
 
@@ -151,6 +172,17 @@ def _positive(value: str) -> int:
     if n < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
     return n
+
+
+def _intervals(value: str) -> tuple[int, ...]:
+    """`R` or a comma list `R1,R2,...` of positive, distinct replan intervals."""
+    try:
+        out = tuple(int(v) for v in value.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer or a comma list of them, got {value!r}") from None
+    if any(n < 1 for n in out) or len(set(out)) != len(out):
+        raise argparse.ArgumentTypeError(f"expected distinct positive integers, got {value!r}")
+    return out
 
 
 def _nonnegative_float(value: str) -> float:
@@ -183,13 +215,17 @@ def register(subparsers: Any) -> None:
     ev.add_argument("--policy", required=True, help="scripted | blind | PATH (a trained policy directory)")
     ev.add_argument("--episodes", required=True, type=_positive)
     ev.add_argument("--seed", type=int, default=0, help="first seed (episode i uses seed + i)")
-    ev.add_argument("--replan-interval", type=_positive, default=1, help="actions executed per chunk")
+    ev.add_argument("--replan-interval", type=_intervals, default=(1,), metavar="R[,R2,...]",
+                    help="actions executed per chunk; a comma list evaluates each on the same seeds")
     ev.add_argument("--image-size", type=_positive, default=128)
     ev.add_argument("--video", default=None, help="directory for one video per episode")
     ev.add_argument("--out", default=None, help="JSON file for the result")
     ev.add_argument("--max-steps", type=_positive, default=None, help="episode step limit (default: the task's)")
     ev.add_argument("--action-noise", type=_nonnegative_float, default=None, metavar="SIGMA",
                     help="add N(0, SIGMA^2) radians to every arm-joint target, one draw per --replan-interval steps")
+    ev.add_argument("--ensemble-decay", type=_nonnegative_float, default=None, metavar="M",
+                    help="temporal ensembling of overlapping chunks (ACT): weights exp(-M i), i = 0 the oldest "
+                         "prediction (default: off)")
     ev.set_defaults(func=_eval)
 
     snap = sub.add_parser("snapshot", help="one PNG per camera of a task mid-episode (expert acting)")

@@ -10,7 +10,10 @@ from a queued chunk), so a policy that keeps a sensor history sees every frame.
 
 Replanning: the first `min(replan_interval, k)` actions of each chunk are executed, then the policy is
 asked again (openpi's "action chunking with a replan interval"; replan_interval = 1 is fully closed
-loop, replan_interval >= k executes whole chunks).
+loop, replan_interval >= k executes whole chunks). With `ensemble` (a `psr_train.temporal_ensemble.EnsembleConfig`)
+the policy is wrapped in `EnsembledPolicy`: each chunk it returns is the temporal ensemble (ACT) of every
+stored chunk for those steps, so the executed rows are ACT's per-step exponentially weighted mean over the
+overlapping chunks (off, the default: the chunks as the policy returns them).
 
 Episode i of an evaluation uses seed `seed + i`; its task parameters, start pose and sensor noise are
 functions of that seed alone, so two policies evaluated from the same seed see the same trials.
@@ -26,11 +29,14 @@ import dataclasses
 import math
 import pathlib
 from collections.abc import Callable
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from psr_eval.sim.env import SimEnv
 from psr_eval.sim.robot import CAMERAS
+
+if TYPE_CHECKING:
+    from psr_train.temporal_ensemble import EnsembleConfig
 
 Z95 = 1.959963984540054  # the 97.5% quantile of the standard normal
 
@@ -210,13 +216,20 @@ def evaluate(
     episodes: int,
     seed: int = 0,
     replan_interval: int = 1,
+    ensemble: EnsembleConfig | None = None,
     policy_name: str | None = None,
     video_dir: str | pathlib.Path | None = None,
     progress: Callable[[Trial], None] | None = None,
 ) -> EvalResult:
-    """Evaluate `policy` on `episodes` trials (seeds seed, seed + 1, ...); optional video per trial."""
+    """Evaluate `policy` on `episodes` trials (seeds seed, seed + 1, ...); optional video per trial;
+    `ensemble`: temporal ensembling of its overlapping chunks (module docstring)."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
+    name = policy_name or getattr(policy, "name", type(policy).__name__)
+    if ensemble is not None:
+        from psr_train.temporal_ensemble import EnsembledPolicy, ensembled_name
+
+        policy, name = EnsembledPolicy(policy, ensemble), ensembled_name(name, ensemble)
     recorder = _VideoRecorder(pathlib.Path(video_dir), fps=30) if video_dir is not None else None
     trials = []
     for i in range(episodes):
@@ -226,5 +239,4 @@ def evaluate(
         trials.append(trial)
         if progress is not None:
             progress(trial)
-    name = policy_name or getattr(policy, "name", type(policy).__name__)
     return EvalResult(env.task.name, name, tuple(trials))
