@@ -38,6 +38,7 @@ API_KEY = "test-key-7f3a"
 MAX_MESSAGE_MB = 0.5
 H, K, J = 4, 10, 14  # history, action horizon, robot joints of the tiny policy
 SENSORS = ("ft", "joint_state", "joint_effort")
+DECAY = 0.5  # the ensembling server's m
 
 
 # ------------------------------------------------------------------------------------------ fixtures
@@ -56,8 +57,19 @@ def client_python() -> pathlib.Path:
 def served(tmp_path_factory):
     """The saved tiny policy, an episode to send, and `psr serve` running on it (stopped at the end)."""
     root, episode = build_tiny_policy(tmp_path_factory.mktemp("serve") / "policy", history=H, flow_steps=2)
-    cmd = [sys.executable, "-m", "psr_eval.cli", "serve", "--policy", str(root), "--port", "0", "--max-batch", "2",
-           "--batching", "greedy", "--api-key", API_KEY, "--max-message-mb", str(MAX_MESSAGE_MB)]
+    yield from serving(root, episode, ["--max-batch", "2", "--batching", "greedy"])
+
+
+@pytest.fixture(scope="module")
+def served_ensembled(served):
+    """The same saved policy served by a second `psr serve` with temporal ensembling (max batch 1)."""
+    yield from serving(served["root"], served["episode"], ["--max-batch", "1", "--ensemble-decay", str(DECAY)])
+
+
+def serving(root, episode, extra):
+    """`psr serve` on `root` with the API key, the message limit and `extra` flags, until the generator ends."""
+    cmd = [sys.executable, "-m", "psr_eval.cli", "serve", "--policy", str(root), "--port", "0", *extra,
+           "--api-key", API_KEY, "--max-message-mb", str(MAX_MESSAGE_MB)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: queue.Queue[str] = queue.Queue()
     log: list[str] = []
@@ -183,6 +195,7 @@ def test_metadata_and_chunks_equal_the_policys_own_infer(client_python, served, 
     assert meta["batch_sizes"] == [1, 2] and meta["api_key_required"] is True
     assert set(meta["history_modes"]) == {"whole", "ring_buffer"} and meta["control_keys"] == ["observe_only", "reset"]
     assert meta["max_message_bytes"] == int(MAX_MESSAGE_MB * 2**20)
+    assert meta["temporal_ensemble"] is None  # off by default: the chunks below are the policy's own
 
     own = reference.fork()
     for t, reply in enumerate(replies):
@@ -319,3 +332,37 @@ def test_every_bad_input_is_answered_and_the_server_keeps_serving(client_python,
     want = reference.fork().infer(good)["actions"]  # call 0 of a connection: no earlier call succeeded
     np.testing.assert_allclose(actions(bad_r[-1]), want, rtol=0, atol=1e-5)
     assert all("actions" in r for r in other_r)
+
+
+def test_temporal_ensembling_returns_the_ensembled_chunks(client_python, served_ensembled, reference, tmp_path):
+    """With --ensemble-decay m a reply at the connection's step t is row i = the weighted mean (exp(-m j), j = 0
+    the oldest) of every chunk of the episode covering step t + i; the clock counts every frame sent."""
+    ep = served_ensembled["episode"]
+    o = [ep.observation_at(t) for t in range(6)]
+    plan_ = [o[0], sensors_only(o[1]) | {"observe_only": True}, o[2], sensors_only(o[3]) | {"observe_only": True},
+             o[4], o[5] | {"reset": True}, whole_history(ep, 5, 2)]  # R = 2; a new episode; a refused request
+    (meta,), (r,) = drive(client_python, served_ensembled, tmp_path, [plan_], name="ensemble")
+    assert meta["temporal_ensemble"] == {"decay": DECAY} and meta["batch_sizes"] == [1]
+    own = reference.fork()  # the raw chunks of this connection's calls 0, 1, 2 and (after the reset) 3
+    raw0 = own.infer(o[0])["actions"].astype(np.float64)
+    own.observe(o[1])
+    raw2 = own.infer(o[2])["actions"].astype(np.float64)
+    own.observe(o[3])
+    raw4 = own.infer(o[4])["actions"].astype(np.float64)
+    own.reset()
+    raw5 = own.infer(o[5])["actions"]
+    w = np.exp(-DECAY)
+    np.testing.assert_array_equal(actions(r[0]), raw0.astype(np.float32))  # one chunk: itself, bit for bit
+    assert [r[i]["history_frames"] for i in (1, 3)] == [2, 4]
+    # Step 2: chunk 0 (weight 1) and chunk 2 (w) cover steps 2..K-1; steps K, K+1 only chunk 2.
+    want2 = raw2.copy()
+    want2[:K - 2] = (raw0[2:] + w * raw2[:K - 2]) / (1 + w)
+    np.testing.assert_allclose(actions(r[2]), want2, rtol=1e-6, atol=1e-6)
+    # Step 4: three chunks for steps 4..K-1, then chunks 2 and 4 (weights 1, w) up to K+1, then chunk 4 alone.
+    want4 = raw4.copy()
+    want4[:K - 4] = (raw0[4:] + w * raw2[2:K - 2] + w * w * raw4[:K - 4]) / (1 + w + w * w)
+    want4[K - 4:K - 2] = (raw2[K - 2:] + w * raw4[K - 4:K - 2]) / (1 + w)
+    np.testing.assert_allclose(actions(r[4]), want4, rtol=1e-6, atol=1e-6)
+    assert not np.allclose(actions(r[4]), raw4, atol=1e-4)  # ensembling moved the chunk
+    np.testing.assert_array_equal(actions(r[5]), raw5)  # reset: step 0 of a new episode, no stored chunk
+    assert "whole-history requests keep no state between requests, but --ensemble-decay" in r[6]["error"]

@@ -1,7 +1,7 @@
 """`psr serve`: a saved PSR-VLA policy behind openpi's websocket protocol, for robots running `openpi-client`.
 
     psr serve --policy POLICY_DIR [--host 127.0.0.1] [--port 8000] [--api-key KEY] [--max-batch N]
-              [--batching measured|greedy] [--max-message-mb M]
+              [--batching measured|greedy] [--max-message-mb M] [--ensemble-decay M]
 
 The protocol is openpi's (`openpi_client.WebsocketClientPolicy` speaks it unchanged):
 
@@ -24,6 +24,16 @@ policy's key, so a connection's n-th chunk is what the saved policy's own n-th `
 sends either the whole history (sensor keys float[n, C]; it replaces the connection's buffer) or one
 frame (float[C]; pushed into the ring buffer of the last h frames, `observe_only` frames without
 inference). A new connection or `{"reset": true}` starts an episode; its first frames are masked.
+
+Temporal ensembling (`--ensemble-decay M`, `psr_train.temporal_ensemble`; off by default): each connection
+also keeps a `TemporalEnsembler`, whose clock counts the connection's frames since its episode start (an
+`observe_only` frame or an inference request: one control step each; a reset: step 0). The reply to an
+inference request at step t is then the ensembled chunk: row i is the weighted mean, with weights exp(-M j)
+(j = 0 the oldest), of the raw joint targets for step t + i of every chunk of this episode that covers it
+(the new one included). A client that sends every control step's frame and executes the first R rows of
+each reply therefore runs ACT's per-step ensemble. Whole-history requests keep no state between requests,
+so with ensembling on they are refused (a bad request naming the flag); the metadata says
+"temporal_ensemble": {"decay": M} (null when off).
 
 Concurrency: the event loop only decodes, checks and answers; observation preprocessing (image resize,
 tokenization) runs in a small thread pool and every model call in the one inference thread of
@@ -65,7 +75,7 @@ class PolicyServer:
     """One loaded policy served on one port (see the module docstring)."""
 
     def __init__(self, policy: Any, *, policy_dir: str, max_batch: int, api_key: str | None,
-                 max_message_bytes: int, batching: str = "measured"):
+                 max_message_bytes: int, batching: str = "measured", ensemble: Any = None):
         from psr_train.serve_batcher import Batcher
         from psr_train.serve_requests import RequestSpec
 
@@ -74,6 +84,7 @@ class PolicyServer:
         if max_message_bytes < 1:
             raise ValueError(f"max_message_bytes must be >= 1, got {max_message_bytes}")
         self.policy, self.api_key, self.max_message_bytes = policy, api_key, max_message_bytes
+        self.ensemble = ensemble  # a temporal_ensemble.EnsembleConfig or None (off)
         self.spec = RequestSpec.for_policy(policy)
         self.batcher = Batcher(policy, max_batch, batching)
         self._prep = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="psr-serve-prep")
@@ -87,6 +98,7 @@ class PolicyServer:
             **self.spec.metadata(),
             "max_batch": max_batch, "batch_sizes": list(self.batcher.sizes), "batching": batching,
             "max_message_bytes": max_message_bytes, "api_key_required": api_key is not None,
+            "temporal_ensemble": None if ensemble is None else {"decay": ensemble.decay},
         }
 
     # ------------------------------------------------------------------ start-up
@@ -126,10 +138,12 @@ class PolicyServer:
     async def handler(self, websocket: Any) -> None:
         import websockets
         from psr_train.serve_wire import packb
+        from psr_train.temporal_ensemble import TemporalEnsembler
 
         peer = websocket.remote_address
         log.info("connection from %s opened", peer)
         conn = self.policy.fork()  # this connection's history and noise counter
+        ens = None if self.ensemble is None else TemporalEnsembler(self.ensemble)  # and its stored chunks
         await websocket.send(packb(self.metadata))
         prev_total: float | None = None
         while True:
@@ -138,7 +152,7 @@ class PolicyServer:
                 message = await websocket.recv()
             except websockets.ConnectionClosed:
                 break
-            reply = await self._answer(conn, message, peer)
+            reply = await self._answer(conn, ens, message, peer)
             if isinstance(reply, dict):
                 if prev_total is not None:
                     reply["server_timing"]["prev_total_ms"] = prev_total * 1e3
@@ -150,8 +164,9 @@ class PolicyServer:
             prev_total = time.monotonic() - start
         log.info("connection from %s closed", peer)
 
-    async def _answer(self, conn: Any, message: Any, peer: Any) -> dict[str, Any] | str:
-        """The reply to one frame: a dict (packed by the caller) or an error string."""
+    async def _answer(self, conn: Any, ens: Any, message: Any, peer: Any) -> dict[str, Any] | str:
+        """The reply to one frame: a dict (packed by the caller) or an error string. `ens`: the connection's
+        `TemporalEnsembler` (None: ensembling off)."""
         from psr_train.serve_requests import BadRequest, check_request
         from psr_train.serve_wire import WireError, unpackb
 
@@ -166,18 +181,33 @@ class PolicyServer:
             except WireError as e:
                 raise BadRequest(f"{e}") from e
             req = check_request(self.spec, raw)
+            if ens is not None and req.history == "whole":
+                raise BadRequest("whole-history requests keep no state between requests, but --ensemble-decay "
+                                 "ensembles this connection's chunks: send one frame per message (observe_only "
+                                 "between chunk requests)")
             if req.reset:
                 conn.reset()
+                if ens is not None:
+                    ens.reset()
             if req.kind == "reset":
                 return {"reset": True, "history_frames": 0, "server_timing": {}}
             if req.kind == "observe":
                 conn.observe(req.observation)
+                if ens is not None:
+                    ens.observe()
                 return {"history_frames": conn.history_frames, "server_timing": {}}
             t0 = time.monotonic()
             loop = asyncio.get_running_loop()
             batch, key = await loop.run_in_executor(self._prep, _prepare, conn, req)
-            normalized, timing = await asyncio.wrap_future(self.batcher.submit(batch, key))
+            try:
+                normalized, timing = await asyncio.wrap_future(self.batcher.submit(batch, key))
+            except BaseException:
+                if ens is not None:  # the frame is in the history: count its step, as the history does
+                    ens.observe()
+                raise
             actions = conn.finish(normalized)["actions"]
+            if ens is not None:  # on the absolute joint targets `finish` returns
+                actions = ens.update(actions)
             return {"actions": np.asarray(actions, np.float32),
                     "server_timing": {"infer_ms": (time.monotonic() - t0) * 1e3, **timing}}
         except BadRequest as e:
@@ -251,6 +281,7 @@ def _megabytes(value: str) -> float:
 
 def _run(args: argparse.Namespace) -> int:
     from psr_train.policy import PolicyFormatError, load_policy
+    from psr_train.temporal_ensemble import config_from_flag
 
     from openpi_bridge.checkpoint import CheckpointMismatchError
 
@@ -263,8 +294,10 @@ def _run(args: argparse.Namespace) -> int:
     except (FileNotFoundError, PolicyFormatError, CheckpointMismatchError) as e:
         print(f"psr serve: {e}", file=sys.stderr)
         return 2
+    ensemble = config_from_flag(args.ensemble_decay)
     server = PolicyServer(policy, policy_dir=str(args.policy), max_batch=args.max_batch, api_key=api_key,
-                          max_message_bytes=int(args.max_message_mb * 2**20), batching=args.batching)
+                          max_message_bytes=int(args.max_message_mb * 2**20), batching=args.batching,
+                          ensemble=ensemble)
     server.warm_up(lambda s: print(f"psr serve: {s}", flush=True))
     if not _is_loopback(args.host) and api_key is None:
         print(f"psr serve: warning: listening on {args.host}, beyond this machine, without --api-key", flush=True)
@@ -272,7 +305,8 @@ def _run(args: argparse.Namespace) -> int:
     def ready(port: int) -> None:
         print(f"psr serve: serving {policy.task} policy on ws://{args.host}:{port} (health check "
               f"http://{args.host}:{port}/healthz); max batch {args.max_batch}"
-              f"{', API key required' if api_key else ''}", flush=True)
+              f"{', API key required' if api_key else ''}"
+              f"{'' if ensemble is None else f', temporal ensembling m={ensemble.decay:g}'}", flush=True)
 
     try:
         asyncio.run(server.serve(args.host, args.port, ready))
@@ -287,6 +321,8 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: Any) -> None:
+    from psr_train.temporal_ensemble import add_ensemble_flag
+
     p = subparsers.add_parser("serve", help="serve a saved policy over openpi's websocket protocol",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", required=True, metavar="POLICY_DIR", help="a saved policy (psr demo writes OUT/policy)")
@@ -299,4 +335,5 @@ def register(subparsers: Any) -> None:
                         "request waiting (see psr_train.serve_batcher)")
     p.add_argument("--max-message-mb", type=_megabytes, default=DEFAULT_MAX_MESSAGE_MB,
                    help="largest request frame answered (MiB); frames over twice this close the connection")
+    add_ensemble_flag(p, "; per connection, needs one frame per message")
     p.set_defaults(func=_run)

@@ -32,6 +32,7 @@ Shape letters: k chunk length (action horizon), J robot joints.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import math
 from collections.abc import Mapping
@@ -55,6 +56,28 @@ class EnsembleConfig:
         """The normalized weights of n predictions of one step, oldest first."""
         w = np.exp(-self.decay * np.arange(n, dtype=np.float64))
         return w / w.sum()
+
+
+def _decay(value: str) -> float:
+    try:
+        x = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {value!r}") from None
+    if not (math.isfinite(x) and x >= 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {value!r}")
+    return x
+
+
+def add_ensemble_flag(parser: argparse.ArgumentParser, note: str = "") -> None:
+    """`--ensemble-decay M` (default None: off), the one spelling of this option in every command."""
+    parser.add_argument("--ensemble-decay", type=_decay, default=None, metavar="M",
+                        help="temporal ensembling of overlapping chunks (ACT): weights exp(-M i), i = 0 the oldest "
+                             f"prediction{note} (default: off)")
+
+
+def config_from_flag(decay: float | None) -> EnsembleConfig | None:
+    """`--ensemble-decay`'s value -> the option (None: off)."""
+    return None if decay is None else EnsembleConfig(decay=decay)
 
 
 def ensembled_name(base: str, config: EnsembleConfig) -> str:

@@ -106,11 +106,9 @@ def _eval(args: argparse.Namespace) -> int:
     # Scripted policies do not look at images: render only for videos and for learned policies.
     config = SimConfig(image_size=args.image_size, render=args.video is not None or policy is not None,
                        max_steps=args.max_steps)
-    ensemble = None
-    if args.ensemble_decay is not None:
-        from psr_train.temporal_ensemble import EnsembleConfig
+    from psr_train.temporal_ensemble import config_from_flag
 
-        ensemble = EnsembleConfig(decay=args.ensemble_decay)
+    ensemble = config_from_flag(args.ensemble_decay)
     intervals, results = args.replan_interval, []
     with SimEnv(args.task, config) as env:
         if policy is None:
@@ -196,6 +194,8 @@ def _nonnegative_float(value: str) -> float:
 
 
 def register(subparsers: Any) -> None:
+    from psr_train.temporal_ensemble import add_ensemble_flag
+
     sim = subparsers.add_parser("sim", help="simulation suite: generate demonstrations, evaluate policies")
     sub = sim.add_subparsers(dest="sim_command", required=True)
 
@@ -223,9 +223,7 @@ def register(subparsers: Any) -> None:
     ev.add_argument("--max-steps", type=_positive, default=None, help="episode step limit (default: the task's)")
     ev.add_argument("--action-noise", type=_nonnegative_float, default=None, metavar="SIGMA",
                     help="add N(0, SIGMA^2) radians to every arm-joint target, one draw per --replan-interval steps")
-    ev.add_argument("--ensemble-decay", type=_nonnegative_float, default=None, metavar="M",
-                    help="temporal ensembling of overlapping chunks (ACT): weights exp(-M i), i = 0 the oldest "
-                         "prediction (default: off)")
+    add_ensemble_flag(ev)
     ev.set_defaults(func=_eval)
 
     snap = sub.add_parser("snapshot", help="one PNG per camera of a task mid-episode (expert acting)")
