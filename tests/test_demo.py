@@ -200,6 +200,27 @@ def test_demo_config_commands_and_cli_wiring(tmp_path):
     assert config.steps == cfg.steps_stage2 and config.eval_flow_steps == 2 and config.data.eval_batches == 1
 
 
+def test_demo_closed_loop_command_and_summary(tmp_path):
+    """>= 10 episodes on the demo's own seed schedule (1000 + i, not reproduce's 10000 + i), the ensembling
+    option passed through, and summary.json's closed_loop.successes / .episodes counted from the trials."""
+    from psr_eval import cli
+
+    cfg = demo.demo_preset("sim_tiny")
+    assert cfg.eval_episodes >= 10 and cfg.eval_seed == 1000 and cfg.ensemble_decay is None
+    parsed = cli.build_parser().parse_args(demo.closed_loop_argv(cfg, tmp_path / "policy"))
+    assert (parsed.episodes, parsed.seed, parsed.replan_interval) == (cfg.eval_episodes, 1000, (cfg.replan_interval,))
+    assert parsed.task == "plug_insertion" and parsed.ensemble_decay is None and parsed.max_steps is None
+    args = cli.build_parser().parse_args(["demo", "--ensemble-decay", "0.05", "--eval-episodes", "12"])
+    cfg = demo.demo_preset("sim_tiny", ensemble_decay=args.ensemble_decay, eval_episodes=args.eval_episodes)
+    parsed = cli.build_parser().parse_args(demo.closed_loop_argv(cfg, tmp_path / "policy"))
+    assert parsed.ensemble_decay == 0.05 and parsed.episodes == 12
+    closed = {"task": "plug_insertion", "policy": "x", "success_rate": 2 / 3, "wilson95": [0.2, 0.9],
+              "trials": [{"success": True}, {"success": False}, {"success": True}]}
+    summary = demo.closed_loop_summary(cfg, closed)
+    assert summary["successes"] == 2 and summary["episodes"] == 3 and summary["psr_vla"] == closed
+    assert summary["ensemble_decay"] == 0.05 and summary["eval_seed"] == 1000
+
+
 @pytest.mark.slow
 def test_psr_demo_smoke_end_to_end(tmp_path):
     summary = demo.run_demo(demo.demo_preset("smoke"), tmp_path / "demo", log=lambda s: None)
@@ -216,6 +237,7 @@ def test_psr_demo_smoke_end_to_end(tmp_path):
     assert (tmp_path / "demo" / "stage2" / "policy" / "policy.json").is_file()
     lo, hi = on_disk["closed_loop"]["psr_vla"]["wilson95"]
     assert 0.0 <= lo <= hi <= 1.0
+    assert on_disk["closed_loop"]["episodes"] == 1 and on_disk["closed_loop"]["successes"] in (0, 1)
     assert summary["total_wall_s"] == pytest.approx(on_disk["total_wall_s"])
 
 

@@ -1,7 +1,8 @@
 """`psr demo`: the main job, composed of the real programs on the `sim_tiny` preset, on a CPU in minutes.
 
     psr demo [--out DIR] [--preset sim_tiny|smoke] [--episodes N] [--data-seed S] [--steps-stage1 N]
-             [--steps-stage2 N] [--set1 KEY=VALUE ...] [--set2 KEY=VALUE ...]
+             [--steps-stage2 N] [--eval-episodes N] [--replan-interval R] [--ensemble-decay M]
+             [--set1 KEY=VALUE ...] [--set2 KEY=VALUE ...]
 
   1 data         psr sim generate --task T --episodes N --out DIR/dataset (train / held-out split by episode)
   2 Stage 1      psr train stage1 --preset sim_tiny --data DIR/dataset --out DIR/stage1   (pi0.5 frozen, Eq. (1))
@@ -9,11 +10,14 @@
   4 held-out     the programs' own evaluations (DIR/stage*/metrics.jsonl, `eval/` rows at step 0 = untrained
                  and at the last step): Stage-1 MSE per target next to persistence, Stage-2 action MSE/L1
                  next to the untrained model (= pi0.5 alone: the injections start at zero) and the zero action
-  5 closed loop  psr sim eval --task T --policy DIR/stage2/policy (the saved policy)
+  5 closed loop  psr sim eval --task T --policy DIR/stage2/policy (the saved policy) on --eval-episodes
+                 episodes (10; seeds eval_seed + i = 1000 + i, outside the training seeds and `psr reproduce`'s
+                 10000 + i), replanning every R steps, with temporal ensembling if --ensemble-decay is given
 
 Each step is the `psr` command itself (`psr_eval.cli.main` with its argv, in this process), so the demo is
 exactly what a user would type; DIR/summary.json gathers the numbers (stage1.heldout.<target>.mse and
-.persistence_mse, stage2.heldout_actions.{untrained,trained,zero_action}) and a table is printed.
+.persistence_mse, stage2.heldout_actions.{untrained,trained,zero_action}, closed_loop.{successes,episodes})
+and a table is printed.
 Every size and rate is a `DemoConfig` field (presets `sim_tiny`, `smoke`), and `--set1` / `--set2` reach
 every field of the two stages' TrainConfig.
 """
@@ -35,6 +39,7 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from psr_train.prompts import prompt_sentences, train_tokenizer  # noqa: F401  (re-exported for tests)
+from psr_train.temporal_ensemble import parse_decay
 
 _REPO = pathlib.Path(__file__).resolve().parents[1]
 DEFAULT_FIXTURE = _REPO / "tests" / "fixtures" / "openpi_pi05_tiny_a"
@@ -73,8 +78,9 @@ class DemoConfig:
     eval_batches: int = 8  # Stage-2 held-out batches of 8 windows per evaluation (64 windows)
     # Stage-1 held-out batches (cheap): 128 windows; on data seed 500 the first 64 gave F/T 0.95, 128 gave 0.89
     eval_batches_stage1: int = 16
-    eval_episodes: int = 2  # closed-loop episodes
+    eval_episodes: int = 10  # closed-loop episodes of the saved policy (issue 17: >= 10)
     replan_interval: int = 5
+    ensemble_decay: float | None = None  # closed loop: temporal ensembling's m (psr_train.temporal_ensemble); None off
     eval_seed: int = 1000  # closed-loop episode i uses eval_seed + i (not a training seed)
     eval_max_steps: int | None = None  # None: the task's own limit
 
@@ -140,6 +146,17 @@ def stage_argv(stage: str, c: DemoConfig, out: pathlib.Path, fixture: pathlib.Pa
     return argv
 
 
+def closed_loop_argv(c: DemoConfig, policy_dir: pathlib.Path) -> list[str]:
+    """The `psr sim eval ...` command line of the closed loop (without --out)."""
+    argv = ["sim", "eval", "--task", c.task, "--policy", str(policy_dir), "--episodes", str(c.eval_episodes),
+            "--seed", str(c.eval_seed), "--replan-interval", str(c.replan_interval), "--image-size", str(c.image_size)]
+    if c.eval_max_steps is not None:
+        argv += ["--max-steps", str(c.eval_max_steps)]
+    if c.ensemble_decay is not None:
+        argv += ["--ensemble-decay", repr(c.ensemble_decay)]
+    return argv
+
+
 def run_demo(config: DemoConfig, out_dir: str | os.PathLike = DEFAULT_OUT, *,
              fixture: str | os.PathLike = DEFAULT_FIXTURE, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Runs the five steps (module docstring) and writes `out_dir/summary.json`; returns the summary."""
@@ -172,11 +189,7 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike = DEFAULT_OUT, *,
     run("stage1", stage_argv("stage1", c, out, fixture))
     run("stage2", stage_argv("stage2", c, out, fixture))
     policy_dir = out / "stage2" / "policy"
-    eval_argv = ["sim", "eval", "--task", c.task, "--policy", str(policy_dir), "--episodes", str(c.eval_episodes),
-                 "--seed", str(c.eval_seed), "--replan-interval", str(c.replan_interval),
-                 "--image-size", str(c.image_size)]
-    if c.eval_max_steps is not None:
-        eval_argv += ["--max-steps", str(c.eval_max_steps)]
+    eval_argv = closed_loop_argv(c, policy_dir)
     run("closed_loop", [*eval_argv, "--out", str(out / "closed_loop.json")])
 
     # ---------------------------------------------------------------- the numbers
@@ -209,7 +222,7 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike = DEFAULT_OUT, *,
                    "heldout_actions": {"untrained": actions(before2), "trained": actions(after2),
                                        "zero_action": actions(after2, "eval/zero_action")}},
         "policy": {"dir": str(policy_dir), "eval_command": shlex.join(["psr", *eval_argv])},
-        "closed_loop": {"replan_interval": c.replan_interval, "eval_seed": c.eval_seed, "psr_vla": closed},
+        "closed_loop": closed_loop_summary(c, closed),
         "stages": stages,
         "total_wall_s": time.perf_counter() - wall0,
     }
@@ -218,6 +231,13 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike = DEFAULT_OUT, *,
     log(f"\nwrote {out / 'summary.json'}")
     log(f"closed loop again from the saved policy: {summary['policy']['eval_command']}")
     return summary
+
+
+def closed_loop_summary(c: DemoConfig, closed: Mapping[str, Any]) -> dict[str, Any]:
+    """summary.json's `closed_loop`: how it ran, `successes` of `episodes`, and `psr sim eval`'s whole result."""
+    trials = closed["trials"]
+    return {"replan_interval": c.replan_interval, "ensemble_decay": c.ensemble_decay, "eval_seed": c.eval_seed,
+            "successes": sum(bool(t["success"]) for t in trials), "episodes": len(trials), "psr_vla": dict(closed)}
 
 
 def format_table(s: Mapping[str, Any]) -> str:
@@ -232,9 +252,11 @@ def format_table(s: Mapping[str, Any]) -> str:
     for label, key in (("untrained (= pi0.5 alone)", "untrained"), ("trained", "trained"),
                        ("zero action", "zero_action")):
         lines.append(f"  {label:<34}{a[key]['mse']:>9.4f}{a[key]['l1']:>9.4f}")
-    cl = s["closed_loop"]["psr_vla"]
-    lines.append(f"  closed loop: success {cl['success_rate']:.2f}, 95% Wilson [{cl['wilson95'][0]:.2f}, "
-                 f"{cl['wilson95'][1]:.2f}] over {len(cl['trials'])} episodes")
+    cl = s["closed_loop"]
+    ensemble = "" if cl["ensemble_decay"] is None else f", ensemble m={cl['ensemble_decay']:g}"
+    lines.append(f"  closed loop: {cl['successes']}/{cl['episodes']} episodes succeeded, 95% Wilson "
+                 f"[{cl['psr_vla']['wilson95'][0]:.2f}, {cl['psr_vla']['wilson95'][1]:.2f}] (replan every "
+                 f"{cl['replan_interval']} steps{ensemble})")
     lines.append(f"  Stage 1 loss {s['stage1']['first_loss']:.3f} -> {s['stage1']['final_loss']:.3f} "
                  f"({s['stage1']['steps']} steps); Stage 2 loss {s['stage2']['first_loss']:.3f} -> "
                  f"{s['stage2']['final_loss']:.3f} ({s['stage2']['steps']} steps)")
@@ -278,6 +300,7 @@ _FLAGS: tuple[tuple[str, str, Any], ...] = (
     ("--image-size", "image_size", _positive),
     ("--eval-episodes", "eval_episodes", _positive),
     ("--replan-interval", "replan_interval", _positive),
+    ("--ensemble-decay", "ensemble_decay", parse_decay),
 )
 
 

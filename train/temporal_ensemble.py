@@ -58,7 +58,8 @@ class EnsembleConfig:
         return w / w.sum()
 
 
-def _decay(value: str) -> float:
+def parse_decay(value: str) -> float:
+    """`--ensemble-decay`'s argparse type: a finite number >= 0."""
     try:
         x = float(value)
     except ValueError:
@@ -70,7 +71,7 @@ def _decay(value: str) -> float:
 
 def add_ensemble_flag(parser: argparse.ArgumentParser, note: str = "") -> None:
     """`--ensemble-decay M` (default None: off), the one spelling of this option in every command."""
-    parser.add_argument("--ensemble-decay", type=_decay, default=None, metavar="M",
+    parser.add_argument("--ensemble-decay", type=parse_decay, default=None, metavar="M",
                         help="temporal ensembling of overlapping chunks (ACT): weights exp(-M i), i = 0 the oldest "
                              f"prediction{note} (default: off)")
 
