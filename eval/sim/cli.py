@@ -14,7 +14,7 @@
         task's error budget. `--ensemble-decay M` executes the temporal ensemble of the overlapping chunks
         (ACT's weights exp(-M i), i = 0 the oldest; `psr_train.temporal_ensemble`). A comma list of replan
         intervals evaluates each on the same seeds (success against R; each as its own run would: a fresh
-        fork of the policy per R); `--out` then writes {"task", "policy", "replan_intervals": [R, ...],
+        fork of the policy per R; videos under DIR/R<R>/); `--out` then writes {"task", "policy", "replan_intervals": [R, ...],
         "results": [{"replan_interval": R, <the single-run keys>}, ...]}.
     psr sim snapshot --task T --out DIR [--seed S] [--step N] [--image-size P]
         One PNG per camera after N expert steps (the docs' pictures).
@@ -123,6 +123,7 @@ def _eval(args: argparse.Namespace) -> int:
                 base = ActionNoise(base, args.action_noise, period=replan)
                 name = noisy_name(args.policy, args.action_noise)
             label = args.policy if len(intervals) == 1 else f"{args.policy}, R={replan}"
+            video = args.video if args.video is None or len(intervals) == 1 else pathlib.Path(args.video) / f"R{replan}"
             bar = tqdm(total=args.episodes, desc=f"eval {args.task} [{label}]", unit="ep", file=sys.stderr)
             wins = [0]
 
@@ -134,7 +135,7 @@ def _eval(args: argparse.Namespace) -> int:
             try:
                 result = evaluate(
                     env, base, episodes=args.episodes, seed=args.seed, replan_interval=replan, ensemble=ensemble,
-                    policy_name=name, video_dir=args.video, progress=progress,
+                    policy_name=name, video_dir=video, progress=progress,
                 )
             finally:
                 bar.close()
