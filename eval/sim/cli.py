@@ -1,17 +1,21 @@
 """`psr sim generate` and `psr sim eval`: demonstrations and closed-loop evaluation in the sim suite.
 
-    psr sim generate --task T --episodes N --out DIR [--seed S] [--image-size P]
+    psr sim generate --task T --episodes N --out DIR [--seed S] [--image-size P] [--action-space joint|tcp_delta]
+                     [--inject-noise SIGMA [--noise-period N]]
         Runs the force-aware expert on seeds S, S+1, ... (keeping successful demonstrations) and writes
         an RLDS dataset with its per-task norm stats through `psr_jax.data.rlds.write_dataset`
-        (atomic: an interrupted run leaves nothing at DIR).
+        (atomic: an interrupted run leaves nothing at DIR). The actions are in --action-space
+        (`psr_eval.sim.cartesian`; recorded as the manifest's "action_space"). `--inject-noise SIGMA` is DART
+        (`psr_eval.sim.generate`): noisy actions executed, the clean expert's recorded, failures kept.
     psr sim eval --task T --policy scripted|blind|PATH --episodes N [--seed S] [--video DIR] [--out FILE]
-                 [--max-steps N] [--action-noise SIGMA]
+                 [--max-steps N] [--action-noise SIGMA] [--action-space joint|tcp_delta]
         Success rate with a 95% Wilson interval; `--out` writes
         {"task", "policy", "success_rate", "wilson95": [lo, hi], "trials": [...]}. PATH is a trained PSR-VLA
         policy directory (`psr_train.policy.save_policy`, e.g. `psr demo`'s OUT/policy); it must have been
-        trained for --task. `--action-noise SIGMA` adds an N(0, SIGMA^2) offset (radians) to every arm-joint
-        target, redrawn every --replan-interval steps (`psr_eval.sim.action_noise`): with `scripted`, the
-        task's error budget.
+        trained for --task. The env runs in --action-space (default: the policy's; `joint` for the scripted
+        policies, which run in either); a policy of another space is refused. `--action-noise SIGMA` adds an
+        N(0, SIGMA^2) offset (radians in joint, metres in tcp_delta) to every arm channel, redrawn every
+        --replan-interval steps (`psr_eval.sim.action_noise`): with `scripted`, the task's error budget.
     psr sim snapshot --task T --out DIR [--seed S] [--step N] [--image-size P]
         One PNG per camera after N expert steps (the docs' pictures).
 """
@@ -25,6 +29,8 @@ import sys
 import time
 from typing import Any
 
+from psr_eval.sim.cartesian import ACTION_SPACES, require_same_space
+from psr_eval.sim.robot import NUM_JOINTS
 from psr_eval.sim.tasks import TASK_NAMES
 
 from openpi_bridge.errors import ConfigError
@@ -44,19 +50,23 @@ def _generate(args: argparse.Namespace) -> int:
     def on_episode(trial, attempts):
         stats["attempts"] = attempts
         stats["failed"] += not trial.success
-        if trial.success or args.keep_failures:
+        if trial.success or keep_failures:
             bar.update(1)
         bar.set_postfix(attempts=attempts, failed=stats["failed"])
 
     start = time.perf_counter()
+    keep_failures = args.keep_failures or args.inject_noise is not None  # DART keeps them (see generate.py)
     episodes = expert_episodes(
         args.task, episodes=args.episodes, seed=args.seed, image_size=args.image_size,
-        keep_failures=args.keep_failures, on_episode=on_episode,
+        keep_failures=keep_failures, on_episode=on_episode, action_space=args.action_space,
+        inject_noise=args.inject_noise, noise_period=args.noise_period,
     )
+    # tcp_delta actions are deltas already: no channel is made relative to the state by the pipeline.
+    mask = [False] * NUM_JOINTS if args.action_space == "tcp_delta" else None
     try:
         out = write_dataset(
             args.out, episodes, name=f"psr_sim_{args.task}", heldout_fraction=args.heldout_fraction,
-            overwrite=args.overwrite,
+            overwrite=args.overwrite, action_space=args.action_space, delta_action_mask=mask,
         )
     finally:
         bar.close()
@@ -82,12 +92,15 @@ def load_checkpoint_policy(path: str, task: str) -> Any:
 
 
 def load_policy(spec: str, env: Any) -> Any:
-    """`scripted` / `blind` -> the task's scripted policy; anything else is a policy directory."""
+    """`scripted` / `blind` -> the task's scripted policy (in the env's action space); anything else is a
+    policy directory, which must act in the env's action space (ConfigError otherwise)."""
     from psr_eval.sim.experts import POLICY_KINDS, make_scripted_policy
 
     if spec in POLICY_KINDS:
-        return make_scripted_policy(env.task.name, spec, env.kinematics)
-    return load_checkpoint_policy(spec, env.task.name)
+        return make_scripted_policy(env.task.name, spec, env.kinematics, env.action_space)
+    policy = load_checkpoint_policy(spec, env.task.name)
+    require_same_space(policy, env.action_space, spec)
+    return policy
 
 
 def _eval(args: argparse.Namespace) -> int:
@@ -96,12 +109,14 @@ def _eval(args: argparse.Namespace) -> int:
     from psr_eval.sim.experts import POLICY_KINDS
     from tqdm import tqdm
 
-    policy = None
+    policy, space = None, args.action_space or "joint"
     if args.policy not in POLICY_KINDS:  # a policy directory: load (or fail) before building the scene
         policy = load_checkpoint_policy(args.policy, args.task)
+        space = args.action_space or getattr(policy, "action_space", "joint")
+        require_same_space(policy, space, args.policy)
     # Scripted policies do not look at images: render only for videos and for learned policies.
     config = SimConfig(image_size=args.image_size, render=args.video is not None or policy is not None,
-                       max_steps=args.max_steps)
+                       max_steps=args.max_steps, action_space=space)
     with SimEnv(args.task, config) as env:
         if policy is None:
             policy = load_policy(args.policy, env)
@@ -110,7 +125,7 @@ def _eval(args: argparse.Namespace) -> int:
             from psr_eval.sim.action_noise import ActionNoise, noisy_name
 
             policy = ActionNoise(policy, args.action_noise, period=args.replan_interval)
-            name = noisy_name(args.policy, args.action_noise)
+            name = noisy_name(args.policy, args.action_noise, space)
         bar = tqdm(total=args.episodes, desc=f"eval {args.task} [{args.policy}]", unit="ep", file=sys.stderr)
         wins = [0]
 
@@ -176,6 +191,15 @@ def register(subparsers: Any) -> None:
     gen.add_argument("--heldout-fraction", type=float, default=0.1, help="per-task held-out fraction")
     gen.add_argument("--keep-failures", action="store_true", help="also write failed attempts")
     gen.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
+    gen.add_argument("--action-space", choices=ACTION_SPACES, default="joint",
+                     help="joint: absolute joint-position targets (rad); tcp_delta: tool-tip position deltas (m) "
+                          "solved by IK in the env (default joint)")
+    gen.add_argument("--inject-noise", type=_nonnegative_float, default=None, metavar="SIGMA",
+                     help="DART: execute the expert's action + N(0, SIGMA^2) on the arm channels (radians for joint, "
+                          "metres for tcp_delta), one draw per --noise-period steps, and record the clean action; "
+                          "failed attempts are kept")
+    gen.add_argument("--noise-period", type=_positive, default=10,
+                     help="control steps per --inject-noise draw (default 10, a chunk executed open loop)")
     gen.set_defaults(func=_generate)
 
     ev = sub.add_parser("eval", help="closed-loop success rate with a 95%% Wilson interval")
@@ -189,7 +213,11 @@ def register(subparsers: Any) -> None:
     ev.add_argument("--out", default=None, help="JSON file for the result")
     ev.add_argument("--max-steps", type=_positive, default=None, help="episode step limit (default: the task's)")
     ev.add_argument("--action-noise", type=_nonnegative_float, default=None, metavar="SIGMA",
-                    help="add N(0, SIGMA^2) radians to every arm-joint target, one draw per --replan-interval steps")
+                    help="add N(0, SIGMA^2) to every arm channel (radians for joint, metres for tcp_delta), "
+                         "one draw per --replan-interval steps")
+    ev.add_argument("--action-space", choices=ACTION_SPACES, default=None,
+                    help="the env's action space (default: the policy's; joint for scripted|blind, which run in "
+                         "either); a policy of another space is refused")
     ev.set_defaults(func=_eval)
 
     snap = sub.add_parser("snapshot", help="one PNG per camera of a task mid-episode (expert acting)")

@@ -8,10 +8,14 @@ Observation (a dict, pi0.5 camera names; J = 14, see `robot.py` for the channel 
     joint_state         float32[J]       arm joint angles (rad) and gripper openings (m), with noise
     joint_effort        float32[J]       actuator efforts (N m; grippers N), gravity load included, with noise
 
-Action (float32[J], the same layout as `joint_state`): absolute joint-position targets for the
-joint-space impedance controller and gripper-opening targets, clipped to the joint ranges. A force is
-applied by commanding a target beyond the contact (force ~ stiffness x offset), which is why the
-effort channels carry what the policy commanded, not only what the wrist felt.
+Action (float32[J], the same layout as `joint_state`), in `SimConfig.action_space`:
+    joint       absolute joint-position targets for the joint-space impedance controller and
+                gripper-opening targets, clipped to the joint ranges.
+    tcp_delta   per arm, the tool tip's target position relative to its measured position (metres, world
+                frame; channels 0..2 of each arm, 3..5 padding) and the gripper target; solved to joint
+                targets by IK at every step (`psr_eval.sim.cartesian`, which defines the layout exactly).
+A force is applied by commanding a target beyond the contact (force ~ stiffness x offset), which is why
+the effort channels carry what the policy commanded, not only what the wrist felt.
 
 Episode end: `terminated` when the task succeeds or fails irrecoverably (e.g. a force-limit
 violation), `truncated` at the task's step limit. `reward` is 1.0 on the step that succeeds, else 0.
@@ -24,6 +28,7 @@ from typing import Any
 
 import mujoco
 import numpy as np
+from psr_eval.sim.cartesian import TcpDeltaSolver, check_action_space
 from psr_eval.sim.kinematics import ArmKinematics
 from psr_eval.sim.robot import ARM_DOF, ARM_JOINTS, CAMERAS, NUM_JOINTS, SIDES, RobotConfig, joint_names
 from psr_eval.sim.scene import SUBSTEPS, build_model
@@ -50,10 +55,12 @@ class SimConfig:
     robot: RobotConfig = RobotConfig()
     max_steps: int | None = None  # None: the task's own limit
     initial_joint_noise: float = 0.01  # rad, uniform, on top of the task's randomized start pose
+    action_space: str = "joint"  # "joint" | "tcp_delta" (see the module docstring)
 
     def __post_init__(self):
         if not 16 <= self.image_size <= 1024:
             raise ConfigError(f"SimConfig.image_size: expected 16..1024 pixels, got {self.image_size}")
+        check_action_space(self.action_space, "SimConfig.action_space")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,6 +91,9 @@ class SimEnv:
         self.model = build_model(config.robot, self.task.scene(), offscreen_size=max(640, config.image_size))
         self.data = mujoco.MjData(self.model)
         self.kinematics = ArmKinematics(self.model)
+        self.action_space = config.action_space
+        self._tcp_delta = TcpDeltaSolver(self.kinematics) if config.action_space == "tcp_delta" else None
+        self._measured_q: np.ndarray | None = None  # joint_state of the last observation returned (tcp_delta's reference)
         self.joint_names = joint_names()
         self.action_dim = NUM_JOINTS
         self.max_steps = config.max_steps or self.task.max_steps
@@ -140,11 +150,13 @@ class SimEnv:
             d.ctrl[arm.stop] = 0.0  # grippers hold their tools closed
         self._settle_grip()
         mujoco.mj_forward(m, d)
+        if self._tcp_delta is not None:
+            self._tcp_delta.reset(d.qpos[self._qadr])
         self._monitor = self.task.monitor(m, self.params)
         self._filtered = None
         self.steps = 0
         self.episode = EpisodeInfo(self.task.name, int(seed), self.task.instruction(self.params), perception)
-        return self.observation()
+        return self._observe()
 
     def _settle_grip(self) -> None:
         """Let the fingers come to rest on the handles with everything else held still.
@@ -173,6 +185,8 @@ class SimEnv:
             bad = [self.joint_names[i] for i in np.flatnonzero(~np.isfinite(action))]
             raise ValueError(f"action: non-finite values in channels {bad}")
         m, d = self.model, self.data
+        if self._tcp_delta is not None:  # relative to the TCP in the reading the policy was given
+            action = self._tcp_delta.targets(action, self._measured_q)
         d.ctrl[:] = np.clip(action, self._ctrl_range[:, 0], self._ctrl_range[:, 1])
         ft_sum = np.zeros(len(self._ft))
         effort_sum = np.zeros(len(self._dadr))
@@ -187,7 +201,7 @@ class SimEnv:
         terminated = status.success or status.failure is not None
         truncated = not terminated and self.steps >= self.max_steps
         info = {"success": status.success, "failure": status.failure, "step": self.steps, **status.metrics}
-        return StepResult(self.observation(), 1.0 if status.success else 0.0, terminated, truncated, info)
+        return StepResult(self._observe(), 1.0 if status.success else 0.0, terminated, truncated, info)
 
     # -- readings ------------------------------------------------------------------------------
     def true_readings(self) -> dict[str, np.ndarray]:
@@ -205,6 +219,12 @@ class SimEnv:
             "joint_state": d.qpos[self._qadr].copy(),
             "joint_effort": self._filtered["joint_effort"].copy(),
         }
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        """The observation reset/step return; its joint_state is the next tcp_delta step's reference."""
+        obs = self.observation()
+        self._measured_q = obs["joint_state"].astype(np.float64)
+        return obs
 
     def observation(self) -> dict[str, np.ndarray]:
         assert self._sensors is not None

@@ -31,8 +31,9 @@ BLIND_HIDDEN_KEYS = ("ft", "joint_effort")
 class ScriptedPolicy(abc.ABC):
     """Shared plumbing: commander init on the first observation, the blind observation filter."""
 
-    def __init__(self, kinematics: ArmKinematics, *, force_feedback: bool):
-        self.cmd = TcpCommander(kinematics)
+    def __init__(self, kinematics: ArmKinematics, *, force_feedback: bool, action_space: str = "joint"):
+        self.cmd = TcpCommander(kinematics, action_space)
+        self.action_space = action_space  # the env's `SimConfig.action_space` it must run in
         self.force_feedback = force_feedback
         self.perception: Any = None
         self.phase = "start"
@@ -57,7 +58,7 @@ class ScriptedPolicy(abc.ABC):
             self.begin(observation)
         self.control(observation)
         self.t += 1
-        return {"actions": self.cmd.action()[None]}
+        return {"actions": self.cmd.action(observation)[None]}
 
     @abc.abstractmethod
     def begin(self, observation: dict[str, np.ndarray]) -> None:
@@ -261,10 +262,10 @@ _SCRIPTS: dict[str, type[ScriptedPolicy]] = {
 POLICY_KINDS: tuple[str, ...] = ("scripted", "blind")
 
 
-def make_scripted_policy(task: str, kind: str, kinematics: ArmKinematics) -> ScriptedPolicy:
-    """The force-aware expert (`kind="scripted"`) or its `blind` twin for `task`."""
+def make_scripted_policy(task: str, kind: str, kinematics: ArmKinematics, action_space: str = "joint") -> ScriptedPolicy:
+    """The force-aware expert (`kind="scripted"`) or its `blind` twin for `task`, acting in `action_space`."""
     if task not in _SCRIPTS:
         raise ValueError(f"no scripted policy for task {task!r}; expected one of {sorted(_SCRIPTS)}")
     if kind not in POLICY_KINDS:
         raise ValueError(f"scripted policy kind {kind!r}: expected one of {POLICY_KINDS}")
-    return _SCRIPTS[task](kinematics, force_feedback=kind == "scripted")
+    return _SCRIPTS[task](kinematics, force_feedback=kind == "scripted", action_space=action_space)

@@ -3,7 +3,9 @@
 One episode (T control steps; the layout `psr_jax.data.episode` validates):
     steps/observation/{base_0_rgb, left_wrist_0_rgb, right_wrist_0_rgb}   uint8[T, P, P, 3]
     steps/observation/{ft, joint_state, joint_effort}                     float32[T, 12], [T, J], [T, J]
-    steps/action                      float32[T, J]   the joint-position targets sent at step t
+    steps/action                      float32[T, J]   the expert's action at step t, in the dataset's action
+                                                      space (`joint`: joint-position targets; `tcp_delta`:
+                                                      tool-tip deltas, see `psr_eval.sim.cartesian`)
     steps/reward                      float32[T]      1.0 on the step that succeeded, else 0
     steps/is_first, is_last           bool[T]
     steps/is_terminal                 bool[T]         True on the last step iff the episode ended in a
@@ -15,6 +17,19 @@ action is not stored (RLDS convention).
 
 Seeds: the i-th attempt uses seed + i. By default only successful demonstrations are kept (a failed
 attempt is skipped and the next seed tried), so the kept seeds may have gaps.
+
+DART (`inject_noise=SIGMA`, `psr sim generate --inject-noise`; Laskey et al., 2017): the env executes the
+expert's action plus an offset e ~ N(0, SIGMA^2) on the arm channels (radians in `joint`, metres in
+`tcp_delta`; `psr_eval.sim.action_noise.ActionNoise`), while the dataset records the clean expert's action,
+so the states cover the expert's recoveries from errors and the labels say how to recover. One draw holds
+for `noise_period` steps (default 10), not a fresh one every step: a learned policy executes a chunk open
+loop and errs by a mostly common offset per chunk (the error model of the error budget), and DART's noise
+should look like the learner's errors; a fresh draw every step makes step-to-step jumps a chunked policy does
+not make (issue 17 measured, at the same 5 mrad, 9/20 successes with per-step draws against 19/20 with one
+draw per 10 steps: the jumps, not the offset, exceed the force limit). The draws are a function of the seed.
+Under noise every attempt is kept, failed ones too (DART does: the labels are still the expert's, and the
+states before a failure are the ones a learner most needs labelled); `episode_metadata/success` says how the
+noisy execution ended. The noiseless expert is `inject_noise=None` (SIGMA = 0 gives the same data).
 """
 
 from __future__ import annotations
@@ -23,15 +38,20 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
+from psr_eval.sim.action_noise import ActionNoise
 from psr_eval.sim.env import SimConfig, SimEnv
 from psr_eval.sim.evaluate import Recording, Trial, rollout
 from psr_eval.sim.experts import make_scripted_policy
 from psr_eval.sim.robot import CAMERAS
 
 
-def episode_dict(env: SimEnv, trial: Trial, rec: Recording) -> dict[str, Any]:
-    """The RLDS episode dict of one recorded rollout (see the module docstring)."""
+def episode_dict(env: SimEnv, trial: Trial, rec: Recording, labels: list[np.ndarray] | None = None) -> dict[str, Any]:
+    """The RLDS episode dict of one recorded rollout (see the module docstring); `labels` (one per step)
+    replace the executed actions as `steps/action` (DART)."""
     n = len(rec.actions)
+    actions = rec.actions if labels is None else labels
+    if len(actions) != n:
+        raise ValueError(f"episode_dict: {len(actions)} labels for {n} steps")
     obs = {key: np.stack([o[key] for o in rec.observations]) for key in (*CAMERAS, "ft", "joint_state", "joint_effort")}
     flags = np.zeros(n, dtype=bool)
     first, last = flags.copy(), flags.copy()
@@ -41,7 +61,7 @@ def episode_dict(env: SimEnv, trial: Trial, rec: Recording) -> dict[str, Any]:
     return {
         "steps": {
             "observation": obs,
-            "action": np.stack(rec.actions).astype(np.float32),
+            "action": np.stack(actions).astype(np.float32),
             "reward": np.asarray(rec.rewards, dtype=np.float32),
             "is_first": first,
             "is_last": last,
@@ -61,18 +81,26 @@ def expert_episodes(
     keep_failures: bool = False,
     max_attempts: int | None = None,
     on_episode: Callable[[Trial, int], None] | None = None,
+    action_space: str = "joint",
+    inject_noise: float | None = None,
+    noise_period: int = 10,
 ) -> Iterator[dict[str, Any]]:
-    """Yield `episodes` expert demonstrations of `task` (generated lazily, one at a time).
+    """Yield `episodes` expert demonstrations of `task` (generated lazily, one at a time) in `action_space`.
 
-    `on_episode(trial, attempts_so_far)` is called after every attempt (a progress bar hook). Raises
-    RuntimeError if `max_attempts` (default 2 * episodes + 10) attempts yield too few successes.
+    `inject_noise` (radians or metres, see the module docstring) executes noisy actions and records the
+    clean ones; it keeps failed attempts. `on_episode(trial, attempts_so_far)` is called after every attempt
+    (a progress bar hook). Raises RuntimeError if `max_attempts` (default 2 * episodes + 10) attempts yield
+    too few successes.
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     limit = max_attempts if max_attempts is not None else 2 * episodes + 10
-    env = SimEnv(task, SimConfig(image_size=image_size, render=True))
+    env = SimEnv(task, SimConfig(image_size=image_size, render=True, action_space=action_space))
     try:
-        policy = make_scripted_policy(env.task.name, "scripted", env.kinematics)
+        policy = expert = make_scripted_policy(env.task.name, "scripted", env.kinematics, action_space)
+        if inject_noise is not None:
+            policy = ActionNoise(expert, inject_noise, period=noise_period)
+            keep_failures = True
         kept, attempt = 0, 0
         while kept < episodes:
             if attempt >= limit:
@@ -86,6 +114,8 @@ def expert_episodes(
                 on_episode(trial, attempt)
             if trial.success or keep_failures:
                 kept += 1
-                yield episode_dict(env, trial, rec)
+                # The expert answers one-step chunks, so its clean chunks are the per-step labels.
+                labels = None if inject_noise is None else [c[0] for c in policy.clean_actions]
+                yield episode_dict(env, trial, rec, labels)
     finally:
         env.close()

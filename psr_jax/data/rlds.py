@@ -35,7 +35,7 @@ import pathlib
 import re
 import shutil
 import uuid
-from collections.abc import Callable, Collection, Iterable, Iterator, Mapping
+from collections.abc import Callable, Collection, Iterable, Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -311,6 +311,8 @@ def write_dataset(
     quantile_sketch_k: int | None = None,
     manifest_extra: Callable[[], Mapping[str, Any]] | None = None,
     displacement_horizons: Collection[int] = (30,),
+    action_space: str = "joint",
+    delta_action_mask: Sequence[bool] | None = None,
 ) -> pathlib.Path:
     """Writes `episodes` (Episodes or their RLDS dicts, any iterable, consumed once) as an RLDS dataset.
 
@@ -329,6 +331,9 @@ def write_dataset(
       displacement_horizons: prediction horizons p whose terminal-displacement stats are stored (key
         `displacement_p{p}`; default the paper's p = 30; skipped where episodes are too short for 2
         windows); a loader with a p not stored computes its own from the training split.
+      action_space: what `steps/action` holds, recorded as the manifest's "action_space": "joint" (joint-position
+        targets) or "tcp_delta" (tool-tip deltas, `psr_eval.sim.cartesian`).
+      delta_action_mask: recorded as the manifest's "delta_action_mask" (J bools, or null when not given).
     Returns:
       The dataset directory. Norm stats per task (training split) are in `out_dir/norm_stats/<task>/`.
     """
@@ -380,7 +385,8 @@ def write_dataset(
             "image_encoding": image_encoding, "spec": _spec_json(stream.spec),
             "split_rule": {"heldout_fraction": heldout_fraction,
                            "heldout_seeds": None if heldout_seeds is None else sorted(int(s) for s in heldout_seeds)},
-            "norm_stats": stats_paths, "episodes": stream.entries,
+            "norm_stats": stats_paths, "episodes": stream.entries, "action_space": action_space,
+            "delta_action_mask": None if delta_action_mask is None else [bool(b) for b in delta_action_mask],
         }
         if manifest_extra is not None:
             manifest |= dict(manifest_extra())
