@@ -160,3 +160,28 @@ def test_cli_generate_records_the_action_space(tmp_path):
     manifest = json.loads((out / "psr_dataset.json").read_text())
     assert manifest["action_space"] == "tcp_delta" and manifest["delta_action_mask"] == [False] * 14
     assert [e["seed"] for e in manifest["episodes"]] == [20000, 20001]
+
+
+def test_copy_state_from_continues_the_episode_exactly():
+    """A copy taken mid-episode, stepped with the same actions as the original, reads the same observations
+    (physics, sensor-noise streams and the tcp_delta reference copied), and the original is untouched."""
+    cfg = SimConfig(render=False, action_space="tcp_delta")
+    with SimEnv("plug_insertion", cfg) as env, SimEnv("plug_insertion", cfg) as twin:
+        policy = make_scripted_policy("plug_insertion", "scripted", env.kinematics, "tcp_delta")
+        obs = env.reset(20002)
+        policy.reset(env.episode)
+        for _ in range(40):
+            obs = env.step(policy.infer(obs)["actions"][0]).observation
+        before = (env.data.qpos.copy(), env.data.qvel.copy(), env.steps)
+        twin.copy_state_from(env)
+        assert np.array_equal(env.data.qpos, before[0]) and np.array_equal(env.data.qvel, before[1])
+        assert env.steps == twin.steps == before[2] == 40
+        actions = [policy.infer(obs)["actions"][0]] + [np.full(14, 1e-3, np.float32)] * 5
+        got = [twin.step(a) for a in actions]
+        want = [env.step(a) for a in actions]
+        for g, w in zip(got, want, strict=True):
+            assert g.info == w.info
+            for key in ("ft", "joint_state", "joint_effort"):
+                np.testing.assert_array_equal(g.observation[key], w.observation[key])
+        with pytest.raises(ValueError, match="another task or config"):
+            SimEnv("plug_insertion", SimConfig(render=False)).copy_state_from(env)

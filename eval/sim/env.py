@@ -23,6 +23,7 @@ violation), `truncated` at the task's step limit. `reward` is 1.0 on the step th
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from typing import Any
 
@@ -157,6 +158,27 @@ class SimEnv:
         self.steps = 0
         self.episode = EpisodeInfo(self.task.name, int(seed), self.task.instruction(self.params), perception)
         return self._observe()
+
+    def copy_state_from(self, other: SimEnv) -> None:
+        """Make this env's episode an exact copy of `other`'s, as it stands now (same task and config): the
+        physics state, the sensor-noise streams, the task monitor, the tcp_delta reference. Stepping both
+        with the same actions then gives identical observations, so a copy can look ahead (e.g. roll a
+        policy forward) without touching `other`'s episode."""
+        if other.episode is None:
+            raise RuntimeError("SimEnv.copy_state_from: the source env has no episode (reset it first)")
+        if (other.task.name, other.config) != (self.task.name, self.config):
+            raise ValueError("SimEnv.copy_state_from: the source env has another task or config")
+        self.reset(other.episode.seed, other.params)  # the episode's model changes (object poses, friction)
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.empty(mujoco.mj_stateSize(other.model, spec))
+        mujoco.mj_getState(other.model, other.data, state, spec)
+        mujoco.mj_setState(self.model, self.data, state, spec)
+        mujoco.mj_forward(self.model, self.data)
+        for key in ("_sensors", "_monitor", "_filtered", "_measured_q", "_tcp_delta", "steps"):
+            value = getattr(other, key)
+            # the tcp_delta solver shares the kinematics object: copy its state, keep this env's kinematics
+            memo = {id(other.kinematics): self.kinematics}
+            setattr(self, key, copy.deepcopy(value, memo))
 
     def _settle_grip(self) -> None:
         """Let the fingers come to rest on the handles with everything else held still.
