@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import re
 import types
 
 import numpy as np
@@ -29,7 +30,7 @@ def _tcp(env: SimEnv, side: str, q: np.ndarray) -> np.ndarray:
 def test_layout_and_names():
     assert TCP_DELTA_CHANNELS == (0, 1, 2, 7, 8, 9)  # dx, dy, dz of each arm; 3..5 and 10..12 are padding
     assert check_action_space("tcp_delta") == "tcp_delta"
-    with pytest.raises(ConfigError, match="expected one of joint|tcp_delta, got 'cartesian'"):
+    with pytest.raises(ConfigError, match=re.escape("SimConfig.action_space: expected one of joint|tcp_delta, got 'cartesian'")):
         SimConfig(action_space="cartesian")
 
 
