@@ -1,7 +1,8 @@
 """Forward and inverse kinematics of one arm's tool-centre point (TCP), on a scratch `MjData`.
 
 Used by the scripted policies (and available to any user policy) to turn a desired TCP pose into the
-joint-position targets the action space takes. Only the arm's own joints are touched; the scratch
+joint-position targets the `joint` action space takes, and by the env itself to solve `tcp_delta` actions
+(`psr_eval.sim.cartesian.TcpDeltaSolver`). Only the arm's own joints are touched; the scratch
 data never feeds back into the simulation.
 
 IK is damped least squares (Levenberg-Marquardt) on the 6-D pose error
