@@ -42,8 +42,10 @@ def test_layout_and_manifest(written):
     out, eps = written
     names = sorted(os.listdir(out))
     assert names == ["dataset_info.json", "features.json", "norm_stats", "psr_dataset.json",
-                     "synthetic-heldout.array_record-00000-of-00001", "synthetic-train.array_record-00000-of-00001"]
+                     "steps", "synthetic-heldout.array_record-00000-of-00001", "synthetic-train.array_record-00000-of-00001"]
     assert sorted(os.listdir(out / "norm_stats")) == sorted(TASKS)
+    assert sorted(os.listdir(out / "steps")) == ["heldout-images.array_record", "heldout-sensors.array_record",
+                                                 "train-images.array_record", "train-sensors.array_record"]
     # No temporary siblings remain.
     assert os.listdir(out.parent) == ["ds"]
     ds = RLDSDataset(out)

@@ -91,9 +91,11 @@ def _check_dataset(path: pathlib.Path, config: TrainConfig):
         raise TrainError(f"--data {path}: not a readable dataset ({_one_line(e)})") from None
     for split in (TRAIN, HELDOUT):
         if split not in ds.splits or not ds.entries(split):
-            raise TrainError(f"--data {path}: has no {split!r} episodes (splits: {list(ds.splits)}); write it with "
-                             f"psr sim generate --heldout-fraction > 0")
-    first = ds.episode(TRAIN, 0)
+            # The hint names the command that wrote this dataset (an import records its report in the manifest).
+            how = ("psr data import --heldout-fraction > 0 (and enough episodes per task to hold one out)"
+                   if "import" in ds.manifest else "psr sim generate --heldout-fraction > 0")
+            raise TrainError(f"--data {path}: has no {split!r} episodes (splits: {list(ds.splits)}); write it with {how}")
+    first = ds.sensor_episode(TRAIN, 0)
     want = {"ft": config.psr.ft_channels, "joint_effort": config.psr.effort_channels}
     key = {"ft": "psr.ft_channels", "joint_effort": "psr.effort_channels"}
     for field, n in want.items():
@@ -161,7 +163,7 @@ def _train_tokenizer(ds, normalizer, out_path: pathlib.Path, vocab: int) -> path
 
     from psr_jax.data.rlds import TRAIN
 
-    return train_tokenizer(prompt_sentences(ds.episodes(TRAIN), normalizer), out_path.with_suffix(""), vocab)
+    return train_tokenizer(prompt_sentences(ds.sensor_episodes(TRAIN), normalizer), out_path.with_suffix(""), vocab)
 
 
 def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_name: str = "",

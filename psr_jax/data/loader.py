@@ -58,7 +58,7 @@ class LoaderConfig:
     prefetch: int = 2  # batches prepared ahead by the background thread (0: build on the caller's thread)
     num_workers: int = 2  # threads building the windows of one batch
     num_epochs: int | None = None  # None: iterate forever
-    record_cache: int = 16  # decoded episode records kept for image reads (LRU)
+    record_cache: int = 16  # datasets without the per-step store: decoded episode records kept for image reads (LRU)
 
     def __post_init__(self) -> None:
         if self.batch_size < 1:
@@ -98,7 +98,7 @@ class WindowLoader:
         if not all(self.normalizer.has_displacement_stats(t, p) for t in dataset.tasks if t in self.normalizer.stats):
             # The dataset stores displacement stats for its own horizons; other p: from the TRAIN split
             # (whichever split this loader reads), as the stored ones were.
-            self.normalizer = self.normalizer.with_displacement_stats(dataset.episodes(TRAIN), p)
+            self.normalizer = self.normalizer.with_displacement_stats(dataset.sensor_episodes(TRAIN), p)
         self._tokenizer = tokenizer
         # cameras the model takes but the dataset lacks (an import without a wrist camera): masked in every window
         self._absent_cameras = frozenset(window_config.cameras) - frozenset(dataset.spec.cameras)
@@ -112,11 +112,12 @@ class WindowLoader:
             axes = (data_axes,) if isinstance(data_axes, str) else tuple(a for a in data_axes if a in mesh.axis_names)
             self._sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(axes))
 
-        # Every episode is read, validated and normalized once, here: bad input fails before training.
+        # Every episode is read (sensors only: the per-step store reads no image), validated and normalized
+        # once, here: bad input fails before training.
         self._streams: list[EpisodeStreams] = []
         index = []
         for i in range(len(dataset.entries(config.split))):
-            ep: Episode = dataset.episode(config.split, i)
+            ep: Episode = dataset.sensor_episode(config.split, i)
             self._streams.append(prepare_episode(ep, self.normalizer, window_config))
             index.extend((i, int(t)) for t in window_starts(ep.num_steps, window_config))
         self.index = np.asarray(index, dtype=np.int64).reshape(-1, 2)  # (episode, t) per window
@@ -179,8 +180,11 @@ class WindowLoader:
         streams = self._streams[e]
         win = sensor_window(streams, t, self.window_config)
         if self.config.with_images:
-            obs = self._record(e)["steps"][t]["observation"]  # one step at a time: slicing steps breaks
-            win |= image_window(obs, self.window_config, self._absent_cameras)
+            if self.dataset.step_store is not None:  # one record: step t's frames, no other step's
+                frames = self.dataset.frames(self.config.split, e, t)
+            else:  # a dataset without the store (warned when opened): the step of the cached whole record
+                frames = self._record(e)["steps"][t]["observation"]  # one step at a time: slicing steps breaks
+            win |= image_window(frames, self.window_config, self._absent_cameras)
         if self._tokenizer is not None:
             win |= tokenize(streams, win["state"], self._tokenizer)
         return win

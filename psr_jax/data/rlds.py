@@ -5,6 +5,8 @@ Layout of a dataset written by `write_dataset(out_dir, ...)` (a tfds "builder di
     out_dir/dataset_info.json, features.json            tfds metadata (`tfds.builder_from_directory`)
     out_dir/<name>-train.array_record-XXXXX-of-YYYYY     training episodes, in arrival order
     out_dir/<name>-heldout.array_record-...              held-out episodes (absent if there are none)
+    out_dir/steps/<split>-{images,sensors}.array_record   the per-step store (`step_store.py`): one step's
+                                                         frames per record, episodes without images
     out_dir/psr_dataset.json                             the manifest: the split of every episode, the spec
     out_dir/norm_stats/<task>/norm_stats.json            openpi layout; training split of that task only,
                                                          plus `displacement_p{p}` per `displacement_horizons`
@@ -35,6 +37,7 @@ import pathlib
 import re
 import shutil
 import uuid
+import warnings
 from collections.abc import Callable, Collection, Iterable, Iterator, Mapping
 from typing import Any
 
@@ -50,6 +53,10 @@ from psr_jax.data.normalization import (
     terminal_displacements,
 )
 from psr_jax.data.quantiles import TaskSketches
+from psr_jax.data.step_store import MANIFEST_KEY as STEP_STORE_KEY
+from psr_jax.data.step_store import STORE_DIR as STEP_STORE_DIR
+from psr_jax.data.step_store import StepStore, StepStoreWriter, sensor_episode
+from psr_jax.data.step_store import migrate as migrate_step_store
 
 MANIFEST = "psr_dataset.json"
 NORM_STATS_DIR = "norm_stats"
@@ -148,6 +155,19 @@ class _Stream:
         self.displacement_horizons: tuple[int, ...] = ()  # sketched displacement stats for these p
         self._per_task: dict[str, int] = {}
         self._n_split = {TRAIN: 0, HELDOUT: 0}
+        self.store_root: pathlib.Path | None = None  # where the per-step store goes (`step_store.py`)
+        self.store_encoding = "zlib"
+        self._store: StepStoreWriter | None = None
+
+    def _store_add(self, split: str, ep: Episode) -> None:
+        if self.store_root is None:
+            return
+        if self._store is None:
+            self._store = StepStoreWriter(self.store_root, self.spec.cameras, self.store_encoding)
+        self._store.add(split, ep)
+
+    def close_store(self) -> dict[str, Any] | None:
+        return None if self._store is None else self._store.close()
 
     def peek_spec(self) -> EpisodeSpec:
         """Reads the first episode (the features need its shapes) and returns the dataset's spec."""
@@ -191,6 +211,7 @@ class _Stream:
                 np.savez(f, **_flatten(ep.to_dict()))
                 self._heldout_files.append(f)
                 continue
+            self._store_add(TRAIN, ep)
             if self.sketches is not None:
                 for field, key in NORM_KEYS.items():
                     self.sketches.add(ep.task, key, getattr(ep, field))
@@ -217,6 +238,7 @@ class _Stream:
             with np.load(f) as z:
                 d = _unflatten({k: z[k] for k in z.files})
             ep = Episode.from_dict(d, name=f"heldout[{i}]", spec=self.spec)
+            self._store_add(HELDOUT, ep)
             yield i, _record(ep)
             f.unlink()
 
@@ -352,12 +374,15 @@ def write_dataset(
         sketches = None if quantile_sketch_k is None else TaskSketches(quantile_sketch_k)
         stream = _Stream(episodes, spec, heldout_fraction, heldout_seeds, spool, sketches)
         stream.displacement_horizons = tuple(displacement_horizons)
+        stream.store_root, stream.store_encoding = tmp / "store", "zlib" if image_encoding == "zlib" else "raw"
         builder = _builder_class(name)(stream=stream, image_encoding=image_encoding, data_dir=str(tmp / "tfds"), file_format=file_format)
         # tfds prints "Downloading and preparing ..." with the temporary path on stdout; progress is the
         # caller's to report (wrap the episode iterator in tqdm), so both are kept off the console.
         with contextlib.redirect_stdout(io.StringIO()), _tfds_progress_bar(False):
             builder.download_and_prepare(download_config=tfds.download.DownloadConfig(try_download_gcs=False))
         built = pathlib.Path(builder.data_dir)
+        store_entry = stream.close_store()
+        os.rename(tmp / "store" / STEP_STORE_DIR, built / STEP_STORE_DIR)
         stats_paths = {}
         sketched = {} if sketches is None else sketches.norm_stats()
         for task in sorted({**stream.train_values, **sketched}):
@@ -380,7 +405,7 @@ def write_dataset(
             "image_encoding": image_encoding, "spec": _spec_json(stream.spec),
             "split_rule": {"heldout_fraction": heldout_fraction,
                            "heldout_seeds": None if heldout_seeds is None else sorted(int(s) for s in heldout_seeds)},
-            "norm_stats": stats_paths, "episodes": stream.entries,
+            "norm_stats": stats_paths, "episodes": stream.entries, STEP_STORE_KEY: store_entry,
         }
         if manifest_extra is not None:
             manifest |= dict(manifest_extra())
@@ -498,6 +523,16 @@ class RLDSDataset:
         self._builder = tfds.builder_from_directory(self.path)
         self._sources: dict[str, Any] = {}
         self._entries: dict[str, list[dict[str, Any]]] = {}
+        self.step_store: StepStore | None = None
+        if self.manifest.get(STEP_STORE_KEY):
+            try:
+                self.step_store = StepStore(self.path, self.manifest[STEP_STORE_KEY], self.spec,
+                                            {s: [e["num_steps"] for e in self.entries(s)] for s in SPLITS})
+            except ValueError as e:
+                raise DatasetError(f"{manifest_file}: {e}") from e
+        else:
+            warnings.warn(f"{self.path} has no per-step store: every window reads its whole episode (slow, memory "
+                          f"grows with episode size); add the store with `psr data migrate {self.path}`", stacklevel=2)
 
     @property
     def splits(self) -> tuple[str, ...]:
@@ -541,11 +576,43 @@ class RLDSDataset:
             for i in range(len(self.entries(s))):
                 yield self.episode(s, i)
 
+    def sensor_episode(self, split: str, index: int) -> Episode:
+        """Episode `index` of `split` without images (`images` empty): from the per-step store, reading no
+        image; a dataset without the store decodes the whole episode and drops its images."""
+        e = self.entries(split)[index]
+        name = f"{split}[{index}] ({e['task']}, seed {e['seed']})"
+        if self.step_store is None:
+            return dataclasses.replace(self.episode(split, index), images={})
+        return sensor_episode(self.step_store.sensors(split, index), e, name=name, spec=self.spec)
+
+    def sensor_episodes(self, split: str | None = None) -> Iterator[Episode]:
+        for s in (split,) if split else self.splits:
+            for i in range(len(self.entries(s))):
+                yield self.sensor_episode(s, i)
+
+    def frames(self, split: str, index: int, t: int) -> dict[str, np.ndarray]:
+        """The camera frames of step t of episode `index` ({camera: uint8[H, W, 3]}): one store record
+        (without the store: the step of the whole decoded record)."""
+        if self.step_store is not None:
+            return self.step_store.frames(split, index, t)
+        obs = self.record(split, index)["steps"][t]["observation"]  # one step at a time: slicing steps breaks
+        return {c: np.asarray(obs[c]) for c in self.spec.cameras}
+
     def norm_stats(self, task: str) -> dict[str, NormStats]:
         rel = self.manifest["norm_stats"].get(task)
         if rel is None:
             raise DatasetError(f"{self.path}: no norm stats for task {task!r}; tasks with stats: {sorted(self.manifest['norm_stats'])}")
         return load_norm_stats(self.path / rel)
+
+
+def migrate_dataset(path: str | os.PathLike) -> dict[str, Any]:
+    """Adds the per-step store to a dataset written without it (`psr data migrate DIR`); returns its
+    manifest entry. Reads every episode once, one at a time; atomic (`step_store.migrate`)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the "no per-step store" warning: that is what this fixes
+        ds = RLDSDataset(path)
+    episodes = ((s, ds.episode(s, i)) for s in ds.splits for i in range(len(ds.entries(s))))
+    return migrate_step_store(ds.path, episodes, ds.manifest, ds.path / MANIFEST)
 
 
 def read_dataset(path: str | os.PathLike, split: str | None = None, *,

@@ -33,7 +33,7 @@ def dataset_stats(path: str) -> dict[str, Any]:
         c["steps"] += e["num_steps"]
     lo: dict[str, dict[str, np.ndarray]] = {}
     hi: dict[str, dict[str, np.ndarray]] = {}
-    for ep in ds.episodes():
+    for ep in ds.sensor_episodes():
         task_lo, task_hi = lo.setdefault(ep.task, {}), hi.setdefault(ep.task, {})
         for field in NORM_KEYS:
             x = getattr(ep, field)
@@ -92,7 +92,7 @@ def recompute_norm_stats(path: str, *, k: int | None = None) -> dict[str, str]:
         found = sorted(int(m.group(1)) for key in old if (m := re.fullmatch(r"displacement_p(\d+)", key)))
         horizons[task] = tuple(found) or (30,)
     sketches = TaskSketches(k or DEFAULT_K)
-    for ep in ds.episodes(TRAIN):
+    for ep in ds.sensor_episodes(TRAIN):
         for field, key in NORM_KEYS.items():
             sketches.add(ep.task, key, getattr(ep, field))
         for p in horizons.get(ep.task, (30,)):
@@ -120,6 +120,15 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _migrate(args: argparse.Namespace) -> int:
+    from psr_jax.data.rlds import migrate_dataset
+
+    entry = migrate_dataset(args.dir)
+    counts = ", ".join(f"{s}: {c['episodes']} episodes, {c['steps']} steps" for s, c in entry["splits"].items())
+    sys.stdout.write(f"wrote the per-step store of {args.dir} ({counts})\n")
+    return 0
+
+
 def register(subparsers: Any) -> None:
     from psr_jax.data import import_cli
 
@@ -131,4 +140,7 @@ def register(subparsers: Any) -> None:
     stats.add_argument("--recompute", action="store_true",
                        help="recompute the norm stats from the training split first (one streaming pass) and rewrite them")
     stats.set_defaults(func=_run)
+    migrate = sub.add_parser("migrate", help="add the per-step store (one step's images per read) to an older dataset")
+    migrate.add_argument("dir", help="dataset directory (written by write_dataset before the store existed)")
+    migrate.set_defaults(func=_migrate)
     import_cli.register(sub)
