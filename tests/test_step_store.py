@@ -35,8 +35,9 @@ def _no_whole_records(monkeypatch):
 
 
 def test_frames_round_trip_both_encodings():
-    frames = [np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3) + i for i in range(3)]
-    for enc in ("zlib", "raw"):
+    # Rows that go down as well as up: the Up filter's differences wrap mod 256.
+    frames = [(np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3) * (77 + i))[::-1].copy() for i in range(3)]
+    for enc in ("up-zlib", "raw"):
         out = decode_frames(encode_frames(frames, enc), ("a", "b", "c"), (2, 3), enc)
         for f, cam in zip(frames, "abc", strict=True):
             np.testing.assert_array_equal(out[cam], f)

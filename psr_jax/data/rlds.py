@@ -156,7 +156,7 @@ class _Stream:
         self._per_task: dict[str, int] = {}
         self._n_split = {TRAIN: 0, HELDOUT: 0}
         self.store_root: pathlib.Path | None = None  # where the per-step store goes (`step_store.py`)
-        self.store_encoding = "zlib"
+        self.store_encoding = "up-zlib"
         self._store: StepStoreWriter | None = None
 
     def _store_add(self, split: str, ep: Episode) -> None:
@@ -374,7 +374,7 @@ def write_dataset(
         sketches = None if quantile_sketch_k is None else TaskSketches(quantile_sketch_k)
         stream = _Stream(episodes, spec, heldout_fraction, heldout_seeds, spool, sketches)
         stream.displacement_horizons = tuple(displacement_horizons)
-        stream.store_root, stream.store_encoding = tmp / "store", "zlib" if image_encoding == "zlib" else "raw"
+        stream.store_root, stream.store_encoding = tmp / "store", "up-zlib" if image_encoding == "zlib" else "raw"
         builder = _builder_class(name)(stream=stream, image_encoding=image_encoding, data_dir=str(tmp / "tfds"), file_format=file_format)
         # tfds prints "Downloading and preparing ..." with the temporary path on stdout; progress is the
         # caller's to report (wrap the episode iterator in tqdm), so both are kept off the console.
