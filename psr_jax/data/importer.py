@@ -5,7 +5,8 @@ Per source episode, streaming (one episode in memory at a time):
     1. the mapping (`mapping.py`) picks, reduces and concatenates the source keys into our streams; a key
        the source lacks, a shape the mapping does not fit and non-finite values are `EpisodeError`s naming
        the episode, the source step and the key;
-    2. every stream is resampled to `fps` (`resample.py`: F/T, joint state and effort linearly, images and
+    2. every stream is resampled to `fps` (`resample.py`: F/T and effort averaged over each target period
+       when the source is faster, else interpolated; joint state interpolated linearly; images and
        actions from the nearest previous frame);
     3. an episode shorter than `min_steps` frames after resampling is an error (windows need
        max(k, p + 1) = 31 frames at the paper's horizons);
@@ -155,9 +156,9 @@ def convert_episode(src: SourceEpisode, mapping: ImportMapping, *, source_fps: f
     steps = np.arange(n)
     return Episode(
         images=images,
-        ft=rs.linear(streams["ft"]),
+        ft=rs.average(streams["ft"]),
         joint_state=rs.linear(streams["joint_state"]),
-        joint_effort=rs.linear(streams["joint_effort"]),
+        joint_effort=rs.average(streams["joint_effort"]),
         action=rs.hold(streams["action"]),
         reward=np.zeros(n, np.float32),
         is_first=steps == 0,
