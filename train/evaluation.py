@@ -62,33 +62,37 @@ def make_stage2_eval(model: Any, num_steps: int) -> Callable:
     return evaluate
 
 
-def stage1_heldout(eval_fn: Callable, params: Any, batches: Iterable[Mapping[str, Any]]) -> dict[str, float]:
-    """{"eval/<target>/mse", "eval/<target>/persistence_mse", "eval/<target>/ratio"} over `batches`."""
+def stage1_heldout(eval_fn: Callable, params: Any, batches: Iterable[Mapping[str, Any]]) -> dict[str, float | None]:
+    """{"eval/<target>/mse", "eval/<target>/persistence_mse", "eval/<target>/ratio", "eval/<target>/count"}.
+
+    A target with no unmasked value (a dataset without efforts: the whole stream masked) has count 0 and
+    None (JSON null) for the rest: no number to report, and no NaN in metrics.jsonl. `ratio` is None too
+    when the persistence baseline is exact (SSE 0).
+    """
     acc: dict[str, list[float]] = {k: [0.0, 0.0, 0.0] for k in TARGETS}
     for batch in batches:
         for k, vals in jax.device_get(eval_fn(params, batch)).items():
             acc[k] = [a + float(v) for a, v in zip(acc[k], vals, strict=True)]
-    out: dict[str, float] = {}
+    out: dict[str, float | None] = {}
     for k, (sse_m, sse_p, n) in acc.items():
-        n = max(n, 1.0)
-        out[f"eval/{k}/mse"] = sse_m / n
-        out[f"eval/{k}/persistence_mse"] = sse_p / n
-        out[f"eval/{k}/ratio"] = sse_m / sse_p if sse_p > 0 else float("nan")
+        out[f"eval/{k}/mse"] = sse_m / n if n > 0 else None
+        out[f"eval/{k}/persistence_mse"] = sse_p / n if n > 0 else None
+        out[f"eval/{k}/ratio"] = sse_m / sse_p if n > 0 and sse_p > 0 else None
         out[f"eval/{k}/count"] = n
     return out
 
 
 def stage2_heldout(eval_fn: Callable, params: Any, batches: Iterable[Mapping[str, Any]], rng: jax.Array
-                   ) -> dict[str, float]:
-    """{"eval/action_mse", "eval/action_l1", "eval/zero_action_mse", "eval/zero_action_l1", "eval/count"}."""
+                   ) -> dict[str, float | None]:
+    """{"eval/action_mse", "eval/action_l1", "eval/zero_action_mse", "eval/zero_action_l1", "eval/count"}
+    (count 0: the errors are None, as in `stage1_heldout`)."""
     acc = {"model": [0.0, 0.0, 0.0], "zero_action": [0.0, 0.0, 0.0]}
     for i, batch in enumerate(batches):
         for k, vals in jax.device_get(eval_fn(params, jax.random.fold_in(rng, i), batch)).items():
             acc[k] = [a + float(v) for a, v in zip(acc[k], vals, strict=True)]
-    out: dict[str, float] = {}
+    out: dict[str, float | None] = {}
     for name, prefix in (("model", "eval/action"), ("zero_action", "eval/zero_action")):
         se, ae, n = acc[name]
-        n = max(n, 1.0)
-        out[f"{prefix}_mse"], out[f"{prefix}_l1"] = se / n, ae / n
-    out["eval/count"] = max(acc["model"][2], 1.0)
+        out[f"{prefix}_mse"], out[f"{prefix}_l1"] = (se / n, ae / n) if n > 0 else (None, None)
+    out["eval/count"] = acc["model"][2]
     return out

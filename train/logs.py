@@ -44,11 +44,27 @@ def announce(what: str, log: Callable[[str], None] = say) -> Iterator[None]:
 
 
 def _jsonable(v: Any) -> Any:
+    if v is None:
+        return None
     a = np.asarray(v)
     if a.ndim == 0:
         x = a.item()
         return x if not isinstance(x, float) or math.isfinite(x) else str(x)
     return a.tolist()
+
+
+def strict_json(v: Any) -> Any:
+    """`v` with every non-finite float replaced by None (JSON null): metrics.jsonl is strict JSON
+    (`json.dumps(..., allow_nan=False)`; a bare NaN would break strict readers)."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, Mapping):
+        return {k: strict_json(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [strict_json(x) for x in v]
+    if isinstance(v, np.generic | np.ndarray):
+        return strict_json(np.asarray(v).tolist())
+    return v
 
 
 def metrics_row(step: int, metrics: Mapping[str, Any], **extra: float) -> dict[str, Any]:
@@ -90,7 +106,8 @@ class MetricsLog:
     def write(self, row: Mapping[str, Any]) -> None:
         if not self.enabled:
             return
-        self._file.write(json.dumps(row) + "\n")
+        row = strict_json(dict(row))
+        self._file.write(json.dumps(row, allow_nan=False) + "\n")
         self._file.flush()
         if self._tb is not None:
             step = int(row["step"])

@@ -545,11 +545,15 @@ def _fmt_eval(row: Mapping[str, float]) -> str:
     if not row:
         return "(no held-out evaluation: data.eval_batches=0)"
     if "eval/action_mse" in row:
+        if not row.get("eval/count"):
+            return "(no unmasked action in the held-out batches)"
         return (f"action MSE {row['eval/action_mse']:.4f} L1 {row['eval/action_l1']:.4f} (zero action MSE "
                 f"{row['eval/zero_action_mse']:.4f} L1 {row['eval/zero_action_l1']:.4f})")
     parts = []
     for k in ("ft", "effort", "displacement"):
-        if f"eval/{k}/mse" in row:
+        if row.get(f"eval/{k}/count") == 0:  # a stream the dataset lacks: masked, no error to show
+            parts.append(f"{k} masked")
+        elif f"eval/{k}/mse" in row:
             parts.append(f"{k} {row[f'eval/{k}/mse']:.4f} (persistence {row[f'eval/{k}/persistence_mse']:.4f})")
     return "MSE " + ", ".join(parts)
 
