@@ -1,6 +1,6 @@
-"""`psr data import --format rlds`: an Open-X-style tfrecord RLDS dataset (written here through tfds, the
-`tf` extra) with forces [T, 50, 6] at 20 Hz, one camera, no efforts and a 4-dim action imports through a
-mapping file: forces reduced (mean over the 50 sub-samples), resampled to 30 Hz, efforts masked; its
+"""`psr data import --format rlds`: an Open-X-style tfrecord RLDS dataset (written here through tfds and
+re-framed as tfrecord shards, no TensorFlow) with forces [T, 50, 6] at 20 Hz, one PNG camera (and an unmapped
+depth camera), no efforts and a 4-dim action imports through a mapping file: forces reduced (mean over the 50 sub-samples), resampled to 30 Hz, efforts masked; its
 windows load through `WindowLoader` and run through PSR-VLA's Stage-1 loss (Eq. (1)), which ignores the
 masked channels bit for bit.
 
@@ -13,19 +13,19 @@ interpolation is exact and the expected values are computed here by hand:
 
 from __future__ import annotations
 
+import io
 import json
+import pathlib
+import struct
 
 import numpy as np
 import pytest
+import tensorflow_datasets as tfds
+from psr_eval.cli import main
 
-tf = pytest.importorskip("tensorflow")
-
-import tensorflow_datasets as tfds  # noqa: E402
-from psr_eval.cli import main  # noqa: E402
-
-from psr_jax.data.importer import import_dataset  # noqa: E402
-from psr_jax.data.mapping import ImportMapping  # noqa: E402
-from psr_jax.data.rlds import RLDSDataset  # noqa: E402
+from psr_jax.data.importer import import_dataset
+from psr_jax.data.mapping import ImportMapping
+from psr_jax.data.rlds import RLDSDataset
 
 STEPS, EPISODES, HZ = 30, 4, 20
 MAPPING = {
@@ -39,8 +39,21 @@ MAPPING = {
 }
 
 
-def openx_dataset(root, episodes=EPISODES, steps_per_episode=STEPS, image=16):
-    """Writes the Open-X-like tfrecord dataset (the module docstring's values); returns its directory."""
+def _png(image: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, "PNG")
+    return buf.getvalue()
+
+
+def openx_dataset(root, episodes=EPISODES, steps_per_episode=STEPS, image=16, shards=2):
+    """Writes the Open-X-like tfrecord dataset (the module docstring's values); returns its directory.
+
+    No TensorFlow: tfds writes it as array_record (images given as PNG bytes, as Open-X stores them),
+    then every record is re-framed into `shards` tfrecord shards (uint64 length, masked CRC32C, bytes,
+    masked CRC32C) and dataset_info.json is switched to tfrecord with those shard lengths.
+    """
 
     class OpenXLike(tfds.core.GeneratorBasedBuilder, skip_registration=True):
         VERSION = tfds.core.Version("1.0.0")
@@ -51,6 +64,7 @@ def openx_dataset(root, episodes=EPISODES, steps_per_episode=STEPS, image=16):
                 "steps": tfds.features.Dataset({
                     "observation": {
                         "image": tfds.features.Image(shape=(image, image, 3)),
+                        "depth": tfds.features.Image(shape=(image, image, 1)),  # never mapped: never decoded
                         "force": tfds.features.Tensor(shape=(50, 6), dtype=np.float32),
                         "state": tfds.features.Tensor(shape=(7,), dtype=np.float32),
                     },
@@ -66,12 +80,14 @@ def openx_dataset(root, episodes=EPISODES, steps_per_episode=STEPS, image=16):
             return {"train": self._generate_examples()}
 
         def _generate_examples(self):
+            depth = _png(np.zeros((image, image, 1), np.uint8)[..., 0])
             for e in range(episodes):
                 k = np.arange(steps_per_episode)
                 force = (e + k[:, None, None] + 0.01 * np.arange(50)[None, :, None] + np.arange(6)).astype(np.float32)
                 state = (0.1 * k[:, None] + np.arange(7) + e).astype(np.float32)
                 action = np.stack([k, -k, 2 * k, np.full(steps_per_episode, e)], 1).astype(np.float32)
-                steps = [{"observation": {"image": np.full((image, image, 3), 5 * i % 256, np.uint8), "force": force[i], "state": state[i]},
+                steps = [{"observation": {"image": _png(np.full((image, image, 3), 5 * i % 256, np.uint8)), "depth": depth,
+                                          "force": force[i], "state": state[i]},
                           "action": action[i], "language_instruction": "insert the plug",
                           "is_first": i == 0, "is_last": i == steps_per_episode - 1,
                           "is_terminal": i == steps_per_episode - 1, "reward": 0.0}
@@ -79,9 +95,38 @@ def openx_dataset(root, episodes=EPISODES, steps_per_episode=STEPS, image=16):
                 yield e, {"steps": steps, "episode_metadata": {"file_path": f"ep{e}"}}
 
     OpenXLike.name = "openx_like"
-    builder = OpenXLike(data_dir=str(root), file_format="tfrecord")
+    builder = OpenXLike(data_dir=str(root), file_format="array_record")
     builder.download_and_prepare(download_config=tfds.download.DownloadConfig(try_download_gcs=False))
-    return builder.data_dir
+    return to_tfrecord(pathlib.Path(builder.data_dir), shards)
+
+
+def to_tfrecord(path: pathlib.Path, shards: int) -> str:
+    """Rewrites an array_record tfds directory's train split as `shards` tfrecord shards (see above)."""
+    import google_crc32c
+    from array_record.python.array_record_module import ArrayRecordReader
+
+    def masked(data: bytes) -> bytes:
+        crc = google_crc32c.value(data)
+        return struct.pack("<I", (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF)
+
+    records = []
+    for f in sorted(path.glob("*-train.array_record-*")):
+        reader = ArrayRecordReader(str(f))
+        records += reader.read_all()
+        reader.close()
+        f.unlink()
+    bounds = np.linspace(0, len(records), shards + 1).round().astype(int)
+    for s in range(shards):
+        with (path / f"openx_like-train.tfrecord-{s:05d}-of-{shards:05d}").open("wb") as out:
+            for rec in records[bounds[s]:bounds[s + 1]]:
+                length = struct.pack("<Q", len(rec))
+                out.write(length + masked(length) + rec + masked(rec))
+    info = json.loads((path / "dataset_info.json").read_text())
+    info["fileFormat"] = "tfrecord"
+    (split,) = info["splits"]
+    split["shardLengths"] = [str(int(b - a)) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    (path / "dataset_info.json").write_text(json.dumps(info))
+    return str(path)
 
 
 @pytest.fixture(scope="module")
@@ -204,3 +249,66 @@ def test_psr_train_stage1_sim_tiny_runs_on_the_imported_dataset(imported, tmp_pa
     losses = [r["loss"] for r in rows if "loss" in r]
     assert len(losses) == 4 and all(np.isfinite(losses))
     assert all(r["mse/effort"] == 0.0 for r in rows if "mse/effort" in r)
+
+
+def test_only_the_mapped_features_are_decoded(imported):
+    from psr_jax.data.importer import convert_episode
+    from psr_jax.data.rlds_source import RLDSSource
+
+    reader = RLDSSource(imported[0])
+    mapping = ImportMapping.from_dict(MAPPING)
+    for src in reader.episodes():
+        convert_episode(src, mapping, source_fps=HZ)
+    # The unmapped depth camera and the RLDS flags / reward / metadata are parsed but never decoded.
+    assert reader.decoded == {"observation/image", "observation/force", "observation/state", "action", "language_instruction"}
+
+
+def _truncated_copy(src, tmp_path, cut=100):
+    import shutil
+
+    bad = tmp_path / "bad_src"
+    shutil.copytree(src, bad)
+    shard = bad / "openx_like-train.tfrecord-00000-of-00002"  # episodes 0 and 1
+    data = shard.read_bytes()
+    if cut:
+        shard.write_bytes(data[:-cut])  # episode 1's record loses its last bytes
+    return bad, shard
+
+
+def test_truncated_tfrecord_shard_is_one_line_or_skipped_with_its_episodes(imported, tmp_path, capsys):
+    bad, shard = _truncated_copy(imported[0], tmp_path)
+    m = tmp_path / "map.json"
+    m.write_text(json.dumps(MAPPING))
+    out = tmp_path / "out"
+    assert main(["data", "import", "--format", "rlds", "--map", str(m), str(bad), str(out)]) == 2
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.startswith("psr data import:")]  # the rest: the progress bar
+    assert len(lines) == 1 and lines[0].startswith(f"psr data import: {shard}: truncated tfrecord shard: record 1 has ")
+    assert "Traceback" not in err and not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["bad_src", "map.json"]
+    assert main(["data", "import", "--format", "rlds", "--map", str(m), str(bad), str(out), "--skip-bad-episodes",
+                 "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert (report["episodes_read"], report["episodes_written"], report["num_skipped"]) == (4, 3, 1)
+    assert report["skipped"][0]["episode"] == "train[1]" and str(shard) in report["skipped"][0]["error"]
+    assert sorted(e["seed"] for e in RLDSDataset(out).manifest["episodes"]) == [0, 2, 3]  # every readable one
+
+
+def test_corrupt_record_fails_its_crc_and_missing_shard_is_named(imported, tmp_path):
+    from psr_jax.data.source import SourceFileError
+
+    bad, shard = _truncated_copy(imported[0], tmp_path, cut=0)
+    original = shard.read_bytes()
+    data = bytearray(original)
+    data[len(data) // 4] ^= 0xFF  # a flipped byte inside episode 0's record
+    shard.write_bytes(bytes(data))
+    mapping = ImportMapping.from_dict(MAPPING)
+    with pytest.raises(SourceFileError, match=r"corrupt tfrecord shard: record 0's data fails its CRC"):
+        import_dataset(bad, tmp_path / "out", fmt="rlds", mapping=mapping)
+    # Skipping: the bad shard's two episodes are skipped, the other shard's two imported.
+    report = import_dataset(bad, tmp_path / "out", fmt="rlds", mapping=mapping, skip_bad_episodes=True, heldout_fraction=0.0)
+    assert (report.episodes_written, [s["episode"] for s in report.skipped]) == (2, ["train[0]", "train[1]"])
+    shard.write_bytes(original)
+    other = bad / "openx_like-train.tfrecord-00001-of-00002"
+    other.unlink()
+    with pytest.raises(SourceFileError, match=f"{other}: shard file missing"):
+        import_dataset(bad, tmp_path / "out2", fmt="rlds", mapping=mapping, skip_bad_episodes=False)

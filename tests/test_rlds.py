@@ -219,3 +219,16 @@ def test_tfrecord_round_trip_with_tensorflow(tmp_path):
         assert ep.language_instruction == raw.language_instruction and ep.success == raw.success
     renamed = list(read_dataset(tmp_path / "ds", "heldout", rename={"joint_effort": "joint_state", "joint_state": "joint_effort"}))
     np.testing.assert_array_equal(renamed[0].joint_effort, eps[1].joint_state)
+
+
+def test_splits_over_tfds_memory_buffer_write_without_tensorflow(tmp_path, monkeypatch):
+    """tfds spills a split past its in-memory buffer (1 GB) to bucket files, through tf.io.gfile: without
+    TensorFlow, write_dataset gives it local files (here the buffer is cut to 1 kB to force the spill)."""
+    from tensorflow_datasets.core import shuffle
+
+    monkeypatch.setattr(shuffle, "MAX_MEM_BUFFER_SIZE", 1000)
+    eps = [synthetic_episode("plug_insertion", s, 10 + s) for s in range(6)]
+    ds = RLDSDataset(write_dataset(tmp_path / "ds", eps, name="synthetic", heldout_fraction=0.2))
+    assert [ds.episode("train", i).seed for i in range(5)] == [0, 1, 3, 4, 5]
+    np.testing.assert_array_equal(ds.episode("train", 2).images["base_0_rgb"], eps[3].images["base_0_rgb"])
+    assert shuffle._Bucket.__name__ == "_Bucket"  # restored

@@ -73,6 +73,9 @@ def _run(args: argparse.Namespace) -> int:
             f"{r['fps']:g} fps in {r['seconds']:.1f} s ({r['frames_per_second']:.0f} source frames/s)\n")
         for s in r["skipped"]:
             sys.stdout.write(f"  skipped {s['error']}\n")
+        if r["heldout_note"]:
+            sys.stdout.write(f"  {r['heldout_note']}\n")
+        sys.stdout.write(f"  held out: {', '.join(r['heldout']) or 'none'}\n")
     return 0
 
 

@@ -14,13 +14,16 @@ Per source episode, streaming (one episode in memory at a time):
        norm stats come from one streaming pass through `quantiles.QuantileSketch`, training split only.
 
 With `skip_bad_episodes` an `EpisodeError` skips the episode instead (counted, with its message, in the
-report). Streams the mapping leaves out are stored with zero channels; the windows mask them
+report). Reader errors are `source.SourceFileError`s (an `EpisodeError` naming the file): a missing,
+truncated or corrupt parquet file, video or tfrecord shard stops the import with one line, or is skipped
+with the episodes it held; nothing partial is written either way (step 4). Streams the mapping leaves out are stored with zero channels; the windows mask them
 (`effort_mask` / `ft_mask` all False) and cameras it leaves out are masked images.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import time
 from collections.abc import Callable, Iterator
@@ -53,6 +56,9 @@ class ImportReport:
     source_frames: int = 0  # frames read from the source (episodes written or skipped)
     frames: int = 0  # frames written, at `fps`
     seconds: float = 0.0
+    heldout_fraction: float = 0.0  # the fraction used (raised to 1 / n where the asked one holds out none)
+    heldout_note: str = ""  # why it was raised, if it was
+    heldout: list[str] = dataclasses.field(default_factory=list)  # the held-out episodes' source names
 
     @property
     def frames_per_second(self) -> float:
@@ -198,7 +204,9 @@ def import_dataset(
         raise ValueError(f"{src}: the source rate is unknown; RLDS datasets need \"fps\" in the mapping file")
     if on_start is not None:
         on_start(len(reader))
-    report = ImportReport(source=str(src), format=fmt, fps=float(fps), source_fps=float(source_fps))
+    fraction, note = heldout_rule(len(reader), heldout_fraction)
+    report = ImportReport(source=str(src), format=fmt, fps=float(fps), source_fps=float(source_fps),
+                          heldout_fraction=fraction, heldout_note=note)
     start = time.perf_counter()
     spec_holder: dict[str, EpisodeSpec] = {}
 
@@ -207,6 +215,8 @@ def import_dataset(
             report.episodes_read += 1
             report.source_frames += s.num_steps
             try:
+                if s.error is not None:  # the reader could not read it (a missing, truncated or corrupt file)
+                    raise s.error
                 ep = convert_episode(s, mapping, source_fps=source_fps, fps=fps, min_steps=min_steps, image_size=image_size)
                 if "spec" not in spec_holder:
                     spec_holder["spec"] = EpisodeSpec.of(ep)
@@ -232,11 +242,33 @@ def import_dataset(
         return {"import": report.to_json() | {"mapping": dataclasses.asdict(mapping)}}
 
     out_name = name or _dataset_name(out)
-    write_dataset(out, episodes(), name=out_name, heldout_fraction=heldout_fraction, overwrite=overwrite,
-                  quantile_sketch_k=sketch_k, manifest_extra=extra,
-                  spec=EpisodeSpec(cameras=tuple(c for c in CAMERAS if c in mapping.cameras), ft_channels=None))
+    path = write_dataset(out, episodes(), name=out_name, heldout_fraction=fraction, overwrite=overwrite,
+                         quantile_sketch_k=sketch_k, manifest_extra=extra,
+                         spec=EpisodeSpec(cameras=tuple(c for c in CAMERAS if c in mapping.cameras), ft_channels=None))
     report.seconds = time.perf_counter() - start
+    manifest = json.loads((path / "psr_dataset.json").read_text())
+    report.heldout = [e["name"] for e in manifest["episodes"] if e["split"] == "heldout"]
     return report
+
+
+def heldout_rule(num_episodes: int, fraction: float) -> tuple[float, str]:
+    """The held-out fraction an import of `num_episodes` (one task) uses, and a note when it differs.
+
+    Training needs a held-out episode (`psr train` evaluates on it): with a positive fraction that rounds
+    to no episode (0.1 of 3), the fraction becomes 1 / n, which holds out exactly one episode (the middle
+    one by `rlds.heldout_by_fraction`); an import of one episode cannot spare one and is refused.
+    A fraction of 0 is taken as asked (no held-out split; `psr train` will refuse the dataset).
+    """
+    if fraction <= 0 or num_episodes == 0:
+        return fraction, ""
+    if num_episodes == 1:
+        raise ValueError(f"--heldout-fraction {fraction:g} of 1 episode: the only episode cannot be both held out "
+                         "and trained on; import more episodes (or pass --heldout-fraction 0: no held-out split)")
+    if np.floor(num_episodes * fraction + 0.5) >= 1:
+        return fraction, ""
+    used = 1.0 / num_episodes
+    return used, (f"--heldout-fraction {fraction:g} of {num_episodes} episodes rounds to none; holding out one "
+                  f"(fraction 1/{num_episodes})")
 
 
 def _dataset_name(out: str | os.PathLike) -> str:

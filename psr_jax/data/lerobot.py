@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from psr_jax.data.source import SourceEpisode
+from psr_jax.data.source import SourceEpisode, SourceFileError
 
 SUPPORTED = ("v2.0", "v2.1", "v3.0")
 
@@ -102,7 +102,11 @@ class LeRobotDataset:
 
     def episodes(self) -> Iterator[SourceEpisode]:
         for row in self._episodes:
-            yield self._episode(row)
+            try:
+                yield self._episode(row)
+            except SourceFileError as e:  # a missing or unreadable data file: this episode carries the error
+                yield SourceEpisode(index=int(row["episode_index"]), name=e.episode, num_steps=0, keys=(),
+                                    fetch=_unreadable, error=e)
 
     def _data_file(self, row: dict[str, Any]) -> pathlib.Path:
         ep = int(row["episode_index"])
@@ -126,9 +130,9 @@ class LeRobotDataset:
         name = f"episode {ep}"
         data_file = self._data_file(row)
         if not data_file.is_file():
-            raise LeRobotError(f"{name}: data file {data_file} not found")
+            raise SourceFileError(data_file, "data file not found", name)
         row_range = None if self.version.startswith("v2") else (int(row["dataset_from_index"]), int(row["dataset_to_index"]))
-        frames = _read_rows(data_file, ["timestamp", "task_index"], row_range, ep)
+        frames = _read_rows(data_file, ["timestamp", "task_index"], row_range, ep, name)
         timestamps = np.asarray(frames["timestamp"].to_numpy(zero_copy_only=False), np.float64)
         task_ids = sorted(set(frames["task_index"].to_pylist())) if "task_index" in frames.column_names else []
         texts = [self.tasks.get(int(i), "") for i in task_ids]
@@ -140,7 +144,7 @@ class LeRobotDataset:
             if key in self.video_keys:
                 path, start = self._video(row, key)
                 return decode_video(path, start + timestamps, 0.5 / self.fps, name=name, key=key)
-            table = _read_rows(data_file, [key], row_range, ep)
+            table = _read_rows(data_file, [key], row_range, ep, name)
             col = table[key]
             if key in self.image_keys:
                 return np.stack([_decode_image(v) for v in col.to_pylist()])
@@ -156,19 +160,32 @@ def _jsonl(path: pathlib.Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def _read_rows(path: pathlib.Path, columns: list[str], row_range: tuple[int, int] | None, episode: int) -> Any:
+def _read_rows(path: pathlib.Path, columns: list[str], row_range: tuple[int, int] | None, episode: int,
+               name: str = "?") -> Any:
     """The episode's rows of `columns` (v3: global `index` in [from, to), reading only overlapping row groups)."""
+    import pyarrow as pa
     import pyarrow.parquet as pq
 
-    have = pq.read_schema(path).names
-    cols = [c for c in columns if c in have]
-    if row_range is None:
-        return pq.read_table(path, columns=cols)
-    lo, hi = row_range
-    table = pq.read_table(path, columns=[*cols, "index"], filters=[("index", ">=", lo), ("index", "<", hi)])
+    try:
+        have = pq.read_schema(path).names
+        cols = [c for c in columns if c in have]
+        if row_range is None:
+            return pq.read_table(path, columns=cols)
+        lo, hi = row_range
+        table = pq.read_table(path, columns=[*cols, "index"], filters=[("index", ">=", lo), ("index", "<", hi)])
+    except (pa.ArrowException, OSError) as e:  # truncated, corrupt, not parquet, unreadable
+        raise SourceFileError(path, f"unreadable parquet file ({type(e).__name__}: {_first_line(e)})", name) from None
     if table.num_rows != hi - lo:
         raise LeRobotError(f"episode {episode}: {path} has {table.num_rows} rows in index [{lo}, {hi}), expected {hi - lo}")
     return table.select(cols)
+
+
+def _first_line(e: BaseException) -> str:
+    return (str(e).strip().splitlines() or [""])[0]
+
+
+def _unreadable(key: str) -> np.ndarray:
+    raise KeyError(key)
 
 
 def _column(col: Any, n: int) -> np.ndarray:
@@ -201,26 +218,29 @@ def decode_video(path: pathlib.Path, times: np.ndarray, tolerance: float, *, nam
     import av
 
     if not path.is_file():
-        raise FileNotFoundError(f"{name}: video {path} ({key!r}) not found")
+        raise SourceFileError(path, f"video ({key!r}) not found", name)
     times = np.asarray(times, np.float64)
     out: list[np.ndarray | None] = [None] * len(times)
     best = np.full(len(times), np.inf)
-    with av.open(str(path)) as container:
-        stream = container.streams.video[0]
-        tb = float(stream.time_base)
-        if times[0] > tolerance:
-            container.seek(max(0, int((times[0] - tolerance) / tb)), stream=stream, backward=True, any_frame=False)
-        for frame in container.decode(stream):
-            if frame.pts is None:
-                continue
-            t = frame.pts * tb
-            if t > times[-1] + tolerance:
-                break
-            i = int(np.searchsorted(times, t))
-            for j in (i - 1, i):
-                if 0 <= j < len(times) and abs(t - times[j]) < best[j]:
-                    best[j] = abs(t - times[j])
-                    out[j] = frame.to_ndarray(format="rgb24")
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            tb = float(stream.time_base)
+            if times[0] > tolerance:
+                container.seek(max(0, int((times[0] - tolerance) / tb)), stream=stream, backward=True, any_frame=False)
+            for frame in container.decode(stream):
+                if frame.pts is None:
+                    continue
+                t = frame.pts * tb
+                if t > times[-1] + tolerance:
+                    break
+                i = int(np.searchsorted(times, t))
+                for j in (i - 1, i):
+                    if 0 <= j < len(times) and abs(t - times[j]) < best[j]:
+                        best[j] = abs(t - times[j])
+                        out[j] = frame.to_ndarray(format="rgb24")
+    except (av.error.FFmpegError, OSError) as e:  # truncated, corrupt, not a video
+        raise SourceFileError(path, f"unreadable video ({key!r}; {type(e).__name__}: {_first_line(e)})", name) from None
     missing = np.flatnonzero(best > tolerance)
     if missing.size:
         s = int(missing[0])

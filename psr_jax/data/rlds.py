@@ -378,7 +378,7 @@ def write_dataset(
         builder = _builder_class(name)(stream=stream, image_encoding=image_encoding, data_dir=str(tmp / "tfds"), file_format=file_format)
         # tfds prints "Downloading and preparing ..." with the temporary path on stdout; progress is the
         # caller's to report (wrap the episode iterator in tqdm), so both are kept off the console.
-        with contextlib.redirect_stdout(io.StringIO()), _tfds_progress_bar(False):
+        with contextlib.redirect_stdout(io.StringIO()), _tfds_progress_bar(False), _local_spill_files():
             builder.download_and_prepare(download_config=tfds.download.DownloadConfig(try_download_gcs=False))
         built = pathlib.Path(builder.data_dir)
         store_entry = stream.close_store()
@@ -420,6 +420,57 @@ def write_dataset(
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return out
+
+
+@contextlib.contextmanager
+def _local_spill_files() -> Iterator[None]:
+    """Lets tfds write splits over 1 GB without TensorFlow.
+
+    tfds's writer keeps a split's serialized episodes in memory up to 1 GB and then spills them to
+    temporary bucket files, which it opens through `tf.io.gfile` (TensorFlow). The buckets live in our
+    local temporary directory, so without TensorFlow they are plain files here (same format: key,
+    uint64 size, bytes); with TensorFlow installed nothing changes.
+    """
+    try:
+        import tensorflow  # noqa: F401
+    except ImportError:
+        pass
+    else:
+        yield
+        return
+    import struct
+
+    from tensorflow_datasets.core import shuffle
+
+    class LocalBucket(shuffle._Bucket):
+        def add(self, key: Any, data: bytes) -> None:
+            if not self._fobj:
+                os.makedirs(os.path.dirname(os.fspath(self._path)), exist_ok=True)
+                self._fobj = open(os.fspath(self._path), "wb")  # noqa: SIM115  (closed by flush())
+            self._fobj.write(shuffle._hkey_to_bytes(key) + struct.pack("=Q", len(data)))
+            self._fobj.write(data)
+            self._length += 1
+            self._size += len(data)
+
+        def read_values(self) -> Iterator[tuple[int, bytes]]:
+            self.flush()
+            if not os.path.exists(os.fspath(self._path)):
+                return
+            with open(os.fspath(self._path), "rb") as f:
+                while buff := f.read(shuffle.HKEY_SIZE_BYTES):
+                    (size,) = struct.unpack("=Q", f.read(8))
+                    yield shuffle._read_hkey(buff), f.read(size)
+
+        def del_file(self) -> None:
+            if os.path.exists(os.fspath(self._path)):
+                os.remove(os.fspath(self._path))
+
+    before = shuffle._Bucket
+    shuffle._Bucket = LocalBucket
+    try:
+        yield
+    finally:
+        shuffle._Bucket = before
 
 
 @contextlib.contextmanager

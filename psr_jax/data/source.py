@@ -9,8 +9,23 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Collection
+from typing import Any
 
 import numpy as np
+
+from psr_jax.data.episode import EpisodeError
+
+
+class SourceFileError(EpisodeError):
+    """A source file that cannot be read (missing, truncated, corrupt, not parquet / video / tfrecord).
+
+    Its message is one line naming the file and what failed; as an `EpisodeError` it fails the import
+    (one line, exit 2) or, with --skip-bad-episodes, skips the episodes the file held.
+    """
+
+    def __init__(self, path: Any, reason: str, episode: str = "?"):
+        self.path, self.episode, self.key, self.step = str(path), episode, "file", None
+        ValueError.__init__(self, f"{path}: {reason}" + (f" (episode {episode!r})" if episode != "?" else ""))
 
 
 @dataclasses.dataclass
@@ -22,6 +37,7 @@ class SourceEpisode:
     fetch: Callable[[str], np.ndarray]  # key -> per-step values [T, ...] (or one per-episode value)
     timestamps: np.ndarray | None = None  # float64[T] seconds; None: step / fps
     task_text: str | None = None  # LeRobot: the episode's task from meta/tasks (its language instruction)
+    error: EpisodeError | None = None  # the episode could not be read (a bad file): the importer raises it
     _cache: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
 
     def get(self, key: str) -> np.ndarray:
