@@ -258,3 +258,51 @@ def test_image_features_stored_in_parquet(tmp_path):
     ep = RLDSDataset(tmp_path / "out").episode("train", 2)
     np.testing.assert_array_equal(ep.images["base_0_rgb"][:, 0, 0, 0], expected(2)["top"])
     np.testing.assert_array_equal(ep.images["left_wrist_0_rgb"][:, 0, 0, 0], expected(2)["wrist"])
+
+
+def test_truncated_parquet_is_one_line_naming_it_or_skipped(tmp_path, capsys):
+    src = _copy(tmp_path)
+    f = src / "data" / "chunk-000" / "episode_000001.parquet"
+    f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])  # a copy cut short: no parquet footer
+    out = tmp_path / "out"
+    assert main(["data", "import", "--format", "lerobot", "--map", str(MAP), str(src), str(out)]) == 2
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.startswith("psr data import:")]
+    assert len(lines) == 1 and lines[0].startswith(f"psr data import: {f}: unreadable parquet file (")
+    assert "episode 1" in lines[0] and "Traceback" not in err and not out.exists()
+    assert main(["data", "import", "--format", "lerobot", "--map", str(MAP), str(src), str(out), "--skip-bad-episodes",
+                 "--heldout-fraction", "0", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert (report["episodes_written"], report["num_skipped"]) == (2, 1)
+    assert report["skipped"][0]["episode"] == "episode 1" and str(f) in report["skipped"][0]["error"]
+    assert [e["seed"] for e in RLDSDataset(out).manifest["episodes"]] == [0, 2]
+    # A missing data file: the same, naming it.
+    f.unlink()
+    with pytest.raises(EpisodeError, match=f"{f}: data file not found"):
+        import_dataset(src, tmp_path / "out2", fmt="lerobot", mapping=load_mapping(MAP))
+
+
+def test_small_import_holds_out_one_episode_and_says_which(tmp_path, capsys):
+    from psr_jax.data.importer import heldout_rule
+
+    out = tmp_path / "out"
+    # 3 episodes at the default fraction 0.1 would hold out none: one (the middle one) is held out instead.
+    assert main(["data", "import", "--format", "lerobot", "--map", str(MAP), str(FIXTURES / "v2.1"), str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "--heldout-fraction 0.1 of 3 episodes rounds to none; holding out one (fraction 1/3)" in text
+    assert "held out: episode 1" in text
+    assert [e["split"] for e in RLDSDataset(out).manifest["episodes"]] == ["train", "heldout", "train"]
+    assert heldout_rule(20, 0.1) == (0.1, "") and heldout_rule(3, 0.0) == (0.0, "")
+    with pytest.raises(ValueError, match="the only episode cannot be both held out and trained on"):
+        heldout_rule(1, 0.1)
+
+
+def test_train_hint_names_the_import_command_for_an_imported_dataset(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["data", "import", "--format", "lerobot", "--map", str(MAP), str(FIXTURES / "v2.1"), str(out),
+                 "--heldout-fraction", "0"]) == 0
+    capsys.readouterr()
+    assert main(["train", "stage1", "--preset", "sim_tiny", "--data", str(out), "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "has no 'heldout' episodes" in err and "psr data import --heldout-fraction > 0" in err
+    assert "psr sim generate" not in err

@@ -312,3 +312,32 @@ def test_corrupt_record_fails_its_crc_and_missing_shard_is_named(imported, tmp_p
     other.unlink()
     with pytest.raises(SourceFileError, match=f"{other}: shard file missing"):
         import_dataset(bad, tmp_path / "out2", fmt="rlds", mapping=mapping, skip_bad_episodes=False)
+
+
+@pytest.mark.slow
+def test_openx_with_a_truncated_shard_imports_trains_and_logs_strict_json(imported, tmp_path, capsys):
+    """The issue's end-to-end check: an Open-X-style dataset (F/T as 50 sub-samples per step, no efforts) with a
+    truncated shard imports with --skip-bad-episodes (3 of 4 episodes, one held out by the small-import rule),
+    `psr train stage1` runs 3 steps with finite losses and a held-out evaluation, and every metrics.jsonl line
+    is strict JSON (the masked effort stream: null, count 0)."""
+    bad, _ = _truncated_copy(imported[0], tmp_path)
+    m = tmp_path / "map.json"
+    m.write_text(json.dumps(MAPPING))
+    data = tmp_path / "data"
+    assert main(["data", "import", "--format", "rlds", "--map", str(m), str(bad), str(data), "--skip-bad-episodes"]) == 0
+    text = capsys.readouterr().out
+    assert "imported 3 of 4 episodes (1 skipped)" in text and "held out: train[" in text
+    run = tmp_path / "run"
+    assert main(["train", "stage1", "--preset", "sim_tiny", "--data", str(data), "--out", str(run),
+                 "--steps", "3", "--eval-every", "3", "--save-every", "0"]) == 0
+
+    def refuse(name):
+        raise ValueError(f"non-strict JSON constant {name}")
+
+    rows = [json.loads(line, parse_constant=refuse) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    losses = [r["loss"] for r in rows if "loss" in r]
+    assert len(losses) == 3 and all(np.isfinite(losses))
+    evals = [r for r in rows if "eval/effort/count" in r]
+    assert evals and all(r["eval/effort/count"] == 0 and r["eval/effort/mse"] is None and r["eval/effort/ratio"] is None
+                         for r in evals)
+    assert all(r["eval/ft/count"] > 0 and np.isfinite(r["eval/ft/mse"]) for r in evals)
