@@ -52,7 +52,8 @@ def openx_dataset(root, episodes=EPISODES, steps_per_episode=STEPS, image=16, sh
 
     No TensorFlow: tfds writes it as array_record (images given as PNG bytes, as Open-X stores them),
     then every record is re-framed into `shards` tfrecord shards (uint64 length, masked CRC32C, bytes,
-    masked CRC32C) and dataset_info.json is switched to tfrecord with those shard lengths.
+    masked CRC32C) and dataset_info.json is switched to tfrecord with those shard lengths (`shards=0`:
+    kept as array_record).
     """
 
     class OpenXLike(tfds.core.GeneratorBasedBuilder, skip_registration=True):
@@ -97,7 +98,7 @@ def openx_dataset(root, episodes=EPISODES, steps_per_episode=STEPS, image=16, sh
     OpenXLike.name = "openx_like"
     builder = OpenXLike(data_dir=str(root), file_format="array_record")
     builder.download_and_prepare(download_config=tfds.download.DownloadConfig(try_download_gcs=False))
-    return to_tfrecord(pathlib.Path(builder.data_dir), shards)
+    return to_tfrecord(pathlib.Path(builder.data_dir), shards) if shards else builder.data_dir
 
 
 def to_tfrecord(path: pathlib.Path, shards: int) -> str:

@@ -34,6 +34,7 @@ import os
 import pathlib
 import shutil
 import struct
+import threading
 import uuid
 import zlib
 from collections.abc import Iterable, Mapping, Sequence
@@ -146,17 +147,20 @@ class StepStore:
         self.cameras = tuple(entry["cameras"])
         self._offsets = {s: np.concatenate([[0], np.cumsum(np.asarray(n, np.int64))]) for s, n in num_steps.items()}
         self._readers: dict[str, Any] = {}
+        self._lock = threading.Lock()  # the loader's worker threads open the readers lazily
         self.image_reads: list[tuple[str, int, int]] | None = None
 
     def _reader(self, rel: str) -> Any:
-        if rel not in self._readers:
-            from array_record.python.array_record_module import ArrayRecordReader
+        with self._lock:
+            if rel not in self._readers:
+                from array_record.python.array_record_module import ArrayRecordReader
 
-            path = self.root / rel
-            if not path.is_file():
-                raise FileNotFoundError(f"{path}: step store file missing (re-create it with `psr data migrate {self.root}`)")
-            self._readers[rel] = ArrayRecordReader(str(path), "readahead_buffer_size:0")
-        return self._readers[rel]
+                path = self.root / rel
+                if not path.is_file():
+                    raise FileNotFoundError(f"{path}: step store file missing (re-create it with `psr data migrate {self.root}`)")
+                # One positional read per record (pread: safe to share between threads), no read-ahead.
+                self._readers[rel] = ArrayRecordReader(str(path), "readahead_buffer_size:0")
+            return self._readers[rel]
 
     def _split_entry(self, split: str) -> Mapping[str, Any]:
         try:
