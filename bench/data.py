@@ -14,6 +14,9 @@ fresh process (so `rss_gib`, the process's peak resident memory, is that scale's
     windows_per_s_sensors   windows/s without images
     startup_s               WindowLoader construction (index, norm stats, normalized sensor streams)
     rss_gib                 peak RSS of the measuring process
+    cpu_ms_per_window_images, windows_per_s_images_2_own_cores
+                            CPU time per window with images, and 2 / that: the rate on 2 cores of its
+                            own (a loaded, shared host slows the wall-clock rate, not the work)
 
 With `--steps` below 600 the startup and the sensor memory, which grow with the number of steps, are
 also given scaled to 600 steps (`startup_s_at_600`, `rss_growth_gib_at_600`: linear in the steps; the
@@ -49,7 +52,13 @@ PAPER_STEPS = 600
 KEYS = ("windows_per_s_images", "windows_per_s_sensors", "startup_s", "rss_gib")
 
 
-def _throughput(ds: RLDSDataset, args: argparse.Namespace, with_images: bool) -> tuple[float, float]:
+def _cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _throughput(ds: RLDSDataset, args: argparse.Namespace, with_images: bool) -> tuple[float, float, float]:
+    """(windows/s, loader start-up s, CPU seconds per window) for one loader."""
     cfg = LoaderConfig(batch_size=args.batch_size, seed=0, with_images=with_images, prefetch=args.prefetch,
                        num_workers=args.workers)
     t0 = time.perf_counter()
@@ -57,12 +66,14 @@ def _throughput(ds: RLDSDataset, args: argparse.Namespace, with_images: bool) ->
         setup = time.perf_counter() - t0
         next(loader)
         times = []
+        cpu0 = _cpu_s()
         for _ in range(args.batches):
             t = time.perf_counter()
             next(loader)
             times.append(time.perf_counter() - t)
+        cpu = (_cpu_s() - cpu0) / (args.batches * args.batch_size)
     # With prefetch, a batch's wait is the pipeline's steady-state period; the median ignores the warm-up.
-    return args.batch_size / statistics.median(times), setup
+    return args.batch_size / statistics.median(times), setup, cpu
 
 
 def camera_like_frames(rng: np.random.Generator, num_steps: int, size: int) -> np.ndarray:
@@ -101,11 +112,15 @@ def _dir_bytes(path: pathlib.Path) -> int:
 
 def _measure(path: pathlib.Path, args: argparse.Namespace) -> dict[str, float]:
     ds = RLDSDataset(path)
-    sensors, setup_s = _throughput(ds, args, False)
-    images, setup_i = _throughput(ds, args, True)
+    sensors, setup_s, _ = _throughput(ds, args, False)
+    images, setup_i, cpu = _throughput(ds, args, True)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 2**30  # Linux: KiB
+    # On a shared, loaded host the wall-clock rate is the host's; the CPU time per window is the work
+    # itself: 2 / cpu is what 2 cores of its own would give (the window threads release the GIL in zlib
+    # and numpy; an upper bound where they do not overlap perfectly).
     return {"windows_per_s_images": round(images, 1), "windows_per_s_sensors": round(sensors, 1),
-            "startup_s": round(min(setup_s, setup_i), 2), "rss_gib": round(rss, 3)}
+            "startup_s": round(min(setup_s, setup_i), 2), "rss_gib": round(rss, 3),
+            "cpu_ms_per_window_images": round(1e3 * cpu, 2), "windows_per_s_images_2_own_cores": round(2 / cpu, 1)}
 
 
 def _paper(args: argparse.Namespace) -> None:
@@ -206,7 +221,7 @@ def main() -> None:
         ds = RLDSDataset(path)
         print(f"window preset {args.window!r}, batch {args.batch_size}, {args.workers} worker threads, prefetch {args.prefetch}")
         for with_images in (False, True):
-            rate, setup = _throughput(ds, args, with_images)
+            rate, setup, _ = _throughput(ds, args, with_images)
             label = "with images" if with_images else "sensor-only"
             print(f"  {label:<12} {rate:10.1f} windows/s   (loader setup {setup:.2f} s)")
 
