@@ -110,11 +110,22 @@ def _dir_bytes(path: pathlib.Path) -> int:
     return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
 
 
+def _peak_rss_gib() -> float:
+    """This process's peak resident memory: VmHWM of its own address space (`ru_maxrss` is not: Linux carries
+    the parent's high-water mark over fork + exec, so a child of the process that wrote the data reports
+    the writer's memory)."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024 / 2**30
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 2**30  # not Linux: KiB elsewhere too
+
+
 def _measure(path: pathlib.Path, args: argparse.Namespace) -> dict[str, float]:
     ds = RLDSDataset(path)
     sensors, setup_s, _ = _throughput(ds, args, False)
     images, setup_i, cpu = _throughput(ds, args, True)
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 2**30  # Linux: KiB
+    rss = _peak_rss_gib()
     # On a shared, loaded host the wall-clock rate is the host's; the CPU time per window is the work
     # itself: 2 / cpu is what 2 cores of its own would give (the window threads release the GIL in zlib
     # and numpy; an upper bound where they do not overlap perfectly).
