@@ -91,9 +91,11 @@ def _check_dataset(path: pathlib.Path, config: TrainConfig):
         raise TrainError(f"--data {path}: not a readable dataset ({_one_line(e)})") from None
     for split in (TRAIN, HELDOUT):
         if split not in ds.splits or not ds.entries(split):
-            raise TrainError(f"--data {path}: has no {split!r} episodes (splits: {list(ds.splits)}); write it with "
-                             f"psr sim generate --heldout-fraction > 0")
-    first = ds.episode(TRAIN, 0)
+            # The hint names the command that wrote this dataset (an import records its report in the manifest).
+            how = ("psr data import --heldout-fraction > 0 (and enough episodes per task to hold one out)"
+                   if "import" in ds.manifest else "psr sim generate --heldout-fraction > 0")
+            raise TrainError(f"--data {path}: has no {split!r} episodes (splits: {list(ds.splits)}); write it with {how}")
+    first = ds.sensor_episode(TRAIN, 0)
     want = {"ft": config.psr.ft_channels, "joint_effort": config.psr.effort_channels}
     key = {"ft": "psr.ft_channels", "joint_effort": "psr.effort_channels"}
     for field, n in want.items():
@@ -161,7 +163,7 @@ def _train_tokenizer(ds, normalizer, out_path: pathlib.Path, vocab: int) -> path
 
     from psr_jax.data.rlds import TRAIN
 
-    return train_tokenizer(prompt_sentences(ds.episodes(TRAIN), normalizer), out_path.with_suffix(""), vocab)
+    return train_tokenizer(prompt_sentences(ds.sensor_episodes(TRAIN), normalizer), out_path.with_suffix(""), vocab)
 
 
 def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_name: str = "",
@@ -549,11 +551,15 @@ def _fmt_eval(row: Mapping[str, float]) -> str:
     if not row:
         return "(no held-out evaluation: data.eval_batches=0)"
     if "eval/action_mse" in row:
+        if not row.get("eval/count"):
+            return "(no unmasked action in the held-out batches)"
         return (f"action MSE {row['eval/action_mse']:.4f} L1 {row['eval/action_l1']:.4f} (zero action MSE "
                 f"{row['eval/zero_action_mse']:.4f} L1 {row['eval/zero_action_l1']:.4f})")
     parts = []
     for k in ("ft", "effort", "displacement"):
-        if f"eval/{k}/mse" in row:
+        if row.get(f"eval/{k}/count") == 0:  # a stream the dataset lacks: masked, no error to show
+            parts.append(f"{k} masked")
+        elif f"eval/{k}/mse" in row:
             parts.append(f"{k} {row[f'eval/{k}/mse']:.4f} (persistence {row[f'eval/{k}/persistence_mse']:.4f})")
     return "MSE " + ", ".join(parts)
 

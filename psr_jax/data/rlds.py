@@ -5,6 +5,8 @@ Layout of a dataset written by `write_dataset(out_dir, ...)` (a tfds "builder di
     out_dir/dataset_info.json, features.json            tfds metadata (`tfds.builder_from_directory`)
     out_dir/<name>-train.array_record-XXXXX-of-YYYYY     training episodes, in arrival order
     out_dir/<name>-heldout.array_record-...              held-out episodes (absent if there are none)
+    out_dir/steps/<split>-{images,sensors}.array_record   the per-step store (`step_store.py`): one step's
+                                                         frames per record, episodes without images
     out_dir/psr_dataset.json                             the manifest: the split of every episode, the spec
     out_dir/norm_stats/<task>/norm_stats.json            openpi layout; training split of that task only,
                                                          plus `displacement_p{p}` per `displacement_horizons`
@@ -41,6 +43,7 @@ import pathlib
 import re
 import shutil
 import uuid
+import warnings
 from collections.abc import Callable, Collection, Iterable, Iterator, Mapping
 from typing import Any
 
@@ -65,6 +68,10 @@ from psr_jax.data.normalization import (
     terminal_displacements,
 )
 from psr_jax.data.quantiles import TaskSketches
+from psr_jax.data.step_store import MANIFEST_KEY as STEP_STORE_KEY
+from psr_jax.data.step_store import STORE_DIR as STEP_STORE_DIR
+from psr_jax.data.step_store import StepStore, StepStoreWriter, sensor_episode
+from psr_jax.data.step_store import migrate as migrate_step_store
 
 MANIFEST = "psr_dataset.json"
 NORM_STATS_DIR = "norm_stats"
@@ -164,6 +171,19 @@ class _Stream:
         self.delta_action_horizons: tuple[int, ...] = ()  # sketched delta-action stats for these k
         self._per_task: dict[str, int] = {}
         self._n_split = {TRAIN: 0, HELDOUT: 0}
+        self.store_root: pathlib.Path | None = None  # where the per-step store goes (`step_store.py`)
+        self.store_encoding = "up-zlib"
+        self._store: StepStoreWriter | None = None
+
+    def _store_add(self, split: str, ep: Episode) -> None:
+        if self.store_root is None:
+            return
+        if self._store is None:
+            self._store = StepStoreWriter(self.store_root, self.spec.cameras, self.store_encoding)
+        self._store.add(split, ep)
+
+    def close_store(self) -> dict[str, Any] | None:
+        return None if self._store is None else self._store.close()
 
     def peek_spec(self) -> EpisodeSpec:
         """Reads the first episode (the features need its shapes) and returns the dataset's spec."""
@@ -207,6 +227,7 @@ class _Stream:
                 np.savez(f, **_flatten(ep.to_dict()))
                 self._heldout_files.append(f)
                 continue
+            self._store_add(TRAIN, ep)
             if self.sketches is not None:
                 for field, key in NORM_KEYS.items():
                     self.sketches.add(ep.task, key, getattr(ep, field))
@@ -235,6 +256,7 @@ class _Stream:
             with np.load(f) as z:
                 d = _unflatten({k: z[k] for k in z.files})
             ep = Episode.from_dict(d, name=f"heldout[{i}]", spec=self.spec)
+            self._store_add(HELDOUT, ep)
             yield i, _record(ep)
             f.unlink()
 
@@ -400,12 +422,15 @@ def write_dataset(
         stream = _Stream(episodes, spec, heldout_fraction, heldout_seeds, spool, sketches)
         stream.displacement_horizons = tuple(displacement_horizons)
         stream.delta_action_horizons = tuple(delta_action_horizons)
+        stream.store_root, stream.store_encoding = tmp / "store", "up-zlib" if image_encoding == "zlib" else "raw"
         builder = _builder_class(name)(stream=stream, image_encoding=image_encoding, data_dir=str(tmp / "tfds"), file_format=file_format)
         # tfds prints "Downloading and preparing ..." with the temporary path on stdout; progress is the
         # caller's to report (wrap the episode iterator in tqdm), so both are kept off the console.
-        with contextlib.redirect_stdout(io.StringIO()), _tfds_progress_bar(False):
+        with contextlib.redirect_stdout(io.StringIO()), _tfds_progress_bar(False), _local_spill_files():
             builder.download_and_prepare(download_config=tfds.download.DownloadConfig(try_download_gcs=False))
         built = pathlib.Path(builder.data_dir)
+        store_entry = stream.close_store()
+        os.rename(tmp / "store" / STEP_STORE_DIR, built / STEP_STORE_DIR)
         stats_paths = {}
         sketched = {} if sketches is None else sketches.norm_stats()
         for task in sorted({**stream.train_values, **sketched}):
@@ -434,7 +459,7 @@ def write_dataset(
             "norm_stats": stats_paths, "episodes": stream.entries,
             "delta_action_mask": resolve_mask(delta_action_mask, stream.spec.action_dim, stream.spec.joint_dim,
                                               where="write_dataset: delta_action_mask").tolist(),
-            "action_space": action_space,
+            "action_space": action_space, STEP_STORE_KEY: store_entry,
         }
         if input_channel_masks is not None:
             manifest["input_channel_masks"] = _input_masks_json(input_channel_masks, stream.spec)
@@ -451,6 +476,57 @@ def write_dataset(
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return out
+
+
+@contextlib.contextmanager
+def _local_spill_files() -> Iterator[None]:
+    """Lets tfds write splits over 1 GB without TensorFlow.
+
+    tfds's writer keeps a split's serialized episodes in memory up to 1 GB and then spills them to
+    temporary bucket files, which it opens through `tf.io.gfile` (TensorFlow). The buckets live in our
+    local temporary directory, so without TensorFlow they are plain files here (same format: key,
+    uint64 size, bytes); with TensorFlow installed nothing changes.
+    """
+    try:
+        import tensorflow  # noqa: F401
+    except ImportError:
+        pass
+    else:
+        yield
+        return
+    import struct
+
+    from tensorflow_datasets.core import shuffle
+
+    class LocalBucket(shuffle._Bucket):
+        def add(self, key: Any, data: bytes) -> None:
+            if not self._fobj:
+                os.makedirs(os.path.dirname(os.fspath(self._path)), exist_ok=True)
+                self._fobj = open(os.fspath(self._path), "wb")  # noqa: SIM115  (closed by flush())
+            self._fobj.write(shuffle._hkey_to_bytes(key) + struct.pack("=Q", len(data)))
+            self._fobj.write(data)
+            self._length += 1
+            self._size += len(data)
+
+        def read_values(self) -> Iterator[tuple[int, bytes]]:
+            self.flush()
+            if not os.path.exists(os.fspath(self._path)):
+                return
+            with open(os.fspath(self._path), "rb") as f:
+                while buff := f.read(shuffle.HKEY_SIZE_BYTES):
+                    (size,) = struct.unpack("=Q", f.read(8))
+                    yield shuffle._read_hkey(buff), f.read(size)
+
+        def del_file(self) -> None:
+            if os.path.exists(os.fspath(self._path)):
+                os.remove(os.fspath(self._path))
+
+    before = shuffle._Bucket
+    shuffle._Bucket = LocalBucket
+    try:
+        yield
+    finally:
+        shuffle._Bucket = before
 
 
 @contextlib.contextmanager
@@ -554,6 +630,16 @@ class RLDSDataset:
         self._builder = tfds.builder_from_directory(self.path)
         self._sources: dict[str, Any] = {}
         self._entries: dict[str, list[dict[str, Any]]] = {}
+        self.step_store: StepStore | None = None
+        if self.manifest.get(STEP_STORE_KEY):
+            try:
+                self.step_store = StepStore(self.path, self.manifest[STEP_STORE_KEY], self.spec,
+                                            {s: [e["num_steps"] for e in self.entries(s)] for s in SPLITS})
+            except ValueError as e:
+                raise DatasetError(f"{manifest_file}: {e}") from e
+        else:
+            warnings.warn(f"{self.path} has no per-step store: every window reads its whole episode (slow, memory "
+                          f"grows with episode size); add the store with `psr data migrate {self.path}`", stacklevel=2)
 
     @property
     def splits(self) -> tuple[str, ...]:
@@ -617,12 +703,43 @@ class RLDSDataset:
         """The task's channel config {ft, joint_state, joint_effort: bool[C]} (None: every channel)."""
         masks = self.manifest.get("input_channel_masks", {}).get(task)
         return None if masks is None else {f: np.asarray(m, bool) for f, m in masks.items()}
+    def sensor_episode(self, split: str, index: int) -> Episode:
+        """Episode `index` of `split` without images (`images` empty): from the per-step store, reading no
+        image; a dataset without the store decodes the whole episode and drops its images."""
+        e = self.entries(split)[index]
+        name = f"{split}[{index}] ({e['task']}, seed {e['seed']})"
+        if self.step_store is None:
+            return dataclasses.replace(self.episode(split, index), images={})
+        return sensor_episode(self.step_store.sensors(split, index), e, name=name, spec=self.spec)
+
+    def sensor_episodes(self, split: str | None = None) -> Iterator[Episode]:
+        for s in (split,) if split else self.splits:
+            for i in range(len(self.entries(s))):
+                yield self.sensor_episode(s, i)
+
+    def frames(self, split: str, index: int, t: int) -> dict[str, np.ndarray]:
+        """The camera frames of step t of episode `index` ({camera: uint8[H, W, 3]}): one store record
+        (without the store: the step of the whole decoded record)."""
+        if self.step_store is not None:
+            return self.step_store.frames(split, index, t)
+        obs = self.record(split, index)["steps"][t]["observation"]  # one step at a time: slicing steps breaks
+        return {c: np.asarray(obs[c]) for c in self.spec.cameras}
 
     def norm_stats(self, task: str) -> dict[str, NormStats]:
         rel = self.manifest["norm_stats"].get(task)
         if rel is None:
             raise DatasetError(f"{self.path}: no norm stats for task {task!r}; tasks with stats: {sorted(self.manifest['norm_stats'])}")
         return load_norm_stats(self.path / rel)
+
+
+def migrate_dataset(path: str | os.PathLike) -> dict[str, Any]:
+    """Adds the per-step store to a dataset written without it (`psr data migrate DIR`); returns its
+    manifest entry. Reads every episode once, one at a time; atomic (`step_store.migrate`)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the "no per-step store" warning: that is what this fixes
+        ds = RLDSDataset(path)
+    episodes = ((s, ds.episode(s, i)) for s in ds.splits for i in range(len(ds.entries(s))))
+    return migrate_step_store(ds.path, episodes, ds.manifest, ds.path / MANIFEST)
 
 
 def read_dataset(path: str | os.PathLike, split: str | None = None, *,
