@@ -24,7 +24,7 @@ from psr_eval.sim.kinematics import ArmKinematics
 from psr_eval.sim.scene import CONTROL_HZ
 
 DT = 1.0 / CONTROL_HZ
-K_EST = 2000.0  # N/m, a rough TCP stiffness of the impedance controller (the admittance gain's scale)
+K_EST = 1000.0  # N/m, a rough contact stiffness (the arm's ~1.4 kN/m in series with a compliant mount)
 BLIND_HIDDEN_KEYS = ("ft", "joint_effort")
 
 
@@ -68,35 +68,40 @@ class ScriptedPolicy(abc.ABC):
         """Advance the desired TCP poses by one control step."""
 
     # -- shared force primitives (expert only) ------------------------------------------------
-    def regulate_normal_force(self, side: str, force_z: float, target: float, *, gain: float = 0.5, max_step: float = 5e-4):
-        """Admittance on the commanded height: lower the tool while the contact force is below target."""
-        dz = np.clip(gain * (target - force_z) / K_EST, -max_step, max_step)
+    def regulate_normal_force(
+        self, side: str, force_z: float, target: float, *, gain: float = 0.5, max_step: float = 5e-4,
+        max_retreat: float = 2e-3,
+    ):
+        """Admittance on the commanded height: lower the tool while the contact force is below target,
+        slowly (`max_step` per control step), and back off an excess fast (`max_retreat`): an overload,
+        e.g. after a jump in the commanded pose, is corrected within a few steps."""
+        dz = np.clip(gain * (target - force_z) / K_EST, -max_retreat, max_step)
         self.cmd.pos[side][2] -= dz
 
 
 class PlugInsertionScript(ScriptedPolicy):
-    """Hover over the estimated socket, touch down, centre on the rim by the lateral force, insert
-    under a regulated push, stop at the floor. Blind: the same path to the nominal floor depth."""
+    """From the start hover, centre over the estimated socket, descend until touch, insert under a
+    regulated push while the lead-in's and the rim's lateral forces steer the plug into the hole, and
+    hold lightly once it stalls on the floor. Blind: the same path to the nominal floor depth."""
 
-    hover: float = 0.035  # m above the nominal socket top
-    descend_speed: float = 0.02  # m/s
+    descend_speed: float = 0.025  # m/s
     touch_force: float = 2.5  # N: contact detected
-    insert_force: float = 7.0  # N: push while inserting, well under the limit
-    seat_force: float = 3.0  # N: hold once seated
+    insert_force: float = 6.0  # N: push while inserting, under the sustained limit
+    seat_force: float = 2.5  # N: hold once seated
     lateral_gain: float = 4e-5  # m per N per step: follow the rim's lateral push into the hole
     blind_push: float = 0.003  # m: the blind target below the nominal floor
 
     def begin(self, observation):
         self.phase = "approach"
         self.settle = 0
-        self.z_contact = np.nan
+        self.hover_z = float(self.cmd.pos["right"][2])
         self.tip_history: list[float] = []
 
     def control(self, obs):
         p, c, side = self.perception, self.cmd, "right"
         if self.phase == "approach":
-            hover = np.array([*p.socket_xy, p.socket_top + self.hover])
-            if c.move_towards(side, hover, 0.12, DT) == 0.0:
+            hover = np.array([*p.socket_xy, self.hover_z])
+            if c.move_towards(side, hover, 0.05, DT) == 0.0:
                 self.settle += 1
                 if self.settle >= 8:
                     if self.force_feedback:
@@ -109,7 +114,6 @@ class PlugInsertionScript(ScriptedPolicy):
                 return
             f = c.contact_force(side, obs)
             if f[2] > self.touch_force:
-                self.z_contact = c.measured_tcp(side, obs)[0][2]
                 self.phase = "insert"
             else:
                 c.pos[side][2] -= self.descend_speed * DT
@@ -184,35 +188,40 @@ class BoardWipingScript(ScriptedPolicy):
 
 
 class PressFitScript(ScriptedPolicy):
-    """Stage 1: hover, touch down, let the rim's lateral push centre the shaft, slide in under a light
-    push (below any press-fit force) until the shoulder lands on the bushing. Stage 2: ramp the push
-    until the bushing breaks loose, keep it just above that while the bushing moves, and stop pushing
-    once it has travelled its nominal stroke and stalled (the seat). Blind: one position-controlled
-    stroke to the nominal seated height plus a fixed overdrive."""
+    """Stage 1: from the start hover, centre over the estimated housing, touch down, let the lead-in's
+    lateral push centre the shaft and slide it in under a light push (below any press-fit force) until
+    the shoulder lands on the bushing (the tip stalls a shaft's length below the first touch). Stage 2:
+    ramp the push until the bushing breaks loose, keep it just above the force it moves at, and stop
+    pushing once it has moved and then stalls against a clearly larger resistance (the seat). Blind: one
+    position-controlled stroke to the nominal seated height plus the nominal press-fit's deflection."""
 
-    hover: float = 0.03  # m above the nominal bushing top
-    descend_speed: float = 0.02
+    descend_speed: float = 0.025
     touch_force: float = 2.5
     align_force: float = 5.0  # N, below the lightest press-fit: stage 1 never moves the bushing
     ramp_rate: float = 15.0  # N/s while looking for breakaway
-    press_margin: float = 3.0  # N above the breakaway push while the bushing moves
-    max_press: float = 38.0  # N, under the force limit
+    press_margin: float = 3.0  # N above the force the bushing moves at
+    seat_excess: float = 6.0  # N above that force, at a stall: the seat
+    max_press: float = 33.0  # N, under the sustained limit
     hold_force: float = 4.0
+    dwell: int = 15  # control steps the tip must rest before the press starts
     lateral_gain: float = 4e-5
-    blind_overdrive: float = 0.008  # m past the nominal seated height
+    blind_overdrive: float = 0.014  # m past the nominal seated height (~20 N through the arm's spring)
 
     def begin(self, observation):
         self.phase = "approach"
         self.settle = 0
+        self.hover_z = float(self.cmd.pos["right"][2])
         self.tip_history: list[float] = []
         self.push = self.align_force
+        self.xy_history: list[np.ndarray] = []
         self.press_start = np.nan
+        self.moving_force = np.inf
+        self.moving_forces: list[float] = []
 
     def control(self, obs):
         p, c, side = self.perception, self.cmd, "right"
-        top = p.housing_top + p.protrusion  # nominal bushing top before pressing
         if self.phase == "approach":
-            if c.move_towards(side, np.array([*p.housing_xy, top + self.hover]), 0.12, DT) == 0.0:
+            if c.move_towards(side, np.array([*p.housing_xy, self.hover_z]), 0.05, DT) == 0.0:
                 self.settle += 1
                 if self.settle >= 8:
                     if self.force_feedback:
@@ -224,7 +233,9 @@ class PressFitScript(ScriptedPolicy):
             c.move_towards(side, seat, self.descend_speed, DT)
             return
         f = c.contact_force(side, obs)
-        tip_z = float(c.measured_tcp(side, obs)[0][2])
+        tip = c.measured_tcp(side, obs)[0]
+        tip_z = float(tip[2])
+        self.xy_history.append(tip[:2].copy())
         self.tip_history.append(tip_z)
         recent = self.tip_history[-5:]
         stalled = len(recent) == 5 and max(recent) - min(recent) < 2e-4
@@ -236,18 +247,26 @@ class PressFitScript(ScriptedPolicy):
             return
         c.pos[side][:2] += np.clip(self.lateral_gain * f[:2], -3e-4, 3e-4)
         if self.phase == "align":
+            # The shoulder is on the bushing when the tip has been still for `dwell` steps, laterally too:
+            # a tip resting on the bushing's face (not in its bore) slides sideways at the next disturbance.
             self.regulate_normal_force(side, f[2], self.align_force)
-            if stalled and abs(f[2] - self.align_force) < 1.5 and np.linalg.norm(f[:2]) < 1.5:
+            window = np.array(self.xy_history[-self.dwell :])
+            still = len(window) == self.dwell and np.ptp(window, axis=0).max() < 1.2e-3
+            if stalled and still and abs(f[2] - self.align_force) < 1.5:
                 self.phase, self.press_start = "press", tip_z
         elif self.phase == "press":
-            moving = len(recent) == 5 and recent[0] - recent[-1] > 1e-3
+            # Moving: the tip descends under a real push (not the shoulder settling back after a lift).
+            moving = len(recent) == 5 and recent[0] - recent[-1] > 1e-3 and f[2] > self.align_force + self.press_margin
             travelled = self.press_start - tip_z
             if moving:
+                self.moving_forces.append(float(f[2]))
+                self.moving_force = float(np.median(self.moving_forces))
                 self.push = min(self.push, f[2] + self.press_margin)
             else:
                 self.push = min(self.push + self.ramp_rate * DT, self.max_press)
             self.regulate_normal_force(side, f[2], self.push)
-            if travelled > p.protrusion - 0.0015 and stalled:
+            at_seat = travelled > 0.002 and stalled and f[2] > min(self.moving_force + self.seat_excess, self.max_press - 1)
+            if at_seat or travelled > p.protrusion - 0.001:
                 self.phase = "seated"
         elif self.phase == "seated":
             self.regulate_normal_force(side, f[2], self.hold_force)

@@ -68,9 +68,12 @@ class RobotConfig:
     hand_mass: float = 0.45
     finger_mass: float = 0.04
     # Joint-space impedance gains (N m / rad, N m s / rad); the tool-tip stiffness they give is
-    # ~1.5-3 kN/m, so a 1 cm error in the commanded contact height is a 15-30 N force error.
-    kp: tuple[float, ...] = (600.0, 600.0, 400.0, 120.0, 120.0, 60.0)
-    kv: tuple[float, ...] = (30.0, 30.0, 20.0, 4.0, 4.0, 2.0)
+    # ~0.4-1.5 kN/m (vertical ~1.4 kN/m over the work area), so a 1 cm error in the commanded contact
+    # height is a ~15 N force error. Compliant on purpose: a stiffer arm turns every error of a learned
+    # policy's chunk into a force spike (with twice these gains, 10 mrad of chunked joint noise failed
+    # every plug insertion), and damping scales with sqrt(kp) to keep the damping ratio.
+    kp: tuple[float, ...] = (300.0, 300.0, 200.0, 60.0, 60.0, 30.0)
+    kv: tuple[float, ...] = (21.0, 21.0, 14.0, 2.8, 2.8, 1.4)
     armature: tuple[float, ...] = (0.10, 0.10, 0.08, 0.03, 0.03, 0.02)  # reflected rotor inertia
     joint_friction: tuple[float, ...] = (0.3, 0.3, 0.2, 0.05, 0.05, 0.03)  # gearbox Coulomb friction, N m
     torque_limit: tuple[float, ...] = (80.0, 80.0, 60.0, 20.0, 20.0, 10.0)

@@ -137,6 +137,49 @@ def chamfer_ring_xml(
     return "\n".join(lines)
 
 
+class ForceGauge:
+    """A contact force as the task judges it: a load cell sampled at 30 Hz, and its sustained level.
+
+    `add(f)` takes the force magnitude at every physics substep; `end_step()` closes a control step and
+    returns its mean (the millisecond spikes of rigid-body impacts are simulation artefacts and average
+    out). `peak` is the largest step mean so far, `sustained` the largest mean over `window` consecutive
+    control steps: a socket or a mount carries a brief impact better than a steady load, so tasks bound the
+    two separately (a steady overload is what a position-only plan produces; a force-regulated policy
+    corrects a transient within a few steps).
+    """
+
+    def __init__(self, window: int):
+        if window < 1:
+            raise ValueError(f"ForceGauge window must be >= 1 control steps, got {window}")
+        self.window = window
+        self.peak = 0.0
+        self.sustained = 0.0
+        self.last = 0.0
+        self._sum, self._n = 0.0, 0
+        self._recent: list[float] = []
+
+    def add(self, force: float) -> None:
+        self._sum += force
+        self._n += 1
+
+    def end_step(self) -> float:
+        self.last = self._sum / max(self._n, 1)
+        self._sum, self._n = 0.0, 0
+        self.peak = max(self.peak, self.last)
+        self._recent = [*self._recent[-(self.window - 1) :], self.last] if self.window > 1 else [self.last]
+        if len(self._recent) == self.window:
+            self.sustained = max(self.sustained, sum(self._recent) / self.window)
+        return self.last
+
+    def failure(self, peak_limit: float, sustained_limit: float, dt: float) -> str | None:
+        """Why the force failed the trial (peak first), or None."""
+        if self.peak > peak_limit:
+            return f"peak force {self.peak:.1f} N > limit {peak_limit:g} N"
+        if self.sustained > sustained_limit:
+            return f"sustained force {self.sustained:.1f} N over {self.window * dt:.2g} s > limit {sustained_limit:g} N"
+        return None
+
+
 def clipped_normal(rng: np.random.Generator, std: float, clip: float, size: int) -> np.ndarray:
     """Gaussian noise clipped to +/-clip (a perception error that is never wildly off)."""
     return np.clip(rng.normal(0.0, std, size=size), -clip, clip)

@@ -1,20 +1,29 @@
-"""`plug_insertion`: seat a plug held in the right hand in a socket with sub-millimetre clearance.
+"""`plug_insertion`: seat a plug held in the right hand in a spring-mounted socket with sub-millimetre
+clearance, by touch.
 
 Stands in for the paper's Two-/Three-Hole Plug Insertion (Sec. IV: "a fully seated, stable fit without
 looseness or partial insertion"). The plug is a round-tipped shaft (radius 9.6 mm); the socket hole
-is 0.4 mm wider (radial clearance, 0.8 mm diametral) and 25 mm deep.
+is 0.4 mm wider (radial clearance, 0.8 mm diametral), 25 mm deep, with a 4 mm 45-degree lead-in. The
+socket insert floats on a vertical spring in a rigid frame (as panel connectors do): pushing on it
+deflects it until it bottoms out 12 mm down.
 
-Randomization (a pure function of the seed): socket x/y over a 12 x 16 cm area in front of the right
-arm, socket height +/-12 mm; the robot's initial pose. A camera-based estimate (`perceive`) knows the
-socket x/y only to ~1.5 mm (clipped at 4 mm: a 128 px head camera resolves ~4 mm per pixel here) and
-the height not at all (it reports the nominal height). So the plug must find the hole and the seat
-by touch: a position-only plan either stops short or drives into the socket floor.
+What vision must do is coarse, what touch must do decides the trial. The plug starts hovering above a
+noisy estimate of the socket (~2 mm, clipped at 5 mm: the lead-in and the round tip capture that), above
+the highest place the socket can be. Randomization (a pure function of the seed): socket x/y over a
+12 x 16 cm area in front of the right arm, its height +/-`height_range` (24 mm) around the nominal, and
+the mount's stiffness (log-uniform over `mount_stiffness_range`), which neither cameras nor
+proprioception see before contact. A camera-level estimate (`perceive`) knows x/y to ~2 mm, the height
+only as its range and the stiffness not at all. So a position-only plan either stops short of the floor
+or presses on it with a load it cannot know: the force for a given overdrive is the arm's and the mount's
+springs in series.
 
-Success: the plug tip within `seat_tolerance` of the socket floor for `hold_steps` consecutive
-control steps, while the peak contact force between plug and socket never exceeded `force_limit` (a
-violation ends the episode as a failure). The force is the mean over each 33 ms control step of the
-contact-force magnitude at every physics substep, as a load cell sampled at 30 Hz would report it: the
-millisecond spikes of rigid-body impacts are simulation artefacts and are averaged out.
+Success: the plug tip within `seat_tolerance` of the socket floor (measured on the insert, so a deflected
+mount still counts) for `hold_steps` consecutive control steps, while the plug-socket contact force (the
+mean over each 33 ms control step of its magnitude at every physics substep, as a 30 Hz load cell reports
+it) never exceeded `force_limit` and its mean over any `sustain_steps` window never exceeded
+`sustained_limit` (either violation ends the episode as a failure). The two limits are what a socket
+tolerates: a brief impact (e.g. a correction after a jump in the commanded pose) more than a steady load
+(ramming a plug at a floor it did not expect).
 """
 
 from __future__ import annotations
@@ -24,8 +33,17 @@ import dataclasses
 import mujoco
 import numpy as np
 from psr_eval.sim.robot import ToolSpec
-from psr_eval.sim.scene import TaskScene
-from psr_eval.sim.tasks.base import Monitor, Status, Task, clipped_normal, polygon_ring_xml, sensor_slice
+from psr_eval.sim.scene import CONTROL_HZ, TaskScene
+from psr_eval.sim.tasks.base import (
+    ForceGauge,
+    Monitor,
+    Status,
+    Task,
+    chamfer_ring_xml,
+    clipped_normal,
+    polygon_ring_xml,
+    sensor_slice,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,7 +51,8 @@ class PlugParams:
     """Hidden per-episode parameters."""
 
     socket_xy: tuple[float, float]  # socket axis, world metres
-    socket_top: float  # height of the socket's top face above the table, metres
+    socket_top: float  # height of the socket's top face above the table (mount at rest), metres
+    mount_stiffness: float = 2000.0  # N/m, the socket insert's spring
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,10 +61,12 @@ class PlugPerception:
 
     socket_xy: np.ndarray  # float64[2], estimate with a few mm of error
     socket_top: float  # the nominal height (the true one is hidden)
+    height_range: float  # the true top lies within socket_top +/- this
     hole_depth: float
     hole_radius: float
     plug_radius: float
     force_limit: float
+    sustained_limit: float
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,19 +77,31 @@ class PlugInsertion(Task):
     plug_length: float = 0.04  # flange to tip
     clearance: float = 0.0004  # radial
     hole_depth: float = 0.025
-    nominal_top: float = 0.05
-    height_range: float = 0.012  # +/- around nominal_top
+    chamfer: float = 0.004  # 45-degree lead-in at the top of the hole
+    nominal_top: float = 0.07
+    height_range: float = 0.024  # +/- around nominal_top
     x_range: tuple[float, float] = (0.02, 0.14)
     y_range: tuple[float, float] = (-0.28, -0.12)
-    perception_std: float = 0.0015
-    perception_clip: float = 0.004
-    force_limit: float = 20.0  # N, peak plug-socket contact force
+    mount_stiffness_range: tuple[float, float] = (1000.0, 5000.0)  # N/m, log-uniform
+    mount_travel: float = 0.012  # the insert bottoms out this far below its rest height
+    start_std: float = 0.002  # the start hovers above the socket with this x/y error ...
+    start_clip: float = 0.005
+    start_clearance: float = 0.015  # ... this high above the highest possible socket top
+    perception_std: float = 0.002
+    perception_clip: float = 0.005
+    force_limit: float = 30.0  # N, peak (33 ms mean) plug-socket contact force
+    sustained_limit: float = 10.0  # N, mean over sustain_steps
+    sustain_steps: int = 15  # 0.5 s
     seat_tolerance: float = 0.001
     hold_steps: int = 30  # 1 s: a stable fit, not a transient touch of the floor
 
     @property
     def hole_radius(self) -> float:
         return self.plug_radius + self.clearance
+
+    @property
+    def insert_radius(self) -> float:
+        return self.hole_radius + self.chamfer + 0.004
 
     def scene(self) -> TaskScene:
         r, length = self.plug_radius, self.plug_length
@@ -81,41 +114,56 @@ class PlugInsertion(Task):
             ),
             tcp=flange + length,
         )
-        hr, depth, wall = self.hole_radius, self.hole_depth, 0.008
-        outer, inner = 0.03, 0.017
-        frame_h = depth + 0.01
+        hr, depth, lead, outer = self.hole_radius, self.hole_depth, self.chamfer, self.insert_radius
+        # The rigid frame around the insert (2 mm of gap), flush with the insert's top at rest.
+        f_in, f_out, frame_h = outer + 0.002, 0.04, depth + 0.012
         frame = "\n".join(
             [
-                f'<geom class="scene" type="box" pos="{sx * (inner + outer) / 2:g} 0 {-frame_h / 2:g}" '
-                f'size="{(outer - inner) / 2:g} {outer:g} {frame_h / 2:g}" group="3"/>'
+                f'<geom class="scene" type="box" pos="{sx * (f_in + f_out) / 2:g} 0 {-frame_h / 2:g}" '
+                f'size="{(f_out - f_in) / 2:g} {f_out:g} {frame_h / 2:g}" group="3"/>'
                 for sx in (-1, 1)
             ]
             + [
-                f'<geom class="scene" type="box" pos="0 {sy * (inner + outer) / 2:g} {-frame_h / 2:g}" '
-                f'size="{inner:g} {(outer - inner) / 2:g} {frame_h / 2:g}" group="3"/>'
+                f'<geom class="scene" type="box" pos="0 {sy * (f_in + f_out) / 2:g} {-frame_h / 2:g}" '
+                f'size="{f_in:g} {(f_out - f_in) / 2:g} {frame_h / 2:g}" group="3"/>'
                 for sy in (-1, 1)
             ]
         )
-        ring = polygon_ring_xml(name="socket_wall", cls="scene", inner_radius=hr, thickness=wall, depth=depth, sides=16)
+        insert = "\n".join(
+            [
+                polygon_ring_xml(name="socket_wall", cls="moving", inner_radius=hr, thickness=outer - hr,
+                                 depth=depth - lead, sides=16, top=-lead),
+                chamfer_ring_xml(name="socket_lead", cls="moving", inner_radius=hr, chamfer=lead, thickness=0.003,
+                                 sides=16),
+                polygon_ring_xml(name="socket_face", cls="moving", inner_radius=hr + lead + 0.001,
+                                 thickness=outer - hr - lead - 0.001, depth=lead, sides=16),
+            ]
+        )
         worldbody = f"""
     <body name="socket" mocap="true" pos="0.08 -0.2 {self.nominal_top:g}">
-      {ring}
       {frame}
-      <geom name="socket_floor" class="scene" type="box" pos="0 0 {-depth - 0.005:g}" size="{inner:g} {inner:g} 0.005"
-            group="3"/>
-      <geom class="visual" type="box" pos="0 0 {-(frame_h + 0.12) / 2:g}" size="{outer:g} {outer:g} {(frame_h + 0.12) / 2:g}"
+      <geom class="visual" type="box" pos="0 0 {-(frame_h + 0.14) / 2:g}" size="{f_out:g} {f_out:g} {(frame_h + 0.14) / 2:g}"
             rgba="0.25 0.3 0.38 1"/>
-      <geom class="visual" type="cylinder" pos="0 0 0.0003" size="{hr:g} 0.0003" rgba="0.05 0.05 0.07 1"/>
+      <body name="socket_insert" gravcomp="1">
+        <joint name="socket_mount" type="slide" axis="0 0 1" range="{-self.mount_travel:g} 0.002" stiffness="2000"
+               damping="8" solreflimit="0.004 1"/>
+        <inertial pos="0 0 {-depth / 2:g}" mass="0.08" diaginertia="2e-5 2e-5 2e-5"/>
+        {insert}
+        <geom name="socket_floor" class="moving" type="box" pos="0 0 {-depth - 0.005:g}" size="{outer:g} {outer:g} 0.005"
+              group="3"/>
+        <geom class="visual" type="cylinder" pos="0 0 0.0004" size="{outer:g} 0.0004" rgba="0.55 0.58 0.62 1"/>
+        <geom class="visual" type="cylinder" pos="0 0 0.0006" size="{hr + lead:g} 0.0004" rgba="0.05 0.05 0.07 1"/>
+      </body>
     </body>"""
-        sensors = '<contact name="plug_contact" body1="socket" subtree2="right_hand" data="force" reduce="netforce"/>'
+        sensors = '<contact name="plug_contact" subtree1="socket" subtree2="right_hand" data="force" reduce="netforce"/>'
         return TaskScene(tools={"left": None, "right": plug}, worldbody=worldbody, sensors=sensors)
 
     def sample(self, seed: int) -> PlugParams:
         rng = np.random.default_rng([seed, 0])
-        return PlugParams(
-            socket_xy=(float(rng.uniform(*self.x_range)), float(rng.uniform(*self.y_range))),
-            socket_top=float(self.nominal_top + rng.uniform(-self.height_range, self.height_range)),
-        )
+        xy = (float(rng.uniform(*self.x_range)), float(rng.uniform(*self.y_range)))
+        top = float(self.nominal_top + rng.uniform(-self.height_range, self.height_range))
+        lo, hi = np.log(self.mount_stiffness_range)
+        return PlugParams(socket_xy=xy, socket_top=top, mount_stiffness=float(np.exp(rng.uniform(lo, hi))))
 
     def instruction(self, params: PlugParams) -> str:
         del params
@@ -126,22 +174,25 @@ class PlugInsertion(Task):
         return PlugPerception(
             socket_xy=est,
             socket_top=self.nominal_top,
+            height_range=self.height_range,
             hole_depth=self.hole_depth,
             hole_radius=self.hole_radius,
             plug_radius=self.plug_radius,
             force_limit=self.force_limit,
+            sustained_limit=self.sustained_limit,
         )
 
     def apply(self, model: mujoco.MjModel, data: mujoco.MjData, params: PlugParams) -> None:
         mocap = model.body("socket").mocapid[0]
         data.mocap_pos[mocap] = (*params.socket_xy, params.socket_top)
         data.mocap_quat[mocap] = (1.0, 0.0, 0.0, 0.0)
+        model.jnt_stiffness[model.joint("socket_mount").id] = params.mount_stiffness
 
     def initial_tcp(self, params: PlugParams, rng: np.random.Generator) -> dict[str, np.ndarray]:
-        del params
-        right = np.array([0.0, -0.20, 0.17]) + rng.uniform(-1, 1, 3) * np.array([0.03, 0.03, 0.02])
+        xy = np.asarray(params.socket_xy) + clipped_normal(rng, self.start_std, self.start_clip, 2)
+        z = self.nominal_top + self.height_range + self.start_clearance + rng.uniform(0.0, 0.01)
         left = np.array([-0.02, 0.22, 0.15]) + rng.uniform(-1, 1, 3) * 0.01
-        return {"left": left, "right": right}
+        return {"left": left, "right": np.array([*xy, z])}
 
     def monitor(self, model: mujoco.MjModel, params: PlugParams) -> Monitor:
         return _PlugMonitor(self, model, params)
@@ -153,26 +204,31 @@ class _PlugMonitor(Monitor):
         self.params = params
         self.force = sensor_slice(model, "plug_contact")
         self.tcp = model.site("right_tcp").id
-        self.peak = 0.0
-        self._force_sum = 0.0
-        self._substeps = 0
+        self.insert = model.body("socket_insert").id
+        self.mount = model.jnt_qposadr[model.joint("socket_mount").id]
+        self.gauge = ForceGauge(task.sustain_steps)
         self.seated_steps = 0
         self.max_depth = 0.0
 
     def update(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
-        self._force_sum += float(np.linalg.norm(data.sensordata[self.force]))
-        self._substeps += 1
+        self.gauge.add(float(np.linalg.norm(data.sensordata[self.force])))
 
     def end_control_step(self, model: mujoco.MjModel, data: mujoco.MjData) -> Status:
         t = self.task
-        self.peak = max(self.peak, self._force_sum / max(self._substeps, 1))
-        self._force_sum, self._substeps = 0.0, 0
+        self.gauge.end_step()
         tip = data.site_xpos[self.tcp]
-        depth = self.params.socket_top - float(tip[2])
+        depth = float(data.xpos[self.insert][2]) - float(tip[2])  # below the insert's (moving) top
         radial = float(np.linalg.norm(tip[:2] - np.asarray(self.params.socket_xy)))
         self.max_depth = max(self.max_depth, depth)
         seated = depth >= t.hole_depth - t.seat_tolerance and radial < t.hole_radius
         self.seated_steps = self.seated_steps + 1 if seated else 0
-        failure = f"peak force {self.peak:.1f} N > limit {t.force_limit:g} N" if self.peak > t.force_limit else None
-        metrics = {"peak_force": self.peak, "depth": depth, "max_depth": self.max_depth, "radial_error": radial}
+        failure = self.gauge.failure(t.force_limit, t.sustained_limit, 1.0 / CONTROL_HZ)
+        metrics = {
+            "peak_force": self.gauge.peak,
+            "sustained_force": self.gauge.sustained,
+            "depth": depth,
+            "max_depth": self.max_depth,
+            "radial_error": radial,
+            "mount_deflection": -float(data.qpos[self.mount]),
+        }
         return Status(success=failure is None and self.seated_steps >= t.hold_steps, failure=failure, metrics=metrics)

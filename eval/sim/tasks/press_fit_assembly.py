@@ -30,8 +30,9 @@ import dataclasses
 import mujoco
 import numpy as np
 from psr_eval.sim.robot import ToolSpec
-from psr_eval.sim.scene import TaskScene
+from psr_eval.sim.scene import CONTROL_HZ, TaskScene
 from psr_eval.sim.tasks.base import (
+    ForceGauge,
     Monitor,
     Status,
     Task,
@@ -53,16 +54,18 @@ class PressFitParams:
 class PressFitPerception:
     housing_xy: np.ndarray  # float64[2], estimate with a few mm of error
     housing_top: float  # nominal
+    height_range: float  # the true housing top lies within housing_top +/- this
     protrusion: float  # bushing top above the housing top before pressing (= the travel to the seat)
     shaft_length: float  # pin tip below the shoulder
     bore_radius: float
     force_limit: float
+    sustained_limit: float
 
 
 @dataclasses.dataclass(frozen=True)
 class PressFitAssembly(Task):
     name: str = "press_fit_assembly"
-    max_steps: int = 330  # 11 s
+    max_steps: int = 450  # 15 s
     shaft_radius: float = 0.006
     shaft_length: float = 0.018
     shoulder_radius: float = 0.012
@@ -73,12 +76,17 @@ class PressFitAssembly(Task):
     nominal_xy: tuple[float, float] = (0.08, -0.2)
     x_range: tuple[float, float] = (0.03, 0.13)
     y_range: tuple[float, float] = (-0.26, -0.14)
-    nominal_top: float = 0.04
-    height_range: float = 0.01
+    nominal_top: float = 0.05
+    height_range: float = 0.024
     press_force_range: tuple[float, float] = (12.0, 28.0)
-    perception_std: float = 0.0015
-    perception_clip: float = 0.004
-    force_limit: float = 45.0
+    start_std: float = 0.002  # the start hovers above the housing with this x/y error ...
+    start_clip: float = 0.005
+    start_clearance: float = 0.015  # ... this high above the highest possible bushing top
+    perception_std: float = 0.002
+    perception_clip: float = 0.005
+    force_limit: float = 45.0  # N, peak (33 ms mean) pin contact force
+    sustained_limit: float = 35.0  # N, mean over sustain_steps
+    sustain_steps: int = 15  # 0.5 s
     insert_depth: float = 0.015  # stage 1: shaft this deep in the bore
     seat_tolerance: float = 0.0005
     hold_steps: int = 15
@@ -161,10 +169,12 @@ class PressFitAssembly(Task):
         return PressFitPerception(
             housing_xy=est,
             housing_top=self.nominal_top,
+            height_range=self.height_range,
             protrusion=self.travel,
             shaft_length=self.shaft_length,
             bore_radius=self.bore_radius,
             force_limit=self.force_limit,
+            sustained_limit=self.sustained_limit,
         )
 
     def apply(self, model: mujoco.MjModel, data: mujoco.MjData, params: PressFitParams) -> None:
@@ -174,8 +184,9 @@ class PressFitAssembly(Task):
         model.dof_frictionloss[model.joint("bushing_slide").dofadr[0]] = params.press_force
 
     def initial_tcp(self, params: PressFitParams, rng: np.random.Generator) -> dict[str, np.ndarray]:
-        del params
-        right = np.array([0.0, -0.20, 0.17]) + rng.uniform(-1, 1, 3) * np.array([0.03, 0.03, 0.02])
+        xy = np.asarray(params.housing_xy) + clipped_normal(rng, self.start_std, self.start_clip, 2)
+        z = self.nominal_top + self.height_range + self.travel + self.start_clearance + rng.uniform(0.0, 0.01)
+        right = np.array([*xy, z])
         left = np.array([-0.02, 0.22, 0.15]) + rng.uniform(-1, 1, 3) * 0.01
         return {"left": left, "right": right}
 
@@ -190,20 +201,16 @@ class _PressFitMonitor(Monitor):
         self.slide = model.jnt_qposadr[model.joint("bushing_slide").id]
         self.tcp = model.site("right_tcp").id
         self.bushing = model.body("bushing").id
-        self.peak = 0.0
-        self._force_sum = 0.0
-        self._substeps = 0
+        self.gauge = ForceGauge(task.sustain_steps)
         self.held = 0
         self.stage1_ever = False
 
     def update(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
-        self._force_sum += float(np.linalg.norm(sum(data.sensordata[s] for s in self.forces)))
-        self._substeps += 1
+        self.gauge.add(float(np.linalg.norm(sum(data.sensordata[s] for s in self.forces))))
 
     def end_control_step(self, model: mujoco.MjModel, data: mujoco.MjData) -> Status:
         t = self.task
-        self.peak = max(self.peak, self._force_sum / max(self._substeps, 1))
-        self._force_sum, self._substeps = 0.0, 0
+        self.gauge.end_step()
         tip = data.site_xpos[self.tcp]
         bushing_top = float(data.xpos[self.bushing][2])
         depth = bushing_top - float(tip[2])
@@ -213,9 +220,10 @@ class _PressFitMonitor(Monitor):
         press = -float(data.qpos[self.slide])  # 0 at the start, travel when seated
         seated = press >= t.travel - t.seat_tolerance
         self.held = self.held + 1 if aligned and seated else 0
-        failure = f"peak force {self.peak:.1f} N > limit {t.force_limit:g} N" if self.peak > t.force_limit else None
+        failure = self.gauge.failure(t.force_limit, t.sustained_limit, 1.0 / CONTROL_HZ)
         metrics = {
-            "peak_force": self.peak,
+            "peak_force": self.gauge.peak,
+            "sustained_force": self.gauge.sustained,
             "stage_align": float(aligned),
             "stage_press": float(seated),
             "press_travel": press,
