@@ -131,16 +131,20 @@ class PlugInsertionScript(ScriptedPolicy):
 
 
 class BoardWipingScript(ScriptedPolicy):
-    """Each arm (in parallel): hover over its mark, touch down, scrub back and forth across the mark
-    while holding the normal force mid-band, lift. Blind: the same strokes at the nominal board height."""
+    """Each arm (in parallel): from its start hover, centre over its mark, touch down, scrub back and
+    forth across the mark while holding the normal force mid-band, and keep scrubbing until its own
+    count of in-band rubbing over the mark (measured tool-tip travel while the tared force is inside the
+    band) covers the mark with a margin; lift. Blind: the same strokes at the nominal board height, for
+    the time an in-band scrub takes."""
 
-    hover: float = 0.035  # m above the nominal board
-    descend_speed: float = 0.02
+    descend_speed: float = 0.025
     touch_force: float = 2.0
-    wipe_force: float = 8.0  # N, inside the clearing band
-    stroke: float = 0.015  # m, half-amplitude of the scrub along x
+    stroke: float = 0.02  # m, half-amplitude of the scrub along x
     period: float = 1.0  # s per back-and-forth
-    scrub_time: float = 2.5  # s
+    band_margin: float = 1.0  # N inside each end of the band before a step counts
+    progress_margin: float = 1.3  # scrub until the counted rubbing is this many scrub lengths
+    max_scrub_time: float = 10.0  # s
+    blind_scrub_time: float = 4.0  # s
     blind_push: float = 0.003  # m below the nominal surface
 
     def begin(self, observation):
@@ -148,6 +152,9 @@ class BoardWipingScript(ScriptedPolicy):
         self.arm_phase = {"left": "approach", "right": "approach"}
         self.settle = {"left": 0, "right": 0}
         self.scrub_t = {"left": 0, "right": 0}
+        self.rubbed = {"left": 0.0, "right": 0.0}
+        self.prev_tip: dict[str, np.ndarray | None] = {"left": None, "right": None}
+        self.hover_z = {side: float(self.cmd.pos[side][2]) for side in ("left", "right")}
 
     def control(self, obs):
         for i, side in enumerate(("left", "right")):
@@ -157,8 +164,10 @@ class BoardWipingScript(ScriptedPolicy):
 
     def _arm(self, obs, side, mark_xy):
         p, c, phase = self.perception, self.cmd, self.arm_phase[side]
+        lo, hi = p.force_band
+        hover = np.array([*mark_xy, self.hover_z[side]])
         if phase == "approach":
-            if c.move_towards(side, np.array([*mark_xy, p.board_top + self.hover]), 0.12, DT) == 0.0:
+            if c.move_towards(side, hover, 0.05, DT) == 0.0:
                 self.settle[side] += 1
                 if self.settle[side] >= 8:
                     if self.force_feedback:
@@ -179,11 +188,20 @@ class BoardWipingScript(ScriptedPolicy):
             offset = self.stroke * np.sin(2 * np.pi * k * DT / self.period)
             c.pos[side][:2] = mark_xy + np.array([offset, 0.0])
             if self.force_feedback:
-                self.regulate_normal_force(side, c.contact_force(side, obs)[2], self.wipe_force)
-            if k * DT >= self.scrub_time:
+                f = c.contact_force(side, obs)[2]
+                self.regulate_normal_force(side, f, (lo + hi) / 2, max_step=1e-3)
+                tip = c.measured_tcp(side, obs)[0][:2]
+                prev, self.prev_tip[side] = self.prev_tip[side], tip.copy()
+                over = np.linalg.norm(tip - mark_xy) < p.footprint - 0.005
+                if prev is not None and over and lo + self.band_margin <= f <= hi - self.band_margin:
+                    self.rubbed[side] += float(np.linalg.norm(tip - prev))
+                done = self.rubbed[side] >= self.progress_margin * p.scrub_length or k * DT >= self.max_scrub_time
+            else:
+                done = k * DT >= self.blind_scrub_time
+            if done:
                 self.arm_phase[side] = "lift"
         elif phase == "lift":
-            if c.move_towards(side, np.array([*mark_xy, p.board_top + self.hover]), 0.05, DT) == 0.0:
+            if c.move_towards(side, hover, 0.05, DT) == 0.0:
                 self.arm_phase[side] = "done"
 
 

@@ -37,6 +37,9 @@ COLORS: dict[str, tuple[float, float, float]] = {
     "black": (0.05, 0.05, 0.05),
 }
 BOARD_RGB = (0.93, 0.93, 0.9)
+FORCE_BANDS: dict[str, tuple[float, float]] = {"blue": (3.0, 10.0), "red": (5.0, 13.0), "black": (7.0, 16.0)}
+"""N, the normal force that clears a mark, by ink: the harder inks need a firmer rub (the colour is what a
+camera sees and what the instruction names; the board's height, tilt and the force a press makes are not)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,11 +50,16 @@ class WipeParams:
     marks_uv: tuple[tuple[float, float], ...]  # mark centres in the board frame, one per side (left, right)
     color: str
 
+    @property
+    def force_band(self) -> tuple[float, float]:
+        return FORCE_BANDS[self.color]
+
 
 @dataclasses.dataclass(frozen=True)
 class WipePerception:
     marks_xy: np.ndarray  # float64[2, 2]: world x, y of the (left, right) marks, with a few mm of error
     board_top: float  # nominal (the true height and tilt are hidden)
+    height_range: float  # the true height lies within board_top +/- this
     force_band: tuple[float, float]
     footprint: float
     scrub_length: float
@@ -60,23 +68,24 @@ class WipePerception:
 @dataclasses.dataclass(frozen=True)
 class BoardWiping(Task):
     name: str = "board_wiping"
-    max_steps: int = 360  # 12 s
+    max_steps: int = 450  # 15 s
     board_half: tuple[float, float] = (0.14, 0.27)
-    nominal_top: float = 0.03
-    height_range: float = 0.012
+    nominal_top: float = 0.04
+    height_range: float = 0.02
     tilt_range: float = 0.07  # rad, ~4 degrees
     center_range: float = 0.02
     nominal_center: tuple[float, float] = (0.08, 0.0)
     mark_radius: float = 0.014
     mark_u_range: tuple[float, float] = (-0.08, 0.08)
     mark_v_range: tuple[float, float] = (0.07, 0.2)  # |v| of a mark, on its side of the board
-    force_low: float = 4.0  # N
-    force_high: float = 14.0  # N
     force_limit: float = 40.0  # N: pressing this hard fails the trial
     footprint: float = 0.02  # m: contact point to mark centre for the pad to cover the mark
     scrub_length: float = 0.08  # m of in-band rubbing to clear a mark
     perception_std: float = 0.002
     perception_clip: float = 0.005
+    start_std: float = 0.002  # each pad starts hovering above its mark with this x/y error ...
+    start_clip: float = 0.005
+    start_clearance: float = 0.015  # ... this high above the highest possible board
 
     def scene(self) -> TaskScene:
         # The pad's working face is the cap of a 4 cm sphere (invisible; analytic sphere-box contact),
@@ -151,7 +160,8 @@ class BoardWiping(Task):
         return WipePerception(
             marks_xy=xy,
             board_top=self.nominal_top,
-            force_band=(self.force_low, self.force_high),
+            height_range=self.height_range,
+            force_band=params.force_band,
             footprint=self.footprint,
             scrub_length=self.scrub_length,
         )
@@ -166,9 +176,9 @@ class BoardWiping(Task):
             model.geom_rgba[gid] = (*COLORS[params.color], 1.0)
 
     def initial_tcp(self, params: WipeParams, rng: np.random.Generator) -> dict[str, np.ndarray]:
-        del params
-        jitter = rng.uniform(-1, 1, (2, 3)) * np.array([0.03, 0.03, 0.02])
-        return {"left": np.array([0.0, 0.2, 0.15]) + jitter[0], "right": np.array([0.0, -0.2, 0.15]) + jitter[1]}
+        xy = self.mark_world(params)[:, :2] + clipped_normal(rng, self.start_std, self.start_clip, 4).reshape(2, 2)
+        z = self.nominal_top + self.height_range + self.start_clearance + rng.uniform(0.0, 0.01, 2)
+        return {side: np.array([*xy[i], z[i]]) for i, side in enumerate(SIDES)}
 
     def monitor(self, model: mujoco.MjModel, params: WipeParams) -> Monitor:
         return _WipeMonitor(self, model, params)
@@ -183,6 +193,7 @@ class _WipeMonitor(Monitor):
         self.rot = task.board_rotation(params)
         self.normal = self.rot[:, 2]
         self.marks = task.mark_world(params)
+        self.band = params.force_band
         self.progress = np.zeros(len(SIDES))
         self.prev_point: list[np.ndarray | None] = [None] * len(SIDES)
         self.peak = 0.0
@@ -209,7 +220,7 @@ class _WipeMonitor(Monitor):
             tip = data.site_xpos[self.tcp[side]]
             point = tip - ((tip - self.marks[0]) @ self.normal) * self.normal
             prev, self.prev_point[side] = self.prev_point[side], point.copy()
-            if prev is None or not t.force_low <= mean_force[side] <= t.force_high:
+            if prev is None or not self.band[0] <= mean_force[side] <= self.band[1]:
                 continue
             self.in_band_steps[side] += 1
             slide = float(np.linalg.norm(point - prev))
