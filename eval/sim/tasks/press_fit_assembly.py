@@ -89,7 +89,7 @@ class PressFitAssembly(Task):
     sustain_steps: int = 15  # 0.5 s
     insert_depth: float = 0.015  # stage 1: shaft this deep in the bore
     seat_tolerance: float = 0.0005
-    hold_steps: int = 15
+    hold_steps: int = 30  # 1 s: a stable fit, not a bushing passing through its seat
 
     @property
     def bore_radius(self) -> float:
