@@ -83,7 +83,7 @@ def _press_on_socket_frame(env: SimEnv, depth: float) -> tuple[dict, dict, dict]
     task = env.task
     params = dataclasses.replace(task.sample(0), socket_xy=(0.08, -0.2), socket_top=task.nominal_top)
     obs = env.reset(0, params=params)
-    target = np.array([0.08 + 0.024, -0.2, task.nominal_top])  # over the frame, 24 mm off the hole axis
+    target = np.array([0.08 + 0.024, -0.2, task.nominal_top])  # over the rigid frame, 24 mm off the hole axis
     q = obs["joint_state"].astype(np.float64)
 
     def hold(tip, steps):
@@ -101,8 +101,8 @@ def _press_on_socket_frame(env: SimEnv, depth: float) -> tuple[dict, dict, dict]
 
 def test_wrist_ft_and_efforts_respond_to_contact():
     with SimEnv("plug_insertion", SimConfig(render=False, noise=NO_NOISE)) as env:
-        free, pressed, f_true = _press_on_socket_frame(env, depth=0.004)
-        # A 4 mm push into a rigid surface through ~2-3 kN/m of joint-space stiffness: ~10 N, upwards.
+        free, pressed, f_true = _press_on_socket_frame(env, depth=0.008)
+        # An 8 mm push into a rigid surface through ~1.4 kN/m of joint-space stiffness: ~10 N, upwards.
         assert 5.0 < f_true[2] < 20.0 and np.linalg.norm(f_true[:2]) < 0.3 * f_true[2]
         # Wrist F/T (sensor frame -> world with the hand's rotation): the change equals minus the
         # contact force on the hand (the sensor reads what the forearm exerts on the hand subtree).
@@ -194,9 +194,9 @@ def _constructed(task: str):
     """A trial whose hidden parameter (height / press-fit) is at the edge of its range."""
     t = get_task(task)
     p = t.sample(3)
-    if task == "plug_insertion":  # socket 12 mm higher than the nominal the estimate reports
+    if task == "plug_insertion":  # socket 24 mm higher than the nominal the estimate reports
         return dataclasses.replace(p, socket_top=t.nominal_top + t.height_range)
-    if task == "board_wiping":  # board 12 mm lower, flat
+    if task == "board_wiping":  # board 20 mm lower, flat
         return dataclasses.replace(p, board_top=t.nominal_top - t.height_range, tilt=(0.0, 0.0))
     return dataclasses.replace(p, housing_top=t.nominal_top - t.height_range, press_force=t.press_force_range[1])
 
@@ -218,8 +218,8 @@ def test_blind_fails_where_the_expert_succeeds(task, blind_envs):
         outcomes[kind] = step.info
     assert outcomes["scripted"]["success"]
     assert not outcomes["blind"]["success"]
-    if task == "plug_insertion":  # position control drives the plug 15 mm past the floor it cannot see
-        assert outcomes["blind"]["failure"].startswith("peak force")
+    if task == "plug_insertion":  # position control rams the plug 27 mm past the floor it cannot see
+        assert outcomes["blind"]["failure"].startswith("sustained force")
     elif task == "board_wiping":  # the eraser never reaches the lower board
         assert outcomes["blind"]["marks_cleared"] == 0.0
     else:  # the overdrive does not beat the tightest press fit: the bushing stalls short of its seat

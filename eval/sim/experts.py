@@ -218,7 +218,7 @@ class PressFitScript(ScriptedPolicy):
     align_force: float = 5.0  # N, below the lightest press-fit: stage 1 never moves the bushing
     ramp_rate: float = 15.0  # N/s while looking for breakaway
     press_margin: float = 3.0  # N above the force the bushing moves at
-    seat_excess: float = 6.0  # N above that force, at a stall: the seat
+    seat_excess: float = 4.0  # N above the largest force it moved under, at a stall: the seat
     max_press: float = 33.0  # N, under the sustained limit
     hold_force: float = 4.0
     dwell: int = 15  # control steps the tip must rest before the press starts
@@ -233,8 +233,7 @@ class PressFitScript(ScriptedPolicy):
         self.push = self.align_force
         self.xy_history: list[np.ndarray] = []
         self.press_start = np.nan
-        self.moving_force = np.inf
-        self.moving_forces: list[float] = []
+        self.moving_force = 0.0  # the largest push the bushing has moved under
 
     def control(self, obs):
         p, c, side = self.perception, self.cmd, "right"
@@ -277,14 +276,14 @@ class PressFitScript(ScriptedPolicy):
             moving = len(recent) == 5 and recent[0] - recent[-1] > 1e-3 and f[2] > self.align_force + self.press_margin
             travelled = self.press_start - tip_z
             if moving:
-                self.moving_forces.append(float(f[2]))
-                self.moving_force = float(np.median(self.moving_forces))
+                self.moving_force = max(self.moving_force, float(f[2]))
                 self.push = min(self.push, f[2] + self.press_margin)
             else:
                 self.push = min(self.push + self.ramp_rate * DT, self.max_press)
             self.regulate_normal_force(side, f[2], self.push)
+            # The seat: a stall under clearly more than any push the bushing moved under.
             at_seat = travelled > 0.002 and stalled and f[2] > min(self.moving_force + self.seat_excess, self.max_press - 1)
-            if at_seat or travelled > p.protrusion - 0.001:
+            if at_seat:
                 self.phase = "seated"
         elif self.phase == "seated":
             self.regulate_normal_force(side, f[2], self.hold_force)
