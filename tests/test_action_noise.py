@@ -90,15 +90,15 @@ def test_zero_sigma_is_the_policy_itself_and_bad_arguments_are_named():
 
 
 def test_cli_action_noise(tmp_path, capsys):
-    """The expert that seats the plug on seed 4 (see test_sim_evaluate) drives it into the socket past the
-    force limit with a 50 mrad target error (the budget the cpu reproduction measures is ~5 mrad)."""
+    """The expert that seats the plug on seed 4 (see test_sim_evaluate) drives it into the socket past its
+    sustained-force limit with a 50 mrad target error (the redesigned task tolerates ~10 mrad, see README)."""
     out = tmp_path / "noisy.json"
     args = ["sim", "eval", "--task", "plug_insertion", "--policy", "scripted", "--episodes", "1", "--seed", "4",
             "--replan-interval", "5"]
     assert cli.main([*args, "--action-noise", "0.05", "--out", str(out)]) == 0
     res = json.loads(out.read_text())
     assert res["policy"] == "scripted+noise50mrad" and res["success_rate"] == 0.0
-    assert res["trials"][0]["failure"].startswith("peak force")
+    assert res["trials"][0]["failure"].startswith("sustained force")
     assert cli.main([*args, "--action-noise", "0", "--out", str(out)]) == 0
     assert json.loads(out.read_text())["success_rate"] == 1.0
     capsys.readouterr()

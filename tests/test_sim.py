@@ -7,13 +7,14 @@ import dataclasses
 import mujoco
 import numpy as np
 import pytest
+from psr_eval.sim.action_noise import ActionNoise
 from psr_eval.sim.env import SimConfig, SimEnv
 from psr_eval.sim.evaluate import rollout
 from psr_eval.sim.experts import make_scripted_policy
 from psr_eval.sim.robot import ARM_DOF, CAMERAS, NUM_FT, NUM_JOINTS, joint_names
 from psr_eval.sim.sensors import SensorNoise
 from psr_eval.sim.tasks import TASK_NAMES, get_task
-from psr_eval.sim.tasks.base import TOOL_DOWN
+from psr_eval.sim.tasks.base import TOOL_DOWN, ForceGauge
 
 NO_NOISE = SensorNoise(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
@@ -177,6 +178,70 @@ def test_randomization_schedules_follow_the_seed():
     assert len({press.sample(s).housing_xy for s in range(10, 20)}) == 10
     assert len({press.sample(s).press_force for s in range(10)}) == 10
     assert wipe.instruction(wipe.sample(2)) == "wipe the red marks off the board"
+    # Hidden per episode: the plug socket's mount stiffness (log-uniform in its range); the wiping force
+    # band follows the ink (the colour the camera sees and the instruction names).
+    plug = get_task("plug_insertion")
+    stiffness = [plug.sample(s).mount_stiffness for s in range(20)]
+    assert len(set(stiffness)) == 20
+    assert all(plug.mount_stiffness_range[0] <= k <= plug.mount_stiffness_range[1] for k in stiffness)
+    assert [wipe.sample(s).force_band for s in (0, 2, 4)] == [(3.0, 10.0), (5.0, 13.0), (7.0, 16.0)]
+
+
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_every_task_starts_hovering_above_a_noisy_estimate_of_its_target(task, blind_envs):
+    """Vision need only be coarse: the tool starts within `start_clip` (5 mm) of its target in x/y and
+    above the highest place the target can be, so the height is left to touch."""
+    env = blind_envs[task]
+    t = env.task
+    for seed in (0, 11, 30000):
+        obs = env.reset(seed)
+        p = env.params
+        if task == "plug_insertion":
+            targets, highest = {"right": p.socket_xy}, t.nominal_top + t.height_range
+        elif task == "press_fit_assembly":
+            targets, highest = {"right": p.housing_xy}, t.nominal_top + t.height_range + t.travel
+        else:
+            marks = t.mark_world(p)[:, :2]
+            targets, highest = {"left": marks[0], "right": marks[1]}, t.nominal_top + t.height_range
+        for side, xy in targets.items():
+            arm = obs["joint_state"][7:13] if side == "right" else obs["joint_state"][0:6]
+            tip = env.kinematics.fk(side, arm.astype(np.float64))[0]
+            # start_clip of estimate error + the initial joint noise (0.01 rad uniform, ~5 mm at the tip)
+            assert np.linalg.norm(tip[:2] - np.asarray(xy)) < t.start_clip * np.sqrt(2) + 0.008, (seed, side)
+            assert tip[2] > highest + 0.005, (seed, side)
+
+
+def test_force_gauge_peak_and_sustained_by_hand():
+    """Step means (the 30 Hz load cell), their peak, and the largest mean over `window` steps."""
+    gauge = ForceGauge(window=3)
+    for substeps in ([2.0, 4.0], [9.0], [3.0, 3.0, 3.0], [6.0, 0.0]):
+        for f in substeps:
+            gauge.add(f)
+        gauge.end_step()
+    # step means 3, 9, 3, 3; windows of three: (3+9+3)/3 = 5, (9+3+3)/3 = 5
+    assert gauge.last == 3.0 and gauge.peak == 9.0 and gauge.sustained == pytest.approx(5.0)
+    assert gauge.failure(10.0, 6.0, 1 / 30) is None
+    assert gauge.failure(8.0, 6.0, 1 / 30) == "peak force 9.0 N > limit 8 N"
+    assert gauge.failure(10.0, 4.0, 1 / 30) == "sustained force 5.0 N over 0.1 s > limit 4 N"
+    with pytest.raises(ValueError, match="window"):
+        ForceGauge(window=0)
+
+
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_redesigned_tasks_expert_succeeds_where_blind_fails(task, blind_envs):
+    """Contact decides: on three seeds outside the evaluation schedule the force-aware expert succeeds
+    every time, also with 10 mrad of chunked joint noise (one draw per 10 steps, the error budget's
+    setting), while the same script without force feedback fails at least once."""
+    env = blind_envs[task]
+    seeds = (30000, 30001, 30002)
+    expert = make_scripted_policy(task, "scripted", env.kinematics)
+    blind = make_scripted_policy(task, "blind", env.kinematics)
+    noisy = ActionNoise(make_scripted_policy(task, "scripted", env.kinematics), 0.010, period=10)
+    assert all(rollout(env, expert, s)[0].success for s in seeds)
+    assert all(rollout(env, noisy, s, replan_interval=10)[0].success for s in seeds)
+    blind_trials = [rollout(env, blind, s)[0] for s in seeds]
+    assert sum(t.success for t in blind_trials) <= 2
+    assert all(t.failure is not None for t in blind_trials if not t.success)
 
 
 @pytest.mark.parametrize("task", TASK_NAMES)
