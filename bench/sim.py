@@ -36,7 +36,7 @@ def success_rates(task: str, seeds: int) -> dict:
             failures: dict[str, int] = {}
             for t in res.trials:
                 if not t.success:
-                    key = "force limit" if t.failure.startswith("peak force") else t.failure
+                    key = "force limit" if t.failure.startswith(("peak force", "sustained force")) else t.failure
                     failures[key] = failures.get(key, 0) + 1
             rows[kind] = {
                 "successes": res.successes, "trials": len(res.trials), "success_rate": res.success_rate,

@@ -8,8 +8,11 @@ difference is what they may read:
     blind    joint_state only: `ft` and `joint_effort` are removed from its observations before the
              script sees them, so it follows the nominal plan by position control alone.
 The expert finds contact, regulates the normal force by admittance on the commanded tool height
-(dz = gain (f_des - f_z) / k_est per step, f the tared wrist force in the world frame) and lets lateral
-contact forces steer the tool; the blind policy commands the same phases at the nominal geometry.
+(dz = gain (f_des - f_z) / k_est per step, f the tared wrist force in the world frame; pressing slowly,
+backing off an excess fast) and lets lateral contact forces steer the tool; the blind policy commands the
+same phases at the nominal geometry. Every decision the expert takes from touch (contact, the floor, the
+seat, enough in-band rubbing) is a force or a measured tool-tip motion, so it also holds when the
+commanded pose is off by a chunked policy's error (`psr_eval.sim.action_noise`).
 """
 
 from __future__ import annotations

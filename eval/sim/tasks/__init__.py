@@ -1,8 +1,14 @@
 """The task presets of the simulation suite, by name.
 
-    plug_insertion       seat a plug in a socket with 0.4 mm radial clearance (height unknown)
-    board_wiping         clear marks on a board while the normal force stays in a band (two arms)
-    press_fit_assembly   align a pin with a bushing, then press the bushing to its seat
+    plug_insertion       seat a plug in a spring-mounted socket with 0.4 mm radial clearance (height and
+                         mount stiffness unknown)
+    board_wiping         clear marks on a board while the normal force stays in the ink's band (two arms;
+                         height and tilt unknown)
+    press_fit_assembly   align a pin with a bushing, then press the bushing to its seat (height and
+                         press-fit force unknown)
+
+Each starts with the tool hovering above a noisy estimate of its target (vision need only be coarse);
+what decides the trial is found by touch.
 """
 
 from __future__ import annotations

@@ -5,17 +5,21 @@ colour-controlled trials, two each for blue, red and black, plus trials with two
 locations). Each hand holds an eraser with a domed pad; the board carries one mark on each half, so the
 left arm wipes the left mark and the right arm the right one, at the same time.
 
-Wiping model: at every physics substep, a mark gains progress equal to the distance the eraser's contact
-point (the pad's tip projected on the board) slides across the board while (a) that point is within `footprint` of the mark's centre and
-(b) the eraser's normal force is inside [`force_low`, `force_high`]. A mark is cleared at
-`scrub_length` of progress; its colour fades towards the board's as it clears (the cameras see it).
-Too light a touch leaves the mark; too hard a press smears it (no progress).
+Wiping model: at every control step, a mark gains progress equal to the distance the eraser's contact
+point (the pad's tip projected on the board) slid across the board while (a) that point is within
+`footprint` of the mark's centre and (b) the eraser's normal force (its mean over the step) is inside the
+ink's band (`FORCE_BANDS`: blue 3-10 N, red 5-13 N, black 7-16 N). A mark is cleared at `scrub_length` of
+progress; its colour fades towards the board's as it clears (the cameras see it). Too light a touch
+leaves the mark; too hard a press smears it (no progress).
 
-Randomization (by seed): board centre +/-2 cm, height +/-12 mm, tilt (roll, pitch) +/-4 degrees, mark
-positions and colour, following the paper's schedule within every block of 20 seeds: seeds 0-5 are the
-colour-controlled trials (marks at fixed places), 6-19 random places and colours. The camera-level
-estimate knows the marks' positions to ~2 mm but the board's height and tilt not at all (it reports the
-nominal flat board), so only a force-regulated touch keeps the force inside the band.
+Randomization (by seed): board centre +/-2 cm, height +/-`height_range` (20 mm), tilt (roll, pitch)
++/-4 degrees, mark positions and colour (so the force band), following the paper's schedule within
+every block of 20 seeds: seeds 0-5 are the colour-controlled trials (marks at fixed places), 6-19 random
+places and colours. Vision need only be coarse: each pad starts hovering above a noisy estimate of its
+mark (~2 mm, clipped at 5 mm), above the highest place the board can be; the camera-level estimate knows
+the marks' positions to ~2 mm and the colour (the instruction names it), the board's height and tilt
+not at all (it reports the nominal flat board). The force a press makes is the arm's spring times an
+offset from a surface it cannot see, so only a force-regulated touch keeps the force inside the band.
 
 Success: every mark cleared before the step limit (an over-limit press, `force_limit`, fails at once).
 """

@@ -13,14 +13,18 @@ lower limit).
 Stage 1 (align): the shaft is inside the bushing's bore, at least `insert_depth` deep.
 Stage 2 (press): the bushing is within `seat_tolerance` of its seat, while stage 1 holds (pressing the
 bushing down with the shaft's tip on its rim, unaligned, does not count).
-Success: both stages hold for `hold_steps` consecutive control steps, and the contact force on the pin
-(mean per 33 ms control step, as in `plug_insertion`) never exceeded `force_limit`.
+Success: both stages hold for `hold_steps` (1 s) consecutive control steps, while the contact force on
+the pin (mean per 33 ms control step, as in `plug_insertion`) never exceeded `force_limit` (45 N) and its
+mean over any `sustain_steps` (0.5 s) window never exceeded `sustained_limit` (35 N): the press may peak
+above the press-fit, but a pin rammed onto a seated bushing is a steady overload.
 
-Randomization (by seed): housing height +/-10 mm and the press-fit force 12-28 N in every trial; the
-housing's x/y follows the paper's schedule within every block of 20 seeds: seeds 0-9 at the nominal
-place, 10-19 anywhere in a 10 x 12 cm area. The camera-level estimate knows x/y to ~1.5 mm, the height
-and the press-fit force not at all (nominal height; no force), so a position-only press either stalls
-before the seat or slams into it.
+Randomization (by seed): housing height +/-`height_range` (24 mm) and the press-fit force 12-28 N in every
+trial; the housing's x/y follows the paper's schedule within every block of 20 seeds: seeds 0-9 at the
+nominal place, 10-19 anywhere in a 10 x 12 cm area. Vision need only be coarse: the pin starts hovering
+above a noisy estimate of the housing (~2 mm, clipped at 5 mm: the lead-in chamfer captures that), above
+the highest place the bushing can be; the camera-level estimate knows x/y to ~2 mm, the height only as its
+range and the press-fit force not at all. A position-only stroke either stalls before the seat (too
+little overdrive for this press-fit, or a housing lower than nominal) or rams the seated bushing.
 """
 
 from __future__ import annotations
