@@ -422,14 +422,15 @@ def _arm_rmse(actions: Mapping[str, Any]) -> float | None:
 
 
 def _failure_counts(trials: Sequence[Mapping[str, Any]]) -> dict[str, int]:
-    """{"timeout": n, "force limit": m, ...}: why the failed episodes failed (the task's reason, numbers dropped)."""
+    """{"timeout": n, "force limit": m, "sustained force limit": k, ...}: why the failed episodes failed (the
+    task's reason, numbers dropped)."""
     out: dict[str, int] = {}
     for t in trials:
         if t["success"]:
             continue
         reason = str(t.get("failure") or "unknown")
         key = reason.split(" ")[0] if reason != "timeout" else "timeout"
-        key = {"peak": "force limit"}.get(key, key)
+        key = {"peak": "force limit", "sustained": "sustained force limit"}.get(key, key)
         out[key] = out.get(key, 0) + 1
     return out
 

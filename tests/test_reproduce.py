@@ -240,3 +240,10 @@ def test_collect_and_report_carry_the_error_budget_and_arm_rmse(tmp_path):
     report = (tmp_path / "report.md").read_text()
     assert "## Error budget" in report and "| 5 mrad | 18/20 (90.0%" in report
     assert "plug_insertion psr_vla 30 mrad" in report and "arm RMSE (mrad)" in report
+
+
+def test_failure_counts_name_both_force_limits():
+    trials = [{"success": False, "failure": "sustained force 10.2 N over 0.5 s > limit 10 N"},
+              {"success": False, "failure": "peak force 31.0 N > limit 30 N"},
+              {"success": False, "failure": "timeout"}, {"success": True, "failure": None}]
+    assert rp._failure_counts(trials) == {"sustained force limit": 1, "force limit": 1, "timeout": 1}
