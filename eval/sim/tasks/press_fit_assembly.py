@@ -13,14 +13,18 @@ lower limit).
 Stage 1 (align): the shaft is inside the bushing's bore, at least `insert_depth` deep.
 Stage 2 (press): the bushing is within `seat_tolerance` of its seat, while stage 1 holds (pressing the
 bushing down with the shaft's tip on its rim, unaligned, does not count).
-Success: both stages hold for `hold_steps` consecutive control steps, and the contact force on the pin
-(mean per 33 ms control step, as in `plug_insertion`) never exceeded `force_limit`.
+Success: both stages hold for `hold_steps` (1 s) consecutive control steps, while the contact force on
+the pin (mean per 33 ms control step, as in `plug_insertion`) never exceeded `force_limit` (45 N) and its
+mean over any `sustain_steps` (0.5 s) window never exceeded `sustained_limit` (35 N): the press may peak
+above the press-fit, but a pin rammed onto a seated bushing is a steady overload.
 
-Randomization (by seed): housing height +/-10 mm and the press-fit force 12-28 N in every trial; the
-housing's x/y follows the paper's schedule within every block of 20 seeds: seeds 0-9 at the nominal
-place, 10-19 anywhere in a 10 x 12 cm area. The camera-level estimate knows x/y to ~1.5 mm, the height
-and the press-fit force not at all (nominal height; no force), so a position-only press either stalls
-before the seat or slams into it.
+Randomization (by seed): housing height +/-`height_range` (24 mm) and the press-fit force 12-28 N in every
+trial; the housing's x/y follows the paper's schedule within every block of 20 seeds: seeds 0-9 at the
+nominal place, 10-19 anywhere in a 10 x 12 cm area. Vision need only be coarse: the pin starts hovering
+above a noisy estimate of the housing (~2 mm, clipped at 5 mm: the lead-in chamfer captures that), above
+the highest place the bushing can be; the camera-level estimate knows x/y to ~2 mm, the height only as its
+range and the press-fit force not at all. A position-only stroke either stalls before the seat (too
+little overdrive for this press-fit, or a housing lower than nominal) or rams the seated bushing.
 """
 
 from __future__ import annotations
@@ -31,8 +35,9 @@ from typing import ClassVar
 import mujoco
 import numpy as np
 from psr_eval.sim.robot import ToolSpec
-from psr_eval.sim.scene import TaskScene
+from psr_eval.sim.scene import CONTROL_HZ, TaskScene
 from psr_eval.sim.tasks.base import (
+    ForceGauge,
     Monitor,
     Status,
     Task,
@@ -54,16 +59,18 @@ class PressFitParams:
 class PressFitPerception:
     housing_xy: np.ndarray  # float64[2], estimate with a few mm of error
     housing_top: float  # nominal
+    height_range: float  # the true housing top lies within housing_top +/- this
     protrusion: float  # bushing top above the housing top before pressing (= the travel to the seat)
     shaft_length: float  # pin tip below the shoulder
     bore_radius: float
     force_limit: float
+    sustained_limit: float
 
 
 @dataclasses.dataclass(frozen=True)
 class PressFitAssembly(Task):
     name: str = "press_fit_assembly"
-    max_steps: int = 330  # 11 s
+    max_steps: int = 450  # 15 s
     active_sides: ClassVar[tuple[str, ...]] = ("right",)  # the left arm only holds its pose
     shaft_radius: float = 0.006
     shaft_length: float = 0.018
@@ -75,15 +82,20 @@ class PressFitAssembly(Task):
     nominal_xy: tuple[float, float] = (0.08, -0.2)
     x_range: tuple[float, float] = (0.03, 0.13)
     y_range: tuple[float, float] = (-0.26, -0.14)
-    nominal_top: float = 0.04
-    height_range: float = 0.01
+    nominal_top: float = 0.05
+    height_range: float = 0.024
     press_force_range: tuple[float, float] = (12.0, 28.0)
-    perception_std: float = 0.0015
-    perception_clip: float = 0.004
-    force_limit: float = 45.0
+    start_std: float = 0.002  # the start hovers above the housing with this x/y error ...
+    start_clip: float = 0.005
+    start_clearance: float = 0.015  # ... this high above the highest possible bushing top
+    perception_std: float = 0.002
+    perception_clip: float = 0.005
+    force_limit: float = 45.0  # N, peak (33 ms mean) pin contact force
+    sustained_limit: float = 35.0  # N, mean over sustain_steps
+    sustain_steps: int = 15  # 0.5 s
     insert_depth: float = 0.015  # stage 1: shaft this deep in the bore
     seat_tolerance: float = 0.0005
-    hold_steps: int = 15
+    hold_steps: int = 30  # 1 s: a stable fit, not a bushing passing through its seat
 
     @property
     def bore_radius(self) -> float:
@@ -163,10 +175,12 @@ class PressFitAssembly(Task):
         return PressFitPerception(
             housing_xy=est,
             housing_top=self.nominal_top,
+            height_range=self.height_range,
             protrusion=self.travel,
             shaft_length=self.shaft_length,
             bore_radius=self.bore_radius,
             force_limit=self.force_limit,
+            sustained_limit=self.sustained_limit,
         )
 
     def apply(self, model: mujoco.MjModel, data: mujoco.MjData, params: PressFitParams) -> None:
@@ -176,8 +190,9 @@ class PressFitAssembly(Task):
         model.dof_frictionloss[model.joint("bushing_slide").dofadr[0]] = params.press_force
 
     def initial_tcp(self, params: PressFitParams, rng: np.random.Generator) -> dict[str, np.ndarray]:
-        del params
-        right = np.array([0.0, -0.20, 0.17]) + rng.uniform(-1, 1, 3) * np.array([0.03, 0.03, 0.02])
+        xy = np.asarray(params.housing_xy) + clipped_normal(rng, self.start_std, self.start_clip, 2)
+        z = self.nominal_top + self.height_range + self.travel + self.start_clearance + rng.uniform(0.0, 0.01)
+        right = np.array([*xy, z])
         left = np.array([-0.02, 0.22, 0.15]) + rng.uniform(-1, 1, 3) * 0.01
         return {"left": left, "right": right}
 
@@ -192,20 +207,16 @@ class _PressFitMonitor(Monitor):
         self.slide = model.jnt_qposadr[model.joint("bushing_slide").id]
         self.tcp = model.site("right_tcp").id
         self.bushing = model.body("bushing").id
-        self.peak = 0.0
-        self._force_sum = 0.0
-        self._substeps = 0
+        self.gauge = ForceGauge(task.sustain_steps)
         self.held = 0
         self.stage1_ever = False
 
     def update(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
-        self._force_sum += float(np.linalg.norm(sum(data.sensordata[s] for s in self.forces)))
-        self._substeps += 1
+        self.gauge.add(float(np.linalg.norm(sum(data.sensordata[s] for s in self.forces))))
 
     def end_control_step(self, model: mujoco.MjModel, data: mujoco.MjData) -> Status:
         t = self.task
-        self.peak = max(self.peak, self._force_sum / max(self._substeps, 1))
-        self._force_sum, self._substeps = 0.0, 0
+        self.gauge.end_step()
         tip = data.site_xpos[self.tcp]
         bushing_top = float(data.xpos[self.bushing][2])
         depth = bushing_top - float(tip[2])
@@ -215,9 +226,10 @@ class _PressFitMonitor(Monitor):
         press = -float(data.qpos[self.slide])  # 0 at the start, travel when seated
         seated = press >= t.travel - t.seat_tolerance
         self.held = self.held + 1 if aligned and seated else 0
-        failure = f"peak force {self.peak:.1f} N > limit {t.force_limit:g} N" if self.peak > t.force_limit else None
+        failure = self.gauge.failure(t.force_limit, t.sustained_limit, 1.0 / CONTROL_HZ)
         metrics = {
-            "peak_force": self.peak,
+            "peak_force": self.gauge.peak,
+            "sustained_force": self.gauge.sustained,
             "stage_align": float(aligned),
             "stage_press": float(seated),
             "press_travel": press,
