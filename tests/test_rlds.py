@@ -79,7 +79,9 @@ def test_norm_stats_training_split_only(written):
     out, eps = written
     for task in TASKS:
         stats = load_norm_stats(out / "norm_stats" / task)  # openpi's layout: <dir>/norm_stats.json
-        assert sorted(stats) == ["actions", "ft", "joint_effort", "state"]
+        # openpi's keys, plus the delta-action stats for the stored horizons (the episodes are too short for
+        # the default displacement horizon p = 30)
+        assert sorted(stats) == ["actions", "actions_delta_k10", "actions_delta_k30", "ft", "joint_effort", "state"]
         train = [e for e in eps if e.task == task and e.seed % 10 != 2]
         ft = np.concatenate([e.ft for e in train]).astype(np.float64)
         np.testing.assert_allclose(stats["ft"].q01, np.quantile(ft, 0.01, axis=0), rtol=0, atol=1e-12)
@@ -95,7 +97,8 @@ def test_displacement_stats_per_horizon_from_the_training_split(tmp_path):
     """Paper: q01/q99 of s_{t+p} - s_t over the task's training windows, under the extra key
     `displacement_p{p}`; horizons whose windows the episodes are too short for are not written."""
     eps = _episodes()
-    out = write_dataset(tmp_path / "ds", iter(eps), name="synthetic", heldout_fraction=0.2, displacement_horizons=(3, 40))
+    out = write_dataset(tmp_path / "ds", iter(eps), name="synthetic", heldout_fraction=0.2, displacement_horizons=(3, 40),
+                        delta_action_horizons=())
     for task in TASKS:
         stats = load_norm_stats(out / "norm_stats" / task)
         assert sorted(stats) == ["actions", "displacement_p3", "ft", "joint_effort", "state"]
