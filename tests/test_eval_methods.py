@@ -105,7 +105,7 @@ def test_eval_actions_is_repeatable_and_counts_every_valid_element_once(env, run
     a, b = (json.loads((tmp_path / f).read_text()) for f in ("a.json", "b.json"))
     assert a == b
     assert set(a) == {"policy", "method", "data", "split", "episodes", "windows", "stride", "seed", "num_steps",
-                      "mse", "l1", "count", "zero_action", "raw"}
+                      "mse", "l1", "count", "zero_action", "hold_state", "raw", "delta_action_mask", "action_space"}
     windows, count = _hand_count(env["ds"], "heldout", 3, SMALL_PI05.action_horizon)
     assert (a["method"], a["split"], a["stride"], a["seed"], a["episodes"]) == ("forcevla", "heldout", 3, 1, 1)
     assert a["windows"] == windows and a["count"] == count == a["zero_action"]["count"]
@@ -114,11 +114,17 @@ def test_eval_actions_is_repeatable_and_counts_every_valid_element_once(env, run
     # the normalized MSE over the J action channels is the mean of (raw rmse / half-range)^2 over channels.
     from psr_train.policy import load_policy, read_policy_manifest
 
-    stats = load_policy(policy).normalizer.task_stats(read_policy_manifest(policy)["task"])["actions"]
+    # A delta-action policy (the sim data's default) adds the same joint state to prediction and target, so
+    # the identity holds with the stats its actions are normalized with (the delta stats on the arm joints).
+    loaded = load_policy(policy)
+    assert a["delta_action_mask"] == read_policy_manifest(policy)["delta_action_mask"] == ([True] * 6 + [False]) * 2
+    stats = loaded.action_stats
     half = (np.asarray(stats.q99, np.float64) - np.asarray(stats.q01, np.float64) + 1e-6) / 2
-    rmse = np.asarray(a["raw"]["rmse"])
-    assert rmse.shape == half.shape and a["raw"]["count"] * len(rmse) == a["count"]
-    assert np.mean((rmse / half) ** 2) == pytest.approx(a["mse"], rel=1e-4)
+    for ref in (a, a["zero_action"], a["hold_state"]):  # the model and both references, on the same elements
+        rmse = np.asarray(ref["raw"]["rmse"])
+        assert rmse.shape == half.shape and ref["raw"]["count"] * len(rmse) == a["count"] == ref["count"]
+        mse = ref["mse"] if ref is not a else a["mse"]
+        assert np.mean((rmse / half) ** 2) == pytest.approx(mse, rel=1e-4)
 
 
 def test_eval_stage1_writes_the_three_targets_and_plots(env, runs, tmp_path):
