@@ -30,8 +30,9 @@ normalized action space. The windows are cut with the policy's own normalizer, t
      "delta_action_mask": [bool], "action_space"}          R = {"mse", "l1", "count", "raw": {"rmse", "count"}}
 
 Two references on the same elements: `zero_action`, the all-zero normalized chunk, and `hold_state`, "hold
-the current state" (the absolute target s_t at every step, i.e. a delta of 0 for a delta-action policy),
-both in the policy's normalized space. `raw.rmse` is the error per action channel in the robot's own
+the current state" (the absolute target s_t at every step, i.e. a delta of 0 for a delta-action policy, on
+the channels the dataset's delta mask names, its arm joints; every joint-state channel for a dataset
+without a mask; the zero action on the others, the grippers), both in the policy's normalized space. `raw.rmse` is the error per action channel in the robot's own
 units, of absolute targets (the policy's normalizer undoes the normalization of both chunks and a
 delta-action policy adds the window's joint state back; every step inside the episode counts): what a
 closed loop feels, e.g. radians of a joint-position target next to a task's error budget (`psr sim eval
@@ -289,22 +290,31 @@ def raw_state(policy: Any, batch: dict[str, Any]) -> np.ndarray:
     return quantile_unnormalize(np.asarray(batch["state"], np.float64)[:, :stats.num_channels], stats, key="state")
 
 
-def hold_state(policy: Any, batch: dict[str, Any]) -> np.ndarray:
+def hold_channels(ds: Any) -> np.ndarray:
+    """bool[A_raw]: the channels `hold_state` holds at the current state: those the dataset learns relative
+    to it (its delta mask: the sim's arm joints), or, for a dataset without one, every channel with a joint
+    state. The others (grippers) keep the zero action: a gripper's command is not its state (the sim's
+    closed-grip command 0 against the held plug's ~12 mm opening), and their stats are often degenerate."""
+    mask = np.asarray(ds.delta_action_mask, bool)
+    return mask if mask.any() else np.arange(ds.spec.action_dim) < ds.spec.joint_dim
+
+
+def hold_state(policy: Any, batch: dict[str, Any], hold: np.ndarray) -> np.ndarray:
     """"Hold the current state" as a normalized chunk [B, k, A] in the policy's space: the absolute target
-    s_t at every step on the action channels that have a joint state (a delta of 0 on the delta channels),
-    the normalized zero on the others."""
+    s_t at every step on the `hold` channels (a delta of 0 where the policy predicts deltas), the normalized
+    zero (the zero action) on the others."""
     from openpi_bridge.norm_stats import quantile_normalize
     from psr_jax.data.delta_actions import to_delta
 
     pred_shape = np.shape(batch["actions"])
     s = raw_state(policy, batch)
     stats = policy.action_stats
-    n = min(stats.num_channels, s.shape[1])
-    absolute = np.zeros((pred_shape[0], pred_shape[1], stats.num_channels))
-    absolute[..., :n] = s[:, None, :n]
+    n = stats.num_channels
+    absolute = np.zeros((pred_shape[0], pred_shape[1], n))
+    absolute[..., : min(n, s.shape[1])] = s[:, None, :n]
     normalized = quantile_normalize(to_delta(absolute, s, policy.delta_action_mask), stats, key="actions")
     out = np.zeros(pred_shape)
-    out[..., :n] = normalized[..., :n]
+    out[..., :n] = np.where(hold[:n], normalized, 0.0)
     return out
 
 
@@ -333,6 +343,7 @@ def eval_actions(policy_dir: str, data: str, out: str, *, split: str = "heldout"
     steps = int(manifest["num_steps"]) if num_steps is None else num_steps
     loader = _loader(ds, policy.window_config, split, policy.normalizer, policy.tokenizer,
                      {policy.task: policy.input_masks})
+    hold = hold_channels(ds)
     try:
         rows, episodes = action_rows(loader, stride, max_episodes)
         log(f"psr eval actions: {method_name(policy.model)} policy, {len(rows)} windows of {episodes} {split} "
@@ -341,7 +352,7 @@ def eval_actions(policy_dir: str, data: str, out: str, *, split: str = "heldout"
         res = offline.evaluate_actions(policy.model, policy.params,
                                        fixed_batches(loader, rows, batch_size, ("action_pad_mask",)),
                                        seed=seed, num_steps=steps, to_raw=lambda a, b: policy.to_raw(a, raw_state(policy, b)),
-                                       references={"hold_state": lambda b: hold_state(policy, b)})
+                                       references={"hold_state": lambda b: hold_state(policy, b, hold)})
     finally:
         loader.close()
     report = {"policy": str(p.resolve()), "method": method_name(policy.model),
