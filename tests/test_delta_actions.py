@@ -222,3 +222,19 @@ def test_masked_input_channels_change_nothing_bit_for_bit():
     # the very same episodes without the channel config: the idle arm's channels do reach the encoder
     (_, _, z_all_a), (_, _, z_all_b) = run(a, None), run(b, None)
     assert any(not np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(z_all_a, z_all_b, strict=True))
+
+
+def test_import_mapping_chooses_the_mask_space_and_channel_config():
+    from psr_jax.data.mapping import ImportMapping, MappingError
+
+    base = {"task": "peg", "cameras": {"base_0_rgb": "image"}, "joint_state": ["state"], "action": ["action"]}
+    m = ImportMapping.from_dict({**base, "delta_action_mask": [True, True, False], "action_space": "joint",
+                                 "input_channel_masks": {"ft": [False, True]}})
+    assert m.delta_action_mask == (True, True, False) and m.action_space == "joint"
+    assert m.input_channel_masks == {"ft": (False, True)}
+    plain = ImportMapping.from_dict(base)  # absent: absolute, joint space, every channel
+    assert plain.delta_action_mask == () and plain.action_space == "joint" and plain.input_channel_masks is None
+    for bad, where in (({"delta_action_mask": [1, 0]}, "delta_action_mask"), ({"action_space": "cartesian"}, "action_space"),
+                       ({"input_channel_masks": {"camera": [True]}}, "input_channel_masks")):
+        with pytest.raises(MappingError, match=where):
+            ImportMapping.from_dict({**base, **bad})
