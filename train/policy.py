@@ -248,10 +248,9 @@ class PSRPolicy:
             self.delta_action_mask = resolve_mask(window_config.delta_action_mask, a_raw)
         except ValueError as e:
             raise ConfigError(f"window_config.{e}") from None
-        # the (un)normalization stats of the actions: fails now if a delta policy lacks its delta stats
-        self.action_stats = normalizer.action_stats(task, self.delta_action_mask, window_config.action_horizon)
         self.model, self.params = model, served_params(params)
         self.normalizer, self.task, self.tokenizer, self.window_config = normalizer, task, tokenizer, window_config
+        self.action_stats  # noqa: B018  (fails now, naming the key, if a delta policy lacks its delta stats)
         self.name = method_name(model) if name is None else name
         self._sample = sample_fn if sample_fn is not None else make_sample_fn(model, num_steps)
         self._batch_sample = make_batch_sample_fn(model, num_steps)  # `sample_batch` for B > 1
@@ -259,6 +258,11 @@ class PSRPolicy:
         self.calls = 0  # infer calls (the noise index)
         self.frames_seen = 0  # observations pushed into the history (infer and observe)
         self._history = _History(collections.deque(maxlen=window_config.history))
+
+    @property
+    def action_stats(self) -> NormStats:
+        """The stats the model's actions are (un)normalized with (the delta stats on the delta channels)."""
+        return self.normalizer.action_stats(self.task, self.delta_action_mask, self.window_config.action_horizon)
 
     # ------------------------------------------------------------------ episode and history
 
