@@ -167,6 +167,11 @@ class Pi05Config:
     param_dtype: str = "float32"  # dtype parameters are created in / cast to when loaded
     image_keys: tuple[str, ...] = IMAGE_KEYS  # cameras, in prefix order
     image_resolution: tuple[int, int] = IMAGE_RESOLUTION  # (height, width) the SigLIP sees
+    # Scale of the train-time crop/rotation of non-wrist cameras (`observation.augment_image`): 1 is
+    # openpi's (a 95% crop resized back, rotation in +-5 deg), s crops (1 - 0.05 s) and rotates +-5 s deg,
+    # 0 turns both off (colour jitter stays). At 64 px a scale of 1 moves the target by pixels, i.e. by
+    # centimetres on the head camera, far beyond a 5 mm insertion tolerance (see `_pi05_sim`).
+    augment_geometry: float = 1.0
 
     def __post_init__(self):
         _check_positive(
@@ -191,6 +196,8 @@ class Pi05Config:
         object.__setattr__(self, "image_resolution", tuple(int(x) for x in self.image_resolution))
         if not self.image_keys or len(set(self.image_keys)) != len(self.image_keys):
             raise ConfigError(f"Pi05Config.image_keys must be non-empty and unique, got {self.image_keys}")
+        if not 0.0 <= self.augment_geometry <= 1.0:
+            raise ConfigError(f"Pi05Config.augment_geometry must be in [0, 1], got {self.augment_geometry}")
         if any(r < p for r, p in zip(self.image_resolution, self.siglip.patch_size, strict=True)):
             raise ConfigError(f"image_resolution {self.image_resolution} is smaller than the patch {self.siglip.patch_size}")
 
@@ -298,7 +305,29 @@ def _pi05_mid() -> Pi05Config:
     )
 
 
-PRESETS = {"pi05_base": _pi05_base, "pi05_dummy": _pi05_dummy, "pi05_mid": _pi05_mid}
+def _pi05_sim() -> Pi05Config:
+    # The simulated suite's policy for 2 CPU cores (issue 17), randomly initialized (no checkpoint): SigLIP
+    # at the dataset's native 64 px with 16 px patches, i.e. 16 tokens per camera and no resize to 224
+    # (openpi's 256 tokens per camera would be 90% of the step on upsampled pixels); a Gemma mixture of
+    # openpi's structure, 6 layers deep so that the action expert has one layer per PSR level (Eq. (3)).
+    # The head camera's crop/rotation is off: openpi's (95% crop, +-5 deg) moves the target by up to
+    # ~2-3 px at 64 px (measured in tests/test_sim_preset.py), i.e. ~30-40 mm at ~13 mm per pixel, against
+    # a ~5 mm socket tolerance; even s = 0.1 would still crop a whole pixel. Colour jitter stays.
+    return Pi05Config(
+        paligemma=GemmaConfig(width=128, depth=6, mlp_dim=256, num_heads=4, num_kv_heads=1, head_dim=32),
+        action_expert=GemmaConfig(width=64, depth=6, mlp_dim=128, num_heads=4, num_kv_heads=1, head_dim=32),
+        siglip=SiglipConfig(width=64, depth=2, mlp_dim=128, num_heads=2, patch_size=(16, 16)),
+        action_dim=32,
+        action_horizon=10,
+        max_token_len=48,
+        vocab_size=1024,
+        dtype="float32",
+        image_resolution=(64, 64),
+        augment_geometry=0.0,
+    )
+
+
+PRESETS = {"pi05_base": _pi05_base, "pi05_dummy": _pi05_dummy, "pi05_mid": _pi05_mid, "pi05_sim": _pi05_sim}
 
 
 def pi05_preset(name: str) -> Pi05Config:

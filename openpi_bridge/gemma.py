@@ -10,7 +10,12 @@ PaliGemma's own weights load unchanged).
 The depth loop is a `jax.lax.scan` over the stacked weights. The expert hook (ARCHITECTURE.md,
 contracts 1-3) splits it into contiguous segments [0, d_1], (d_1, d_2], ... of the same stacked
 arrays and calls the hook on the action-expert tokens between segments, so no layer is unrolled or
-computed twice and the parameter layout does not change.
+computed twice and the parameter layout does not change. Each segment is its own scan, so XLA compiles
+the layer once per segment (and once more per segment for its gradient): with a hook after every layer
+that is the unrolled program's compile time. A `ScannedHook` (one that takes a traced site index) avoids
+it: the whole depth stays one scan and the hook runs inside its body after each layer whose per-layer
+site index is >= 0 (a `lax.cond`, so layers without a site compute nothing extra), i.e. the layer and the
+hook are each compiled once.
 
 Einsum legend (openpi / big_vision):
     L  layer (depth)          B  batch
@@ -43,6 +48,17 @@ Params = dict[str, Any]
 KVCache = tuple[Float[Array, "L B S K H"], Float[Array, "L B S K H"]]
 # expert_hook(site_index j, action-expert tokens (B, S, D)) -> same shape and dtype.
 ExpertHook = Callable[[int, Array], Array]
+
+
+@dataclasses.dataclass(frozen=True)
+class ScannedHook:
+    """An expert hook whose site index may be a traced int32 scalar (it indexes stacked per-site arrays),
+    so `GemmaMixture` can call it inside the one scan over all layers instead of splitting the scan."""
+
+    fn: Callable[[Array, Array], Array]
+
+    def __call__(self, j: int | Array, h: Array) -> Array:
+        return self.fn(j, h)
 
 
 # Parameter names that exist once per token group (`group_name` gives group i's copy).
@@ -328,16 +344,27 @@ class GemmaMixture:
             out.append(_residual(x, feed_forward(lp[group_name("mlp", i)], y), g))
         return tuple(out), new_kv
 
-    def _scan(self, layer_params: Params, xs, kv_cache, positions, mask, conds):
-        """Run a contiguous stack of layers (leading axis of `layer_params`) with `lax.scan`."""
+    def _scan(self, layer_params: Params, xs, kv_cache, positions, mask, conds, hook=None):
+        """Run a contiguous stack of layers (leading axis of `layer_params`) with `lax.scan`. `hook`:
+        (ScannedHook, int32[L] site per layer or -1), applied to the expert's tokens after the layer."""
+        sites = None if hook is None else hook[1]
 
         def body(carry, per_layer):
-            lp, kv = per_layer
-            return self._layer(lp, carry, kv, positions, mask, conds)
+            lp, kv, site = per_layer
+            carry, new_kv = self._layer(lp, carry, kv, positions, mask, conds)
+            if site is not None:
+                g = self.expert_group
+
+                def site_hook(h):
+                    return self._run_hook(hook[0], jnp.maximum(site, 0), (None,) * g + (h,))[g]
+
+                h = jax.lax.cond(site >= 0, site_hook, lambda h: h, carry[g])
+                carry = tuple(h if i == g else x for i, x in enumerate(carry))
+            return carry, new_kv
 
         if self.remat:
             body = jax.checkpoint(body, prevent_cse=False, policy=jax.checkpoint_policies.nothing_saveable)
-        return jax.lax.scan(body, xs, (layer_params, kv_cache))
+        return jax.lax.scan(body, xs, (layer_params, kv_cache, sites))
 
     def __call__(
         self,
@@ -384,9 +411,12 @@ class GemmaMixture:
                 raise ValueError(f"adarms_cond[{i}]: expected shape {(batch, dim)}, got {c.shape}")
 
         layer_params = params["layers"]
-        segments = self._segments(hook_layers) if (expert_hook is not None and xs[self.expert_group] is not None) else [
-            (0, self.depth)
-        ]
+        hooked = expert_hook is not None and xs[self.expert_group] is not None
+        if hooked and isinstance(expert_hook, ScannedHook):
+            xs, new_kv = self._scan(layer_params, xs, kv_cache, positions, mask, conds,
+                                    hook=(expert_hook, self._site_of_layer(hook_layers)))
+            return self._final_norms(params, xs, conds), new_kv
+        segments = self._segments(hook_layers) if hooked else [(0, self.depth)]
         kvs_k, kvs_v = [], []
         for j, (lo, hi) in enumerate(segments):
             if hi > lo:
@@ -398,7 +428,9 @@ class GemmaMixture:
             if j < len(segments) - 1:  # a hook site follows this segment
                 xs = self._run_hook(expert_hook, j, xs)
         new_kv = (jnp.concatenate(kvs_k, axis=0), jnp.concatenate(kvs_v, axis=0))
+        return self._final_norms(params, xs, conds), new_kv
 
+    def _final_norms(self, params: Params, xs, conds) -> list:
         outs = []
         for i, x in enumerate(xs):
             if x is None:
@@ -406,7 +438,7 @@ class GemmaMixture:
                 continue
             name = group_name("final_norm", i)
             outs.append(rms_norm(params[name], x, conds[i])[0])
-        return outs, new_kv
+        return outs
 
     def _segments(self, hook_layers: tuple[int, ...]) -> list[tuple[int, int]]:
         """[0, d1+1), [d1+1, d2+1), ..., [dn+1, depth): one segment per hook site plus the remainder."""
@@ -418,12 +450,20 @@ class GemmaMixture:
         bounds = [0, *(d + 1 for d in layers), self.depth]
         return list(zip(bounds[:-1], bounds[1:], strict=True))
 
+    def _site_of_layer(self, hook_layers: tuple[int, ...]) -> Int[Array, " L"]:
+        """int32[depth]: the hook site j that follows layer l, -1 where none (hook_layers validated as above)."""
+        self._segments(hook_layers)
+        site = [-1] * self.depth
+        for j, layer in enumerate(hook_layers):
+            site[int(layer)] = j
+        return jnp.asarray(site, jnp.int32)
+
     def _run_hook(self, expert_hook: ExpertHook, j: int, xs):
         g = self.expert_group
         h = xs[g]
         out = expert_hook(j, h)
         if out.shape != h.shape or out.dtype != h.dtype:
             raise ValueError(
-                f"expert_hook at site {j} returned {out.shape} {out.dtype}; expected the input's {h.shape} {h.dtype}"
+                f"expert_hook at site {j if isinstance(j, int) else '(scanned)'} returned {out.shape} {out.dtype}; expected the input's {h.shape} {h.dtype}"
             )
         return tuple(out if i == g else x for i, x in enumerate(xs))

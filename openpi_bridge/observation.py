@@ -134,19 +134,23 @@ def resize_with_pad(images: Float[Array, "B h w 3"], height: int, width: int) ->
     return jnp.pad(resized, pad, constant_values=-1.0)
 
 
-def augment_image(rng: jax.Array, key: str, image: Float[Array, "B h w 3"]) -> Float[Array, "B h w 3"]:
+def augment_image(
+    rng: jax.Array, key: str, image: Float[Array, "B h w 3"], geometry: float = 1.0
+) -> Float[Array, "B h w 3"]:
     """openpi's training augmentation (augmax): for cameras whose name has no "wrist", a 95% random crop
     resized back and a rotation in ±5°; colour jitter (brightness 0.3, contrast 0.4, saturation 0.5) for
-    all. Every example gets `jax.random.split(rng, B)[i]`; openpi passes the same `rng` for each camera."""
+    all. Every example gets `jax.random.split(rng, B)[i]`; openpi passes the same `rng` for each camera.
+    `geometry` (`Pi05Config.augment_geometry`) scales the crop margin and the rotation range; 0: neither."""
     import augmax  # imported here: only training with augmentation needs it
 
     height, width = image.shape[1:3]
     transforms = []
-    if "wrist" not in key:
+    if "wrist" not in key and geometry > 0:
+        crop = 1.0 - (1.0 - 0.95) * geometry  # exactly 0.95 at geometry 1 (openpi)
         transforms += [
-            augmax.RandomCrop(int(width * 0.95), int(height * 0.95)),
+            augmax.RandomCrop(int(width * crop), int(height * crop)),
             augmax.Resize(width, height),
-            augmax.Rotate((-5, 5)),
+            augmax.Rotate((-5 * geometry, 5 * geometry)),
         ]
     transforms.append(augmax.ColorJitter(brightness=0.3, contrast=0.4, saturation=0.5))
     unit = image / 2.0 + 0.5  # augmax works on [0, 1]
@@ -169,7 +173,7 @@ def preprocess_observation(
         if tuple(image.shape[1:3]) != config.image_resolution:
             image = resize_with_pad(image, *config.image_resolution)
         if train:
-            image = augment_image(rng, key, image)
+            image = augment_image(rng, key, image, config.augment_geometry)
         images[key] = image
         masks[key] = jnp.asarray(obs.image_masks[key]) if key in obs.image_masks else jnp.ones((b,), jnp.bool_)
     return Observation(

@@ -149,8 +149,9 @@ class InjectionBlocks(nn.Module):
         v = jnp.einsum("JBND,JDHK->JBNHK", z_sel, self.v_proj.astype(self.dtype))
         return InjectionCache(k=k, v=v, mask=mask)
 
-    def apply_site(self, j: int, h: Float[Array, "B S W"], cache: InjectionCache) -> Float[Array, "B S W"]:
-        """Eq. (3) at site j (a static Python int): h + sigma(eta_j) * CA_j(Norm(h), z_j, z_j)."""
+    def apply_site(self, j: int | Array, h: Float[Array, "B S W"], cache: InjectionCache) -> Float[Array, "B S W"]:
+        """Eq. (3) at site j (a Python int, or a traced int32 inside the action expert's layer scan):
+        h + sigma(eta_j) * CA_j(Norm(h), z_j, z_j)."""
         q = _rms_norm(h, self.query_norm[j])
         q = jnp.einsum("BSW,WHK->BSHK", q.astype(self.dtype), self.q_proj[j].astype(self.dtype))
         q = q * (self.config.head_dim**-0.5)

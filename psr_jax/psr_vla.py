@@ -33,6 +33,7 @@ from jaxtyping import Array, Bool, Float
 
 from openpi_bridge.config import Pi05Config, pi05_preset
 from openpi_bridge.errors import ConfigError
+from openpi_bridge.gemma import ScannedHook
 from openpi_bridge.observation import Observation, preprocess_observation, validate_observation
 from openpi_bridge.pi05 import Pi05, Prefix
 from psr_jax import partition
@@ -127,7 +128,16 @@ def _dummy() -> PSRVLAConfig:
     return PSRVLAConfig(pi05=pi05, psr=psr, injection=InjectionConfig(num_heads=2, head_dim=16))
 
 
-PRESETS: Mapping[str, Callable[[], PSRVLAConfig]] = {"paper": _paper, "mid": _mid, "dummy": _dummy}
+def _sim() -> PSRVLAConfig:
+    # pi05_sim (6-layer expert, 64 px, 16 tokens per camera) with the PSR `sim` encoder (the paper's 6 levels:
+    # one injection after every expert layer); 2 x 32 cross-attention heads (expert width 64).
+    pi05 = pi05_preset("pi05_sim")
+    psr = get_config("sim", horizon=pi05.action_horizon, image_token_width=pi05.paligemma.width,
+                     image_tokens_per_camera=pi05.num_image_tokens, **levels_for_expert_depth(pi05.action_expert.depth))
+    return PSRVLAConfig(pi05=pi05, psr=psr, injection=InjectionConfig(num_heads=2, head_dim=32))
+
+
+PRESETS: Mapping[str, Callable[[], PSRVLAConfig]] = {"paper": _paper, "mid": _mid, "dummy": _dummy, "sim": _sim}
 
 
 def vla_preset(name: str) -> PSRVLAConfig:
@@ -424,10 +434,12 @@ class PSRVLA:
     def hook_from_cache(self, params: Params, cache: InjectionCache):
         inj_params = {"params": params["psr_injection"]}
 
-        def expert_hook(j: int, h: jax.Array) -> jax.Array:
+        def expert_hook(j: int | jax.Array, h: jax.Array) -> jax.Array:
             return self.injection.apply(inj_params, j, h, cache, method="apply_site")
 
-        return expert_hook
+        # apply_site indexes the stacked per-site arrays, so j may be traced: the action expert then stays
+        # one scan over all its layers with Eq. (3) inside the body (compiled once, not once per site).
+        return ScannedHook(expert_hook)
 
     def hook_factory(self, params: Params, sensors: SensorHistory, *, dropout_rng: jax.Array | None = None,
                      sink: dict[str, Any] | None = None):

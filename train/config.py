@@ -17,7 +17,9 @@ Compute dtypes are `pi05.dtype` (pi0.5's activations) and `psr.dtype` (the encod
 float32 master copies, the frozen part can be held in bfloat16 with `frozen_dtype`.
 
 Presets (`preset(name, stage)`): `sim_tiny` (the embedded openpi fixture's pi0.5 + a tiny PSR encoder,
-sized for 2 CPU cores; global batch 8 so it divides over 8 simulated devices) and `paper` (pi05_base + the
+sized for 2 CPU cores; global batch 8 so it divides over 8 simulated devices; the fast tests' preset), `sim`
+(a randomly initialized pi0.5 at the simulator's native 64 px + a PSR encoder in proportion, batch 32, the
+policy size for CPU runs; no --pi05 needed) and `paper` (pi05_base + the
 paper's PSR preset and recipe: batch 32, AdamW, 5k warmup to 2e-5, cosine to 2e-6; Stage 1 10k steps,
 Stage 2 30k steps).
 """
@@ -37,7 +39,7 @@ from openpi_bridge.config import Pi05Config, pi05_preset
 from openpi_bridge.errors import ConfigError as _BaseConfigError
 from psr_jax.config import PSRConfig, get_config
 from psr_jax.injection import InjectionConfig
-from psr_jax.psr_vla import PSRVLAConfig, tiny_config_for
+from psr_jax.psr_vla import PSRVLAConfig, tiny_config_for, vla_preset
 
 Stage = Literal["stage1", "stage2"]
 STAGES: tuple[str, ...] = ("stage1", "stage2")
@@ -48,7 +50,7 @@ EMBEDDED_PI05 = _REPO / "tests" / "fixtures" / "openpi_pi05_tiny_a"
 # Fields that may differ between the run that wrote a checkpoint and the one resuming it.
 RESUMABLE_FIELDS: frozenset[str] = frozenset({"steps", "save_every", "keep", "log_every", "eval_every"})
 # Fields added after runs were written: an old config.json without one had this value.
-ADDED_FIELDS: Mapping[str, Any] = types.MappingProxyType({"method": "psr_vla"})
+ADDED_FIELDS: Mapping[str, Any] = types.MappingProxyType({"method": "psr_vla", "pi05_seed": None})
 
 
 class ConfigError(_BaseConfigError):
@@ -153,6 +155,9 @@ class TrainConfig:
     eval_every: int = 1000  # steps between held-out evaluations (0: only before and after training)
     eval_flow_steps: int = 10  # Euler steps of sample_actions in the Stage-2 evaluation (openpi's default)
     method: str = "psr_vla"  # the Stage-2 method (psr_jax.methods.METHODS); Stage 1 trains PSR-VLA's encoder
+    # A randomly initialized pi0.5 drawn from this seed when no --pi05 checkpoint is given (None: --pi05 is
+    # required); written to RUN_DIR/pi05_params/, which Stage 2's --init reads (psr_train.pi05_source).
+    pi05_seed: int | None = None
 
     def __post_init__(self) -> None:
         if self.stage not in STAGES:
@@ -222,6 +227,26 @@ def _sim_tiny(stage: Stage) -> TrainConfig:
     )
 
 
+def _sim(stage: Stage) -> TrainConfig:
+    """pi0.5 at the simulator's native 64 px (`pi05_sim`: 16 tokens per camera, no resize to 224, head-camera
+    crop/rotation off) drawn from `pi05_seed` (no checkpoint) + the PSR encoder in proportion (`sim`), fitted
+    to the simulator's channels (12 F/T, 14 joint efforts); global batch 32, sized for 2 CPU cores.
+
+    Steps and learning rates are a starting point (those of `sim_tiny`, more steps); every one is a field."""
+    base = vla_preset("sim")
+    psr = base.psr.replace(ft_channels=12, effort_channels=14)
+    stage1 = stage == "stage1"
+    steps = 2000 if stage1 else 3000
+    optimizer = OptimizerConfig(peak_lr=1e-3 if stage1 else 3e-4, decay_lr=1e-4 if stage1 else 3e-5,
+                                warmup_steps=100, decay_steps=steps)
+    return TrainConfig(
+        stage=stage, steps=steps, pi05=base.pi05, psr=psr, injection=base.injection, optimizer=optimizer,
+        data=DataConfig(batch_size=32, eval_batches=4, num_workers=2, prefetch=2),
+        sharding=ShardingConfig(mesh="", min_size=2**20), remat=False, save_every=1000, keep=2, log_every=10,
+        eval_every=1000, eval_flow_steps=10, pi05_seed=0,
+    )
+
+
 def _paper(stage: Stage) -> TrainConfig:
     psr = get_config("paper")
     pi05 = pi05_preset("pi05_base").replace(action_horizon=psr.horizon)
@@ -231,7 +256,8 @@ def _paper(stage: Stage) -> TrainConfig:
     )
 
 
-PRESETS: Mapping[str, Callable[[Stage], TrainConfig]] = types.MappingProxyType({"sim_tiny": _sim_tiny, "paper": _paper})
+PRESETS: Mapping[str, Callable[[Stage], TrainConfig]] = types.MappingProxyType(
+    {"sim_tiny": _sim_tiny, "sim": _sim, "paper": _paper})
 
 
 def preset(name: str, stage: Stage) -> TrainConfig:

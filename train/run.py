@@ -56,7 +56,7 @@ class TrainError(ExpectedError, ValueError):
 @dataclasses.dataclass(frozen=True)
 class RunPaths:
     data: pathlib.Path
-    pi05: pathlib.Path
+    pi05: pathlib.Path | None  # None: Stage 1's or a seed's pi0.5 (psr_train.pi05_source)
     out: pathlib.Path
     init: pathlib.Path | None = None  # Stage 2: a Stage-1 run directory (None: a fresh encoder)
 
@@ -65,8 +65,10 @@ class RunPaths:
 # Start-up checks (nothing written)
 
 
-def _resolve_pi05(path: str | None, config: TrainConfig, preset_name: str) -> pathlib.Path:
+def _resolve_pi05(path: str | None, config: TrainConfig, preset_name: str) -> pathlib.Path | None:
     if path is None:
+        if config.pi05_seed is not None:
+            return None  # the --init run's or a seed's pi0.5 (psr_train.pi05_source)
         if preset_name != "sim_tiny":
             raise TrainError(f"--pi05 is required with --preset {preset_name} (an openpi checkpoint's params/ directory)")
         return cfg_lib.EMBEDDED_PI05 / "params"
@@ -171,7 +173,7 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
     import jax.numpy as jnp
     import numpy as np
     from jax.experimental import multihost_utils
-    from psr_train import evaluation, logs
+    from psr_train import evaluation, logs, pi05_source
     from psr_train import step as step_lib
     from psr_train.checkpoints import CheckpointError, RunCheckpoints, existing_steps
 
@@ -205,8 +207,13 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
                          f"Stage-1 run; omit --init (or pass --init none)")
     if paths.init is not None and not (paths.init / PSR_PARAMS).is_dir():
         raise TrainError(f"--init {paths.init}: not a finished Stage-1 run ({paths.init / PSR_PARAMS} is missing)")
-    if not str(paths.pi05).startswith("gs://") and not paths.pi05.is_dir():
+    if paths.pi05 is not None and not str(paths.pi05).startswith("gs://") and not paths.pi05.is_dir():
         raise TrainError(f"--pi05 {paths.pi05}: no such directory")
+    try:
+        pi05_from = pi05_source.choose(paths.pi05, init=paths.init, out=out, resuming=mode == "resume",
+                                       seed=config.pi05_seed)
+    except pi05_source.Pi05SourceError as e:
+        raise TrainError(str(e)) from None
     resume_step = None
     if mode == "resume":
         saved = out / CONFIG
@@ -284,10 +291,11 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
                                 else x.dtype)
     min_size = config.sharding.min_size
     try:
-        pi05 = load_params(paths.pi05, pi05_abstract, dtype=pi05_dtype,
-                           shardings=sh.param_shardings(pi05_abstract, mesh, min_size))
+        pi05 = pi05_source.load(pi05_from, config.pi05, pi05_abstract, dtype=pi05_dtype, out=out,
+                                shardings=sh.param_shardings(pi05_abstract, mesh, min_size))
     except (FileNotFoundError, CheckpointFormatError, CheckpointMismatchError) as e:
-        raise TrainError(f"--pi05 {paths.pi05}: {_one_line(e)}") from None
+        raise TrainError(f"pi0.5 from {pi05_from.describe()}: {_one_line(e)}") from None
+    log(f"pi0.5 from {pi05_from.describe()}")
 
     psr_abstract = {k: abstract[k] for k in abstract if k not in partition.PI05_KEYS}
     psr_sharding = sh.param_shardings(psr_abstract, mesh, min_size)
@@ -469,7 +477,7 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
 
         # ---------------------------------------------------------------- outputs
         result: dict[str, Any] = {"stage": stage, "method": config.method, "num_params": num_params,
-                                  "run_dir": str(out), "data": str(paths.data), "pi05": str(paths.pi05),
+                                  "run_dir": str(out), "data": str(paths.data), "pi05": pi05_from.describe(),
                                   "init": None if paths.init is None else str(paths.init), "steps": end, "final": last,
                                   "first_loss": first_loss, "heldout": last_eval,
                                   "sharding": sharding_report(state, frozen, mesh),
