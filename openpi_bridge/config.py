@@ -309,17 +309,20 @@ def _pi05_sim() -> Pi05Config:
     # The simulated suite's policy for 2 CPU cores (issue 17), randomly initialized (no checkpoint): SigLIP
     # at the dataset's native 64 px with 16 px patches, i.e. 16 tokens per camera and no resize to 224
     # (openpi's 256 tokens per camera would be 90% of the step on upsampled pixels); a Gemma mixture of
-    # openpi's structure, 6 layers deep so that the action expert has one layer per PSR level (Eq. (3)).
-    # The head camera's crop/rotation is off: openpi's (95% crop, +-5 deg) moves the target by up to
-    # ~2-3 px at 64 px (measured in tests/test_sim_preset.py), i.e. ~30-40 mm at ~13 mm per pixel, against
-    # a ~5 mm socket tolerance; even s = 0.1 would still crop a whole pixel. Colour jitter stays.
+    # openpi's structure 4 layers deep (the action expert has one layer per PSR level, Eq. (3)), prompts of
+    # up to 40 tokens (the sim's are ~30: task, 14 joint-state bins). Sizes were chosen on measured step and
+    # compile times (bench/train.py), not on task success.
+    # The head camera's crop/rotation is off: at 64 px openpi's (95% crop, +-5 deg) moves a target by 1.7 px
+    # RMS at the image centre and 2.9 px RMS near a corner (max 5.1 px), i.e. 22-38 mm RMS at ~13 mm per
+    # pixel, against a ~5 mm socket tolerance; scaled to 0.2 it is still 0.4-0.7 px (5-9 mm) RMS
+    # (tests/test_sim_preset.py measures it). Colour jitter stays.
     return Pi05Config(
-        paligemma=GemmaConfig(width=128, depth=6, mlp_dim=256, num_heads=4, num_kv_heads=1, head_dim=32),
-        action_expert=GemmaConfig(width=64, depth=6, mlp_dim=128, num_heads=4, num_kv_heads=1, head_dim=32),
+        paligemma=GemmaConfig(width=64, depth=4, mlp_dim=192, num_heads=4, num_kv_heads=1, head_dim=16),
+        action_expert=GemmaConfig(width=64, depth=4, mlp_dim=128, num_heads=4, num_kv_heads=1, head_dim=16),
         siglip=SiglipConfig(width=64, depth=2, mlp_dim=128, num_heads=2, patch_size=(16, 16)),
         action_dim=32,
         action_horizon=10,
-        max_token_len=48,
+        max_token_len=40,
         vocab_size=1024,
         dtype="float32",
         image_resolution=(64, 64),

@@ -346,8 +346,11 @@ class GemmaMixture:
 
     def _scan(self, layer_params: Params, xs, kv_cache, positions, mask, conds, hook=None):
         """Run a contiguous stack of layers (leading axis of `layer_params`) with `lax.scan`. `hook`:
-        (ScannedHook, int32[L] site per layer or -1), applied to the expert's tokens after the layer."""
-        sites = None if hook is None else hook[1]
+        (ScannedHook, hook_layers), applied to the expert's tokens after each of those layers: under a
+        `lax.cond` on the layer's site index, or unconditionally when every layer has a site."""
+        site_list = None if hook is None else self._site_of_layer(hook[1])
+        every_layer = site_list is not None and min(site_list) >= 0
+        sites = None if site_list is None else jnp.asarray(site_list, jnp.int32)
 
         def body(carry, per_layer):
             lp, kv, site = per_layer
@@ -358,7 +361,7 @@ class GemmaMixture:
                 def site_hook(h):
                     return self._run_hook(hook[0], jnp.maximum(site, 0), (None,) * g + (h,))[g]
 
-                h = jax.lax.cond(site >= 0, site_hook, lambda h: h, carry[g])
+                h = site_hook(carry[g]) if every_layer else jax.lax.cond(site >= 0, site_hook, lambda h: h, carry[g])
                 carry = tuple(h if i == g else x for i, x in enumerate(carry))
             return carry, new_kv
 
@@ -414,7 +417,7 @@ class GemmaMixture:
         hooked = expert_hook is not None and xs[self.expert_group] is not None
         if hooked and isinstance(expert_hook, ScannedHook):
             xs, new_kv = self._scan(layer_params, xs, kv_cache, positions, mask, conds,
-                                    hook=(expert_hook, self._site_of_layer(hook_layers)))
+                                    hook=(expert_hook, hook_layers))
             return self._final_norms(params, xs, conds), new_kv
         segments = self._segments(hook_layers) if hooked else [(0, self.depth)]
         kvs_k, kvs_v = [], []
@@ -450,13 +453,13 @@ class GemmaMixture:
         bounds = [0, *(d + 1 for d in layers), self.depth]
         return list(zip(bounds[:-1], bounds[1:], strict=True))
 
-    def _site_of_layer(self, hook_layers: tuple[int, ...]) -> Int[Array, " L"]:
-        """int32[depth]: the hook site j that follows layer l, -1 where none (hook_layers validated as above)."""
+    def _site_of_layer(self, hook_layers: tuple[int, ...]) -> list[int]:
+        """The hook site j that follows each layer, -1 where none (hook_layers validated as above)."""
         self._segments(hook_layers)
         site = [-1] * self.depth
         for j, layer in enumerate(hook_layers):
             site[int(layer)] = j
-        return jnp.asarray(site, jnp.int32)
+        return site
 
     def _run_hook(self, expert_hook: ExpertHook, j: int, xs):
         g = self.expert_group

@@ -134,24 +134,32 @@ def resize_with_pad(images: Float[Array, "B h w 3"], height: int, width: int) ->
     return jnp.pad(resized, pad, constant_values=-1.0)
 
 
+def geometric_transforms(height: int, width: int, geometry: float = 1.0) -> list:
+    """The crop/resize/rotation of openpi's augmentation for a non-wrist camera (augmax transforms), with
+    the crop margin and rotation range scaled by `geometry` (`Pi05Config.augment_geometry`); none at 0."""
+    import augmax  # imported here: only training with augmentation needs it
+
+    if geometry <= 0:
+        return []
+    crop = 1.0 - (1.0 - 0.95) * geometry  # exactly 0.95 at geometry 1 (openpi)
+    return [
+        augmax.RandomCrop(int(width * crop), int(height * crop)),
+        augmax.Resize(width, height),
+        augmax.Rotate((-5 * geometry, 5 * geometry)),
+    ]
+
+
 def augment_image(
     rng: jax.Array, key: str, image: Float[Array, "B h w 3"], geometry: float = 1.0
 ) -> Float[Array, "B h w 3"]:
     """openpi's training augmentation (augmax): for cameras whose name has no "wrist", a 95% random crop
-    resized back and a rotation in ±5°; colour jitter (brightness 0.3, contrast 0.4, saturation 0.5) for
-    all. Every example gets `jax.random.split(rng, B)[i]`; openpi passes the same `rng` for each camera.
-    `geometry` (`Pi05Config.augment_geometry`) scales the crop margin and the rotation range; 0: neither."""
+    resized back and a rotation in ±5° (`geometric_transforms`, scaled by `geometry`); colour jitter
+    (brightness 0.3, contrast 0.4, saturation 0.5) for all. Every example gets `jax.random.split(rng, B)[i]`;
+    openpi passes the same `rng` for each camera."""
     import augmax  # imported here: only training with augmentation needs it
 
     height, width = image.shape[1:3]
-    transforms = []
-    if "wrist" not in key and geometry > 0:
-        crop = 1.0 - (1.0 - 0.95) * geometry  # exactly 0.95 at geometry 1 (openpi)
-        transforms += [
-            augmax.RandomCrop(int(width * crop), int(height * crop)),
-            augmax.Resize(width, height),
-            augmax.Rotate((-5 * geometry, 5 * geometry)),
-        ]
+    transforms = [] if "wrist" in key else geometric_transforms(height, width, geometry)
     transforms.append(augmax.ColorJitter(brightness=0.3, contrast=0.4, saturation=0.5))
     unit = image / 2.0 + 0.5  # augmax works on [0, 1]
     out = jax.vmap(augmax.Chain(*transforms))(jax.random.split(rng, image.shape[0]), unit)

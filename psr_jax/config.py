@@ -241,19 +241,19 @@ def _tiny() -> PSRConfig:
 
 def _sim() -> PSRConfig:
     # The `sim` policy's encoder: the paper's 6 levels and constants (h = 12) at widths in proportion to
-    # pi05_sim (image tokens 16 per camera, 128 wide; horizon 10): 0.45 M encoder parameters per M of pi0.5
+    # pi05_sim (image tokens 16 per camera, 64 wide; horizon 10): 0.32 M encoder parameters per M of pi0.5
     # (the paper's 1.17 B / 3.35 B = 0.35), fast enough for thousands of CPU steps.
     return PSRConfig(
         horizon=10,
         image_tokens_per_camera=16,
-        image_token_width=128,
-        width=48,
+        image_token_width=64,
+        width=32,
         num_heads=2,
-        head_dim=24,
+        head_dim=16,
         mlp_ratio=2,
         num_visual_slots=8,
         num_bottleneck=4,
-        decoder=DecoderConfig(width=48, num_layers=1, num_heads=2, head_dim=24, mlp_ratio=2),
+        decoder=DecoderConfig(width=32, num_layers=1, num_heads=2, head_dim=16, mlp_ratio=2),
     )
 
 

@@ -129,8 +129,9 @@ def _dummy() -> PSRVLAConfig:
 
 
 def _sim() -> PSRVLAConfig:
-    # pi05_sim (6-layer expert, 64 px, 16 tokens per camera) with the PSR `sim` encoder (the paper's 6 levels:
-    # one injection after every expert layer); 2 x 32 cross-attention heads (expert width 64).
+    # pi05_sim (4-layer expert, 64 px, 16 tokens per camera) with the PSR `sim` encoder at 4 levels
+    # (`levels_for_expert_depth`: 1 modality-independent, 2 fusion, 1 refinement; one injection after every
+    # expert layer); 2 x 32 cross-attention heads (expert width 64).
     pi05 = pi05_preset("pi05_sim")
     psr = get_config("sim", horizon=pi05.action_horizon, image_token_width=pi05.paligemma.width,
                      image_tokens_per_camera=pi05.num_image_tokens, **levels_for_expert_depth(pi05.action_expert.depth))

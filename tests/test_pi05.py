@@ -17,7 +17,7 @@ import pytest
 
 from openpi_bridge.checkpoint import flatten_params, load_params
 from openpi_bridge.config import GemmaConfig, Pi05Config, SiglipConfig, gemma_variant, pi05_preset
-from openpi_bridge.gemma import GemmaMixture, rms_norm
+from openpi_bridge.gemma import GemmaMixture, ScannedHook, rms_norm
 from openpi_bridge.observation import Observation, preprocess_observation, validate_observation
 from openpi_bridge.pi05 import Pi05, make_attn_mask
 
@@ -273,6 +273,37 @@ def test_hook_does_not_unroll_or_duplicate_layers(mixture_case):
     # The parameter tree the forward consumes is the stacked one, unchanged.
     assert case["params"]["layers"]["attn"]["q_einsum"]["w"].shape[0] == mix.depth
 
+
+
+@pytest.mark.parametrize("sites", [(1, 3, 5), (0, 1, 2, 3, 4, 5)])
+def test_scanned_hook_is_one_scan_and_equals_the_split_one(mixture_case, sites):
+    """A ScannedHook (traced site index) keeps the whole depth one scan, the hook inside its body (under a
+    lax.cond where some layers have no site), and computes what the same hook computes between segments."""
+    case = mixture_case
+    mix = case["mix"]
+    deltas = 0.1 * jnp.arange(1, len(sites) + 1, dtype=jnp.float32)[:, None] * jnp.ones((len(sites), 16))
+
+    def hook(j, h):
+        return h * 1.1 + deltas[j]
+
+    def forward(params, scanned):
+        outs, kv = mix(params, [case["prefix"], case["suffix"]], case["positions"], case["mask"], [None, case["cond"]],
+                       expert_hook=ScannedHook(hook) if scanned else hook, hook_layers=sites)
+        return outs, kv
+
+    (p1, s1), kv1 = jax.jit(lambda p: forward(p, True))(case["params"])
+    (p2, s2), kv2 = jax.jit(lambda p: forward(p, False))(case["params"])
+    for a, b in ((p1, p2), (s1, s2), (kv1[0], kv2[0]), (kv1[1], kv2[1])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+    jaxpr = jax.make_jaxpr(lambda p: forward(p, True))(case["params"]).jaxpr
+    scans = [e for e in jaxpr.eqns if e.primitive.name == "scan"]
+    plain = jax.make_jaxpr(lambda p: mix(p, [case["prefix"], case["suffix"]], case["positions"], case["mask"],
+                                         [None, case["cond"]]))(case["params"]).jaxpr
+    plain_scan = next(e for e in plain.eqns if e.primitive.name == "scan")
+    assert [e.params["length"] for e in scans] == [mix.depth]
+    assert _count_dots(scans[0].params["jaxpr"].jaxpr) == _count_dots(plain_scan.params["jaxpr"].jaxpr)
+    conds = [e for e in scans[0].params["jaxpr"].jaxpr.eqns if e.primitive.name == "cond"]
+    assert len(conds) == (0 if len(sites) == mix.depth else 1)
 
 def _count_dots(jaxpr, recurse=True):
     n = 0

@@ -12,10 +12,10 @@ import numpy as np
 import optax
 import pytest
 from conftest import FIXTURES
-from psr_eval import cli
 
 from openpi_bridge.config import GemmaConfig, Pi05Config, SiglipConfig
 from openpi_bridge.observation import Observation
+from psr_eval import cli
 from psr_jax import partition
 from psr_jax.injection import ALIGNMENTS
 from psr_jax.psr_vla import PSRVLA, SensorHistory, tiny_config_for
@@ -262,3 +262,43 @@ def test_bad_observations_raise_named_errors(small):
         model.stage2_loss(params, jax.random.key(0), no_cam, sensors, actions)
     with pytest.raises(ValueError, match="future_mask"):
         model.stage1_loss(params, obs, sensors, {k: v for k, v in targets.items() if k != "future_mask"})
+
+
+
+def test_scanned_injection_equals_the_segmented_one(small):
+    """PSR-VLA's hook is a ScannedHook: the action expert stays one scan with Eq. (3) in its body. It must
+    compute what the same hook computes between scan segments (the layout before), in the training loss,
+    its gradient and in sampling, with the injections perturbed so that they matter."""
+    from openpi_bridge.gemma import ScannedHook
+
+    model, params, obs, sensors, _, actions = small
+    params = perturb_injection(params)
+
+    def factory_of(p, split: bool):
+        scanned = model.hook_factory(p, sensors)
+        if not split:
+            return scanned
+
+        def factory(prefix):
+            hook = scanned(prefix)
+            assert isinstance(hook, ScannedHook)
+            return lambda j, h: hook.fn(j, h)  # a plain hook: the mixture splits its scan at every site
+
+        return factory
+
+    def loss(p, split):
+        per_step = model.pi05.compute_loss(p, jax.random.key(1), obs, actions, hook_factory=factory_of(p, split),
+                                           hook_layers=model.sites.layers)
+        return jnp.mean(per_step)
+
+    value = jax.jit(jax.value_and_grad(loss), static_argnums=1)
+    (l_scan, g_scan), (l_split, g_split) = value(params, False), value(params, True)
+    np.testing.assert_allclose(float(l_scan), float(l_split), rtol=1e-6)
+    assert float(optax.tree.norm(g_scan["psr_injection"])) > 0
+    for a, b in zip(jax.tree.leaves(g_scan), jax.tree.leaves(g_split), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+    noise = jax.random.normal(jax.random.key(2), actions.shape)
+    sample = jax.jit(lambda p, split: model.pi05.sample_actions(p, None, obs, noise=noise, hook_factory=factory_of(
+        p, split), hook_layers=model.sites.layers), static_argnums=1)
+    np.testing.assert_allclose(np.asarray(sample(params, False)), np.asarray(sample(params, True)), rtol=1e-5,
+                               atol=1e-6)

@@ -50,7 +50,8 @@ EMBEDDED_PI05 = _REPO / "tests" / "fixtures" / "openpi_pi05_tiny_a"
 # Fields that may differ between the run that wrote a checkpoint and the one resuming it.
 RESUMABLE_FIELDS: frozenset[str] = frozenset({"steps", "save_every", "keep", "log_every", "eval_every"})
 # Fields added after runs were written: an old config.json without one had this value.
-ADDED_FIELDS: Mapping[str, Any] = types.MappingProxyType({"method": "psr_vla", "pi05_seed": None})
+ADDED_FIELDS: Mapping[str, Any] = types.MappingProxyType(
+    {"method": "psr_vla", "pi05_seed": None, "pi05.augment_geometry": 1.0})
 
 
 class ConfigError(_BaseConfigError):
