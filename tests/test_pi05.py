@@ -293,8 +293,10 @@ def test_scanned_hook_is_one_scan_and_equals_the_split_one(mixture_case, sites):
 
     (p1, s1), kv1 = jax.jit(lambda p: forward(p, True))(case["params"])
     (p2, s2), kv2 = jax.jit(lambda p: forward(p, False))(case["params"])
+    # The same float32 operations in another XLA program (one scan instead of segments): equal up to
+    # reassociation, at the tolerance of the hook's reference test above.
     for a, b in ((p1, p2), (s1, s2), (kv1[0], kv2[0]), (kv1[1], kv2[1])):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
     jaxpr = jax.make_jaxpr(lambda p: forward(p, True))(case["params"]).jaxpr
     scans = [e for e in jaxpr.eqns if e.primitive.name == "scan"]
     plain = jax.make_jaxpr(lambda p: mix(p, [case["prefix"], case["suffix"]], case["positions"], case["mask"],
@@ -302,19 +304,19 @@ def test_scanned_hook_is_one_scan_and_equals_the_split_one(mixture_case, sites):
     plain_scan = next(e for e in plain.eqns if e.primitive.name == "scan")
     assert [e.params["length"] for e in scans] == [mix.depth]
     assert _count_dots(scans[0].params["jaxpr"].jaxpr) == _count_dots(plain_scan.params["jaxpr"].jaxpr)
-    conds = [e for e in scans[0].params["jaxpr"].jaxpr.eqns if e.primitive.name == "cond"]
-    assert len(conds) == (0 if len(sites) == mix.depth else 1)
+    assert _count_dots(scans[0].params["jaxpr"].jaxpr, primitive="cond") == (0 if len(sites) == mix.depth else 1)
 
-def _count_dots(jaxpr, recurse=True):
+def _count_dots(jaxpr, recurse=True, primitive="dot_general"):
     n = 0
     for eqn in jaxpr.eqns:
-        if eqn.primitive.name == "dot_general":
+        if eqn.primitive.name == primitive:
             n += 1
         if recurse:
             for sub in eqn.params.values():
-                inner = getattr(sub, "jaxpr", None)
-                if inner is not None:
-                    n += _count_dots(getattr(inner, "jaxpr", inner))
+                for item in sub if isinstance(sub, tuple) else (sub,):  # cond: a tuple of branch jaxprs
+                    inner = item if hasattr(item, "eqns") else getattr(item, "jaxpr", None)  # remat: a bare Jaxpr
+                    if inner is not None:
+                        n += _count_dots(inner if hasattr(inner, "eqns") else inner.jaxpr, primitive=primitive)
     return n
 
 
