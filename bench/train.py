@@ -37,7 +37,7 @@ def run(stage: str, devices: int, data: pathlib.Path, work: pathlib.Path, steps:
         preset: str = "sim_tiny", method: str = "psr_vla") -> dict:
     out = work / f"{stage}_{devices}_{preset}_{method}"
     argv = [sys.executable, "-m", "psr_eval.cli", "train", stage, "--preset", preset, "--data", str(data),
-            "--out", str(out), "--steps", str(steps), "--fresh", "--eval-every", "0", "--save-every", "0",
+            "--out", str(out), "--steps", str(steps), "--fresh", "--eval-every", "0", "--save-every", "0", "--log-every", "1",
             "--set", "data.eval_batches=0", "--set", "optimizer.warmup_steps=1", "--set",
             f"optimizer.decay_steps={steps + 1}"]
     if mesh:
