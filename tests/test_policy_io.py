@@ -45,9 +45,9 @@ def _json_round_trip(cfg):
     return config_from_dict(json.loads(json.dumps(config_to_dict(cfg))))
 
 
-@pytest.mark.parametrize("name", ["paper", "mid", "dummy"])
+@pytest.mark.parametrize("name", ["paper", "mid", "dummy", "sim"])
 def test_preset_configs_round_trip_through_json(name):
-    assert set(PRESETS) == {"paper", "mid", "dummy"}
+    assert set(PRESETS) == {"paper", "mid", "dummy", "sim"}
     cfg = vla_preset(name)
     back = _json_round_trip(cfg)
     assert back == cfg  # dataclass equality: every field, tuples restored (a list would differ)
