@@ -17,12 +17,14 @@ metadata, take ``metadata["params"]`` as the restore target, restore every leaf 
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import json
 import os
 import pathlib
 import re
-import sys
-from collections.abc import Mapping
+import weakref
+from collections.abc import Iterator, Mapping
 from typing import Any
 
 import jax
@@ -145,24 +147,64 @@ def _check_layout(path: epath.Path) -> None:
                 raise CheckpointFormatError(f"{path} is truncated: its OCDBT {name} is missing")
 
 
-def _drop_closed_loop_callbacks() -> None:
-    """After a failed orbax read, tensorstore still holds callbacks for the event loop orbax ran the read
-    on; they fire once that loop is closed (during the read, at garbage collection or at interpreter exit)
-    and each prints an unraisable "RuntimeError: Event loop is closed" traceback, burying the one error we
-    raise. Installed (once) before orbax reads: an unraisable hook that drops exactly those and passes
-    everything else on to the previous hook."""
-    previous = sys.unraisablehook
-    if getattr(previous, "_drops_closed_loop", False):
-        return
+# Seconds a failed read waits for its other pending tensorstore reads before closing the loop.
+_SETTLE_TIMEOUT_S = 120.0
 
-    def hook(unraisable: Any) -> None:
-        exc = unraisable.exc_value
-        if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
-            return
-        previous(unraisable)
 
-    hook._drops_closed_loop = True  # type: ignore[attr-defined]
-    sys.unraisablehook = hook
+class _SettlingLoop(asyncio.SelectorEventLoop):
+    """orbax runs each read on a fresh event loop (`asyncio_utils.run_sync`) and gathers one future per
+    array; when one read fails, `gather` raises at once and orbax closes the loop while the other reads are
+    still in flight. Their tensorstore callbacks then fire on the closed loop ("RuntimeError: Event loop is
+    closed") or their exceptions are never retrieved ("Future exception was never retrieved", logged when
+    the future is collected, at interpreter exit), at a moment that depends on thread timing: the one
+    error we raise comes out buried, or not, by chance. This loop tracks every future and task made on it
+    and, when closed, first runs until they are all done (or `_SETTLE_TIMEOUT_S` passes, then cancels the
+    rest) and retrieves their exceptions, so a failed read ends deterministically and quietly."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._made: weakref.WeakSet[asyncio.Future] = weakref.WeakSet()
+
+    def create_future(self) -> asyncio.Future:
+        future = super().create_future()
+        self._made.add(future)
+        return future
+
+    def create_task(self, coro: Any, **kwargs: Any) -> asyncio.Task:
+        task = super().create_task(coro, **kwargs)
+        self._made.add(task)
+        return task
+
+    def close(self) -> None:
+        if not self.is_closed() and not self.is_running():
+            pending = [f for f in list(self._made) if not f.done()]
+            if pending:
+                self.run_until_complete(asyncio.wait(pending, timeout=_SETTLE_TIMEOUT_S))
+            for future in list(self._made):
+                if not future.done():
+                    future.cancel()
+            if any(not f.done() for f in list(self._made)):  # let the cancellations run
+                self.run_until_complete(asyncio.sleep(0))
+            for future in list(self._made):
+                if future.done() and not future.cancelled():
+                    future.exception()  # marks it retrieved
+        super().close()
+
+
+class _SettlingPolicy(asyncio.DefaultEventLoopPolicy):
+    def new_event_loop(self) -> asyncio.AbstractEventLoop:
+        return _SettlingLoop()
+
+
+@contextlib.contextmanager
+def _settled_reads() -> Iterator[None]:
+    """orbax reads inside this block run on `_SettlingLoop`s (the previous loop policy is restored after)."""
+    previous = asyncio.get_event_loop_policy()
+    asyncio.set_event_loop_policy(_SettlingPolicy())
+    try:
+        yield
+    finally:
+        asyncio.set_event_loop_policy(previous)
 
 
 def _item_metadata(path: epath.Path) -> Any:
@@ -179,9 +221,8 @@ def _item_metadata(path: epath.Path) -> Any:
             f"{path} is truncated or not an orbax checkpoint: _METADATA is missing{hint}"
         )
     _check_layout(path)
-    _drop_closed_loop_callbacks()  # before the read: some of those callbacks fire while orbax still runs
     try:
-        with ocp.PyTreeCheckpointer() as ckptr:
+        with _settled_reads(), ocp.PyTreeCheckpointer() as ckptr:
             metadata = ckptr.metadata(path)
     except Exception as e:  # orbax raises many types for unreadable directories
         raise CheckpointFormatError(f"{path}: cannot read the checkpoint metadata: {e}") from e
@@ -352,9 +393,8 @@ def load_params(
             )
     item = {PARAMS_ITEM: unflatten_params(item_flat)}
     restore_args = {PARAMS_ITEM: unflatten_params(args_flat)}
-    _drop_closed_loop_callbacks()
     try:
-        with ocp.PyTreeCheckpointer() as ckptr:
+        with _settled_reads(), ocp.PyTreeCheckpointer() as ckptr:
             restored = ckptr.restore(root, args=ocp.args.PyTreeRestore(item=item, restore_args=restore_args))
     except Exception as e:  # tensorstore/orbax report unreadable data with ValueError, OSError, ...
         raise _restore_error(root, e) from e

@@ -322,6 +322,43 @@ def test_corrupt_d_file_prints_only_the_error(tmp_path):
     assert len(lines) <= 2 and all(line.startswith("WARNING:absl:") for line in lines[:-1]), run.stderr
 
 
+def test_failed_read_leaves_no_pending_or_unretrieved_future(tmp_path):
+    """A corrupt checkpoint's failed read waits for orbax's other in-flight tensorstore reads and retrieves
+    their exceptions before it raises (`checkpoint._SettlingLoop`): no future is left pending (whose callback
+    would fire on the closed loop) or holding an unretrieved exception (logged as "Future exception was never
+    retrieved" whenever it is collected), and no callback fires late on a closed loop. Five failed reads in one
+    process, each followed by a look at every asyncio future alive."""
+    params = _copy(tmp_path)
+    (data,) = (params / "d").iterdir()
+    data.write_bytes(data.read_bytes()[: data.stat().st_size // 2])
+    code = textwrap.dedent(f"""
+        import asyncio, gc, json, sys, time
+        from openpi_bridge import checkpoint as ck
+        def alive():
+            return [o for o in gc.get_objects() if isinstance(o, asyncio.Future)]
+        errors, pending, unretrieved, late = 0, 0, 0, []
+        for i in range(5):
+            if i == 1:  # after the first read: see every unraisable callback error, whoever hooked them before
+                sys.unraisablehook = lambda u: late.append(repr(u.exc_value))
+            try:
+                ck.load_params({str(params)!r})
+            except ck.CheckpointFormatError:
+                errors += 1
+            futures = alive()  # right after the raise, before anything is collected
+            pending += sum(not f.done() for f in futures)
+            unretrieved += sum(f.done() and not f.cancelled() and f._log_traceback for f in futures)
+        time.sleep(0.5)
+        gc.collect()
+        print(json.dumps({{"errors": errors, "pending": pending, "unretrieved": unretrieved, "late": late}}))
+    """)
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "PYTHONPATH": str(pathlib.Path(__file__).resolve().parents[1])})
+    assert run.returncode == 0, run.stderr
+    assert json.loads(run.stdout.splitlines()[-1]) == {"errors": 5, "pending": 0, "unretrieved": 0,
+                                                       "late": []}, run.stderr
+    assert "Traceback" not in run.stderr and "never retrieved" not in run.stderr, run.stderr
+
+
 @pytest.mark.parametrize("victim", ["_METADATA", "manifest.ocdbt", "d"])
 def test_missing_metadata_gives_clear_error(tmp_path, victim):
     params = _copy(tmp_path)
