@@ -1,6 +1,6 @@
 """`psr reproduce`: the paper's comparisons on the sim suite, from data to tables, with one command.
 
-    psr reproduce --budget smoke|cpu|paper --tasks T1,T2,... --out DIR [--pi05 PARAMS_DIR]
+    psr reproduce --budget smoke|cpu|paper --tasks T1,T2,... --out DIR [--pi05 PARAMS_DIR] [--tokenizer MODEL]
 
 For every task, in this order (each step is the `psr` command itself, run in this process):
 
@@ -66,7 +66,7 @@ class Budget:
     heldout_fraction: float
     image_size: int  # camera pixels of the sim (data and closed loop)
     steps_stage1: int
-    steps_stage2: int
+    steps_stage2: int  # every Stage-2 run of a hard or medium task (the task's `difficulty`)
     set_stage1: tuple[str, ...] = ()  # --set of Stage 1 (on top of the preset)
     set_stage2: tuple[str, ...] = ()  # --set of every Stage-2 run (on top of the preset and the run's own)
     trials: int = 20  # closed-loop episodes per method and task (paper protocol: 20)
@@ -79,13 +79,29 @@ class Budget:
     # arm-joint target, one draw per replan interval (`psr sim eval --action-noise`), for each sigma in
     # milliradians; set next to every learned run's held-out arm-joint RMSE (`psr eval actions`, raw units).
     action_noise_mrad: tuple[float, ...] = ()
+    # Stage-2 steps of an easy task (None: steps_stage2). The paper: 30k updates on hard and medium tasks,
+    # 10k on easy ones (Sec. IV, Implementation Details).
+    steps_stage2_easy: int | None = None
+    # optimizer.decay_steps of every run: None ends each run's cosine at its own last step (the small
+    # budgets); a number fixes one schedule whatever a run's length (paper: 5k warmup + a 50k cosine, 55k in
+    # openpi's convention, OptimizerConfig), so a 10k-step run stops early on it, as in the paper.
+    decay_steps: int | None = None
 
     def __post_init__(self) -> None:
         for f in ("episodes", "image_size", "steps_stage1", "steps_stage2", "trials", "replan_interval", "eval_stride"):
             if getattr(self, f) < 1:
                 raise ConfigError(f"budget {self.name}: {f} must be >= 1, got {getattr(self, f)}")
+        for f in ("steps_stage2_easy", "decay_steps"):
+            if getattr(self, f) is not None and getattr(self, f) < 2:
+                raise ConfigError(f"budget {self.name}: {f} must be >= 2 or None, got {getattr(self, f)}")
         if any(not (math.isfinite(x) and x > 0) for x in self.action_noise_mrad):
             raise ConfigError(f"budget {self.name}: action_noise_mrad must be finite and > 0, got {self.action_noise_mrad}")
+
+    def stage2_steps(self, difficulty: str) -> int:
+        """Stage-2 steps of a task of this difficulty (`psr_eval.sim.tasks.base.DIFFICULTIES`)."""
+        if difficulty == "easy" and self.steps_stage2_easy is not None:
+            return self.steps_stage2_easy
+        return self.steps_stage2
 
     def seeds(self) -> list[int]:
         return [self.eval_seed + i for i in range(self.trials)]
@@ -129,9 +145,15 @@ def _smoke() -> Budget:
 
 
 def _paper() -> Budget:
-    """The paper's step counts (Stage 1 10k, Stage 2 30k at batch 32) for a GPU cluster; needs --pi05."""
+    """The paper's recipe (Sec. IV, Implementation Details) for a GPU cluster; needs --pi05 and --tokenizer:
+    batch 32, AdamW, 5k warmup to 2e-5 and a cosine to 2e-6 over the next 50k steps for every run whatever
+    its length; Stage 1 10k steps; Stage 2 30k steps on hard and medium tasks, 10k on easy ones (each sim
+    task's `difficulty` says which group of the paper's tasks it stands in for). The rates are written out
+    (not read from the preset) so the planned commands state them."""
+    rates = ("optimizer.peak_lr=2e-05", "optimizer.decay_lr=2e-06", "optimizer.warmup_steps=5000")
     return Budget(name="paper", preset="paper", episodes=200, heldout_fraction=0.1, image_size=224, steps_stage1=10_000,
-                  steps_stage2=30_000, trials=20, replan_interval=10, eval_stride=1,
+                  steps_stage2=30_000, steps_stage2_easy=10_000, decay_steps=55_000, set_stage1=rates,
+                  set_stage2=rates, trials=20, replan_interval=10, eval_stride=1,
                   action_noise_mrad=(2.0, 5.0, 10.0, 20.0))
 
 
@@ -202,10 +224,15 @@ def _load() -> float:
         return math.nan
 
 
-def plan(budget: Budget, tasks: Sequence[str], out: pathlib.Path, pi05: str | None) -> list[Step]:
-    """Every step of the reproduction, in execution order (commands only; nothing runs)."""
+def plan(budget: Budget, tasks: Sequence[str], out: pathlib.Path, pi05: str | None, *,
+         tokenizer: str | None = None) -> list[Step]:
+    """Every step of the reproduction, in execution order (commands only; nothing runs). `tokenizer`
+    (`--tokenizer`, PaliGemma's SentencePiece model) reaches every training run as data.tokenizer."""
+    from psr_eval.sim.tasks import get_task
+
     b = budget
     pi05_flag = ["--pi05", pi05] if pi05 else []
+    tok_set = (f"data.tokenizer={tokenizer}",) if tokenizer else ()
     steps: list[Step] = []
     for task in tasks:
         root = out / task
@@ -215,14 +242,15 @@ def plan(budget: Budget, tasks: Sequence[str], out: pathlib.Path, pi05: str | No
                                          "--heldout-fraction", str(b.heldout_fraction), "--overwrite")))
 
         s1 = root / "stage1"
-        steps.append(Step(task, "stage1", _train(b, data, pi05_flag, "stage1", s1, b.steps_stage1, b.set_stage1, ())))
+        steps.append(Step(task, "stage1", _train(b, data, pi05_flag, "stage1", s1, b.steps_stage1, (*b.set_stage1, *tok_set), ())))
         steps.append(Step(task, "stage1_eval", ("eval", "stage1", "--run", str(s1), "--data", data,
                                                 "--out", str(root / "stage1_eval"))))
         for r in RUNS:
             run_dir = root / r.name
             extra = ["--method", r.method, "--init", str(s1) if r.stage1_init else "none"]
-            steps.append(Step(task, f"{r.name}/train", _train(b, data, pi05_flag, "stage2", run_dir, b.steps_stage2,
-                                                              (*b.set_stage2, *r.sets), extra)))
+            steps.append(Step(task, f"{r.name}/train", _train(b, data, pi05_flag, "stage2", run_dir,
+                                                              b.stage2_steps(get_task(task).difficulty),
+                                                              (*b.set_stage2, *tok_set, *r.sets), extra)))
             steps.append(Step(task, f"{r.name}/actions", (
                 "eval", "actions", "--policy", str(run_dir / "policy"), "--data", data, "--stride", str(b.eval_stride),
                 "--seed", "0", "--out", str(run_dir / "actions.json"))))
@@ -248,7 +276,7 @@ def _train(b: Budget, data: str, pi05_flag: Sequence[str], stage: str, run_dir: 
     """`psr train STAGE ...`: no --fresh, so an interrupted run resumes from its own checkpoints."""
     argv = ["train", stage, "--preset", b.preset, "--data", data, *pi05_flag, "--out", str(run_dir),
             "--steps", str(steps), "--eval-every", "0", "--save-every", str(max(steps // 4, 1)), *extra,
-            "--set", f"optimizer.decay_steps={max(steps, 2)}"]
+            "--set", f"optimizer.decay_steps={b.decay_steps or max(steps, 2)}"]
     for s in sets:
         argv += ["--set", s]
     return tuple(argv)
@@ -271,6 +299,8 @@ def _pin(out: pathlib.Path, budget: Budget, pi05: str | None) -> None:
             have = json.loads(pinned.read_text())
         except (OSError, json.JSONDecodeError) as e:
             raise ReproduceError(f"{pinned}: unreadable ({e}); use another --out") from None
+        if isinstance(have, dict) and isinstance(have.get("budget"), dict):  # fields added since: their defaults
+            have["budget"] = {**_added_budget_fields(), **have["budget"]}
         if have != want:
             old = have.get("budget", {}) if isinstance(have, dict) else {}
             diff = sorted(k for k in set(old) | set(want["budget"]) if old.get(k) != want["budget"].get(k))
@@ -283,6 +313,12 @@ def _pin(out: pathlib.Path, budget: Budget, pi05: str | None) -> None:
         raise ReproduceError(f"--out {out} exists and is not a reproduction directory; choose another --out")
     out.mkdir(parents=True, exist_ok=True)
     pinned.write_text(json.dumps(want, indent=1) + "\n")
+
+
+def _added_budget_fields() -> dict[str, Any]:
+    """Budget fields that a reproduce.json written before they existed lacks, at their defaults."""
+    added = ("steps_stage2_easy", "decay_steps")
+    return {f.name: f.default for f in dataclasses.fields(Budget) if f.name in added}
 
 
 def run_steps(steps: Sequence[Step], out: pathlib.Path, *, psr: Callable[[list[str]], int] | None = None,
@@ -464,7 +500,9 @@ def write_report(results: Mapping[str, Any], out: pathlib.Path) -> list[pathlib.
     lines = [f"# Reproduction on the sim suite (budget `{b['name']}`)", "",
              f"Tasks: {', '.join(results['tasks'])}. Training preset `{b['preset']}`; {b['episodes']} demonstrations "
              f"per task ({b['heldout_fraction']:.0%} held out by episode); Stage 1 {b['steps_stage1']} steps, every "
-             f"Stage-2 run {b['steps_stage2']} steps. Closed loop: {b['trials']} episodes per method and task on seeds "
+             f"Stage-2 run {b['steps_stage2']} steps"
+             + (f" ({b['steps_stage2_easy']} on easy tasks)" if b.get("steps_stage2_easy") else "")
+             + f". Closed loop: {b['trials']} episodes per method and task on seeds "
              f"{b['eval_seed']}..{b['eval_seed'] + b['trials'] - 1} (fixed before evaluation, every trial counted), "
              f"replanning every {b['replan_interval']} actions. Wall clock from the first step's start to the last "
              f"step's end: {_minutes(results.get('wall_clock_span_s'))}; sum of the steps' wall times "
@@ -543,18 +581,29 @@ def _all_runs_table(results: Mapping[str, Any]) -> str:
 
 
 def reproduce(budget: Budget, tasks: Sequence[str], out: str | os.PathLike, *, pi05: str | None = None,
-              psr: Callable[[list[str]], int] | None = None, log: Callable[[str], None] = print) -> dict[str, Any]:
+              tokenizer: str | None = None, psr: Callable[[list[str]], int] | None = None,
+              log: Callable[[str], None] = print) -> dict[str, Any]:
     """Runs (or resumes) the whole reproduction and writes results.json, report.md and the PNGs."""
     from psr_eval.sim.tasks import TASK_NAMES
+    from psr_train.config import preset
 
     bad = [t for t in tasks if t not in TASK_NAMES]
     if bad or not tasks:
         raise ConfigError(f"--tasks {','.join(tasks)}: unknown {bad}; available: {list(TASK_NAMES)}")
     if budget.preset != "sim_tiny" and pi05 is None:
         raise ConfigError(f"budget {budget.name} trains preset {budget.preset}: pass --pi05 PARAMS_DIR (an openpi checkpoint)")
+    if tokenizer is not None:
+        tok = pathlib.Path(tokenizer).expanduser()
+        if not tok.is_file():
+            raise ConfigError(f"--tokenizer {tokenizer}: no such file")
+        tokenizer = str(tok.resolve())
+    elif preset(budget.preset, "stage1").requires_tokenizer:
+        raise ConfigError(f"budget {budget.name} trains preset {budget.preset}, whose pi0.5 embeds PaliGemma's "
+                          f"vocabulary: pass --tokenizer PATH (PaliGemma's SentencePiece model, the file openpi "
+                          f"downloads as paligemma_tokenizer.model)")
     out = pathlib.Path(out).expanduser().resolve()
     _pin(out, budget, pi05)
-    steps = plan(budget, tasks, out, pi05)
+    steps = plan(budget, tasks, out, pi05, tokenizer=tokenizer)
     t0 = time.perf_counter()
     counts = run_steps(steps, out, psr=psr, log=log)
     results = collect(budget, tasks, out, steps)
@@ -582,7 +631,7 @@ def _main(args: argparse.Namespace) -> int:
         cache = args.compile_cache or default_compile_cache()
         pathlib.Path(cache).mkdir(parents=True, exist_ok=True)
         jax.config.update("jax_compilation_cache_dir", cache)
-    reproduce(budget, tasks, args.out, pi05=args.pi05, log=lambda s: print(s, flush=True))
+    reproduce(budget, tasks, args.out, pi05=args.pi05, tokenizer=args.tokenizer, log=lambda s: print(s, flush=True))
     return 0
 
 
@@ -594,6 +643,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--tasks", required=True, help="comma-separated sim tasks, e.g. plug_insertion,press_fit_assembly")
     p.add_argument("--out", required=True, help="reproduction directory (rerun the same command to resume)")
     p.add_argument("--pi05", default=None, help="openpi params/ directory (needed by the paper budget)")
+    p.add_argument("--tokenizer", default=None, help="PaliGemma's SentencePiece model (openpi's "
+                   "paligemma_tokenizer.model; needed by the paper budget), passed to every run as data.tokenizer")
     p.add_argument("--compile-cache", default=None, help="persistent XLA compilation cache directory (default "
                    "$JAX_COMPILATION_CACHE_DIR or ~/.cache/psr-jax/xla; 'none' disables it)")
     p.set_defaults(func=_main)

@@ -73,6 +73,48 @@ def test_plan_trains_every_method_and_ablation_under_one_stage2_budget(tmp_path)
     assert budget.eval_seed - budget.data_seed > 100 * budget.episodes
 
 
+def test_paper_budget_plans_the_papers_schedule_and_stage2_steps_by_difficulty(tmp_path):
+    """Sec. IV: 5k warmup to 2e-5, a cosine to 2e-6 over the next 50k steps (decay_steps 55k in openpi's
+    convention) for every run whatever its length; Stage 1 10k steps; Stage 2 30k on hard and medium tasks,
+    10k on easy ones; PaliGemma's tokenizer (--tokenizer) in every training run."""
+    from psr_eval.sim.tasks import TASK_NAMES, get_task
+
+    assert {t: get_task(t).difficulty for t in TASK_NAMES} == {
+        "plug_insertion": "easy", "board_wiping": "easy", "press_fit_assembly": "medium"}
+    budget = rp.get_budget("paper")
+    tok = str(tmp_path / "paligemma_tokenizer.model")
+    steps = rp.plan(budget, list(TASK_NAMES), tmp_path, "/ckpt/params", tokenizer=tok)
+    trains = [s for s in steps if s.argv[:2] == ("train", "stage1") or s.name.endswith("/train")]
+    assert len(trains) == 3 * (1 + len(rp.RUNS))
+    want_stage2 = {"plug_insertion": "10000", "board_wiping": "10000", "press_fit_assembly": "30000"}
+    for s in trains:
+        f = _train_flags(s.argv)
+        sets = dict(x.split("=", 1) for x in f["--set"])
+        assert f["--steps"] == ["10000" if s.name == "stage1" else want_stage2[s.task]], s.command
+        assert f["--preset"] == ["paper"] and f["--pi05"] == ["/ckpt/params"]
+        assert {k: float(sets[k]) for k in ("optimizer.warmup_steps", "optimizer.peak_lr", "optimizer.decay_lr",
+                                            "optimizer.decay_steps")} == {
+            "optimizer.warmup_steps": 5000, "optimizer.peak_lr": 2e-5, "optimizer.decay_lr": 2e-6,
+            "optimizer.decay_steps": 55000}, s.command
+        assert f["--set"].count("optimizer.decay_steps=55000") == 1
+        assert sets["data.tokenizer"] == tok
+    # The small budgets still end each run's cosine at its own last step, and name no tokenizer.
+    cpu = rp.plan(rp.get_budget("cpu"), ["board_wiping"], tmp_path, None)
+    for s in cpu:
+        if s.argv[0] == "train":
+            f = _train_flags(s.argv)
+            assert f"optimizer.decay_steps={f['--steps'][0]}" in f["--set"]
+            assert not any(x.startswith("data.tokenizer=") for x in f["--set"])
+
+
+def test_paper_budget_needs_a_tokenizer(tmp_path, capsys):
+    assert psr(["reproduce", "--budget", "paper", "--tasks", "plug_insertion", "--out", str(tmp_path / "r"),
+                "--pi05", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--tokenizer" in err[0] and "paligemma_tokenizer.model" in err[0], err
+    assert not (tmp_path / "r").exists()
+
+
 def test_unknown_budget_and_task_are_one_line_errors(tmp_path, capsys):
     assert psr(["reproduce", "--budget", "cpuu", "--tasks", "plug_insertion", "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -325,6 +325,19 @@ def test_config_mismatch_and_corrupt_checkpoint_are_one_line_errors_that_change_
     assert _snapshot(run) == before
 
 
+def test_a_paligemma_vocabulary_requires_data_tokenizer(setup, capsys, tmp_path):
+    """A pi0.5 whose embedding is PaliGemma's 257k vocabulary (the paper preset: a real openpi checkpoint)
+    needs PaliGemma's tokenizer: one line naming data.tokenizer, exit 2, nothing written. A test model with
+    its own vocabulary (the embedded fixture, sim_tiny) may train one on the prompts."""
+    assert cfg_lib.preset("paper", "stage1").requires_tokenizer and cfg_lib.preset("paper", "stage2").requires_tokenizer
+    assert not cfg_lib.preset("sim_tiny", "stage1").requires_tokenizer
+    out = tmp_path / "paper_run"
+    _one_line_error(capsys, ["train", "stage1", "--preset", "paper", "--data", str(setup["data"]), "--pi05",
+                             str(setup["pi05"]), "--out", str(out)], "data.tokenizer is required",
+                    "paligemma_tokenizer.model")
+    assert not out.exists()
+
+
 def test_bad_inputs_are_one_line_errors(setup, capsys, tmp_path):
     from psr_jax.data.rlds import write_dataset
     from psr_jax.data.synthetic import synthetic_episode

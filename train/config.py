@@ -33,7 +33,7 @@ import typing
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Literal
 
-from openpi_bridge.config import Pi05Config, pi05_preset
+from openpi_bridge.config import PALIGEMMA_VOCAB_SIZE, Pi05Config, pi05_preset
 from openpi_bridge.errors import ConfigError as _BaseConfigError
 from psr_jax.config import PSRConfig, get_config
 from psr_jax.injection import InjectionConfig
@@ -180,6 +180,14 @@ class TrainConfig:
             self.model  # noqa: B018  (the cross-part shape rules of PSRVLAConfig)
         except ValueError as e:
             raise ConfigError(str(e)) from None
+
+    @property
+    def requires_tokenizer(self) -> bool:
+        """True when pi0.5 embeds PaliGemma's vocabulary (a real openpi checkpoint): then `data.tokenizer`
+        must be PaliGemma's SentencePiece model, since a tokenizer trained on the prompts would feed ids that
+        mean nothing to the loaded embedding. A test model with its own small vocabulary (the embedded
+        fixture) may train one."""
+        return self.pi05.vocab_size == PALIGEMMA_VOCAB_SIZE
 
     @property
     def model(self) -> PSRVLAConfig:

@@ -198,6 +198,10 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
     out = paths.out.expanduser().resolve()
 
     # ---------------------------------------------------------------- checks (nothing written yet)
+    if config.requires_tokenizer and config.data.tokenizer is None:
+        raise TrainError(f"data.tokenizer is required: pi05.vocab_size {config.pi05.vocab_size} is PaliGemma's "
+                         f"vocabulary; pass --set data.tokenizer=PATH (PaliGemma's SentencePiece model, the file "
+                         f"openpi downloads as paligemma_tokenizer.model)")
     mode = _run_state(out, fresh)
     ds = _check_dataset(paths.data, config)
     if paths.init is not None and config.method != "psr_vla":

@@ -50,11 +50,17 @@ class Monitor(abc.ABC):
         """Called once per 30 Hz control step, after its substeps."""
 
 
+DIFFICULTIES: tuple[str, ...] = ("easy", "medium", "hard")
+
+
 class Task(abc.ABC):
     """Base of the task presets (see the module docstring for the contract)."""
 
     name: str
     max_steps: int
+    # The paper's difficulty group of the real task(s) it stands in for (Sec. IV, "Real-World Tasks": hard,
+    # medium, easy); it sets the Stage-2 budget (30k updates on hard and medium tasks, 10k on easy ones).
+    difficulty: str
 
     @abc.abstractmethod
     def scene(self) -> TaskScene: ...

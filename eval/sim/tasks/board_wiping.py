@@ -61,6 +61,7 @@ class WipePerception:
 class BoardWiping(Task):
     name: str = "board_wiping"
     max_steps: int = 360  # 12 s
+    difficulty: str = "easy"  # the paper's Blackboard Wiping is easy
     board_half: tuple[float, float] = (0.14, 0.27)
     nominal_top: float = 0.03
     height_range: float = 0.012

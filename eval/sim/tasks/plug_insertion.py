@@ -52,6 +52,9 @@ class PlugPerception:
 class PlugInsertion(Task):
     name: str = "plug_insertion"
     max_steps: int = 300  # 10 s at 30 Hz
+    # The paper's Two-Hole Plug Insertion is easy, Three-Hole medium; one round shaft has fewer simultaneous
+    # alignments than either (no yaw to match), so it sits with the easier plug.
+    difficulty: str = "easy"
     plug_radius: float = 0.0096
     plug_length: float = 0.04  # flange to tip
     clearance: float = 0.0004  # radial

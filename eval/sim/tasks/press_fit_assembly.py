@@ -63,6 +63,9 @@ class PressFitPerception:
 class PressFitAssembly(Task):
     name: str = "press_fit_assembly"
     max_steps: int = 330  # 11 s
+    # The paper's LEGO Assembly is medium, Three-Way Interlocking Joint Assembly hard; two parts and two
+    # stages (align, then press) make it the LEGO kind of assembly.
+    difficulty: str = "medium"
     shaft_radius: float = 0.006
     shaft_length: float = 0.018
     shoulder_radius: float = 0.012
