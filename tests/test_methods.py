@@ -4,6 +4,8 @@ top-1-of-3 routing, the head computed once per `sample_actions`, and named error
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -247,3 +249,61 @@ def test_bad_inputs_raise_named_errors(trained, inputs, vla):
         get_method("forcevla", vla, top_k=5)
     with pytest.raises(ValueError, match="pi0.5's"):
         model.init(jax.random.key(0), {**params})
+
+
+def _head_outputs(name, vla, prompt_tokens: int = 1):
+    """(hook output as a function of the F/T history [B, S, E], prefix_out, prefix mask, sensors) of a
+    method's head with random weights (its zero-initialized leaves too), on a prefix whose prompt holds
+    `prompt_tokens` real tokens and padding after them, as the loader pads a short prompt."""
+    from openpi_bridge.pi05 import Prefix
+
+    model = get_method(name, vla)
+    head = model.init_head(jax.random.key(3))
+    keys = iter(jax.random.split(jax.random.key(4), len(jax.tree.leaves(head))))
+    head = jax.tree.map(lambda x: x + 0.1 * jax.random.normal(next(keys), x.shape, x.dtype), head)
+    p = vla.pi05
+    n_img = len(p.image_keys) * p.num_image_tokens
+    n = n_img + p.max_token_len
+    b = 2
+    rng = np.random.default_rng(0)
+    prefix_out = jnp.asarray(rng.standard_normal((b, n, p.paligemma.width)), jnp.float32)
+    mask = jnp.broadcast_to(jnp.arange(n) < n_img + prompt_tokens, (b, n))
+    prefix = Prefix(tokens=prefix_out, input_mask=mask, ar_mask=jnp.zeros((n,), bool),
+                    image_tokens=jnp.zeros((b, len(p.image_keys), p.num_image_tokens, p.paligemma.width)),
+                    image_masks=jnp.ones((b, len(p.image_keys)), bool))
+    sensors = random_sensors(PSRVLA(vla, remat=False), b)
+    suffix_out = jnp.asarray(rng.standard_normal((b, p.action_horizon, p.action_expert.width)), jnp.float32)
+
+    def out(ft_history, prefix_out=prefix_out):
+        s = dataclasses.replace(sensors, ft_history=ft_history)
+        return model.output_hook_factory({name: head}, s, None)(prefix, prefix_out)(suffix_out)
+
+    return out, prefix_out, mask, sensors
+
+
+@pytest.mark.parametrize("name", ["forcevla", "forcevla2"])
+def test_force_reaches_every_action_position(name, vla):
+    """The F/T input reaches each of the k action tokens (a nonzero gradient on every one), with a 1-token
+    prompt so that the last k head tokens of ForceVLA are prompt padding and the force token. ForceVLA's
+    fusion attention masks padded *keys* only, as its authors' unmasked attention never lets padding in:
+    a padded token's value reaches no other row."""
+    out, prefix_out, mask, sensors = _head_outputs(name, vla)
+    k = vla.pi05.action_horizon
+    jac = jax.jacobian(lambda ft: out(ft)[0])(jnp.asarray(sensors.ft_history))  # [k, E, B, h, C]
+    per_position = np.sqrt(np.sum(np.square(np.asarray(jac)), axis=(1, 2, 3, 4)))
+    assert per_position.shape == (k,)
+    assert np.all(per_position > 1e-2 * per_position.max()), per_position
+    if name == "forcevla":
+        from psr_jax.methods.forcevla import ForceVLA
+
+        model = get_method(name, vla)
+        assert isinstance(model, ForceVLA)
+        padded = np.flatnonzero(~np.asarray(mask[0]))
+        assert len(padded) >= k  # every one of the last k rows but the force token's is padding
+        # Changing one padded prefix token changes no other row of the head's output (keys masked).
+        head = model.init_head(jax.random.key(3))
+        ft_now = jnp.asarray(sensors.ft_history[:, -1])
+        y1, _ = model.head.apply({"params": head}, prefix_out, mask, ft_now)
+        y2, _ = model.head.apply({"params": head}, prefix_out.at[:, padded[0]].add(10.0), mask, ft_now)
+        change = np.abs(np.asarray(y2 - y1)).max(axis=(0, 2))
+        assert change[padded[0]] > 0 and np.all(np.delete(change, padded[0]) == 0), change

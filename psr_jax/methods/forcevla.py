@@ -24,7 +24,11 @@ router jitter), so neither is here. Where we depart from it (docs/baselines.md s
     valid prefix tokens (the prompt's padding takes no capacity and gets no MoE output);
   * sampling: its sampler drops the last prefix token before appending f (so training and sampling
     align the S output tokens differently); we use the training alignment in both;
-  * the encoder's attention masks padded prefix tokens (its `MultiHeadDotProductAttention` has no mask);
+  * the encoder's attention masks padded prefix tokens as *keys* (its `MultiHeadDotProductAttention` has no
+    mask); every query row, the prompt's padding included, attends to the valid tokens and the force token,
+    so each of the last S rows (most of them prompt padding) carries F/T into the action expert, as in its
+    code. Masking padded *query* rows as well (our first version) left those rows a uniform average over
+    every token, padding included, so F/T reached them only at weight 1/T;
   * `out_init`: "xavier_uniform" (its code, the default) or "zeros" (identity at init, for tests and
     for starting exactly at the loaded pi0.5).
 The whole head is computed once per request in sampling (its code recomputes the same value per step).
@@ -154,7 +158,7 @@ class FVLMoE(nn.Module):
         y = nn.LayerNorm(name="encoder_in_norm")(x)
         y = nn.MultiHeadDotProductAttention(
             num_heads=self.num_heads, kernel_init=_xavier, force_fp32_for_softmax=True, name="attention"
-        )(y, y, mask=nn.make_attention_mask(mask, mask))
+        )(y, y, mask=nn.make_attention_mask(jnp.ones_like(mask), mask))  # keys only: every row sees f
         x = x + y
         y = nn.LayerNorm(name="encoder_out_norm")(x)
         y = nn.Dense(w, kernel_init=_xavier, bias_init=_tiny_normal, name="mlp_in")(y)
