@@ -239,6 +239,56 @@ def test_cli_eval_runs_a_saved_policy(trained, tmp_path, capsys):
     assert f"was trained for task '{TASK}', not for --task 'board_wiping'" in capsys.readouterr().err
 
 
+def test_multi_task_policy_normalizes_by_the_task_and_records_its_camera_size(trained, tmp_path, capsys):
+    """A policy of a multi-task dataset keeps every task's norm stats (policy.json "tasks"), normalizes each
+    episode or request with its own task's, and records its data's camera size, at which `psr sim eval`
+    renders unless --image-size says otherwise. A serve request's "task" must be one of them."""
+    from psr_eval.sim.cli import policy_image_size
+    from psr_train.serve_requests import BadRequest, RequestSpec, check_request
+
+    ep = trained["episode"]
+    other = {NORM_KEYS[f]: compute_norm_stats(2.0 * x + 1.0, key=f) for f, x in
+             {"ft": ep.ft, "joint_state": ep.joint_state, "joint_effort": ep.joint_effort, "action": ep.action}.items()}
+    kwargs = dict(model=trained["model"], params=trained["params"], task=TASK, norm_stats_dir_or_stats=trained["stats"],
+                  tokenizer_model_path=trained["tok_path"], window_config=trained["window_config"],
+                  num_steps=FLOW_STEPS, rng=jax.random.key(5, impl="rbg"))
+    root = save_policy(tmp_path / "multi", norm_stats_by_task={"board_wiping": other, TASK: trained["stats"]},
+                       camera_image_size=(32, 32), **kwargs)
+    manifest = json.loads((root / "policy.json").read_text())
+    assert manifest["tasks"] == ["board_wiping", TASK] and manifest["camera_image_size"] == [32, 32]
+    assert sorted(p.name for p in (root / "norm_stats").iterdir()) == ["board_wiping", TASK]
+    assert load_norm_stats(root / "norm_stats" / "board_wiping")["ft"].allclose(other["ft"], rtol=0, atol=0)
+
+    loaded = load_policy(root)
+    assert sorted(loaded.normalizer.stats) == ["board_wiping", TASK] and loaded.task == TASK
+    obs = ep.observation_at(0)
+    a = loaded.fork().infer(obs)["actions"]
+    np.testing.assert_array_equal(a, load_policy(trained["root"]).infer(obs)["actions"])  # TASK: as before
+    twin = loaded.fork()
+    twin.task = "board_wiping"  # what a request's "task" (or an episode of that task) selects
+    b = twin.infer(obs)["actions"]
+    assert not np.allclose(a, b)  # the other task's stats normalize the inputs and unnormalize the chunk
+
+    spec = RequestSpec.for_policy(loaded)
+    assert spec.tasks == ("board_wiping", TASK) and spec.metadata()["tasks"] == ["board_wiping", TASK]
+    req = check_request(spec, {"task": "board_wiping"})
+    assert (req.kind, req.task, req.reset) == ("reset", "board_wiping", False)
+    with pytest.raises(BadRequest, match=r"observation\['task'\]: expected one of the policy's tasks "
+                                         r"\['board_wiping', 'plug_insertion'\], got 'press_fit_assembly'"):
+        check_request(spec, {"task": "press_fit_assembly"})
+
+    assert policy_image_size(str(root)) == 32 and policy_image_size(str(trained["root"])) is None
+    assert cli.main(["sim", "eval", "--task", "board_wiping", "--policy", str(root), "--episodes", "1",
+                     "--max-steps", "1"]) == 0
+    assert "cameras 32 px" in capsys.readouterr().out
+    assert cli.main(["sim", "eval", "--task", "board_wiping", "--policy", str(root), "--episodes", "1",
+                     "--max-steps", "1", "--image-size", "40"]) == 0
+    assert "cameras 40 px" in capsys.readouterr().out
+    assert cli.main(["sim", "eval", "--task", "press_fit_assembly", "--policy", str(root), "--episodes", "1"]) == 2
+    assert "was trained for task ['board_wiping', 'plug_insertion'], not for --task 'press_fit_assembly'" in \
+        capsys.readouterr().err
+
+
 def test_corrupt_policy_params_give_only_the_error_line(trained, tmp_path):
     """`psr sim eval --policy` on a policy whose params/d/ file is corrupt: exit 2, and stderr is the one
     error line plus at most orbax's one-line warning (no "Event loop is closed" tracebacks)."""

@@ -246,6 +246,46 @@ def test_stage1_optimizer_state_is_adams_two_moments(setup):
     assert set(trainable) == {"psr_encoder", "psr_decoder"} and "PaliGemma" in frozen
 
 
+def test_parameter_ema_is_the_hand_computed_recursion():
+    """optimizer.ema_decay d: ema_0 = p_0 and ema_n+1 = d ema_n + (1 - d) p_n+1 over the parameters after each
+    optimizer step (openpi's rule), checked against the recursion by hand for 4 steps of a quadratic loss;
+    off (no EMA in the state) in sim_tiny, 0.99 (openpi's pi0.5 default) in the paper preset."""
+    import jax.numpy as jnp
+    from psr_train import step as step_lib
+
+    from psr_jax import sharding as sh
+
+    assert cfg_lib.preset("sim_tiny", "stage2").optimizer.ema_decay is None
+    assert cfg_lib.preset("paper", "stage2").optimizer.ema_decay == 0.99
+    d = 0.75
+    opt = cfg_lib.OptimizerConfig(peak_lr=0.1, decay_lr=0.01, warmup_steps=1, decay_steps=10, ema_decay=d)
+    mesh = sh.make_mesh(sh.MeshShape.parse(""))
+    trainable = {"w": jnp.asarray([1.0, -2.0, 3.0], jnp.float32)}
+    batch = {"x": jnp.asarray(np.linspace(-1, 1, 8 * 3, dtype=np.float32).reshape(8, 3))}
+
+    def loss_fn(params, rng, b):
+        return jnp.mean(jnp.sum(jnp.square(params["w"] - 2.0 * b["x"]), axis=-1)), {}
+
+    optimizer = opt.make()
+    rng = jax.random.key_data(jax.random.key(0))
+    abs_state = step_lib.abstract_state(trainable, optimizer, rng, ema=True)
+    shardings = step_lib.state_shardings(abs_state, mesh, 2**20)
+    state = step_lib.init_state(trainable, optimizer, rng, shardings, ema=True)
+    step = step_lib.make_train_step(loss_fn, optimizer, opt.schedule(), rng_impl="threefry2x32", mesh=mesh,
+                                    state_sharding=shardings, frozen_sharding={},
+                                    batch_sharding=sh.batch_shardings(batch, mesh), ema_decay=d)
+    ema = np.asarray([1.0, -2.0, 3.0], np.float64)
+    params_seen = []
+    for _ in range(4):
+        state, _ = step(state, {}, batch)
+        p = np.asarray(state.trainable["w"], np.float64)
+        params_seen.append(p)
+        ema = d * ema + (1 - d) * p
+        np.testing.assert_allclose(np.asarray(state.ema["w"]), ema, rtol=1e-6)
+    assert not np.allclose(params_seen[-1], ema)  # the average lags the parameters
+    assert step_lib.served_trainable(state) is state.ema
+
+
 # ------------------------------------------------------------------------------------------ resume
 
 
@@ -268,6 +308,90 @@ def test_kill_9_right_after_a_checkpoint_then_resume_gives_the_same_losses(setup
     assert (out / "checkpoints" / "2").is_dir()
     _finish(psr_subprocess(a, devices=1))
     assert losses(out) == losses(runs_one["s1_1"])
+
+
+def _without_tokenizer(a: list[str]) -> list[str]:
+    """argv without its --set data.tokenizer=... (the run trains its own on the prompts)."""
+    out = []
+    for i, x in enumerate(a):
+        if x.startswith("data.tokenizer=") or (x == "--set" and i + 1 < len(a) and a[i + 1].startswith("data.tokenizer=")):
+            continue
+        out.append(x)
+    return out
+
+
+def test_stage1_resume_is_exact_and_a_test_model_trains_its_own_tokenizer(setup, runs_one, capsys):
+    """Stage 1 stopped after 3 steps (its last checkpoint) and rerun to 5 gives the uninterrupted run's
+    losses and encoder. Its pi0.5 (vocabulary 512, not PaliGemma's) may train its tokenizer on the prompts
+    (no data.tokenizer): the rerun reuses the run's own; Stage 1 never reads the prompt."""
+    from openpi_bridge.checkpoint import load_params
+
+    out = setup["root"] / "s1_resumed"
+    assert cli.main(_without_tokenizer(argv(setup, "stage1", out)) + ["--steps", "3"]) == 0
+    assert "training a SentencePiece tokenizer" in capsys.readouterr().err
+    tok = (out / "tokenizer.model").read_bytes()
+    assert [p.name for p in sorted((out / "checkpoints").iterdir())] == ["2", "3"]
+    assert cli.main(_without_tokenizer(argv(setup, "stage1", out))) == 0
+    assert "resumed from" in capsys.readouterr().err and (out / "tokenizer.model").read_bytes() == tok
+    assert losses(out) == losses(runs_one["s1_1"])
+    a, b = load_params(out / "psr_params"), load_params(runs_one["s1_1"] / "psr_params")
+    jax.tree.map(np.testing.assert_array_equal, a, b)
+
+
+@pytest.fixture(scope="session")
+def runs_s2_ema(setup):
+    """Stage 2 on 1 device (this process) with a parameter EMA: the reference of the fast Stage-2 tests."""
+    out = setup["root"] / "s2_ema"
+    assert cli.main(argv(setup, "stage2", out, "--set", "optimizer.ema_decay=0.8")) == 0
+    return out
+
+
+def _policy_params(run: pathlib.Path) -> dict:
+    from openpi_bridge.checkpoint import load_params
+
+    return load_params(run / "policy" / "params")
+
+
+def test_stage2_resume_is_exact_restores_the_ema_and_reads_pi05_once(setup, runs_s2_ema, monkeypatch):
+    """Stage 2 (EMA on) stopped after 3 steps and rerun to 5: the same losses and the same served (EMA)
+    parameters as the uninterrupted run; the checkpoint holds the EMA; the rerun restores pi0.5 from its
+    checkpoint without reading the base pi0.5 checkpoint (Stage 2 trains all of it)."""
+    import orbax.checkpoint as ocp
+
+    from openpi_bridge import checkpoint as ck
+
+    out = setup["root"] / "s2_resumed"
+    a = argv(setup, "stage2", out, "--set", "optimizer.ema_decay=0.8")
+    reads = []
+    real = ck.load_params
+    monkeypatch.setattr(ck, "load_params", lambda path, *x, **k: (reads.append(str(path)), real(path, *x, **k))[1])
+    assert cli.main(a + ["--steps", "3"]) == 0
+    assert reads == [str(setup["pi05"])]  # a fresh run reads the base pi0.5 once
+    reads.clear()
+    assert cli.main(a) == 0
+    assert str(setup["pi05"]) not in reads, reads  # the resumed one restores it from its checkpoint
+    assert losses(out) == losses(runs_s2_ema)
+    served, ref = _policy_params(out), _policy_params(runs_s2_ema)
+    jax.tree.map(np.testing.assert_array_equal, served, ref)
+    # The policy serves the EMA, not the last parameters: the EMA of 5 steps differs from the raw parameters.
+    state = ocp.CheckpointManager(out / "checkpoints").restore(5)["state"]
+    assert set(state["ema"]) == set(state["trainable"]) and "PaliGemma" in state["ema"]
+    np.testing.assert_array_equal(np.asarray(state["ema"]["action_out_proj"]["kernel"]),
+                                  served["action_out_proj"]["kernel"])
+    assert not np.array_equal(np.asarray(state["trainable"]["action_out_proj"]["kernel"]),
+                              served["action_out_proj"]["kernel"])
+
+
+def test_stage2_on_two_devices_equals_one_device(setup, runs_s2_ema):
+    """Stage 2 (EMA on) on 2 simulated CPU devices (fsdp=2, a subprocess) gives the 1-device run's losses
+    and policy within 1e-5."""
+    out = setup["root"] / "s2_two_devices"
+    _finish(psr_subprocess(argv(setup, "stage2", out, "--set", "optimizer.ema_decay=0.8"), devices=2))
+    np.testing.assert_allclose(losses(out), losses(runs_s2_ema), rtol=1e-5)
+    report = json.loads((out / "result.json").read_text())["sharding"]
+    assert (report["batch"], report["fsdp"]) == (1, 2) and report["fsdp_sharded_leaves"] > 10, report
+    jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6), _policy_params(out),
+                 _policy_params(runs_s2_ema))
 
 
 def _free_port() -> int:

@@ -3,7 +3,7 @@
     RUN_DIR/config.json                  the resolved TrainConfig (written once the start checks pass)
     RUN_DIR/norm_stats/<task>/norm_stats.json   the dataset's per-task norm stats (openpi's layout)
     RUN_DIR/tokenizer.model              the SentencePiece model the prompts were tokenized with
-    RUN_DIR/checkpoints/<step>/state     TrainState: step, trainable parameters, optimizer state, RNG key
+    RUN_DIR/checkpoints/<step>/state     TrainState: step, trainable parameters, optimizer state, RNG key, EMA
     RUN_DIR/checkpoints/<step>/loader    the loader's iterator state (WindowLoader.state())
     RUN_DIR/checkpoints/<step>/config    the TrainConfig as JSON (what the resume check compares)
 

@@ -19,7 +19,7 @@ float32 master copies, the frozen part can be held in bfloat16 with `frozen_dtyp
 Presets (`preset(name, stage)`): `sim_tiny` (the embedded openpi fixture's pi0.5 + a tiny PSR encoder,
 sized for 2 CPU cores; global batch 8 so it divides over 8 simulated devices) and `paper` (pi05_base + the
 paper's PSR preset and recipe: batch 32, AdamW, 5k warmup to 2e-5, cosine to 2e-6; Stage 1 10k steps,
-Stage 2 30k steps).
+Stage 2 30k steps, parameter EMA 0.99 as openpi).
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ EMBEDDED_PI05 = _REPO / "tests" / "fixtures" / "openpi_pi05_tiny_a"
 # Fields that may differ between the run that wrote a checkpoint and the one resuming it.
 RESUMABLE_FIELDS: frozenset[str] = frozenset({"steps", "save_every", "keep", "log_every", "eval_every"})
 # Fields added after runs were written: an old config.json without one had this value.
-ADDED_FIELDS: Mapping[str, Any] = types.MappingProxyType({"method": "psr_vla"})
+ADDED_FIELDS: Mapping[str, Any] = types.MappingProxyType({"method": "psr_vla", "optimizer.ema_decay": None})
 
 
 class ConfigError(_BaseConfigError):
@@ -78,6 +78,10 @@ class OptimizerConfig:
     b2: float = 0.95
     eps: float = 1e-8
     clip_global_norm: float = 1.0  # openpi clips gradients at global norm 1.0
+    # Decay of the trainable parameters' exponential moving average, which the run evaluates and serves
+    # (psr_train.step.TrainState.ema). None: none kept (the default, and what a config.json written before
+    # this field meant); the paper preset: 0.99, openpi's TrainConfig default for pi0.5 fine-tuning.
+    ema_decay: float | None = None
 
     def __post_init__(self) -> None:
         if not self.peak_lr > 0 or self.decay_lr < 0:
@@ -85,6 +89,8 @@ class OptimizerConfig:
         if self.warmup_steps < 0 or self.decay_steps <= self.warmup_steps:
             raise ConfigError(f"optimizer: need 0 <= warmup_steps < decay_steps, got {self.warmup_steps}, "
                               f"{self.decay_steps}")
+        if self.ema_decay is not None and not 0.0 <= self.ema_decay < 1.0:
+            raise ConfigError(f"optimizer.ema_decay must be in [0, 1) or None, got {self.ema_decay}")
         if not self.clip_global_norm > 0:
             raise ConfigError(f"optimizer.clip_global_norm must be > 0, got {self.clip_global_norm}")
 
@@ -235,7 +241,7 @@ def _paper(stage: Stage) -> TrainConfig:
     pi05 = pi05_preset("pi05_base").replace(action_horizon=psr.horizon)
     return TrainConfig(
         stage=stage, steps=10_000 if stage == "stage1" else 30_000, pi05=pi05, psr=psr,
-        optimizer=OptimizerConfig(), data=DataConfig(batch_size=32),
+        optimizer=OptimizerConfig(ema_decay=0.99), data=DataConfig(batch_size=32),
     )
 
 

@@ -29,14 +29,16 @@ A trained policy on disk (`save_policy` writes it, `load_policy` reads it back a
 
     DIR/policy.json                          {"format": "psr_vla_policy", "format_version": 1,
                                               "method": M, "config": method_to_dict(model)["config"],
-                                              "task": T,
+                                              "task": T, "tasks": [T, ...] (every task's stats),
+                                              "camera_image_size": [H, W] (the training data's cameras),
                                               "window_config": {WindowConfig fields}, "num_steps": flow steps,
                                               "tokenizer": {"max_len": L, "vocab_size": V},
                                               "rng": {"impl": ..., "key_data": [...]} | null}
     DIR/params/                              openpi_bridge.checkpoint.save_params of the served parameters
                                               (no psr_decoder); the pi0.5 keys keep openpi's layout, so
                                               openpi's restore_params reads that part
-    DIR/norm_stats/T/norm_stats.json         the task's openpi norm stats (openpi_bridge.norm_stats)
+    DIR/norm_stats/T/norm_stats.json         each task's openpi norm stats (openpi_bridge.norm_stats); T of
+                                              "task" is the default, an episode's (or a request's) task picks
     DIR/tokenizer.model                      the SentencePiece model the prompts were tokenized with
 
 The directory is assembled under a temporary sibling and renamed into place, so an interrupted save
@@ -339,7 +341,9 @@ PARAMS_DIR = "params"
 NORM_STATS_DIR = "norm_stats"
 TOKENIZER_FILE = "tokenizer.model"
 _MANIFEST_KEYS = ("format", "format_version", "config", "task", "window_config", "num_steps", "tokenizer", "rng")
-_OPTIONAL_MANIFEST_KEYS = ("method",)  # absent in policies written before the baselines: psr_vla
+# Absent in older policies: "method" (before the baselines: psr_vla), "tasks" (one task: [task]),
+# "camera_image_size" (unknown: `psr sim eval` renders at its default).
+_OPTIONAL_MANIFEST_KEYS = ("method", "tasks", "camera_image_size")
 
 
 class PolicyFormatError(ExpectedError, ValueError):
@@ -416,13 +420,18 @@ def save_policy(
     num_steps: int,
     rng: jax.Array | None = None,
     overwrite: bool = False,
+    norm_stats_by_task: Mapping[str, str | os.PathLike | Mapping[str, NormStats]] | None = None,
+    camera_image_size: tuple[int, int] | None = None,
 ) -> pathlib.Path:
     """Write a trained policy to `directory` (layout in the module docstring); returns its absolute path.
 
     `params` may hold the prediction decoder (it is dropped); the rest must be exactly the model's tree.
     `norm_stats_dir_or_stats` is the task's stats: a directory holding openpi's norm_stats.json (e.g. a
     dataset's `norm_stats/<task>`), the file, or the {key: NormStats} mapping. Everything is checked
-    (as `PSRPolicy` checks it) before anything is written.
+    (as `PSRPolicy` checks it) before anything is written. `norm_stats_by_task` adds the other tasks of a
+    multi-task dataset (each in the same forms; `task`'s own entry, if any, must be the same stats), so the
+    policy normalizes each episode or request with its own task's stats. `camera_image_size` is the
+    (H, W) of the training data's camera images, which `psr sim eval` renders at by default.
     """
     root = pathlib.Path(directory).expanduser().resolve()
     if root.exists() and not overwrite:
@@ -432,12 +441,16 @@ def save_policy(
     served = served_params(params)
     _check_params(f"save_policy params for {root}", served, model)
     stats = _task_stats(norm_stats_dir_or_stats)
+    all_stats = {task: stats}
+    for other, given in (norm_stats_by_task or {}).items():
+        if other != task:
+            all_stats[other] = _task_stats(given)
     tokenizer = PaligemmaTokenizer(tokenizer_model_path, max_len=model.config.pi05.max_token_len)
     if tokenizer.vocab_size > model.config.pi05.vocab_size:
         raise ValueError(f"save_policy: tokenizer {tokenizer.model_path} has {tokenizer.vocab_size} pieces, the model "
                          f"embeds {model.config.pi05.vocab_size}")
     # The serving checks (window vs model sizes, stats for the task), without compiling anything.
-    PSRPolicy(model, served, normalizer=TaskNormalizer({task: stats}), task=task, tokenizer=tokenizer.tokenize,
+    PSRPolicy(model, served, normalizer=TaskNormalizer(all_stats), task=task, tokenizer=tokenizer.tokenize,
               window_config=window_config)
     described = method_to_dict(model)
     manifest = {
@@ -445,13 +458,17 @@ def save_policy(
         "config": described["config"],
         "task": task, "window_config": _window_config_to_json(window_config), "num_steps": num_steps,
         "tokenizer": {"max_len": tokenizer.max_len, "vocab_size": tokenizer.vocab_size}, "rng": _key_to_json(rng),
+        "tasks": sorted(all_stats),
     }
+    if camera_image_size is not None:
+        manifest["camera_image_size"] = [int(x) for x in camera_image_size]
     root.parent.mkdir(parents=True, exist_ok=True)
     tmp = root.with_name(f".{root.name}.tmp-{uuid.uuid4().hex[:12]}")
     tmp.mkdir()
     try:
         save_params(tmp / PARAMS_DIR, served)
-        save_norm_stats(tmp / NORM_STATS_DIR / task, stats)
+        for name, task_stats in all_stats.items():
+            save_norm_stats(tmp / NORM_STATS_DIR / name, task_stats)
         shutil.copyfile(tokenizer.model_path, tmp / TOKENIZER_FILE)
         (tmp / POLICY_FILE).write_text(json.dumps(manifest, indent=2) + "\n")  # last: its presence means complete
         if root.exists():
@@ -497,6 +514,11 @@ def read_policy_manifest(directory: str | os.PathLike) -> dict[str, Any]:
     return manifest
 
 
+def policy_tasks(manifest: Mapping[str, Any]) -> list[str]:
+    """The tasks whose norm stats a policy holds (policy.json's "tasks"; older ones: its one "task")."""
+    return list(manifest.get("tasks") or [manifest["task"]])
+
+
 def load_policy(
     directory: str | os.PathLike,
     *,
@@ -522,14 +544,15 @@ def load_policy(
         raise PolicyFormatError(f"{where}: {e}") from e
     config = model.config
     window_config = _window_config_from_json(manifest["window_config"], where)
-    for path in (root / PARAMS_DIR, root / NORM_STATS_DIR / manifest["task"], root / TOKENIZER_FILE):
+    tasks = policy_tasks(manifest)
+    for path in (root / PARAMS_DIR, *(root / NORM_STATS_DIR / t for t in tasks), root / TOKENIZER_FILE):
         if not path.exists():
             raise FileNotFoundError(f"policy directory {root} is incomplete: {path} is missing")
     params = load_params(root / PARAMS_DIR, _served_abstract(model), dtype=jnp.dtype(config.pi05.param_dtype))
-    stats = load_norm_stats(root / NORM_STATS_DIR / manifest["task"])
+    stats = {t: load_norm_stats(root / NORM_STATS_DIR / t) for t in tasks}
     tokenizer = PaligemmaTokenizer(root / TOKENIZER_FILE, max_len=int(manifest["tokenizer"]["max_len"]))
     return PSRPolicy(
-        model, params, normalizer=TaskNormalizer({manifest["task"]: stats}), task=manifest["task"],
+        model, params, normalizer=TaskNormalizer(stats), task=manifest["task"],
         tokenizer=tokenizer.tokenize, window_config=window_config, sample_fn=sample_fn,
         num_steps=int(manifest["num_steps"]) if num_steps is None else num_steps,
         rng=_key_from_json(manifest["rng"]) if rng is None else rng, name=name,

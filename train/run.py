@@ -287,11 +287,17 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
     pi05_abstract = abstract_of(pi05_abstract, lambda x: pi05_dtype if jnp.issubdtype(x.dtype, jnp.floating)
                                 else x.dtype)
     min_size = config.sharding.min_size
-    try:
-        pi05 = load_params(paths.pi05, pi05_abstract, dtype=pi05_dtype,
-                           shardings=sh.param_shardings(pi05_abstract, mesh, min_size))
-    except (FileNotFoundError, CheckpointFormatError, CheckpointMismatchError) as e:
-        raise TrainError(f"--pi05 {paths.pi05}: {_one_line(e)}") from None
+    pi05_sharding = sh.param_shardings(pi05_abstract, mesh, min_size)
+    if resume_step is not None and all(partition.is_trainable(k, stage) for k in pi05_abstract):
+        # Resuming a stage that trains all of pi0.5 (Stage 2): the checkpoint holds every leaf, so the base
+        # checkpoint is not read at all (only shapes: the restore target).
+        pi05 = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), pi05_abstract,
+                            pi05_sharding)
+    else:
+        try:
+            pi05 = load_params(paths.pi05, pi05_abstract, dtype=pi05_dtype, shardings=pi05_sharding)
+        except (FileNotFoundError, CheckpointFormatError, CheckpointMismatchError) as e:
+            raise TrainError(f"--pi05 {paths.pi05}: {_one_line(e)}") from None
 
     psr_abstract = {k: abstract[k] for k in abstract if k not in partition.PI05_KEYS}
     psr_sharding = sh.param_shardings(psr_abstract, mesh, min_size)
@@ -319,9 +325,11 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
 
     optimizer = config.optimizer.make()
     schedule = config.optimizer.schedule()
+    ema_decay = config.optimizer.ema_decay
     rng_data = jax.random.key_data(k_run)
     abs_state = step_lib.abstract_state(
-        jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), trainable), optimizer, rng_data)
+        jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), trainable), optimizer, rng_data,
+        ema=ema_decay is not None)
     state_sharding = step_lib.state_shardings(abs_state, mesh, min_size)
     state_sharding = state_sharding.replace(rng=sh.replicated(mesh))
 
@@ -364,7 +372,7 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
             log(f"resumed from {ckpts.root / str(resume_step)} (step {resume_step}, loader epoch "
                 f"{loader_state['epoch']} batch {loader_state['batch']})")
         else:
-            state = step_lib.init_state(trainable, optimizer, rng_data, state_sharding)
+            state = step_lib.init_state(trainable, optimizer, rng_data, state_sharding, ema=ema_decay is not None)
     except CheckpointError as e:
         ckpts.close()
         loader.close()
@@ -375,12 +383,13 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
     loss_fn = step_lib.make_loss_fns(model)[stage]
     step_fn = step_lib.make_train_step(loss_fn, optimizer, schedule, rng_impl=config.rng_impl, mesh=mesh,
                                        state_sharding=state_sharding, frozen_sharding=frozen_sharding,
-                                       batch_sharding=batch_sharding)
+                                       batch_sharding=batch_sharding, ema_decay=ema_decay)
     with logs.announce(f"compiling the {title} step", log):
         compiled = step_fn.lower(state, frozen, example_batch).compile()
     log(logs.memory_plan(compiled, {
         "trainable parameters": sh.bytes_per_device(state.trainable),
         "optimizer state": sh.bytes_per_device(state.opt_state),
+        **({"parameter EMA": sh.bytes_per_device(state.ema)} if state.ema is not None else {}),
         "frozen parameters": sh.bytes_per_device(frozen),
     }))
 
@@ -391,7 +400,8 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
                          in_shardings=(*eval_params_sharding, batch_sharding), out_shardings=sh.replicated(mesh))
 
         def run_eval(st) -> dict[str, float]:
-            return evaluation.stage1_heldout(lambda p, b: ev_jit(p[0], p[1], b), (st.trainable, frozen), held_batches)
+            return evaluation.stage1_heldout(lambda p, b: ev_jit(p[0], p[1], b), (step_lib.served_trainable(st), frozen),
+                                             held_batches)
     else:
         ev = evaluation.make_stage2_eval(model, config.eval_flow_steps)
         ev_jit = jax.jit(lambda t, f, r, b: ev(partition.merge(t, f), r, b),
@@ -399,8 +409,8 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
                          out_shardings=sh.replicated(mesh))
 
         def run_eval(st) -> dict[str, float]:
-            return evaluation.stage2_heldout(lambda p, r, b: ev_jit(p[0], p[1], r, b), (st.trainable, frozen),
-                                             held_batches, k_eval)
+            return evaluation.stage2_heldout(lambda p, r, b: ev_jit(p[0], p[1], r, b),
+                                             (step_lib.served_trainable(st), frozen), held_batches, k_eval)
 
     metrics_log = logs.MetricsLog(out, resume_step=resume_step, enabled=main)
     first_eval = [True]
@@ -478,9 +488,9 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
                                   "first_loss": first_loss, "heldout": last_eval,
                                   "sharding": sharding_report(state, frozen, mesh),
                                   "wall_s": time.perf_counter() - t_start}
+        served = step_lib.served_trainable(state)  # the EMA when the run keeps one (optimizer.ema_decay)
         if stage == "stage1":  # every process takes part (orbax), each writing its shards
-            save_params(out / PSR_PARAMS, {k: state.trainable[k] for k in ("psr_encoder", "psr_decoder")},
-                        overwrite=True)
+            save_params(out / PSR_PARAMS, {k: served[k] for k in ("psr_encoder", "psr_decoder")}, overwrite=True)
             result["psr_params"] = str(out / PSR_PARAMS)
         if stage == "stage2" and jax.process_count() > 1:
             log(f"policy/ is written by single-process runs: rerun this command in one process to resume at step "
@@ -488,14 +498,16 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
         elif stage == "stage2":
             from psr_train.policy import save_policy
 
-            full = jax.device_get({**frozen, **state.trainable})
+            full = jax.device_get({**frozen, **served})
             full = {k: jax.tree.map(lambda x: np.asarray(x, np.float32) if np.issubdtype(x.dtype, np.floating)
                                     else np.asarray(x), v) for k, v in full.items()}
             task = ds.tasks[0]
             save_policy(out / POLICY, model=model, params=full, task=task,
                         norm_stats_dir_or_stats=ds.norm_stats(task), tokenizer_model_path=out / TOKENIZER,
                         window_config=window_config, num_steps=config.eval_flow_steps,
-                        rng=jax.random.fold_in(k_eval, 10**6), overwrite=True)
+                        rng=jax.random.fold_in(k_eval, 10**6), overwrite=True,
+                        norm_stats_by_task={t: ds.norm_stats(t) for t in ds.tasks},
+                        camera_image_size=tuple(ds.spec.image_size))
             result["policy"] = str(out / POLICY)
         if main:
             (out / "result.json").write_text(json.dumps(result, indent=1, default=float) + "\n")

@@ -166,8 +166,10 @@ class PolicyServer:
             except WireError as e:
                 raise BadRequest(f"{e}") from e
             req = check_request(self.spec, raw)
-            if req.reset:
-                conn.reset()
+            if req.reset or (req.task is not None and req.task != conn.task):
+                conn.reset()  # a new episode (a new task's stats start an empty history)
+            if req.task is not None:
+                conn.task = req.task
             if req.kind == "reset":
                 return {"reset": True, "history_frames": 0, "server_timing": {}}
             if req.kind == "observe":

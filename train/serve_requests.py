@@ -12,6 +12,8 @@ A request is one msgpack map (the openpi client's observation dict). Keys:
                     masked as in training)
     observe_only    true: buffer this frame and return no chunk (sensor keys only; one frame)
     reset           true: start a new episode (empty history) before handling the rest, if any
+    task            str, one of the policy's tasks (a multi-task policy): whose norm stats this connection
+                    uses from now on; a change of task starts a new episode (default: the policy's task)
 
 `check_request` returns a `Request` or raises `BadRequest` whose message names the field with what was
 expected and what came. The channel counts C come from the policy's norm stats, h from its window.
@@ -31,6 +33,7 @@ from psr_train.policy import SENSOR_FIELDS, PSRPolicy
 from psr_jax.data.normalization import NORM_KEYS
 
 CONTROL_KEYS: tuple[str, str] = ("observe_only", "reset")
+TASK_KEY = "task"
 
 
 class BadRequest(ValueError):
@@ -46,6 +49,7 @@ class Request:
     reset: bool
     history: Literal["frame", "whole"] | None
     observation: dict[str, Any]  # cameras, prompt and sensor arrays (sensors as float32)
+    task: str | None = None  # the request's task (None: the connection's current one)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,17 +59,18 @@ class RequestSpec:
     cameras: tuple[str, ...]
     channels: Mapping[str, int]  # sensor field -> C
     history: int  # h
+    tasks: tuple[str, ...] = ()  # the policy's tasks (norm stats), for the "task" key
 
     @classmethod
     def for_policy(cls, policy: PSRPolicy) -> RequestSpec:
         stats = policy.normalizer.task_stats(policy.task)
         return cls(cameras=tuple(policy.window_config.cameras),
                    channels={f: stats[NORM_KEYS[f]].num_channels for f in SENSOR_FIELDS},
-                   history=policy.window_config.history)
+                   history=policy.window_config.history, tasks=tuple(sorted(policy.normalizer.stats)))
 
     @property
     def keys(self) -> tuple[str, ...]:
-        return (*self.cameras, "prompt", *SENSOR_FIELDS, *CONTROL_KEYS)
+        return (*self.cameras, "prompt", *SENSOR_FIELDS, *CONTROL_KEYS, TASK_KEY)
 
     def metadata(self) -> dict[str, Any]:
         """The observation part of the metadata sent on connect."""
@@ -85,6 +90,7 @@ class RequestSpec:
                                "reconnect starts a new episode",
             },
             "control_keys": list(CONTROL_KEYS),
+            "tasks": list(self.tasks),
         }
 
 
@@ -135,11 +141,15 @@ def check_request(spec: RequestSpec, request: Any) -> Request:
     if unknown:
         raise BadRequest(f"unknown keys {unknown}; expected keys are {list(spec.keys)}")
     reset, observe_only = _flag(request, "reset"), _flag(request, "observe_only")
-    rest = {k: v for k, v in request.items() if k not in CONTROL_KEYS}
-    if reset and not rest:
+    task = request.get(TASK_KEY)
+    if task is not None and (not isinstance(task, str) or task not in spec.tasks):
+        got = repr(task) if isinstance(task, str) else _describe(task)
+        raise BadRequest(f"observation['task']: expected one of the policy's tasks {list(spec.tasks)}, got {got}")
+    rest = {k: v for k, v in request.items() if k not in CONTROL_KEYS and k != TASK_KEY}
+    if (reset or task is not None) and not rest:
         if observe_only:
             raise BadRequest("'observe_only' needs a sensor frame (ft, joint_state, joint_effort)")
-        return Request("reset", True, None, {})
+        return Request("reset", reset, None, {}, task)
 
     missing = [f for f in SENSOR_FIELDS if f not in rest]
     if not observe_only:
@@ -168,5 +178,5 @@ def check_request(spec: RequestSpec, request: Any) -> Request:
         if whole:
             raise BadRequest(f"'observe_only' buffers ONE frame: expected ft float32[{spec.channels['ft']}], "
                              f"got {_describe(obs['ft'])}")
-        return Request("observe", reset, "frame", obs)
-    return Request("infer", reset, "whole" if whole else "frame", obs)
+        return Request("observe", reset, "frame", obs, task)
+    return Request("infer", reset, "whole" if whole else "frame", obs, task)

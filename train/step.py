@@ -63,12 +63,24 @@ class TrainState:
     trainable: Params
     opt_state: optax.OptState
     rng: jax.Array  # uint32 key data of the run's key (constant; step n uses fold_in(key, n))
+    # Exponential moving average of the trainable parameters (optimizer.ema_decay; None: off), as openpi
+    # keeps it for pi0.5 fine-tuning: ema_0 = trainable_0, ema_n+1 = d ema_n + (1 - d) trainable_n+1.
+    # What a run serves and evaluates when present (`served_trainable`).
+    ema: Params | None = None
 
 
-def abstract_state(trainable: Params, optimizer: optax.GradientTransformation, rng_data: Any) -> TrainState:
-    """The state's shapes and dtypes (no arrays) for a trainable tree of arrays or ShapeDtypeStructs."""
+def served_trainable(state: TrainState) -> Params:
+    """The trainable parameters a run evaluates, serves and hands on: the EMA when the run keeps one."""
+    return state.trainable if state.ema is None else state.ema
+
+
+def abstract_state(trainable: Params, optimizer: optax.GradientTransformation, rng_data: Any, *,
+                   ema: bool = False) -> TrainState:
+    """The state's shapes and dtypes (no arrays) for a trainable tree of arrays or ShapeDtypeStructs
+    (`ema`: with the parameters' moving average)."""
     def fresh(t, r):
-        return TrainState(step=jnp.zeros((), jnp.int32), trainable=t, opt_state=optimizer.init(t), rng=r)
+        return TrainState(step=jnp.zeros((), jnp.int32), trainable=t, opt_state=optimizer.init(t), rng=r,
+                          ema=t if ema else None)
 
     return jax.eval_shape(fresh, trainable, rng_data)
 
@@ -79,12 +91,13 @@ def state_shardings(state: TrainState, mesh: jax.sharding.Mesh, min_size: int) -
 
 
 def init_state(trainable: Params, optimizer: optax.GradientTransformation, rng_data: jax.Array,
-               shardings: TrainState) -> TrainState:
+               shardings: TrainState, *, ema: bool = False) -> TrainState:
     """A fresh state placed by `shardings` (one compiled program; the trainable leaves are copied, so the
-    caller's arrays survive the donating step)."""
+    caller's arrays survive the donating step). `ema`: the moving average starts at the parameters."""
     def fresh(t, r):
         t = jax.tree.map(jnp.copy, t)
-        return TrainState(step=jnp.zeros((), jnp.int32), trainable=t, opt_state=optimizer.init(t), rng=r)
+        return TrainState(step=jnp.zeros((), jnp.int32), trainable=t, opt_state=optimizer.init(t), rng=r,
+                          ema=jax.tree.map(jnp.copy, t) if ema else None)
 
     return jax.jit(fresh, out_shardings=shardings)(trainable, rng_data)
 
@@ -100,12 +113,14 @@ def make_train_step(
     frozen_sharding: Any,
     batch_sharding: Any,
     keep_unused: bool = False,
+    ema_decay: float | None = None,
 ) -> Callable[[TrainState, Params, Batch], tuple[TrainState, dict[str, jax.Array]]]:
     """The jitted `step(state, frozen, batch) -> (state, metrics)` (explicit in/out shardings, state donated).
 
     metrics = the loss's metrics + `loss`, `grad_norm`, `param_norm` (trainable part, before the update)
     and `learning_rate` (the schedule at this step). `keep_unused` keeps frozen leaves the loss ignores in
-    the program (bench/memory.py: what a program that passes them holds)."""
+    the program (bench/memory.py: what a program that passes them holds). `ema_decay` updates the state's
+    moving average (a state with one needs it) after the optimizer step, in float32."""
 
     def step(state: TrainState, frozen: Params, batch: Batch):
         batch = jax.tree.map(sh.constrain_batch, batch)
@@ -117,9 +132,14 @@ def make_train_step(
         (loss, metrics), grads = jax.value_and_grad(loss_of, has_aux=True)(state.trainable)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.trainable)
         trainable = optax.apply_updates(state.trainable, updates)
+        ema = state.ema
+        if ema is not None:
+            if ema_decay is None:
+                raise ValueError("make_train_step: the state keeps an EMA; pass its ema_decay")
+            ema = jax.tree.map(lambda e, p: ema_decay * e + (1.0 - ema_decay) * p, ema, trainable)
         out = {**metrics, "loss": loss, "grad_norm": optax.tree.norm(grads),
                "param_norm": optax.tree.norm(state.trainable), "learning_rate": schedule(state.step)}
-        return state.replace(step=state.step + 1, trainable=trainable, opt_state=opt_state), out
+        return state.replace(step=state.step + 1, trainable=trainable, opt_state=opt_state, ema=ema), out
 
     replicated = sh.replicated(mesh)
     return jax.jit(step, in_shardings=(state_sharding, frozen_sharding, batch_sharding),

@@ -5,11 +5,12 @@
         an RLDS dataset with its per-task norm stats through `psr_jax.data.rlds.write_dataset`
         (atomic: an interrupted run leaves nothing at DIR).
     psr sim eval --task T --policy scripted|blind|PATH --episodes N [--seed S] [--video DIR] [--out FILE]
-                 [--max-steps N] [--action-noise SIGMA]
+                 [--max-steps N] [--action-noise SIGMA] [--image-size P]
         Success rate with a 95% Wilson interval; `--out` writes
         {"task", "policy", "success_rate", "wilson95": [lo, hi], "trials": [...]}. PATH is a trained PSR-VLA
         policy directory (`psr_train.policy.save_policy`, e.g. `psr demo`'s OUT/policy); it must have been
-        trained for --task. `--action-noise SIGMA` adds an N(0, SIGMA^2) offset (radians) to every arm-joint
+        trained for --task (a multi-task policy: one of its tasks), and is rendered at the camera resolution
+        its training data had (policy.json "camera_image_size") unless --image-size says otherwise. `--action-noise SIGMA` adds an N(0, SIGMA^2) offset (radians) to every arm-joint
         target, redrawn every --replan-interval steps (`psr_eval.sim.action_noise`): with `scripted`, the
         task's error budget.
     psr sim snapshot --task T --out DIR [--seed S] [--step N] [--image-size P]
@@ -28,6 +29,8 @@ from typing import Any
 from psr_eval.sim.tasks import TASK_NAMES
 
 from openpi_bridge.errors import ConfigError
+
+DEFAULT_IMAGE_SIZE = 128  # camera pixels of psr sim generate / eval / snapshot unless told otherwise
 
 
 def _generate(args: argparse.Namespace) -> int:
@@ -75,10 +78,26 @@ def load_checkpoint_policy(path: str, task: str) -> Any:
     PolicyFormatError an unreadable directory; the policy.json is read (and the task compared) before any array."""
     from psr_train import policy as trained
 
-    trained_for = trained.read_policy_manifest(path)["task"]
-    if trained_for != task:
-        raise ConfigError(f"policy {path} was trained for task {trained_for!r}, not for --task {task!r}")
-    return trained.load_policy(path)
+    trained_for = trained.policy_tasks(trained.read_policy_manifest(path))
+    if task not in trained_for:
+        names = trained_for[0] if len(trained_for) == 1 else trained_for
+        raise ConfigError(f"policy {path} was trained for task {names!r}, not for --task {task!r}")
+    policy = trained.load_policy(path)
+    policy.task = task  # a multi-task policy: this task's norm stats (each episode's reset sets it again)
+    return policy
+
+
+def policy_image_size(path: str) -> int | None:
+    """The camera side a policy's training data had (policy.json "camera_image_size"), None if unknown."""
+    from psr_train import policy as trained
+
+    size = trained.read_policy_manifest(path).get("camera_image_size")
+    if not size:
+        return None
+    if len(size) != 2 or size[0] != size[1]:
+        raise ConfigError(f"policy {path} was trained on {size[0]}x{size[1]} images; the sim renders square "
+                          f"ones: pass --image-size")
+    return int(size[0])
 
 
 def load_policy(spec: str, env: Any) -> Any:
@@ -97,10 +116,14 @@ def _eval(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     policy = None
+    image_size = args.image_size
     if args.policy not in POLICY_KINDS:  # a policy directory: load (or fail) before building the scene
         policy = load_checkpoint_policy(args.policy, args.task)
+        if image_size is None:  # the resolution the policy's training data was rendered at
+            image_size = policy_image_size(args.policy)
+    image_size = DEFAULT_IMAGE_SIZE if image_size is None else image_size
     # Scripted policies do not look at images: render only for videos and for learned policies.
-    config = SimConfig(image_size=args.image_size, render=args.video is not None or policy is not None,
+    config = SimConfig(image_size=image_size, render=args.video is not None or policy is not None,
                        max_steps=args.max_steps)
     with SimEnv(args.task, config) as env:
         if policy is None:
@@ -129,7 +152,7 @@ def _eval(args: argparse.Namespace) -> int:
     lo, hi = result.wilson95
     sys.stdout.write(
         f"{result.task} [{result.policy}]: {result.successes}/{len(result.trials)} = {result.success_rate:.3f} "
-        f"(95% Wilson [{lo:.3f}, {hi:.3f}])\n"
+        f"(95% Wilson [{lo:.3f}, {hi:.3f}]; cameras {image_size} px)\n"
     )
     if args.out is not None:
         out = pathlib.Path(args.out)
@@ -172,7 +195,7 @@ def register(subparsers: Any) -> None:
     gen.add_argument("--episodes", required=True, type=_positive, help="successful demonstrations to write")
     gen.add_argument("--out", required=True, help="dataset directory to create")
     gen.add_argument("--seed", type=int, default=0, help="first seed (attempt i uses seed + i)")
-    gen.add_argument("--image-size", type=_positive, default=128, help="camera image side P (pixels)")
+    gen.add_argument("--image-size", type=_positive, default=DEFAULT_IMAGE_SIZE, help="camera image side P (pixels)")
     gen.add_argument("--heldout-fraction", type=float, default=0.1, help="per-task held-out fraction")
     gen.add_argument("--keep-failures", action="store_true", help="also write failed attempts")
     gen.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
@@ -184,7 +207,8 @@ def register(subparsers: Any) -> None:
     ev.add_argument("--episodes", required=True, type=_positive)
     ev.add_argument("--seed", type=int, default=0, help="first seed (episode i uses seed + i)")
     ev.add_argument("--replan-interval", type=_positive, default=1, help="actions executed per chunk")
-    ev.add_argument("--image-size", type=_positive, default=128)
+    ev.add_argument("--image-size", type=_positive, default=None,
+                    help=f"camera image side P (default: a policy's training resolution, else {DEFAULT_IMAGE_SIZE})")
     ev.add_argument("--video", default=None, help="directory for one video per episode")
     ev.add_argument("--out", default=None, help="JSON file for the result")
     ev.add_argument("--max-steps", type=_positive, default=None, help="episode step limit (default: the task's)")
@@ -197,5 +221,5 @@ def register(subparsers: Any) -> None:
     snap.add_argument("--out", required=True, help="directory for <task>_<camera>.png")
     snap.add_argument("--seed", type=int, default=0)
     snap.add_argument("--step", type=int, default=45, help="expert control steps before the snapshot")
-    snap.add_argument("--image-size", type=_positive, default=128)
+    snap.add_argument("--image-size", type=_positive, default=DEFAULT_IMAGE_SIZE)
     snap.set_defaults(func=_snapshot)
