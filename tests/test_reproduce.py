@@ -138,6 +138,14 @@ def test_budget_pin_refuses_another_budget_and_foreign_directories(tmp_path):
     with pytest.raises(rp.ReproduceError, match="not a reproduction directory"):
         rp._pin(foreign, rp.get_budget("smoke"), None)
     assert (foreign / "notes.txt").read_text() == "mine"
+    # A directory pinned before steps_stage2_easy / decay_steps existed (e.g. docs/reproduce_cpu) resumes.
+    old = tmp_path / "old"
+    rp._pin(old, rp.get_budget("cpu"), None)
+    pinned = json.loads((old / rp.PINNED).read_text())
+    for key in ("steps_stage2_easy", "decay_steps"):
+        del pinned["budget"][key]
+    (old / rp.PINNED).write_text(json.dumps(pinned))
+    rp._pin(old, rp.get_budget("cpu"), None)
 
 
 def _blind(task: str, out: pathlib.Path, policy: str = "blind") -> tuple[str, ...]:
