@@ -187,10 +187,12 @@ class PolicyServer:
                 raise BadRequest("whole-history requests keep no state between requests, but --ensemble-decay "
                                  "ensembles this connection's chunks: send one frame per message (observe_only "
                                  "between chunk requests)")
-            if req.reset:
-                conn.reset()
+            if req.reset or (req.task is not None and req.task != conn.task):
+                conn.reset()  # a new episode (a new task's stats start an empty history)
                 if ens is not None:
                     ens.reset()
+            if req.task is not None:
+                conn.task = req.task
             if req.kind == "reset":
                 return {"reset": True, "history_frames": 0, "server_timing": {}}
             if req.kind == "observe":

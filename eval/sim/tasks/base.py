@@ -50,6 +50,9 @@ class Monitor(abc.ABC):
         """Called once per 30 Hz control step, after its substeps."""
 
 
+DIFFICULTIES: tuple[str, ...] = ("easy", "medium", "hard")
+
+
 class Task(abc.ABC):
     """Base of the task presets (see the module docstring for the contract)."""
 
@@ -58,6 +61,9 @@ class Task(abc.ABC):
     # The arms the task works with; the others only hold their pose, so their channels (joint state,
     # effort, F/T) only fingerprint an episode and are masked as inputs (`psr_eval.sim.generate`).
     active_sides: ClassVar[tuple[str, ...]] = ("left", "right")
+    # The paper's difficulty group of the real task(s) it stands in for (Sec. IV, "Real-World Tasks": hard,
+    # medium, easy); it sets the Stage-2 budget (30k updates on hard and medium tasks, 10k on easy ones).
+    difficulty: str
 
     @abc.abstractmethod
     def scene(self) -> TaskScene: ...
