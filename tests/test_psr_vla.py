@@ -12,10 +12,10 @@ import numpy as np
 import optax
 import pytest
 from conftest import FIXTURES
+from psr_eval import cli
 
 from openpi_bridge.config import GemmaConfig, Pi05Config, SiglipConfig
 from openpi_bridge.observation import Observation
-from psr_eval import cli
 from psr_jax import partition
 from psr_jax.injection import ALIGNMENTS
 from psr_jax.psr_vla import PSRVLA, SensorHistory, tiny_config_for

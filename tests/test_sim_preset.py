@@ -10,17 +10,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from psr_eval import cli
+from psr_train import config as cfg_lib
+from psr_train import pi05_source
+from psr_train.policy import load_policy
 
 from openpi_bridge.checkpoint import flatten_params, load_params
 from openpi_bridge.config import pi05_preset
 from openpi_bridge.observation import Observation, augment_image, geometric_transforms, preprocess_observation
 from openpi_bridge.pi05 import Pi05
-from psr_eval import cli
 from psr_jax.methods import count_params
 from psr_jax.psr_vla import PSRVLA, vla_preset
-from psr_train import config as cfg_lib
-from psr_train import pi05_source
-from psr_train.policy import load_policy
 
 
 def test_sim_preset_sizes():
