@@ -125,6 +125,25 @@ def test_hosts_take_disjoint_rows_of_the_global_batch(dataset):
         _loader(dataset, process_count=3)
 
 
+def test_a_position_saved_by_two_hosts_resumes_on_one(dataset):
+    """The state is the global position: two hosts' rows of the batches after it, joined, are the batches
+    one host resumed from that state builds (and a state that still names a process count loads)."""
+    parts, states = [], []
+    for i in range(2):
+        with _loader(dataset, with_images=False, process_index=i, process_count=2) as host:
+            for _ in range(3):
+                next(host)
+            states.append(json.loads(json.dumps(host.state())))
+            parts.append([next(host) for _ in range(2)])
+    assert states[0] == states[1] and "process_count" not in states[0]
+    with _loader(dataset, with_images=False) as single:
+        single.restore({**states[0], "process_count": 2})
+        assert (single.state()["epoch"], single.state()["batch"]) == (0, 3)
+        for b in range(2):
+            joined = jax.tree.map(lambda x, y: np.concatenate([x, y]), parts[0][b], parts[1][b])
+            assert _equal(joined, next(single))
+
+
 def test_num_epochs_and_errors_propagate(dataset, tmp_path):
     with _loader(dataset, with_images=False, num_epochs=1) as loader:
         assert sum(1 for _ in loader) == 11

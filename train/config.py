@@ -8,6 +8,7 @@
       optimizer  OptimizerConfig                        (AdamW + openpi's warmup-cosine schedule)
       data       DataConfig                             (global batch, loader, tokenizer)
       sharding   ShardingConfig                         (--mesh, FSDP size threshold)
+      policy     PolicyConfig                           (the Stage-2 policy/ written at the end)
 
 `method` is the Stage-2 method (`psr_jax.methods.METHODS`: pi05, forcevla, forcevla2, psr_vla; Stage 1 is
 PSR-VLA's only); every method reads the same batches, whose sizes `psr` gives.
@@ -46,7 +47,9 @@ EMBEDDED_PI05 = _REPO / "tests" / "fixtures" / "openpi_pi05_tiny_a"
 """The embedded openpi checkpoint: a tiny *test* model (random weights), not a trained pi0.5."""
 
 # Fields that may differ between the run that wrote a checkpoint and the one resuming it.
-RESUMABLE_FIELDS: frozenset[str] = frozenset({"steps", "save_every", "keep", "log_every", "eval_every"})
+# policy.dtype shapes only the policy/ written at the end: a finished run rerun with another one rewrites it.
+RESUMABLE_FIELDS: frozenset[str] = frozenset({"steps", "save_every", "keep", "log_every", "eval_every",
+                                              "policy.dtype"})
 # Fields added after runs were written: an old config.json without one had this value.
 ADDED_FIELDS: Mapping[str, Any] = types.MappingProxyType({"method": "psr_vla"})
 
@@ -134,6 +137,18 @@ class ShardingConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class PolicyConfig:
+    """The served policy Stage 2 writes (RUN_DIR/policy/). bfloat16 halves it (a paper PSR-VLA: ~9 GB
+    instead of ~18 GB, so it fits one 16 GB card); `load_policy` and `psr serve` then run in bfloat16."""
+
+    dtype: Literal["float32", "bfloat16"] = "float32"  # floating-point parameters of the saved policy
+
+    def __post_init__(self) -> None:
+        if self.dtype not in ("float32", "bfloat16"):
+            raise ConfigError(f"policy.dtype must be float32 or bfloat16, got {self.dtype!r}")
+
+
+@dataclasses.dataclass(frozen=True)
 class TrainConfig:
     stage: Stage
     steps: int
@@ -143,6 +158,7 @@ class TrainConfig:
     optimizer: OptimizerConfig = dataclasses.field(default_factory=OptimizerConfig)
     data: DataConfig = dataclasses.field(default_factory=DataConfig)
     sharding: ShardingConfig = dataclasses.field(default_factory=ShardingConfig)
+    policy: PolicyConfig = dataclasses.field(default_factory=PolicyConfig)
     seed: int = 0  # PSR init and the per-step key (step n draws from fold_in(key(seed), n))
     rng_impl: str = "threefry2x32"  # threefry: the same draws on any mesh (partitionable)
     frozen_dtype: Literal["float32", "bfloat16"] = "float32"  # dtype of the frozen leaves (Stage-1 pi0.5)

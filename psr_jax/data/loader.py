@@ -263,14 +263,17 @@ class WindowLoader:
         return out
 
     def state(self) -> dict[str, int]:
-        """The position of the next batch, plus what `restore` checks; JSON-serializable (orbax JsonSave)."""
+        """The position of the next *global* batch, plus what `restore` checks; JSON-serializable (orbax
+        JsonSave). It holds nothing of the process count: each process derives its rows of batch (e, b)
+        from the global order, so a run saved by P processes resumes on any P' that divides the batch."""
         return {"epoch": self._epoch, "batch": self._batch, "seed": self.config.seed, "batch_size": self.config.batch_size,
-                "num_windows": self.num_windows, "process_count": self.process_count}
+                "num_windows": self.num_windows}
 
     def restore(self, state: Mapping[str, int]) -> None:
-        """Continues from `state` (from `state()`): the next batch is the one that followed it originally."""
+        """Continues from `state` (from `state()`): the next batch is the one that followed it originally.
+        A `process_count` in the state (written by older runs) is ignored, for the reason in `state`."""
         mine = self.state()
-        for key in ("seed", "batch_size", "num_windows", "process_count"):
+        for key in ("seed", "batch_size", "num_windows"):
             if int(state[key]) != mine[key]:
                 raise ValueError(f"loader state does not fit this loader: {key} is {state[key]} in the state, {mine[key]} here")
         if not 0 <= int(state["batch"]) < self.batches_per_epoch:
