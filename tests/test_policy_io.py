@@ -157,6 +157,57 @@ def test_save_then_load_is_bit_identical_and_infers_the_same(trained):
     assert not np.array_equal(a, original.infer(ep.observation_at(2))["actions"])  # inputs matter
 
 
+# bfloat16 vs float32 `infer` of this policy: max abs difference of the raw joint targets (radians) over
+# the 4 calls below. Measured on the CPU (jax 0.10): 0.0027-0.021 per call, actions up to 2.0 rad; the
+# bound is 2.3x the largest (the printed BF16_MEASURED line shows the numbers of a run).
+BF16_ATOL = 0.05
+
+
+def test_bfloat16_policy_is_stored_and_run_in_bfloat16_and_agrees_with_float32(trained, tmp_path):
+    model, params = trained["model"], trained["params"]
+    root = save_policy(tmp_path / "bf16", model=model, params=params, task=TASK, norm_stats_dir_or_stats=trained["stats"],
+                       tokenizer_model_path=trained["tok_path"], window_config=trained["window_config"],
+                       num_steps=FLOW_STEPS, rng=jax.random.key(5, impl="rbg"), dtype="bfloat16")
+    assert json.loads((root / "policy.json").read_text())["dtype"] == "bfloat16"
+    assert "dtype" not in json.loads((trained["root"] / "policy.json").read_text()) or \
+        json.loads((trained["root"] / "policy.json").read_text())["dtype"] == "float32"
+    on_disk = read_param_metadata(root / "params")
+    floats = {p: d for p, (_, d) in on_disk.items() if np.issubdtype(d, np.floating) or d.name == "bfloat16"}
+    assert floats and {d.name for d in floats.values()} == {"bfloat16"}
+    f32_bytes = sum(int(np.prod(s)) * d.itemsize for s, d in read_param_metadata(trained["root"] / "params").values())
+    bf16_bytes = sum(int(np.prod(s)) * d.itemsize for s, d in on_disk.values())
+    assert bf16_bytes == f32_bytes // 2
+
+    bf16 = load_policy(root)  # the policy's own dtype
+    assert {np.dtype(x.dtype).name for x in jax.tree.leaves(bf16.params)} == {"bfloat16"}
+    assert bf16.model.config.pi05.dtype == "bfloat16" and bf16.model.config.psr.dtype == "bfloat16"
+    f32 = load_policy(trained["root"])
+    assert {np.dtype(x.dtype).name for x in jax.tree.leaves(f32.params)} == {"float32"}
+    assert f32.model.config == model.config  # float32: the trained activation dtypes
+    up = load_policy(root, dtype="float32")  # override: the bf16 values, run in float32
+    assert up.model.config == model.config
+    # override: the values and the program of `bf16` (its compiled sample_fn is shared: same config)
+    down = load_policy(trained["root"], dtype="bfloat16", sample_fn=bf16._sample)
+    full = flatten_params(params)
+    for path, x in flatten_params(bf16.params).items():  # the served parameters (no decoder)
+        rounded = np.asarray(full[path]).astype(jax.numpy.bfloat16)
+        np.testing.assert_array_equal(np.asarray(x), rounded, err_msg=path)
+        np.testing.assert_array_equal(np.asarray(flatten_params(up.params)[path]), rounded.astype(np.float32))
+    with pytest.raises(ValueError, match="float16"):
+        load_policy(root, dtype="float16")
+
+    ep, diffs = trained["episode"], []
+    for t in range(4):
+        obs = ep.observation_at(t)
+        a32, a16 = f32.infer(obs)["actions"], bf16.infer(obs)["actions"]
+        assert a16.dtype == np.float32 and np.isfinite(a16).all()
+        np.testing.assert_array_equal(down.infer(obs)["actions"], a16)
+        diffs.append(float(np.abs(a16 - a32).max()))
+    print(f"BF16_MEASURED max |bf16 - f32| per call {diffs}; action scale {float(np.abs(a32).max()):.3f}")
+    assert max(diffs) <= BF16_ATOL, diffs
+    assert max(diffs) > 0  # it did run in bfloat16
+
+
 def test_bad_policy_directories_are_named_errors(trained, tmp_path):
     with pytest.raises(FileNotFoundError, match=f"policy directory {tmp_path / 'nope'} does not exist"):
         load_policy(tmp_path / "nope")

@@ -32,7 +32,8 @@ A trained policy on disk (`save_policy` writes it, `load_policy` reads it back a
                                               "task": T,
                                               "window_config": {WindowConfig fields}, "num_steps": flow steps,
                                               "tokenizer": {"max_len": L, "vocab_size": V},
-                                              "rng": {"impl": ..., "key_data": [...]} | null}
+                                              "rng": {"impl": ..., "key_data": [...]} | null,
+                                              "dtype": "float32" | "bfloat16"}
     DIR/params/                              openpi_bridge.checkpoint.save_params of the served parameters
                                               (no psr_decoder); the pi0.5 keys keep openpi's layout, so
                                               openpi's restore_params reads that part
@@ -44,6 +45,13 @@ leaves no half policy at DIR. `method` names the model (pi05, forcevla, forcevla
 `psr_jax.methods.method_from_dict` rebuilds it); a policy.json without it (written before the baselines)
 is PSR-VLA's, whose "config" is `psr_vla.config_to_dict`. `rng` is the key of the flow-matching noise (call n draws from
 fold_in(rng, n)): with it an evaluation of the loaded policy repeats the saving run's draws exactly.
+`dtype` is the dtype of every floating-point parameter on disk (absent: float32, policies written before
+it). `load_policy` runs a policy in its dtype: bfloat16 parameters with bfloat16 activations (the
+config's `pi05.dtype` and `psr.dtype` replaced at load; the manifest keeps the trained config), float32
+with the trained config's activation dtypes; its `dtype=` (`psr serve --dtype`) overrides.
+
+On several processes (multi-host Stage 2), every process calls `save_policy` with the same global
+`jax.Array`s: orbax writes each process's shards of params/, process 0 the small files and the rename.
 
 Shape letters: B batch, h history, k action horizon, A model action dim, J robot joints.
 """
@@ -64,6 +72,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 from jaxtyping import Float
 
 from openpi_bridge.checkpoint import CheckpointMismatchError, flatten_params, load_params, save_params
@@ -316,9 +325,9 @@ class PSRPolicy:
             raise ValueError(f"sample_batch: {len(batches)} batches and {len(keys)} keys (need the same, >= 1)")
         if len(batches) == 1:
             obs, sensors = model_inputs(batches[0])
-            return np.asarray(jax.device_get(self._sample(self.params, keys[0], obs, sensors)))
+            return np.asarray(jax.device_get(self._sample(self.params, keys[0], obs, sensors)), np.float32)
         obs, sensors = model_inputs(jax.tree.map(lambda *xs: np.concatenate(xs), *batches))
-        return np.asarray(jax.device_get(self._batch_sample(self.params, list(keys), obs, sensors)))
+        return np.asarray(jax.device_get(self._batch_sample(self.params, list(keys), obs, sensors)), np.float32)
 
     def finish(self, normalized: Float[np.ndarray, "k A"]) -> dict[str, Float[np.ndarray, "k J"]]:
         """One normalized chunk back to raw joint targets: `infer`'s reply."""
@@ -339,20 +348,45 @@ PARAMS_DIR = "params"
 NORM_STATS_DIR = "norm_stats"
 TOKENIZER_FILE = "tokenizer.model"
 _MANIFEST_KEYS = ("format", "format_version", "config", "task", "window_config", "num_steps", "tokenizer", "rng")
-_OPTIONAL_MANIFEST_KEYS = ("method",)  # absent in policies written before the baselines: psr_vla
+_OPTIONAL_MANIFEST_KEYS = ("method", "dtype")  # absent in older policies: psr_vla, float32
+POLICY_DTYPES = ("float32", "bfloat16")
 
 
 class PolicyFormatError(ExpectedError, ValueError):
     """A policy directory whose policy.json is unreadable or not this format."""
 
 
-def _served_abstract(model: Any) -> Params:
-    return served_params(model.abstract_params())
+def _policy_dtype(dtype: Any, where: str) -> np.dtype:
+    name = np.dtype(dtype).name if not isinstance(dtype, str) else dtype
+    if name not in POLICY_DTYPES:
+        raise ConfigError(f"{where}: policy dtype {name!r} is not one of {list(POLICY_DTYPES)}")
+    return np.dtype(jnp.dtype(name))
 
 
-def _check_params(where: str, params: Params, model: Any) -> None:
-    """The served tree must be exactly the model's (minus the decoder): every offending path at once."""
-    want = {p: (tuple(x.shape), np.dtype(x.dtype)) for p, x in flatten_params(_served_abstract(model)).items()}
+def cast_floats(tree: Any, dtype: Any) -> Any:
+    """Every floating-point leaf of `tree` (arrays or ShapeDtypeStructs) in `dtype`; other leaves as they are.
+    A sharded `jax.Array` stays sharded (each process casts its shards)."""
+    dtype = jnp.dtype(dtype)
+
+    def cast(x: Any) -> Any:
+        if not jnp.issubdtype(x.dtype, jnp.floating) or x.dtype == dtype:
+            return x
+        if isinstance(x, jax.ShapeDtypeStruct):
+            return jax.ShapeDtypeStruct(x.shape, dtype, sharding=x.sharding)
+        return x.astype(dtype)
+
+    return jax.tree.map(cast, tree)
+
+
+def _served_abstract(model: Any, dtype: Any = None) -> Params:
+    abstract = served_params(model.abstract_params())
+    return abstract if dtype is None else cast_floats(abstract, dtype)
+
+
+def _check_params(where: str, params: Params, model: Any, dtype: Any = None) -> None:
+    """The served tree must be exactly the model's (minus the decoder, floating leaves in `dtype` if
+    given): every offending path at once."""
+    want = {p: (tuple(x.shape), np.dtype(x.dtype)) for p, x in flatten_params(_served_abstract(model, dtype)).items()}
     got = {p: (tuple(np.shape(x)), np.dtype(x.dtype)) for p, x in flatten_params(params).items()}
     mismatched = [(p, f"{want[p][0]} {want[p][1].name}", f"{got[p][0]} {got[p][1].name}")
                   for p in sorted(set(want) & set(got)) if want[p] != got[p]]
@@ -416,10 +450,13 @@ def save_policy(
     num_steps: int,
     rng: jax.Array | None = None,
     overwrite: bool = False,
+    dtype: str = "float32",
 ) -> pathlib.Path:
     """Write a trained policy to `directory` (layout in the module docstring); returns its absolute path.
 
-    `params` may hold the prediction decoder (it is dropped); the rest must be exactly the model's tree.
+    `params` may hold the prediction decoder (it is dropped); the rest must be exactly the model's tree
+    (numpy or jax arrays; on several processes global `jax.Array`s, and every process calls this). Its
+    floating-point leaves are stored in `dtype` (float32 or bfloat16: `policy.dtype` of a training run).
     `norm_stats_dir_or_stats` is the task's stats: a directory holding openpi's norm_stats.json (e.g. a
     dataset's `norm_stats/<task>`), the file, or the {key: NormStats} mapping. Everything is checked
     (as `PSRPolicy` checks it) before anything is written.
@@ -429,8 +466,9 @@ def save_policy(
         raise FileExistsError(f"save_policy: {root} already exists; pass overwrite=True to replace it")
     if not isinstance(num_steps, int) or num_steps < 1:
         raise ValueError(f"save_policy: num_steps must be a positive int, got {num_steps!r}")
-    served = served_params(params)
-    _check_params(f"save_policy params for {root}", served, model)
+    dtype_name = np.dtype(_policy_dtype(dtype, f"save_policy {root}")).name
+    served = cast_floats(served_params(params), dtype_name)
+    _check_params(f"save_policy params for {root}", served, model, dtype_name)
     stats = _task_stats(norm_stats_dir_or_stats)
     tokenizer = PaligemmaTokenizer(tokenizer_model_path, max_len=model.config.pi05.max_token_len)
     if tokenizer.vocab_size > model.config.pi05.vocab_size:
@@ -445,26 +483,43 @@ def save_policy(
         "config": described["config"],
         "task": task, "window_config": _window_config_to_json(window_config), "num_steps": num_steps,
         "tokenizer": {"max_len": tokenizer.max_len, "vocab_size": tokenizer.vocab_size}, "rng": _key_to_json(rng),
+        "dtype": dtype_name,
     }
-    root.parent.mkdir(parents=True, exist_ok=True)
-    tmp = root.with_name(f".{root.name}.tmp-{uuid.uuid4().hex[:12]}")
-    tmp.mkdir()
+    main, many = jax.process_index() == 0, jax.process_count() > 1
+    tmp = root.with_name(f".{root.name}.tmp-{_shared_token()}")  # one name on every process
+    if main:
+        root.parent.mkdir(parents=True, exist_ok=True)
+        tmp.mkdir()
+    if many:
+        multihost_utils.sync_global_devices(f"psr-save-policy-start-{tmp.name}")
     try:
-        save_params(tmp / PARAMS_DIR, served)
-        save_norm_stats(tmp / NORM_STATS_DIR / task, stats)
-        shutil.copyfile(tokenizer.model_path, tmp / TOKENIZER_FILE)
-        (tmp / POLICY_FILE).write_text(json.dumps(manifest, indent=2) + "\n")  # last: its presence means complete
-        if root.exists():
-            old = root.with_name(f".{root.name}.old-{uuid.uuid4().hex[:12]}")
-            os.replace(root, old)
-            os.replace(tmp, root)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, root)
+        save_params(tmp / PARAMS_DIR, served)  # every process: its shards (orbax coordinates the rest)
+        if main:
+            save_norm_stats(tmp / NORM_STATS_DIR / task, stats)
+            shutil.copyfile(tokenizer.model_path, tmp / TOKENIZER_FILE)
+            (tmp / POLICY_FILE).write_text(json.dumps(manifest, indent=2) + "\n")  # last: its presence means complete
+            if root.exists():
+                old = root.with_name(f".{root.name}.old-{uuid.uuid4().hex[:12]}")
+                os.replace(root, old)
+                os.replace(tmp, root)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.replace(tmp, root)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if main:
+            shutil.rmtree(tmp, ignore_errors=True)
         raise
+    if many:  # no process returns before the policy is in place
+        multihost_utils.sync_global_devices(f"psr-save-policy-done-{tmp.name}")
     return root
+
+
+def _shared_token() -> str:
+    """A random hex token, process 0's on every process (the temporary directory all of them write into)."""
+    token = np.frombuffer(uuid.uuid4().bytes[:8], np.uint32)
+    if jax.process_count() > 1:
+        token = np.asarray(multihost_utils.broadcast_one_to_all(token))
+    return "".join(f"{int(v):08x}" for v in token)[:12]
 
 
 def read_policy_manifest(directory: str | os.PathLike) -> dict[str, Any]:
@@ -497,6 +552,19 @@ def read_policy_manifest(directory: str | os.PathLike) -> dict[str, Any]:
     return manifest
 
 
+def run_config(config: Mapping[str, Any], dtype: str) -> dict[str, Any]:
+    """A manifest's model config (JSON form) as a policy of `dtype` runs it: bfloat16 parameters compute
+    in bfloat16 (pi0.5's and the PSR encoder's activation dtypes; float32 activations would only upcast
+    every weight at every use); float32 keeps the trained activation dtypes. Norms, softmaxes, the router
+    and the flow integration stay float32 as the modules define them."""
+    out = copy.deepcopy(dict(config))
+    if dtype == "bfloat16":
+        for part in ("pi05", "psr"):
+            if isinstance(out.get(part), dict) and "dtype" in out[part]:
+                out[part]["dtype"] = "bfloat16"
+    return out
+
+
 def load_policy(
     directory: str | os.PathLike,
     *,
@@ -505,9 +573,11 @@ def load_policy(
     sample_fn: SampleFn | None = None,
     name: str | None = None,
     remat: bool = False,
+    dtype: str | None = None,
 ) -> PSRPolicy:
     """A `PSRPolicy` from a `save_policy` directory. The keywords override what the directory holds
-    (`num_steps`, `rng`: the saved flow steps and noise key) or pass through to `PSRPolicy`.
+    (`num_steps`, `rng`: the saved flow steps and noise key; `dtype`: the policy's dtype, float32 or
+    bfloat16, see the module docstring) or pass through to `PSRPolicy`.
 
     The model is the manifest's method (`method_from_dict`; psr_vla when policy.json names none). The
     parameters are checked against its `abstract_params()` (PSR-VLA's minus the decoder) before any array
@@ -515,17 +585,18 @@ def load_policy(
     manifest = read_policy_manifest(directory)
     root = pathlib.Path(directory).expanduser()
     where = str(root / POLICY_FILE)
+    dtype_name = np.dtype(_policy_dtype(manifest.get("dtype", "float32") if dtype is None else dtype,
+                                        where if dtype is None else "load_policy dtype")).name
     try:
-        model = method_from_dict({"method": manifest.get("method", DEFAULT_METHOD), "config": manifest["config"]},
-                                 remat=remat)
+        model = method_from_dict({"method": manifest.get("method", DEFAULT_METHOD),
+                                  "config": run_config(manifest["config"], dtype_name)}, remat=remat)
     except (TypeError, ValueError, KeyError) as e:
         raise PolicyFormatError(f"{where}: {e}") from e
-    config = model.config
     window_config = _window_config_from_json(manifest["window_config"], where)
     for path in (root / PARAMS_DIR, root / NORM_STATS_DIR / manifest["task"], root / TOKENIZER_FILE):
         if not path.exists():
             raise FileNotFoundError(f"policy directory {root} is incomplete: {path} is missing")
-    params = load_params(root / PARAMS_DIR, _served_abstract(model), dtype=jnp.dtype(config.pi05.param_dtype))
+    params = load_params(root / PARAMS_DIR, _served_abstract(model, dtype_name), dtype=dtype_name)
     stats = load_norm_stats(root / NORM_STATS_DIR / manifest["task"])
     tokenizer = PaligemmaTokenizer(root / TOKENIZER_FILE, max_len=int(manifest["tokenizer"]["max_len"]))
     return PSRPolicy(
