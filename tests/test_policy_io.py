@@ -207,6 +207,16 @@ def test_bfloat16_policy_is_stored_and_run_in_bfloat16_and_agrees_with_float32(t
     assert max(diffs) <= BF16_ATOL, diffs
     assert max(diffs) > 0  # it did run in bfloat16
 
+    # psr serve: the policy's own dtype by default (metadata and start-up line name it), --dtype overrides.
+    from psr_train.serve import PolicyServer
+
+    assert cli.build_parser().parse_args(["serve", "--policy", str(root)]).dtype is None
+    assert cli.build_parser().parse_args(["serve", "--policy", str(root), "--dtype", "float32"]).dtype == "float32"
+    for policy, want in ((bf16, "bfloat16"), (up, "float32")):
+        server = PolicyServer(policy, policy_dir=str(root), max_batch=1, api_key=None, max_message_bytes=2**20)
+        assert server.metadata["policy"]["dtype"] == want
+        server.close()
+
 
 def test_bad_policy_directories_are_named_errors(trained, tmp_path):
     with pytest.raises(FileNotFoundError, match=f"policy directory {tmp_path / 'nope'} does not exist"):

@@ -242,6 +242,12 @@ class PSRPolicy:
         return twin
 
     @property
+    def dtype(self) -> str:
+        """The dtype of the floating-point parameters ("float32", "bfloat16"; several joined by "+")."""
+        return "+".join(sorted({np.dtype(x.dtype).name for x in jax.tree.leaves(self.params)
+                                if jnp.issubdtype(x.dtype, jnp.floating)}))
+
+    @property
     def history_frames(self) -> int:
         """Frames in the sensor history now (at most h)."""
         return len(self._history.frames)

@@ -169,7 +169,6 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
     """Runs (or resumes) one stage; returns a summary (final metrics, last evaluation, output paths)."""
     import jax
     import jax.numpy as jnp
-    import numpy as np
     from jax.experimental import multihost_utils
     from psr_train import evaluation, logs
     from psr_train import step as step_lib
@@ -478,21 +477,17 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
             save_params(out / PSR_PARAMS, {k: state.trainable[k] for k in ("psr_encoder", "psr_decoder")},
                         overwrite=True)
             result["psr_params"] = str(out / PSR_PARAMS)
-        if stage == "stage2" and jax.process_count() > 1:
-            log(f"policy/ is written by single-process runs: rerun this command in one process to resume at step "
-                f"{end} and write {out / POLICY}")
-        elif stage == "stage2":
+        if stage == "stage2":  # every process takes part (orbax), each writing its shards, as psr_params/
             from psr_train.policy import save_policy
 
-            full = jax.device_get({**frozen, **state.trainable})
-            full = {k: jax.tree.map(lambda x: np.asarray(x, np.float32) if np.issubdtype(x.dtype, np.floating)
-                                    else np.asarray(x), v) for k, v in full.items()}
+            full = {**frozen, **state.trainable}  # the global arrays, never gathered on one host
             task = ds.tasks[0]
             save_policy(out / POLICY, model=model, params=full, task=task,
                         norm_stats_dir_or_stats=ds.norm_stats(task), tokenizer_model_path=out / TOKENIZER,
                         window_config=window_config, num_steps=config.eval_flow_steps,
-                        rng=jax.random.fold_in(k_eval, 10**6), overwrite=True)
+                        rng=jax.random.fold_in(k_eval, 10**6), overwrite=True, dtype=config.policy.dtype)
             result["policy"] = str(out / POLICY)
+            result["policy_dtype"] = config.policy.dtype
         if main:
             (out / "result.json").write_text(json.dumps(result, indent=1, default=float) + "\n")
         log(f"psr train {stage}: {end} steps in {result['wall_s']:.1f} s; outputs in {out}")

@@ -81,7 +81,7 @@ class PolicyServer:
         joints = policy.normalizer.task_stats(policy.task)[NORM_KEYS["action"]].num_channels
         self.metadata = {
             "server": "psr serve", "protocol": "openpi websocket (msgpack, openpi_client.msgpack_numpy arrays)",
-            "policy": {"name": policy.name, "dir": policy_dir, "task": policy.task},
+            "policy": {"name": policy.name, "dir": policy_dir, "task": policy.task, "dtype": policy.dtype},
             "action_horizon": k, "action_dim": joints,
             "actions": {"dtype": "float32", "shape": [k, joints], "units": "raw joint targets"},
             **self.spec.metadata(),
@@ -259,10 +259,11 @@ def _run(args: argparse.Namespace) -> int:
     api_key = args.api_key if args.api_key is not None else os.environ.get(API_KEY_ENV) or None
     print(f"psr serve: loading policy {args.policy}", flush=True)
     try:
-        policy = load_policy(args.policy)
+        policy = load_policy(args.policy, dtype=args.dtype)  # None: the policy's own dtype
     except (FileNotFoundError, PolicyFormatError, CheckpointMismatchError) as e:
         print(f"psr serve: {e}", file=sys.stderr)
         return 2
+    print(f"psr serve: {policy.name} policy in {policy.dtype}", flush=True)
     server = PolicyServer(policy, policy_dir=str(args.policy), max_batch=args.max_batch, api_key=api_key,
                           max_message_bytes=int(args.max_message_mb * 2**20), batching=args.batching)
     server.warm_up(lambda s: print(f"psr serve: {s}", flush=True))
@@ -297,6 +298,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--batching", choices=("measured", "greedy"), default="measured",
                    help="measured: batch only where the warm-up timings say it is faster; greedy: every "
                         "request waiting (see psr_train.serve_batcher)")
+    p.add_argument("--dtype", choices=("float32", "bfloat16"), default=None,
+                   help="run the policy in this dtype (default: the dtype it was saved in, policy.json)")
     p.add_argument("--max-message-mb", type=_megabytes, default=DEFAULT_MAX_MESSAGE_MB,
                    help="largest request frame answered (MiB); frames over twice this close the connection")
     p.set_defaults(func=_run)
