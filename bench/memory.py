@@ -1,31 +1,46 @@
-"""Per-device memory of the paper's Stage-1 and Stage-2 train steps, from abstract shapes only.
+"""Per-device memory of the paper's Stage-1 and Stage-2 train steps and of its serving program, from abstract shapes only.
 
-    python bench/memory.py --preset paper --devices 8 --out FILE [--batch 32] [--frozen-dtype bfloat16]
-                           [--compute-dtype bfloat16] [--frozen used|all] [--remat | --no-remat]
-                           [--stages stage1,stage2]
+    python bench/memory.py --preset paper --devices 8 --out FILE [--batch 32] [--variants default,bf16]
+                           [--frozen used|all] [--remat | --no-remat] [--stages stage1,stage2,serve]
 
 Each stage's whole train step (loss, gradient w.r.t. the stage's trainable subtree only, AdamW update with
-optimizer state for the trainable leaves only; `train_step` below) is lowered and compiled for a simulated
-D-device mesh (`XLA_FLAGS=--xla_force_host_platform_device_count=D`, set here before jax is imported) from
-`jax.ShapeDtypeStruct`s with shardings: nothing is allocated, so the paper's 4.6 B-parameter model compiles
-on a laptop. Mesh, parameter / optimizer-state / batch placement: `psr_jax.sharding` (the project's one rule;
-all devices on fsdp unless --mesh). The state is donated, so XLA reuses its buffers for the new state.
+optimizer state for the trainable leaves only: `psr_train.step.make_train_step`, the training program's
+own) is lowered and compiled for a simulated D-device mesh (`XLA_FLAGS=--xla_force_host_platform_device_count=D`,
+set here before jax is imported) from `jax.ShapeDtypeStruct`s with shardings: nothing is allocated, so
+the paper's 4.6 B-parameter model compiles on a laptop. Mesh, parameter / optimizer-state / batch
+placement: `psr_jax.sharding` (the project's one rule; all devices on fsdp unless --mesh). The state is
+donated, so XLA reuses its buffers for the new state. It is lowered exactly as `psr train` lowers it:
+explicit in/out shardings, no mesh context.
 
-Reported per device, from the compiled step's `memory_analysis()`:
+Variants (`--variants`), each the training config `psr train --preset paper` builds (`psr_train.config`)
+with the preset's PSR-VLA sizes:
+    default  the config's own defaults: frozen leaves float32 (`frozen_dtype`), pi0.5 activations bfloat16
+             (`pi05.dtype`, openpi's), PSR encoder activations float32 (`psr.dtype`)
+    bf16     `--set frozen_dtype=bfloat16 --set pi05.dtype=bfloat16 --set psr.dtype=bfloat16`
+Trained leaves keep float32 masters (and float32 Adam moments) in both.
+
+Reported per device, from the compiled program's `memory_analysis()`:
     bytes_per_device = argument + output + temp - alias
 (arguments = trainable parameters + optimizer state + frozen parameters + batch, unused ones included:
 `keep_unused=True`, since a training program holds whatever it passes; outputs = the new state + metrics;
 alias = outputs written into donated argument buffers). Keys `stage1_bytes_per_device` and
-`stage2_bytes_per_device` (ints), with the breakdown under `stage1` / `stage2`.
+`stage2_bytes_per_device` (the default variant; ints) and `..._bf16` (the bf16 variant), the breakdowns
+under `variants/<variant>/<stage>`.
+
+`serve` (one device only): the served policy's `sample_actions` program (`psr_train.policy.make_sample_fn`:
+Z and the injection K/V computed once per call, 10 flow steps), batch 1, parameters without the decoder,
+in float32 (default; key `serve_bytes_<preset>`) and as a bf16 policy runs it (`load_policy`: bfloat16
+parameters and activations; key `serve_bytes_<preset>_bf16`).
 
 What each stage holds (paper Sec. III-D; `psr_jax.partition`):
-    Stage 1  trainable PSR encoder + decoder (float32 masters, Adam moments); frozen pi0.5 in --frozen-dtype,
+    Stage 1  trainable PSR encoder + decoder (float32 masters, Adam moments); frozen pi0.5 in `frozen_dtype`,
              `--frozen used` (default) passes only what Stage 1 reads (SigLIP, `partition.frozen_used`),
              `--frozen all` the whole pi0.5 (the naive split, for the "before" numbers).
     Stage 2  trainable pi0.5 + encoder + injection (float32 masters, Adam moments); the decoder is not loaded.
 
-Goals (issue 8): Stage 2 on D = 8 within 20 GiB per device, Stage 1 on D = 1 within 36 GiB. The printed
-table marks each. Compile times are printed before/after each compile (tens of seconds at `paper` size);
+Goals (issues 8, 18): Stage 2 on D = 8 within 20 GiB per device, Stage 1 on D = 1 within 36 GiB, the bf16
+policy served on one device within 14 GiB (a 16 GB card with headroom). The printed table marks each.
+Compile times are printed before/after each compile (minutes at `paper` size on a loaded 2-core machine);
 check `uptime` first: they are not benchmarks.
 """
 
@@ -65,16 +80,24 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
+from psr_train import config as cfg_lib  # noqa: E402
 from psr_train import step as step_lib  # noqa: E402
 from psr_train.config import OptimizerConfig  # noqa: E402
+from psr_train.policy import make_sample_fn, model_inputs, run_config, served_params  # noqa: E402
 
 from psr_jax import partition  # noqa: E402
 from psr_jax import sharding as sh  # noqa: E402
 from psr_jax.data.schema import ACTION_KEYS, CAMERAS, HISTORY_KEYS, TARGET_KEYS  # noqa: E402
-from psr_jax.psr_vla import PSRVLA, PSRVLAConfig, vla_preset  # noqa: E402
+from psr_jax.psr_vla import PSRVLA, PSRVLAConfig, config_from_dict, config_to_dict, vla_preset  # noqa: E402
 
 GiB = 2**30
-GOALS_GIB: Mapping[tuple[str, int], float] = {("stage2", 8): 20.0, ("stage1", 1): 36.0}
+GOALS_GIB: Mapping[tuple[str, str, int], float] = {
+    ("stage2", "default", 8): 20.0, ("stage1", "default", 1): 36.0, ("serve", "bf16", 1): 14.0}
+VARIANTS: Mapping[str, tuple[str, ...]] = {  # `--set` items on the training preset
+    "default": (),
+    "bf16": ("frozen_dtype=bfloat16", "pi05.dtype=bfloat16", "psr.dtype=bfloat16"),
+}
+SERVE_FLOW_STEPS = 10  # openpi's default Euler steps (TrainConfig.eval_flow_steps)
 PAPER_BATCH = 32  # paper Sec. IV-A
 Params = dict[str, Any]
 
@@ -196,8 +219,7 @@ def step_memory(model: PSRVLA, stage: str, mesh: jax.sharding.Mesh, *, batch_siz
     log(f"lowering the {stage} step ({count(trainable) / 1e9:.3f} B trainable, {count(frozen_tree) / 1e9:.3f} B frozen "
         f"parameters, batch {batch_size}) on {d} device(s) ...")
     t0 = time.perf_counter()
-    with jax.set_mesh(mesh):
-        lowered = step.lower(*args)
+    lowered = step.lower(*args)  # as psr train lowers it: explicit shardings, no mesh context
     t1 = time.perf_counter()
     log(f"  lowered in {t1 - t0:.1f} s; compiling the {stage} step (tens of seconds at paper size) ...")
     compiled = lowered.compile()
@@ -230,45 +252,98 @@ def _load() -> list[float]:
         return []
 
 
-def run(preset: str, devices: int, *, batch_size: int = PAPER_BATCH, frozen_dtype: str = "bfloat16",
-        compute_dtype: str = "bfloat16", frozen: str = "used", remat: bool = True, mesh_spec: str | None = None,
-        stages: tuple[str, ...] = ("stage1", "stage2"), log: Callable[[str], None] = print) -> dict[str, Any]:
+def training_config(preset: str, stage: str, variant: str, *, remat: bool = True) -> cfg_lib.TrainConfig:
+    """The TrainConfig `psr train --preset paper` builds for `stage`, with the sizes of the PSR-VLA preset
+    `preset` and the variant's `--set` items: the dtypes the bench lowers with are the training's."""
+    vc = vla_preset(preset)
+    config = cfg_lib.preset("paper", stage).replace(pi05=vc.pi05, psr=vc.psr, injection=vc.injection, remat=remat)
+    return cfg_lib.apply_overrides(config, VARIANTS[variant])
+
+
+def serve_memory(config: PSRVLAConfig, dtype: str, *, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Lower + compile the served policy's sampling program (batch 1, one device) from abstract shapes,
+    as `load_policy` runs a policy of `dtype`; memory_analysis() per device."""
+    config = config_from_dict(run_config(config_to_dict(config), dtype))
+    model = PSRVLA(config, remat=False)  # load_policy's model (no remat: nothing is differentiated)
+    params = _cast(served_params(model.abstract_params()), jnp.dtype(dtype))
+    batch = {k: v for k, v in abstract_batch(config, 1, "stage2").items()
+             if k not in ("actions", "action_mask", "action_pad_mask")}
+    obs, sensors = model_inputs(batch)
+    rng = jax.eval_shape(lambda: jax.random.key(0))
+    sample = make_sample_fn(model, SERVE_FLOW_STEPS)
+    log(f"lowering the serving program ({count(params) / 1e9:.3f} B parameters in {dtype}, batch 1) ...")
+    t0 = time.perf_counter()
+    lowered = sample.lower(params, rng, obs, sensors)
+    t1 = time.perf_counter()
+    log(f"  lowered in {t1 - t0:.1f} s; compiling it ...")
+    compiled = lowered.compile()
+    t2 = time.perf_counter()
+    log(f"  compiled in {t2 - t1:.1f} s")
+    mem = memory_of(compiled)
+    per_device = mem.pop("bytes_per_device")
+    return {"bytes_per_device": per_device, "gib_per_device": per_device / GiB,
+            **{f"{k}_bytes": v for k, v in mem.items()}, "params": count(params), "params_bytes": nbytes(params),
+            "param_dtype": dtype, "compute_dtype": {"pi05": config.pi05.dtype, "psr": config.psr.dtype},
+            "flow_steps": SERVE_FLOW_STEPS, "cache_z": True, "lower_s": t1 - t0, "compile_s": t2 - t1}
+
+
+def _key(stage: str, variant: str, preset: str) -> str:
+    if stage == "serve":
+        return f"serve_bytes_{preset}" + ("" if variant == "default" else f"_{variant}")
+    return f"{stage}_bytes_per_device" + ("" if variant == "default" else f"_{variant}")
+
+
+def run(preset: str, devices: int, *, batch_size: int = PAPER_BATCH, variants: tuple[str, ...] = ("default", "bf16"),
+        frozen: str = "used", remat: bool = True, mesh_spec: str | None = None,
+        stages: tuple[str, ...] = ("stage1", "stage2", "serve"), log: Callable[[str], None] = print) -> dict[str, Any]:
     if len(jax.devices()) != devices:
         raise sh.MeshSpecError(f"--devices {devices}: jax sees {len(jax.devices())} devices (XLA_FLAGS must be set "
                                "before jax is imported: run bench/memory.py as a script)")
-    config = vla_preset(preset)
-    config = config.replace(pi05=config.pi05.replace(dtype=compute_dtype), psr=config.psr.replace(dtype=compute_dtype))
-    model = PSRVLA(config, remat=remat)
+    unknown = sorted(set(variants) - set(VARIANTS)) + sorted(set(stages) - {"stage1", "stage2", "serve"})
+    if unknown:
+        raise SystemExit(f"bench/memory.py: unknown variants/stages {unknown}")
     mesh = sh.make_mesh(mesh_spec)
     out: dict[str, Any] = {
-        "preset": preset, "devices": devices, "mesh": dict(mesh.shape), "batch_size": batch_size,
-        "frozen_dtype": frozen_dtype, "compute_dtype": compute_dtype, "frozen": frozen, "remat": remat,
-        "platform": jax.devices()[0].platform, "load_before": _load(),
+        "preset": preset, "devices": devices, "mesh": dict(mesh.shape), "batch_size": batch_size, "frozen": frozen,
+        "remat": remat, "platform": jax.devices()[0].platform, "load_before": _load(), "variants": {},
     }
-    for stage in stages:
-        r = step_memory(model, stage, mesh, batch_size=batch_size, frozen_dtype=jnp.dtype(frozen_dtype), frozen=frozen,
-                        log=log)
-        goal = GOALS_GIB.get((stage, devices))
-        r["goal_gib"] = goal
-        r["meets_goal"] = None if goal is None else r["bytes_per_device"] <= goal * GiB
-        out[stage] = r
-        out[f"{stage}_bytes_per_device"] = r["bytes_per_device"]
+    for variant in variants:
+        rows: dict[str, Any] = {}
+        for stage in stages:
+            if stage == "serve":
+                if devices != 1:
+                    continue  # the serving program runs on one device
+                tc = training_config(preset, "stage2", variant)
+                r = serve_memory(tc.model, "bfloat16" if variant == "bf16" else "float32", log=log)
+            else:
+                tc = training_config(preset, stage, variant, remat=remat)
+                r = step_memory(PSRVLA(tc.model, remat=tc.remat), stage, mesh, batch_size=batch_size,
+                                frozen_dtype=jnp.dtype(tc.frozen_dtype), frozen=frozen, log=log)
+                r.update(frozen_dtype=tc.frozen_dtype, compute_dtype={"pi05": tc.pi05.dtype, "psr": tc.psr.dtype})
+            goal = GOALS_GIB.get((stage, variant, devices))
+            r["goal_gib"] = goal
+            r["meets_goal"] = None if goal is None else r["bytes_per_device"] <= goal * GiB
+            rows[stage] = r
+            out[_key(stage, variant, preset)] = r["bytes_per_device"]
+            log(f"  {variant} {stage}: {r['gib_per_device']:.2f} GiB per device")
+        out["variants"][variant] = rows
     out["load_after"] = _load()
     return out
 
 
 def format_table(res: Mapping[str, Any]) -> str:
-    lines = [f"preset {res['preset']}, {res['devices']} device(s) (mesh {res['mesh']}), batch {res['batch_size']}, "
-             f"frozen {res['frozen']} in {res['frozen_dtype']}, compute {res['compute_dtype']}, remat {res['remat']}",
-             f"{'stage':<7} {'GiB/dev':>8} {'args':>7} {'out':>7} {'temp':>7} {'alias':>7} {'compile s':>9}  goal"]
-    for stage in ("stage1", "stage2"):
-        if stage not in res:
-            continue
-        r = res[stage]
-        goal = "-" if r["goal_gib"] is None else f"{r['goal_gib']:.0f} GiB: {'met' if r['meets_goal'] else 'MISSED'}"
-        lines.append(f"{stage:<7} {r['gib_per_device']:8.2f} " + " ".join(
-            f"{r[f'{k}_bytes'] / GiB:7.2f}" for k in ("argument", "output", "temp", "alias")) +
-            f" {r['compile_s']:9.1f}  {goal}")
+    lines = [f"preset {res['preset']}, {res['devices']} device(s) (mesh {res['mesh']}), batch {res['batch_size']} "
+             f"(serve: 1), frozen {res['frozen']}, remat {res['remat']}",
+             f"{'variant':<8} {'program':<7} {'GiB/dev':>8} {'args':>7} {'out':>7} {'temp':>7} {'alias':>7} "
+             f"{'compile s':>9}  dtypes (frozen / pi05 act / psr act; serve: params)  goal"]
+    for variant, rows in res["variants"].items():
+        for stage, r in rows.items():
+            goal = "-" if r["goal_gib"] is None else f"{r['goal_gib']:.0f} GiB: {'met' if r['meets_goal'] else 'MISSED'}"
+            c = r["compute_dtype"]
+            dtypes = (r["param_dtype"] if stage == "serve" else r["frozen_dtype"]) + f" / {c['pi05']} / {c['psr']}"
+            lines.append(f"{variant:<8} {stage:<7} {r['gib_per_device']:8.2f} " + " ".join(
+                f"{r[f'{k}_bytes'] / GiB:7.2f}" for k in ("argument", "output", "temp", "alias")) +
+                f" {r['compile_s']:9.1f}  {dtypes:<40}  {goal}")
     lines.append(f"load average before {res['load_before']}, after {res['load_after']}")
     return "\n".join(lines)
 
@@ -279,19 +354,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--devices", type=int, default=1, help="simulated CPU devices D (XLA_FLAGS is set from it)")
     ap.add_argument("--mesh", default=None, help="batch=B,fsdp=F (default: all devices on fsdp)")
     ap.add_argument("--batch", type=int, default=PAPER_BATCH, help=f"global batch (paper: {PAPER_BATCH})")
-    ap.add_argument("--frozen-dtype", default="bfloat16", choices=("bfloat16", "float32"))
-    ap.add_argument("--compute-dtype", default="bfloat16", choices=("bfloat16", "float32"))
+    ap.add_argument("--variants", default="default,bf16", help=f"comma-separated, of {', '.join(VARIANTS)}")
     ap.add_argument("--frozen", default="used", choices=("used", "all"),
                     help="Stage 1's frozen pi0.5: only what it reads (SigLIP) or all of it")
     ap.add_argument("--remat", action=argparse.BooleanOptionalAction, default=True,
                     help="recompute pi0.5's layers in the backward pass (openpi's nothing_saveable)")
-    ap.add_argument("--stages", default="stage1,stage2")
+    ap.add_argument("--stages", default="stage1,stage2,serve", help="programs: stage1, stage2, serve (D = 1 only)")
     ap.add_argument("--out", default=None, help="JSON file for the result")
     args = ap.parse_args(argv)
-    stages = tuple(s.strip() for s in args.stages.split(",") if s.strip())
-    res = run(args.preset, args.devices, batch_size=args.batch, frozen_dtype=args.frozen_dtype,
-              compute_dtype=args.compute_dtype, frozen=args.frozen, remat=args.remat, mesh_spec=args.mesh,
-              stages=stages, log=lambda s: print(s, file=sys.stderr, flush=True))
+    split = lambda text: tuple(x.strip() for x in text.split(",") if x.strip())  # noqa: E731
+    res = run(args.preset, args.devices, batch_size=args.batch, variants=split(args.variants), frozen=args.frozen,
+              remat=args.remat, mesh_spec=args.mesh, stages=split(args.stages),
+              log=lambda s: print(s, file=sys.stderr, flush=True))
     print(format_table(res))
     if args.out:
         path = pathlib.Path(args.out)

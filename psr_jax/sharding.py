@@ -134,17 +134,6 @@ def check_batch_divisible(batch_size: int, mesh: Mesh) -> None:
                             f"(batch={mesh.shape[BATCH_AXIS]} x fsdp={mesh.shape[FSDP_AXIS]})")
 
 
-def constrain_batch(x: jax.Array) -> jax.Array:
-    """Activation constraint: keep the leading axis split over the data axes inside a jitted step.
-
-    Only meaningful under a mesh context (`jax.set_mesh(mesh)` / `with mesh:`); a no-op without one.
-    """
-    mesh = jax.sharding.get_abstract_mesh()
-    if mesh.empty or not set(DATA_AXES) <= set(mesh.axis_names):
-        return x
-    return jax.lax.with_sharding_constraint(x, PartitionSpec(DATA_AXES))
-
-
 def bytes_per_device(tree: Any) -> dict[str, int]:
     """{device id: bytes} held by the addressable shards of the arrays in `tree`."""
     out: dict[str, int] = {}

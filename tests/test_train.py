@@ -8,6 +8,8 @@ the device count (XLA_FLAGS) must be set before jax is imported.
     1 device      stage1 5 steps, stage2 5 steps (--init none)          in this process
     8 devices     the same, --mesh batch=2,fsdp=4                       one subprocess
     2 x 4 devices stage1, jax.distributed, --mesh batch=2,fsdp=4        two subprocesses (slow)
+    2 x 4 devices stage2 writes policy/ (= the 1-device run's), resumed on 1 device   (slow)
+    1 device      stage2 with policy.dtype=bfloat16, then the finished run rewritten in float32
     kill -9       stage1 killed right after its step-2 checkpoint, resumed (slow)
 """
 
@@ -143,10 +145,16 @@ def runs_s1_8(setup, runs_one):
 
 
 @pytest.fixture(scope="session")
-def runs(setup, runs_s1_8):
+def run_s2_1(setup):
+    """Stage 2 on 1 device (this process)."""
+    assert cli.main(argv(setup, "stage2", setup["root"] / "s2_1")) == 0
+    return setup["root"] / "s2_1"
+
+
+@pytest.fixture(scope="session")
+def runs(setup, runs_s1_8, run_s2_1):
     """Stage 2 on 1 device (this process) and on 8 simulated devices (a subprocess), one after the other."""
     root = setup["root"]
-    assert cli.main(argv(setup, "stage2", root / "s2_1")) == 0
     _finish(psr_subprocess(argv(setup, "stage2", root / "s2_8", "--mesh", "batch=2,fsdp=4"), devices=8))
     return {**runs_s1_8, **{k: root / k for k in ("s2_1", "s2_8")}}
 
@@ -276,17 +284,84 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def run_two_processes(setup, stage: str, out: pathlib.Path, *extra: str) -> None:
+    """`psr train STAGE` as 2 processes x 4 simulated devices (jax.distributed on a free localhost port)."""
+    port = _free_port()
+    procs = [psr_subprocess(argv(setup, stage, out, *extra, "--coordinator", f"127.0.0.1:{port}",
+                                 "--num-processes", "2", "--process-id", str(i)), devices=4)
+             for i in range(2)]
+    for p in procs:
+        _finish(p)
+
+
 @pytest.mark.slow
 def test_two_processes_of_four_devices_equal_one_process_of_eight(setup, runs_s1_8):
     """Stage 1 (the stage whose 8-device run is in the default suite) as 2 processes x 4 devices."""
     out = setup["root"] / "two_processes"
-    port = _free_port()
-    procs = [psr_subprocess(argv(setup, "stage1", out, "--mesh", "batch=2,fsdp=4", "--coordinator",
-                                 f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)), devices=4)
-             for i in range(2)]
-    for p in procs:
-        _finish(p)
+    run_two_processes(setup, "stage1", out, "--mesh", "batch=2,fsdp=4")
     np.testing.assert_allclose(losses(out), losses(runs_s1_8["s1_8"]), rtol=1e-5)
+
+
+def _infer_chunks(policy_dir: pathlib.Path, episode, steps: int = 3, **load) -> list[np.ndarray]:
+    from psr_train.policy import load_policy
+
+    policy = load_policy(policy_dir, **load)
+    return [policy.infer(episode.observation_at(t))["actions"] for t in range(steps)]
+
+
+@pytest.mark.slow
+def test_two_processes_write_the_stage2_policy_and_the_run_resumes_in_one_process(setup, run_s2_1):
+    """Multi-host Stage 2: 2 processes x 4 devices (every device on fsdp) write policy/ together (each
+    process its shards), and its `infer` equals the 1-device run's; the same run, cut back to its step-4
+    checkpoint, resumes in this one process on 1 device (the loader position is global) and ends where
+    the 2-process run ended."""
+    from psr_jax.data.rlds import HELDOUT
+
+    out = setup["root"] / "two_processes_s2"
+    run_two_processes(setup, "stage2", out)
+    result = json.loads((out / "result.json").read_text())
+    assert result["policy"] == str(out / "policy") and result["sharding"]["fsdp"] == 8
+    np.testing.assert_allclose(losses(out), losses(run_s2_1), rtol=1e-5)
+    episode = setup["ds"].episode(HELDOUT, 0)
+    one = _infer_chunks(run_s2_1 / "policy", episode)
+    two = _infer_chunks(out / "policy", episode)
+    for a, b in zip(one, two, strict=True):
+        np.testing.assert_allclose(b, a, rtol=0, atol=1e-5)
+
+    resumed = setup["root"] / "two_then_one"
+    shutil.copytree(out, resumed)
+    shutil.rmtree(resumed / "checkpoints" / str(STEPS))
+    shutil.rmtree(resumed / "policy")
+    assert cli.main(argv(setup, "stage2", resumed)) == 0
+    assert len(losses(resumed)) == STEPS
+    np.testing.assert_allclose(losses(resumed), losses(out), rtol=1e-5)
+    for a, b in zip(two, _infer_chunks(resumed / "policy", episode), strict=True):
+        np.testing.assert_allclose(b, a, rtol=0, atol=1e-5)
+
+
+def test_stage2_writes_a_bfloat16_policy_and_a_finished_run_rewrites_it(setup, tmp_path):
+    """`--set policy.dtype=bfloat16`: policy/ holds bfloat16 parameters and loads in bfloat16; rerunning the
+    finished run with policy.dtype=float32 (a field that may change on resume) rewrites it in float32,
+    with the same values to bfloat16 precision."""
+    from openpi_bridge.checkpoint import flatten_params, read_param_metadata
+    from psr_train.policy import load_policy
+
+    out = tmp_path / "s2_bf16"
+    assert cli.main(argv(setup, "stage2", out, "--set", "policy.dtype=bfloat16")) == 0
+    result = json.loads((out / "result.json").read_text())
+    assert result["policy_dtype"] == "bfloat16"
+    assert json.loads((out / "policy" / "policy.json").read_text())["dtype"] == "bfloat16"
+    assert {d.name for _, d in read_param_metadata(out / "policy" / "params").values()} == {"bfloat16"}
+    bf16 = load_policy(out / "policy")
+    assert bf16.dtype == "bfloat16" and bf16.model.config.pi05.dtype == "bfloat16"
+    assert cli.main(argv(setup, "stage2", out, "--set", "policy.dtype=float32")) == 0
+    assert len(losses(out)) == STEPS  # resumed at its last step: nothing trained again
+    f32 = load_policy(out / "policy")
+    assert f32.dtype == "float32" and f32.model.config.pi05.dtype == "float32"
+    lo, hi = flatten_params(bf16.params), flatten_params(f32.params)
+    assert sorted(lo) == sorted(hi)
+    for path, x in hi.items():
+        np.testing.assert_array_equal(np.asarray(x).astype(lo[path].dtype), np.asarray(lo[path]), err_msg=path)
 
 
 # ------------------------------------------------------------------------------------------ errors

@@ -9,7 +9,8 @@ part (pi0.5 in Stage 1) is an argument, never differentiated, and the optimizer 
 resumed run draws exactly what an uninterrupted one draws.
 
 State, parameters and optimizer state follow the one sharding rule (`psr_jax.sharding.param_shardings`),
-batches are split over both mesh axes, metrics are replicated.
+batches are split over both mesh axes (the step's in_shardings; activations then follow by GSPMD
+propagation: no sharding constraint inside, no mesh context needed), metrics are replicated.
 
 No einsums here; pytree letters: P trainable parameters, F frozen parameters.
 """
@@ -108,7 +109,6 @@ def make_train_step(
     the program (bench/memory.py: what a program that passes them holds)."""
 
     def step(state: TrainState, frozen: Params, batch: Batch):
-        batch = jax.tree.map(sh.constrain_batch, batch)
         step_rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng, impl=rng_impl), state.step)
 
         def loss_of(trainable: Params):
