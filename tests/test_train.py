@@ -291,7 +291,7 @@ def run_two_processes(setup, stage: str, out: pathlib.Path, *extra: str) -> None
                                  "--num-processes", "2", "--process-id", str(i)), devices=4)
              for i in range(2)]
     for p in procs:
-        _finish(p)
+        _finish(p, timeout=2400)  # 4 device threads per process: 10+ min on the loaded 2-core machine
 
 
 @pytest.mark.slow
