@@ -173,7 +173,6 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
     """Runs (or resumes) one stage; returns a summary (final metrics, last evaluation, output paths)."""
     import jax
     import jax.numpy as jnp
-    import numpy as np
     from jax.experimental import multihost_utils
     from psr_train import evaluation, logs, pi05_source
     from psr_train import step as step_lib
@@ -508,15 +507,10 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
         if stage == "stage1":  # every process takes part (orbax), each writing its shards
             save_params(out / PSR_PARAMS, {k: served[k] for k in ("psr_encoder", "psr_decoder")}, overwrite=True)
             result["psr_params"] = str(out / PSR_PARAMS)
-        if stage == "stage2" and jax.process_count() > 1:
-            log(f"policy/ is written by single-process runs: rerun this command in one process to resume at step "
-                f"{end} and write {out / POLICY}")
-        elif stage == "stage2":
+        if stage == "stage2":  # every process takes part (orbax), each writing its shards, as psr_params/
             from psr_train.policy import save_policy
 
-            full = jax.device_get({**frozen, **served})
-            full = {k: jax.tree.map(lambda x: np.asarray(x, np.float32) if np.issubdtype(x.dtype, np.floating)
-                                    else np.asarray(x), v) for k, v in full.items()}
+            full = {**frozen, **served}  # the global arrays (the EMA if kept), never gathered on one host
             task = ds.tasks[0]
             save_policy(out / POLICY, model=model, params=full, task=task,
                         norm_stats_dir_or_stats=normalizer.task_stats(task), tokenizer_model_path=out / TOKENIZER,
@@ -524,8 +518,9 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
                         action_space=d.action_space, input_masks=(input_masks or {}).get(task),
                         rng=jax.random.fold_in(k_eval, 10**6), overwrite=True,
                         norm_stats_by_task={t: normalizer.task_stats(t) for t in ds.tasks},
-                        camera_image_size=tuple(ds.spec.image_size))
+                        camera_image_size=tuple(ds.spec.image_size), dtype=config.policy.dtype)
             result["policy"] = str(out / POLICY)
+            result["policy_dtype"] = config.policy.dtype
         if main:
             (out / "result.json").write_text(json.dumps(result, indent=1, default=float) + "\n")
         log(f"psr train {stage}: {end} steps in {result['wall_s']:.1f} s; outputs in {out}")
