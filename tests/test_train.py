@@ -467,8 +467,9 @@ def test_stage2_writes_a_bfloat16_policy_and_a_finished_run_rewrites_it(setup, t
     """`--set policy.dtype=bfloat16`: policy/ holds bfloat16 parameters and loads in bfloat16; rerunning the
     finished run with policy.dtype=float32 (a field that may change on resume) rewrites it in float32,
     with the same values to bfloat16 precision."""
-    from openpi_bridge.checkpoint import flatten_params, read_param_metadata
     from psr_train.policy import load_policy
+
+    from openpi_bridge.checkpoint import flatten_params, read_param_metadata
 
     out = tmp_path / "s2_bf16"
     assert cli.main(argv(setup, "stage2", out, "--set", "policy.dtype=bfloat16")) == 0
