@@ -429,7 +429,7 @@ _MANIFEST_KEYS = ("format", "format_version", "config", "task", "window_config",
 # Absent in older policies: "method" (before the baselines: psr_vla), "tasks" (one task: [task]),
 # "camera_image_size" (unknown: `psr sim eval` renders at its default), and, before delta actions,
 # "delta_action_mask", "action_space", "input_channel_masks" (absolute, "joint", every input).
-_OPTIONAL_MANIFEST_KEYS = ("method", "tasks", "camera_image_size",
+_OPTIONAL_MANIFEST_KEYS = ("method", "tasks", "camera_image_size", "dtype",  # "dtype": absent = float32
                            "delta_action_mask", "action_space", "input_channel_masks")
 POLICY_DTYPES = ("float32", "bfloat16")
 
