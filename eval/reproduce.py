@@ -10,7 +10,8 @@ For every task, in this order (each step is the `psr` command itself, run in thi
   <run>           psr train stage2 --method M           the same Stage-2 budget for every run (RUNS below)
   <run>/actions   psr eval actions                      action MSE / L1 over complete held-out episodes
   <run>/closed    psr sim eval --policy <run>/policy    `trials` episodes per method on one fixed seed schedule
-  reference/*     psr sim eval --policy scripted|blind  what the task allows (privileged expert) and a floor
+  reference/*     psr sim eval --policy scripted|blind|hold  what the task allows (privileged expert), the
+                                                        expert without touch, and a policy that never moves
   reference/scripted_noise_<s>mrad                      the expert with known arm-joint target errors
                   psr sim eval --action-noise           (the error budget, Budget.action_noise_mrad)
 
@@ -86,6 +87,12 @@ class Budget:
     # budgets); a number fixes one schedule whatever a run's length (paper: 5k warmup + a 50k cosine, 55k in
     # openpi's convention, OptimizerConfig), so a 10k-step run stops early on it, as in the paper.
     decay_steps: int | None = None
+    # DART (`psr sim generate --inject-noise`): the expert's demonstrations executed with N(0, sigma^2) on its
+    # arm channels (radians; one draw per 10 steps) while the clean actions are recorded. None: clean data.
+    inject_noise: float | None = None
+    # False: only Table I's four methods are trained (the PSR-VLA ablations of Table II are skipped, and the
+    # report says so): the cpu budget spends their four Stage-2 runs per task on longer method runs.
+    ablations: bool = True
 
     def __post_init__(self) -> None:
         for f in ("episodes", "image_size", "steps_stage1", "steps_stage2", "trials", "replan_interval", "eval_stride"):
@@ -94,6 +101,8 @@ class Budget:
         for f in ("steps_stage2_easy", "decay_steps"):
             if getattr(self, f) is not None and getattr(self, f) < 2:
                 raise ConfigError(f"budget {self.name}: {f} must be >= 2 or None, got {getattr(self, f)}")
+        if self.inject_noise is not None and not (math.isfinite(self.inject_noise) and self.inject_noise > 0):
+            raise ConfigError(f"budget {self.name}: inject_noise must be finite and > 0 or None, got {self.inject_noise}")
         if any(not (math.isfinite(x) and x > 0) for x in self.action_noise_mrad):
             raise ConfigError(f"budget {self.name}: action_noise_mrad must be finite and > 0, got {self.action_noise_mrad}")
 
@@ -102,6 +111,10 @@ class Budget:
         if difficulty == "easy" and self.steps_stage2_easy is not None:
             return self.steps_stage2_easy
         return self.steps_stage2
+
+    def runs(self) -> tuple[RunSpec, ...]:
+        """The Stage-2 runs of this budget: every RUNS entry, or Table I's methods alone without ablations."""
+        return RUNS if self.ablations else tuple(r for r in RUNS if r.closed_loop)
 
     def seeds(self) -> list[int]:
         return [self.eval_seed + i for i in range(self.trials)]
@@ -116,24 +129,24 @@ _NO_TRAIN_EVAL = ("data.eval_batches=0",)
 
 
 def _cpu() -> Budget:
-    """Two tasks within 2 hours on 2 CPU cores, one `psr reproduce` process per task (16 Stage-2 runs and 160
-    learned closed-loop episodes share them): the demo's data and Stage-1 recipe (24 episodes at 64 px; 300
-    steps at 3e-4, residual heads with the history filter) and its Stage-2 rate (1e-2 peak, cosine to 1e-3)
-    for 120 steps per run at batch 4 (the demo: 160 at batch 8; at batch 8 two processes ran 7 s a step, 16
-    runs x 160 steps would take 2.5 hours). Written out, not read from `psr demo`'s defaults, so that a
-    finished reproduction stays valid when the demo is retuned.
+    """Table I on two tasks within 3 hours on 2 CPU cores, one `psr reproduce` process per task: the `sim`
+    preset (a CPU-sized pi0.5 at the cameras' native 64 px, 16 tokens each; all runs of a task start from
+    the same pi0.5 drawn from its seed), 120 DART demonstrations per task (5 mrad, 96 train / 24 held out),
+    Stage 1 1000 steps, every method's Stage 2 1500 steps at batch 32 with the preset's rates (3e-4 peak,
+    cosine to 3e-5; README "The sim recipe" has the sweep they were chosen on, on held-out windows of
+    another dataset seed), 40 closed-loop episodes per method and task, replanning every 5 actions. The
+    PSR-VLA ablations (Table II) are not run at this budget (4 more Stage-2 runs per task).
+    Written out, not read from `psr demo`'s defaults, so that a finished reproduction stays valid when the
+    demo is retuned.
 
-    History: at 1e-3 for 40 steps (the first cpu reproduction) every learned run's held-out action MSE was
-    1.17-1.48, worse than the zero action (0.40-0.44), and every learned closed-loop episode failed (159 of
-    160 by the force limit); the error budget (`action_noise_mrad`) measures why."""
-    decoder = ("psr.decoder.residual=true", "psr.decoder.history_filter=true")
-    return Budget(name="cpu", preset="sim_tiny", episodes=24, heldout_fraction=0.25, image_size=64, steps_stage1=300,
-                  steps_stage2=120,
-                  set_stage1=("optimizer.peak_lr=3e-4", "optimizer.decay_lr=3e-5", "optimizer.warmup_steps=20",
-                              *decoder, *_NO_TRAIN_EVAL),
-                  set_stage2=("optimizer.peak_lr=1e-2", "optimizer.decay_lr=1e-3", "optimizer.warmup_steps=10",
-                              "data.batch_size=4", *decoder, *_NO_TRAIN_EVAL),
-                  trials=20, replan_interval=10, eval_stride=20, action_noise_mrad=(2.0, 5.0, 10.0, 20.0))
+    History: the `sim_tiny` preset (cameras upsampled to 224 px, 3.4 s a step) at 24 clean demonstrations,
+    120 steps at 1e-2 and batch 4 (the second cpu reproduction), and at 1e-3 for 40 steps (the first): every
+    learned run's held-out action MSE was worse than the zero action's and every learned closed-loop episode
+    failed."""
+    return Budget(name="cpu", preset="sim", episodes=120, heldout_fraction=0.2, image_size=64, steps_stage1=1000,
+                  steps_stage2=1500, set_stage1=_NO_TRAIN_EVAL, set_stage2=_NO_TRAIN_EVAL, trials=40,
+                  replan_interval=5, eval_stride=20, action_noise_mrad=(2.0, 5.0, 10.0, 20.0), inject_noise=0.005,
+                  ablations=False)
 
 
 def _smoke() -> Budget:
@@ -195,7 +208,7 @@ RUNS: tuple[RunSpec, ...] = (
 )
 METHOD_ROWS: tuple[str, ...] = tuple(r.name for r in RUNS if r.closed_loop)  # Table I: the four methods
 ABLATION_ROWS: tuple[str, ...] = ("psr_vla", "no_stage1", "shared_z6", "reversed", "output_level")  # Table II
-REFERENCES: tuple[str, ...] = ("scripted", "blind")
+REFERENCES: tuple[str, ...] = ("scripted", "blind", "hold")  # privileged expert, no force feedback, no motion
 
 
 # -------------------------------------------------------------------------------------------------
@@ -237,15 +250,16 @@ def plan(budget: Budget, tasks: Sequence[str], out: pathlib.Path, pi05: str | No
     for task in tasks:
         root = out / task
         data = str(root / "data")
+        dart = ("--inject-noise", f"{b.inject_noise:g}") if b.inject_noise is not None else ()
         steps.append(Step(task, "data", ("sim", "generate", "--task", task, "--episodes", str(b.episodes), "--out", data,
                                          "--seed", str(b.data_seed), "--image-size", str(b.image_size),
-                                         "--heldout-fraction", str(b.heldout_fraction), "--overwrite")))
+                                         "--heldout-fraction", str(b.heldout_fraction), *dart, "--overwrite")))
 
         s1 = root / "stage1"
         steps.append(Step(task, "stage1", _train(b, data, pi05_flag, "stage1", s1, b.steps_stage1, (*b.set_stage1, *tok_set), ())))
         steps.append(Step(task, "stage1_eval", ("eval", "stage1", "--run", str(s1), "--data", data,
                                                 "--out", str(root / "stage1_eval"))))
-        for r in RUNS:
+        for r in b.runs():
             run_dir = root / r.name
             extra = ["--method", r.method, "--init", str(s1) if r.stage1_init else "none"]
             steps.append(Step(task, f"{r.name}/train", _train(b, data, pi05_flag, "stage2", run_dir,
@@ -317,7 +331,7 @@ def _pin(out: pathlib.Path, budget: Budget, pi05: str | None) -> None:
 
 def _added_budget_fields() -> dict[str, Any]:
     """Budget fields that a reproduce.json written before they existed lacks, at their defaults."""
-    added = ("steps_stage2_easy", "decay_steps")
+    added = ("steps_stage2_easy", "decay_steps", "inject_noise", "ablations")
     return {f.name: f.default for f in dataclasses.fields(Budget) if f.name in added}
 
 
@@ -381,7 +395,7 @@ def collect(budget: Budget, tasks: Sequence[str], out: pathlib.Path, steps: Sequ
         root = out / task
         stage1[task] = _read(root / "stage1_eval" / "stage1.json")["targets"]
         runs[task] = {}
-        for r in RUNS:
+        for r in budget.runs():
             run_dir = root / r.name
             result = _read(run_dir / "result.json")
             actions = _read(run_dir / "actions.json")
@@ -415,7 +429,7 @@ def collect(budget: Budget, tasks: Sequence[str], out: pathlib.Path, steps: Sequ
             noise_counts[f"{sigma:g} mrad"][task] = (sum(bool(t["success"]) for t in closed["trials"]), len(closed["trials"]))
     table_i = success_table(counts)
     table_ii = {a: {t: {"mse": runs[t][a]["actions"]["mse"], "l1": runs[t][a]["actions"]["l1"]} for t in tasks}
-                for a in ABLATION_ROWS}
+                for a in ABLATION_ROWS} if budget.ablations else {}
     walls, spans = {}, []
     for step in steps:
         rec = _record_path(out, step)
@@ -430,7 +444,7 @@ def collect(budget: Budget, tasks: Sequence[str], out: pathlib.Path, steps: Sequ
         "tasks": list(tasks),
         "seed_schedule": {t: budget.seeds() for t in tasks},
         "methods": list(METHOD_ROWS),
-        "ablations": [r.ablation or "full" for r in RUNS if r.name in ABLATION_ROWS],
+        "ablations": [r.ablation or "full" for r in budget.runs() if r.name in ABLATION_ROWS] if budget.ablations else [],
         "runs": runs,
         "table_i": table_i,
         "references": {"table": success_table(ref_counts), "by_task": references},
@@ -494,9 +508,12 @@ def write_report(results: Mapping[str, Any], out: pathlib.Path) -> list[pathlib.
 
     figs = [plots.plot_success_rates(out / "success_rates.png", results["table_i"],
                                      title=f"closed loop, {results['budget']['trials']} trials per cell (budget "
-                                           f"{results['budget']['name']})"),
-            plots.plot_ablations(out / "ablations.png", results["table_ii"],
-                                 title="held-out action error (normalized), PSR-VLA ablations")]
+                                           f"{results['budget']['name']})")]
+    if results["table_ii"]:
+        figs.append(plots.plot_ablations(out / "ablations.png", results["table_ii"],
+                                         title="held-out action error (normalized), PSR-VLA ablations"))
+    table_ii = (report.table_ii(results["table_ii"]) if results["table_ii"] else
+                "Not run at this budget (`Budget.ablations` is off: its Stage-2 time goes to the four methods).")
     b = results["budget"]
     lines = [f"# Reproduction on the sim suite (budget `{b['name']}`)", "",
              f"Tasks: {', '.join(results['tasks'])}. Training preset `{b['preset']}`; {b['episodes']} demonstrations "
@@ -511,7 +528,7 @@ def write_report(results: Mapping[str, Any], out: pathlib.Path) -> list[pathlib.
              "",
              "## Table I: closed-loop success (95% Wilson intervals)", "", report.table_i(results["table_i"]), "",
              "Reference policies on the same seeds (not learned: the scripted expert with privileged perception, "
-             "and the same expert without force feedback):", "",
+             "the same expert without force feedback, and `hold`, which commands its start pose all episode):", "",
              report.table_i(results["references"]["table"]), "",
              *(f"- {line}" for line in report.separations(results["references"]["table"])), "",
              "Which comparisons separate (overall, non-overlapping Wilson intervals):", "",
@@ -519,7 +536,7 @@ def write_report(results: Mapping[str, Any], out: pathlib.Path) -> list[pathlib.
              _spread_text(results), "",
              *_error_budget_text(results),
              "## Table II: PSR-VLA ablations, held-out action error (normalized action space, action-mask dims)", "",
-             report.table_ii(results["table_ii"]), "",
+             table_ii, "",
              "All runs (every method), held-out action MSE / L1 next to the zero action:", "",
              _all_runs_table(results), "",
              "## Stage 1: held-out forecasting error vs persistence", "", report.stage1_table(results["stage1"]), "",
@@ -591,7 +608,7 @@ def reproduce(budget: Budget, tasks: Sequence[str], out: str | os.PathLike, *, p
     bad = [t for t in tasks if t not in TASK_NAMES]
     if bad or not tasks:
         raise ConfigError(f"--tasks {','.join(tasks)}: unknown {bad}; available: {list(TASK_NAMES)}")
-    if budget.preset != "sim_tiny" and pi05 is None:
+    if budget.preset not in ("sim_tiny", "sim") and pi05 is None:  # sim draws its pi0.5 from the preset's seed
         raise ConfigError(f"budget {budget.name} trains preset {budget.preset}: pass --pi05 PARAMS_DIR (an openpi checkpoint)")
     if tokenizer is not None:
         tok = pathlib.Path(tokenizer).expanduser()

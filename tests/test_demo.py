@@ -241,6 +241,27 @@ def test_psr_demo_smoke_end_to_end(tmp_path):
     assert summary["total_wall_s"] == pytest.approx(on_disk["total_wall_s"])
 
 
+def test_default_demo_is_the_sim_recipe_with_dart_data(tmp_path):
+    """The default demo trains the `sim` preset (no checkpoint: its pi0.5 is drawn from pi05_seed and
+    carried from Stage 1 to Stage 2 by --init) on DART demonstrations, and its commands parse as written."""
+    from psr_eval import cli
+    from psr_train.run import config_from_args
+
+    cfg = demo.demo_preset("default")
+    assert cfg == demo.demo_preset("sim") and cfg.train_preset == "sim" and cfg.inject_noise == 0.005
+    data = cli.build_parser().parse_args(demo.data_argv(cfg, tmp_path))
+    assert data.inject_noise == 0.005 and data.action_space == "joint" and data.episodes == cfg.episodes
+    for stage in ("stage1", "stage2"):
+        argv = demo.stage_argv(stage, cfg, tmp_path, demo.DEFAULT_FIXTURE)
+        assert "--pi05" not in argv
+        config = config_from_args(cli.build_parser().parse_args(argv))
+        assert config.pi05_seed == 0 and config.pi05.siglip.patch_size == (16, 16)
+        assert config.steps == (cfg.steps_stage1 if stage == "stage1" else cfg.steps_stage2)
+    assert "--inject-noise" not in demo.data_argv(demo.demo_preset("sim_tiny"), tmp_path)
+    with pytest.raises(ValueError, match="train_preset"):
+        demo.DemoConfig(train_preset="paper")
+
+
 def test_sim_tiny_demo_stages_share_the_decoder_heads(tmp_path):
     """The default demo's two commands resolve to TrainConfigs whose PSR parts agree (Stage 2's --init reads
     the Stage-1 decoder, so its head options must match), with the residual heads and their history filter."""

@@ -3,6 +3,7 @@ budget pin, resuming without redoing finished steps, and (slow) the whole smoke 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pathlib
 
@@ -20,11 +21,11 @@ def _train_flags(argv: tuple[str, ...]) -> dict[str, list[str]]:
 
 
 def test_plan_trains_every_method_and_ablation_under_one_stage2_budget(tmp_path):
-    budget = rp.get_budget("cpu")
+    budget = dataclasses.replace(rp.get_budget("cpu"), ablations=True)
     steps = rp.plan(budget, ["plug_insertion", "press_fit_assembly"], tmp_path, None)
     names = {(s.task, s.name) for s in steps}
     for task in ("plug_insertion", "press_fit_assembly"):
-        for step in ("data", "stage1", "stage1_eval", "reference/scripted", "reference/blind"):
+        for step in ("data", "stage1", "stage1_eval", "reference/scripted", "reference/blind", "reference/hold"):
             assert (task, step) in names
         for r in rp.RUNS:
             assert (task, f"{r.name}/train") in names and (task, f"{r.name}/actions") in names
@@ -56,10 +57,10 @@ def test_plan_trains_every_method_and_ablation_under_one_stage2_budget(tmp_path)
     # One seed schedule, fixed before evaluation, the same for every method and reference on a task.
     evals = [s for s in steps if s.argv[:2] == ("sim", "eval")]
     assert budget.action_noise_mrad == (2.0, 5.0, 10.0, 20.0)
-    assert len(evals) == 2 * (4 + 2 + 4)
+    assert len(evals) == 2 * (4 + 3 + 4)
     for s in evals:
         f = _train_flags(s.argv)
-        assert f["--seed"] == [str(budget.eval_seed)] and f["--episodes"] == ["20"]
+        assert f["--seed"] == [str(budget.eval_seed)] and f["--episodes"] == [str(budget.trials)]
         assert f["--replan-interval"] == [str(budget.replan_interval)]
     # The error budget: the scripted expert with a known arm-joint target error (radians on the command line).
     noisy = {(s.task, s.name): _train_flags(s.argv) for s in evals if "--action-noise" in s.argv}
@@ -68,9 +69,26 @@ def test_plan_trains_every_method_and_ablation_under_one_stage2_budget(tmp_path)
             f = noisy[(task, f"reference/scripted_noise_{sigma:g}mrad")]
             assert f["--policy"] == ["scripted"] and f["--action-noise"] == [rad]
     assert len(noisy) == 8
-    assert budget.seeds() == list(range(budget.eval_seed, budget.eval_seed + 20))
+    assert budget.seeds() == list(range(budget.eval_seed, budget.eval_seed + budget.trials))
     # The held-out episodes are far from the evaluation seeds (demonstrations use data_seed + attempt).
-    assert budget.eval_seed - budget.data_seed > 100 * budget.episodes
+    assert budget.eval_seed - budget.data_seed > 50 * budget.episodes
+
+
+def test_cpu_budget_is_table_i_on_the_sim_preset_with_dart_data(tmp_path):
+    """Issue 17's recipe: the `sim` preset (no checkpoint), >= 100 DART demonstrations per task, Stage 2 in
+    the thousands of steps, 40 closed-loop episodes per method and task; only Table I's four methods."""
+    budget = rp.get_budget("cpu")
+    assert budget.preset == "sim" and budget.episodes >= 100 and budget.trials == 40 and not budget.ablations
+    assert budget.steps_stage2 >= 1000 and budget.inject_noise == 0.005
+    steps = rp.plan(budget, ["plug_insertion", "press_fit_assembly"], tmp_path, None)
+    trains = [s for s in steps if s.name.endswith("/train")]
+    assert sorted({s.name for s in trains}) == ["forcevla/train", "forcevla2/train", "pi05/train", "psr_vla/train"]
+    assert len(trains) == 8 and all("--pi05" not in s.argv for s in steps)
+    data = [_train_flags(s.argv) for s in steps if s.name == "data"]
+    assert [f["--inject-noise"] for f in data] == [["0.005"], ["0.005"]]
+    assert all(_train_flags(s.argv)["--preset"] == ["sim"] for s in steps if s.argv[0] == "train")
+    evals = [s for s in steps if s.argv[:2] == ("sim", "eval")]
+    assert len(evals) == 2 * (4 + 3 + 4) and all(_train_flags(s.argv)["--episodes"] == ["40"] for s in evals)
 
 
 def test_paper_budget_plans_the_papers_schedule_and_stage2_steps_by_difficulty(tmp_path):
@@ -138,14 +156,15 @@ def test_budget_pin_refuses_another_budget_and_foreign_directories(tmp_path):
     with pytest.raises(rp.ReproduceError, match="not a reproduction directory"):
         rp._pin(foreign, rp.get_budget("smoke"), None)
     assert (foreign / "notes.txt").read_text() == "mine"
-    # A directory pinned before steps_stage2_easy / decay_steps existed (e.g. docs/reproduce_cpu) resumes.
+    # A directory pinned before steps_stage2_easy / decay_steps / inject_noise / ablations existed resumes
+    # when its budget used their defaults.
     old = tmp_path / "old"
-    rp._pin(old, rp.get_budget("cpu"), None)
+    rp._pin(old, rp.get_budget("smoke"), None)
     pinned = json.loads((old / rp.PINNED).read_text())
-    for key in ("steps_stage2_easy", "decay_steps"):
+    for key in ("steps_stage2_easy", "decay_steps", "inject_noise", "ablations"):
         del pinned["budget"][key]
     (old / rp.PINNED).write_text(json.dumps(pinned))
-    rp._pin(old, rp.get_budget("cpu"), None)
+    rp._pin(old, rp.get_budget("smoke"), None)
 
 
 def _blind(task: str, out: pathlib.Path, policy: str = "blind") -> tuple[str, ...]:
@@ -253,7 +272,7 @@ def _fake_outputs(out: pathlib.Path, budget, task: str, wins: dict[str, int]) ->
     write(root / "stage1_eval" / "stage1.json", {"targets": {t: {"mse": 1.0, "persistence_mse": 2.0,
                                                                  "relative_reduction": 0.5} for t in
                                                              ("ft", "effort", "displacement")}})
-    for i, r in enumerate(rp.RUNS):
+    for i, r in enumerate(budget.runs()):
         run = root / r.name
         write(run / "result.json", {"num_params": {"total": 10 + i}, "steps": budget.steps_stage2})
         # Arm channels 0-5 and 7-12 at 0.03 rad, grippers at 0.5 (they must not count): arm RMSE 30 mrad.
@@ -263,14 +282,14 @@ def _fake_outputs(out: pathlib.Path, budget, task: str, wins: dict[str, int]) ->
                                      "raw": {"rmse": rmse, "count": 50}})
         if r.closed_loop:
             write(run / "closed_loop.json", trials(wins.get(r.name, 0)))
-    for ref, n in (("scripted", budget.trials), ("blind", budget.trials // 2)):
+    for ref, n in (("scripted", budget.trials), ("blind", budget.trials // 2), ("hold", 0)):
         write(root / "reference" / f"{ref}.json", trials(n, "timeout"))
     for sigma, n in zip(budget.action_noise_mrad, (20, 18, 3, 0), strict=True):
         write(root / "reference" / f"{rp.noise_reference(sigma)}.json", trials(n))
 
 
 def test_collect_and_report_carry_the_error_budget_and_arm_rmse(tmp_path):
-    budget = rp.get_budget("cpu")
+    budget = dataclasses.replace(rp.get_budget("cpu"), trials=20, ablations=True)
     tasks = ["plug_insertion", "press_fit_assembly"]
     for task in tasks:
         _fake_outputs(tmp_path, budget, task, {"psr_vla": 2})
@@ -290,6 +309,24 @@ def test_collect_and_report_carry_the_error_budget_and_arm_rmse(tmp_path):
     report = (tmp_path / "report.md").read_text()
     assert "## Error budget" in report and "| 5 mrad | 18/20 (90.0%" in report
     assert "plug_insertion psr_vla 30 mrad" in report and "arm RMSE (mrad)" in report
+    assert results["references"]["by_task"]["plug_insertion"]["hold"]["successes"] == 0
+    assert "## Table II" in report and results["table_ii"]
+
+
+def test_collect_and_report_without_ablations_say_table_ii_was_not_run(tmp_path):
+    """The cpu budget trains Table I's methods only: results and report hold no ablation rows and say why."""
+    budget = rp.get_budget("cpu")
+    _fake_outputs(tmp_path, budget, "plug_insertion", {"psr_vla": 30, "pi05": 12})
+    steps = rp.plan(budget, ["plug_insertion"], tmp_path, None)
+    results = rp.collect(budget, ["plug_insertion"], tmp_path, steps)
+    assert set(results["runs"]["plug_insertion"]) == {"pi05", "forcevla", "forcevla2", "psr_vla"}
+    assert results["table_ii"] == {} and results["ablations"] == []
+    assert results["table_i"]["psr_vla"]["plug_insertion"]["successes"] == 30
+    assert results["table_i"]["psr_vla"]["plug_insertion"]["trials"] == 40
+    results["this_invocation"] = {"ran": 0, "skipped": len(steps), "wall_s": 0.0}
+    figs = rp.write_report(results, tmp_path)
+    assert [p.name for p in figs] == ["success_rates.png"]
+    assert "Not run at this budget" in (tmp_path / "report.md").read_text()
 
 
 def test_failure_counts_name_both_force_limits():

@@ -243,3 +243,21 @@ def test_cli_eval_a_list_of_replan_intervals_equals_separate_runs(tmp_path):
     assert both["results"][1] == {"replan_interval": 4, **four}
     with pytest.raises(SystemExit):
         cli.build_parser().parse_args([*common, "--replan-interval", "2,0"])
+
+
+@pytest.mark.parametrize("space", ["joint", "tcp_delta"])
+def test_hold_keeps_the_tool_tips_at_the_start_pose_and_never_inserts(space):
+    """`--policy hold`: the commanded poses never move, so both tool tips stay where the episode started
+    (within the arm's millimetre of sag under gravity) and the plug never reaches the socket."""
+    with SimEnv("plug_insertion", SimConfig(render=False, max_steps=40, action_space=space)) as env:
+        policy = make_scripted_policy("plug_insertion", "hold", env.kinematics, space)
+        obs = env.reset(seed=30_000)
+        policy.reset(env.episode)
+        start = {side: policy.cmd.measured_tcp(side, obs)[0] for side in ("left", "right")}
+        for _ in range(30):
+            obs = env.step(policy.infer(obs)["actions"][0]).observation
+        drift = max(float(np.linalg.norm(policy.cmd.measured_tcp(s, obs)[0] - start[s])) for s in start)
+        result = evaluate(env, policy, episodes=2, seed=30_000)
+    assert drift < 1e-3
+    assert policy.name == "hold" and result.to_json()["policy"] == "hold"
+    assert [t.success for t in result.trials] == [False, False]

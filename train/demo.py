@@ -1,12 +1,13 @@
-"""`psr demo`: the main job, composed of the real programs on the `sim_tiny` preset, on a CPU in minutes.
+"""`psr demo`: the main job, composed of the real programs on the `sim` preset, on a CPU in minutes.
 
-    psr demo [--out DIR] [--preset sim_tiny|smoke] [--episodes N] [--data-seed S] [--steps-stage1 N]
+    psr demo [--out DIR] [--preset sim|sim_tiny|smoke] [--episodes N] [--data-seed S] [--steps-stage1 N]
              [--steps-stage2 N] [--eval-episodes N] [--replan-interval R] [--ensemble-decay M]
              [--set1 KEY=VALUE ...] [--set2 KEY=VALUE ...]
 
-  1 data         psr sim generate --task T --episodes N --out DIR/dataset (train / held-out split by episode)
-  2 Stage 1      psr train stage1 --preset sim_tiny --data DIR/dataset --out DIR/stage1   (pi0.5 frozen, Eq. (1))
-  3 Stage 2      psr train stage2 --preset sim_tiny --init DIR/stage1 --out DIR/stage2    (flow matching)
+  1 data         psr sim generate --task T --episodes N --out DIR/dataset --inject-noise S (DART; train /
+                 held-out split by episode)
+  2 Stage 1      psr train stage1 --preset sim --data DIR/dataset --out DIR/stage1   (pi0.5 frozen, Eq. (1))
+  3 Stage 2      psr train stage2 --preset sim --init DIR/stage1 --out DIR/stage2    (flow matching)
   4 held-out     the programs' own evaluations (DIR/stage*/metrics.jsonl, `eval/` rows at step 0 = untrained
                  and at the last step): Stage-1 MSE per target next to persistence, Stage-2 action MSE/L1
                  next to the untrained model (= pi0.5 alone: the injections start at zero) and the zero action
@@ -18,7 +19,7 @@ Each step is the `psr` command itself (`psr_eval.cli.main` with its argv, in thi
 exactly what a user would type; DIR/summary.json gathers the numbers (stage1.heldout.<target>.mse and
 .persistence_mse, stage2.heldout_actions.{untrained,trained,zero_action}, closed_loop.{successes,episodes})
 and a table is printed.
-Every size and rate is a `DemoConfig` field (presets `sim_tiny`, `smoke`), and `--set1` / `--set2` reach
+Every size and rate is a `DemoConfig` field (presets `sim` = default, `sim_tiny`, `smoke`), and `--set1` / `--set2` reach
 every field of the two stages' TrainConfig.
 """
 
@@ -51,33 +52,29 @@ class DemoConfig:
     """Everything the demo does, sized for 2 CPU cores; `smoke` shrinks it for tests."""
 
     task: str = "plug_insertion"
-    episodes: int = 24  # expert demonstrations generated (24: 18 train, 6 held out)
-    heldout_fraction: float = 0.25  # per task, by whole episodes
-    image_size: int = 64  # camera pixels in the dataset (resized with padding to pi0.5's 224)
+    # The training preset of both stages (`psr train --preset`): `sim` draws a CPU-sized pi0.5 in openpi's
+    # layout from its pi05_seed (native 64 px cameras, 16 tokens each); `sim_tiny` loads the embedded test
+    # checkpoint (--fixture) and upsamples every camera to 224 px.
+    train_preset: str = "sim"
+    episodes: int = 80  # expert demonstrations generated (80: 64 train, 16 held out)
+    heldout_fraction: float = 0.2  # per task, by whole episodes
+    image_size: int = 64  # camera pixels in the dataset
     data_seed: int = 0  # demonstration i uses seed data_seed + i
-    steps_stage1: int = 300
-    steps_stage2: int = 160
-    # Extra `--set KEY=VALUE` of each stage (on top of the sim_tiny preset): learning rates, schedule,
-    # batch, PSR sizes, e.g. ("optimizer.peak_lr=1e-3", "psr.decoder.residual=true").
-    # Both stages: the residual heads (F/T and effort predict the change from the last observed frame,
-    # identity = persistence at init) plus their learned history filter (psr_jax DecoderConfig.residual,
-    # .history_filter; head parameterization only, the targets are the paper's). Stage 2 repeats the two
-    # so that its --init reads the Stage-1 decoder of the same shapes (Stage 2 does not use it).
-    # Measured (24 episodes, 300 steps at 3e-4, 128 held-out windows): held-out MSE / persistence F/T 0.88,
-    # effort 0.68, displacement 0.77 (data seed 500: 0.89, 0.69, 0.79); the residual heads alone (4 batches):
-    # F/T 1.01 (misses), effort 0.99.
-    set_stage1: tuple[str, ...] = ("optimizer.peak_lr=3e-4", "optimizer.decay_lr=3e-5", "optimizer.warmup_steps=20",
-                                   "psr.decoder.residual=true", "psr.decoder.history_filter=true")
-    # Stage 2: the embedded pi0.5 is a random init whose width-32 action expert must first learn to pass
-    # x_t through (the flow's velocity is ~ (x_t - a) / t); at 1e-3 it had not after 80 steps (held-out
-    # action MSE 1.10, the sample still ~0.9 x the noise; zero action 0.45); at 1e-2 the loss falls from
-    # step ~40 on: held-out action MSE 1.06 / 0.64 / 0.46 at steps 40 / 80 / 120 of a 120-step cosine, so
-    # 160 steps (10 Euler steps: 1 step gives 0.54, 3 give 0.46 at step 120).
-    set_stage2: tuple[str, ...] = ("optimizer.peak_lr=1e-2", "optimizer.decay_lr=1e-3", "optimizer.warmup_steps=10",
-                                   "psr.decoder.residual=true", "psr.decoder.history_filter=true")
-    eval_batches: int = 8  # Stage-2 held-out batches of 8 windows per evaluation (64 windows)
-    # Stage-1 held-out batches (cheap): 128 windows; on data seed 500 the first 64 gave F/T 0.95, 128 gave 0.89
-    eval_batches_stage1: int = 16
+    action_space: str = "joint"  # psr sim generate --action-space
+    # DART (`psr sim generate --inject-noise`): the expert executes its action plus N(0, sigma^2) on the arm
+    # channels, one draw per 10 steps, and the clean action is recorded, so the data shows recoveries from
+    # the errors a learned policy makes. 5 mrad: no demonstration failed in 120 (seeds 0-119).
+    inject_noise: float | None = 0.005
+    steps_stage1: int = 1000
+    steps_stage2: int = 1500
+    # Extra `--set KEY=VALUE` of each stage on top of the training preset: learning rates, schedule, batch,
+    # PSR sizes, e.g. ("optimizer.peak_lr=1e-3", "psr.decoder.residual=true"). The `sim` preset's own rates
+    # (Stage 1 1e-3, Stage 2 3e-4, both cosine to a tenth after 100 warmup steps) are the measured ones
+    # (README, "The sim recipe").
+    set_stage1: tuple[str, ...] = ()
+    set_stage2: tuple[str, ...] = ()
+    eval_batches: int = 4  # Stage-2 held-out batches of the preset's batch size per evaluation (sim: 128 windows)
+    eval_batches_stage1: int = 8  # Stage-1 held-out batches (cheap; sim: 256 windows)
     eval_episodes: int = 10  # closed-loop episodes of the saved policy (issue 17: >= 10)
     replan_interval: int = 5
     ensemble_decay: float | None = None  # closed loop: temporal ensembling's m (psr_train.temporal_ensemble); None off
@@ -89,6 +86,10 @@ class DemoConfig:
                      "eval_episodes", "replan_interval"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DemoConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.train_preset not in TRAIN_PRESETS:
+            raise ValueError(f"DemoConfig.train_preset must be one of {TRAIN_PRESETS}, got {self.train_preset!r}")
+        if self.inject_noise is not None and not (math.isfinite(self.inject_noise) and self.inject_noise > 0):
+            raise ValueError(f"DemoConfig.inject_noise must be > 0 or None, got {self.inject_noise}")
         held = int(math.floor(self.episodes * self.heldout_fraction + 0.5))
         if not 1 <= held < self.episodes:
             raise ValueError(f"DemoConfig: heldout_fraction {self.heldout_fraction} of {self.episodes} episodes holds "
@@ -98,15 +99,40 @@ class DemoConfig:
         return dataclasses.replace(self, **changes)
 
 
+TRAIN_PRESETS: tuple[str, ...] = ("sim", "sim_tiny")  # the training presets a demo can run on
+
+
+def _sim_tiny() -> DemoConfig:
+    """The demo before the `sim` preset (kept for comparison): the embedded test pi0.5, cameras upsampled to
+    224 px, 24 clean demonstrations, a few hundred steps at 3.4 s each.
+    Stage 1: the residual heads (F/T and effort predict the change from the last observed frame, identity =
+    persistence at init) plus their learned history filter (psr_jax DecoderConfig.residual, .history_filter;
+    head parameterization only, the targets are the paper's); Stage 2 repeats the two so that its --init reads
+    the Stage-1 decoder of the same shapes. Measured (24 episodes, 300 steps at 3e-4, 128 held-out windows):
+    held-out MSE / persistence F/T 0.88, effort 0.68, displacement 0.77.
+    Stage 2: the embedded pi0.5 is a random init whose width-32 action expert must first learn to pass x_t
+    through; at 1e-3 it had not after 80 steps, at 1e-2 the loss falls from step ~40 on (held-out action MSE
+    1.06 / 0.64 / 0.46 at steps 40 / 80 / 120 of a 120-step cosine), so 160 steps."""
+    decoder = ("psr.decoder.residual=true", "psr.decoder.history_filter=true")
+    return DemoConfig(train_preset="sim_tiny", episodes=24, heldout_fraction=0.25, inject_noise=None,
+                      steps_stage1=300, steps_stage2=160, eval_batches=8, eval_batches_stage1=16,
+                      set_stage1=("optimizer.peak_lr=3e-4", "optimizer.decay_lr=3e-5", "optimizer.warmup_steps=20",
+                                  *decoder),
+                      set_stage2=("optimizer.peak_lr=1e-2", "optimizer.decay_lr=1e-3", "optimizer.warmup_steps=10",
+                                  *decoder))
+
+
 PRESETS: Mapping[str, Callable[[], DemoConfig]] = {
-    "sim_tiny": DemoConfig,
+    "sim": DemoConfig,
+    "sim_tiny": _sim_tiny,
     # Seconds of training for tests: every stage runs with a few steps.
-    "smoke": lambda: DemoConfig(episodes=4, image_size=32, steps_stage1=3, steps_stage2=2, eval_batches=1,
-                                eval_batches_stage1=1, eval_episodes=1, eval_max_steps=10,
-                                set_stage1=("data.prefetch=0", "optimizer.warmup_steps=1"),
-                                set_stage2=("data.prefetch=0", "optimizer.warmup_steps=1", "eval_flow_steps=2")),
+    "smoke": lambda: _sim_tiny().replace(episodes=4, image_size=32, steps_stage1=3, steps_stage2=2, eval_batches=1,
+                                         eval_batches_stage1=1, eval_episodes=1, eval_max_steps=10,
+                                         set_stage1=("data.prefetch=0", "optimizer.warmup_steps=1"),
+                                         set_stage2=("data.prefetch=0", "optimizer.warmup_steps=1",
+                                                     "eval_flow_steps=2")),
 }
-PRESETS = {**PRESETS, "default": PRESETS["sim_tiny"]}
+PRESETS = {**PRESETS, "default": PRESETS["sim"]}
 
 
 def demo_preset(name: str, **overrides: Any) -> DemoConfig:
@@ -135,7 +161,9 @@ def stage_argv(stage: str, c: DemoConfig, out: pathlib.Path, fixture: pathlib.Pa
     """The `psr train ...` command line of one stage."""
     steps = c.steps_stage1 if stage == "stage1" else c.steps_stage2
     eval_batches = c.eval_batches_stage1 if stage == "stage1" else c.eval_batches
-    argv = ["train", stage, "--preset", "sim_tiny", "--data", str(out / "dataset"), "--pi05", str(fixture / "params"),
+    # `sim` draws its pi0.5 from the preset's pi05_seed (Stage 1 saves it, Stage 2's --init reads it).
+    pi05 = ["--pi05", str(fixture / "params")] if c.train_preset == "sim_tiny" else []
+    argv = ["train", stage, "--preset", c.train_preset, "--data", str(out / "dataset"), *pi05,
             "--out", str(out / stage), "--steps", str(steps), "--fresh", "--eval-every", "0",
             "--save-every", str(steps), "--set", f"data.eval_batches={eval_batches}",
             "--set", f"optimizer.decay_steps={max(steps, 2)}"]
@@ -143,6 +171,16 @@ def stage_argv(stage: str, c: DemoConfig, out: pathlib.Path, fixture: pathlib.Pa
         argv += ["--init", str(out / "stage1")]
     for item in (c.set_stage1 if stage == "stage1" else c.set_stage2):
         argv += ["--set", item]
+    return argv
+
+
+def data_argv(c: DemoConfig, out: pathlib.Path) -> list[str]:
+    """The `psr sim generate ...` command line of the demonstrations."""
+    argv = ["sim", "generate", "--task", c.task, "--episodes", str(c.episodes), "--out", str(out / "dataset"),
+            "--seed", str(c.data_seed), "--image-size", str(c.image_size), "--heldout-fraction", str(c.heldout_fraction),
+            "--action-space", c.action_space, "--overwrite"]
+    if c.inject_noise is not None:
+        argv += ["--inject-noise", repr(c.inject_noise)]
     return argv
 
 
@@ -168,7 +206,7 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike = DEFAULT_OUT, *,
     out = pathlib.Path(out_dir).expanduser().resolve()
     out.mkdir(parents=True, exist_ok=True)
     fixture = pathlib.Path(fixture).expanduser().resolve()
-    if not (fixture / "params").is_dir():
+    if c.train_preset == "sim_tiny" and not (fixture / "params").is_dir():
         raise FileNotFoundError(f"openpi checkpoint not found at {fixture} (needs params/); pass --fixture")
     stages: dict[str, dict[str, Any]] = {}
     commands: dict[str, str] = {}
@@ -183,9 +221,7 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike = DEFAULT_OUT, *,
         stages[name] = {"wall_s": time.perf_counter() - t0, "load_avg_1m": [load0, _load()]}
         log(f"    -> {stages[name]['wall_s']:.1f} s")
 
-    run("data", ["sim", "generate", "--task", c.task, "--episodes", str(c.episodes), "--out", str(out / "dataset"),
-                 "--seed", str(c.data_seed), "--image-size", str(c.image_size),
-                 "--heldout-fraction", str(c.heldout_fraction), "--overwrite"])
+    run("data", data_argv(c, out))
     run("stage1", stage_argv("stage1", c, out, fixture))
     run("stage2", stage_argv("stage2", c, out, fixture))
     policy_dir = out / "stage2" / "policy"
@@ -210,7 +246,8 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike = DEFAULT_OUT, *,
     closed = json.loads((out / "closed_loop.json").read_text())
     summary: dict[str, Any] = {
         "config": dataclasses.asdict(c),
-        "environment": {"python": platform.python_version(), "cpu_count": os.cpu_count(), "fixture": str(fixture)},
+        "environment": {"python": platform.python_version(), "cpu_count": os.cpu_count(),
+                        "fixture": str(fixture) if c.train_preset == "sim_tiny" else None},
         "commands": commands,
         "data": {"dir": str(out / "dataset"), "episodes": {s: len(ds.entries(s)) for s in ds.splits}},
         "stage1": {"run_dir": str(out / "stage1"), "steps": train1[-1]["step"], "first_loss": train1[0]["loss"],
@@ -334,15 +371,16 @@ def _run(args: argparse.Namespace) -> int:
 
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser("demo", help="the main job: generate -> train stage1 -> train stage2 -> evaluate -> "
-                                           "closed loop, on the sim_tiny preset", description=__doc__.split("\n\n")[0])
+                                           "closed loop, on the sim preset", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", default=DEFAULT_OUT, help=f"output directory (default {DEFAULT_OUT})")
-    p.add_argument("--preset", default="sim_tiny", help=f"demo size: {', '.join(PRESETS)}")
+    p.add_argument("--preset", default="sim", help=f"demo size: {', '.join(PRESETS)} (default sim)")
     for flag, field, typ in _FLAGS:
         p.add_argument(flag, dest=field, type=typ, default=None,
-                       help=f"default: the preset's {field} ({getattr(DemoConfig(), field)} in sim_tiny)")
+                       help=f"default: the preset's {field} ({getattr(DemoConfig(), field)} in sim)")
     p.add_argument("--set1", action="append", default=[], metavar="KEY=VALUE", help="extra --set of Stage 1")
     p.add_argument("--set2", action="append", default=[], metavar="KEY=VALUE", help="extra --set of Stage 2")
-    p.add_argument("--fixture", default=str(DEFAULT_FIXTURE), help="openpi pi0.5 checkpoint directory (holds params/)")
+    p.add_argument("--fixture", default=str(DEFAULT_FIXTURE),
+                   help="openpi pi0.5 checkpoint directory (holds params/) of the sim_tiny presets")
     p.add_argument("--compile-cache", default=None, help="persistent XLA compilation cache directory "
                    "(default $JAX_COMPILATION_CACHE_DIR or ~/.cache/psr-jax/xla)")
     p.add_argument("--no-compile-cache", action="store_true", help="compile everything afresh")

@@ -7,7 +7,7 @@
         (atomic: an interrupted run leaves nothing at DIR). The actions are in --action-space
         (`psr_eval.sim.cartesian`; recorded as the manifest's "action_space"). `--inject-noise SIGMA` is DART
         (`psr_eval.sim.generate`): noisy actions executed, the clean expert's recorded, failures kept.
-    psr sim eval --task T --policy scripted|blind|PATH --episodes N [--seed S] [--video DIR] [--out FILE]
+    psr sim eval --task T --policy scripted|blind|hold|PATH --episodes N [--seed S] [--video DIR] [--out FILE]
                  [--max-steps N] [--action-noise SIGMA] [--action-space joint|tcp_delta] [--image-size P]
                  [--replan-interval R[,R2,...]] [--ensemble-decay M]
         Success rate with a 95% Wilson interval; `--out` writes
@@ -260,7 +260,7 @@ def register(subparsers: Any) -> None:
 
     ev = sub.add_parser("eval", help="closed-loop success rate with a 95%% Wilson interval")
     ev.add_argument("--task", required=True, choices=TASK_NAMES)
-    ev.add_argument("--policy", required=True, help="scripted | blind | PATH (a trained policy directory)")
+    ev.add_argument("--policy", required=True, help="scripted | blind | hold (stay at the start pose) | PATH (a trained policy directory)")
     ev.add_argument("--episodes", required=True, type=_positive)
     ev.add_argument("--seed", type=int, default=0, help="first seed (episode i uses seed + i)")
     ev.add_argument("--replan-interval", type=_intervals, default=(1,), metavar="R[,R2,...]",
@@ -274,7 +274,7 @@ def register(subparsers: Any) -> None:
                     help="add N(0, SIGMA^2) to every arm channel (radians for joint, metres for tcp_delta), "
                          "one draw per --replan-interval steps")
     ev.add_argument("--action-space", choices=ACTION_SPACES, default=None,
-                    help="the env's action space (default: the policy's; joint for scripted|blind, which run in "
+                    help="the env's action space (default: the policy's; joint for scripted|blind|hold, which run in "
                          "either); a policy of another space is refused")
     add_ensemble_flag(ev)
     ev.set_defaults(func=_eval)

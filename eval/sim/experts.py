@@ -293,18 +293,37 @@ class PressFitScript(ScriptedPolicy):
             self.regulate_normal_force(side, f[2], self.hold_force)
 
 
+class HoldScript(ScriptedPolicy):
+    """The floor of every table: command the pose measured at the episode's first step for the whole
+    episode (zero delta actions, grippers as they were). A learned policy that only learnt to stay where
+    it is scores this."""
+
+    @property
+    def name(self) -> str:
+        return "hold"
+
+    def begin(self, observation):
+        self.phase = "hold"
+
+    def control(self, obs):
+        pass
+
+
 _SCRIPTS: dict[str, type[ScriptedPolicy]] = {
     "plug_insertion": PlugInsertionScript,
     "board_wiping": BoardWipingScript,
     "press_fit_assembly": PressFitScript,
 }
-POLICY_KINDS: tuple[str, ...] = ("scripted", "blind")
+POLICY_KINDS: tuple[str, ...] = ("scripted", "blind", "hold")
 
 
 def make_scripted_policy(task: str, kind: str, kinematics: ArmKinematics, action_space: str = "joint") -> ScriptedPolicy:
-    """The force-aware expert (`kind="scripted"`) or its `blind` twin for `task`, acting in `action_space`."""
+    """The force-aware expert (`kind="scripted"`), its `blind` twin, or `hold` (stay at the start pose)
+    for `task`, acting in `action_space`."""
     if task not in _SCRIPTS:
         raise ValueError(f"no scripted policy for task {task!r}; expected one of {sorted(_SCRIPTS)}")
     if kind not in POLICY_KINDS:
         raise ValueError(f"scripted policy kind {kind!r}: expected one of {POLICY_KINDS}")
+    if kind == "hold":
+        return HoldScript(kinematics, force_feedback=False, action_space=action_space)
     return _SCRIPTS[task](kinematics, force_feedback=kind == "scripted", action_space=action_space)
