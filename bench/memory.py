@@ -30,7 +30,17 @@ under `variants/<variant>/<stage>`.
 `serve` (one device only): the served policy's `sample_actions` program (`psr_train.policy.make_sample_fn`:
 Z and the injection K/V computed once per call, 10 flow steps), batch 1, parameters without the decoder,
 in float32 (default; key `serve_bytes_<preset>`) and as a bf16 policy runs it (`load_policy`: bfloat16
-parameters and activations; key `serve_bytes_<preset>_bf16`).
+parameters and activations; key `serve_bytes_<preset>_bf16`). `--serve-targets` names the compilers:
+    cpu  (default) XLA's CPU compiler, as every other row. It has no bfloat16 arithmetic: its
+         float-normalization pass computes bf16 ops in float32, and while-loop-invariant code motion
+         then hoists the float32 convert of every stacked (scanned) bf16 weight out of the layer and
+         flow-step loops, so the program holds a float32 copy of nearly all weights.
+         `f32_param_copy_bytes` (serve rows) sums those copies: entry-level converts of a whole bf16
+         parameter to float32 in the optimized HLO.
+    gpu  the same program compiled by XLA's GPU compiler for an H100 (deviceless: `jax.experimental.
+         topologies` with `H100_TARGET`, no GPU needed; JAX's CUDA plugin must be installed,
+         `pip install "jax-cuda12-plugin[with-cuda]==<jax version>"`, not a project dependency).
+         Keys `serve_bytes_<preset>_gpu` and `serve_bytes_<preset>_bf16_gpu`, rows `serve_gpu`.
 
 What each stage holds (paper Sec. III-D; `psr_jax.partition`):
     Stage 1  trainable PSR encoder + decoder (float32 masters, Adam moments); frozen pi0.5 in `frozen_dtype`,
@@ -39,7 +49,8 @@ What each stage holds (paper Sec. III-D; `psr_jax.partition`):
     Stage 2  trainable pi0.5 + encoder + injection (float32 masters, Adam moments); the decoder is not loaded.
 
 Goals (issues 8, 18): Stage 2 on D = 8 within 20 GiB per device, Stage 1 on D = 1 within 36 GiB, the bf16
-policy served on one device within 14 GiB (a 16 GB card with headroom). The printed table marks each.
+policy served on one device within 14 GiB (a 16 GB card with headroom; marked for both compilers). The
+printed table marks each.
 Compile times are printed before/after each compile (minutes at `paper` size on a loaded 2-core machine);
 check `uptime` first: they are not benchmarks.
 """
@@ -72,6 +83,7 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import pathlib  # noqa: E402
+import re  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable, Mapping  # noqa: E402
 from typing import Any  # noqa: E402
@@ -80,15 +92,16 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
-from psr_train import config as cfg_lib  # noqa: E402
-from psr_train import step as step_lib  # noqa: E402
-from psr_train.config import OptimizerConfig  # noqa: E402
-from psr_train.policy import make_sample_fn, model_inputs, run_config, served_params  # noqa: E402
 
+from openpi_bridge.errors import EXPECTED_ERRORS, ExpectedError, one_line  # noqa: E402
 from psr_jax import partition  # noqa: E402
 from psr_jax import sharding as sh  # noqa: E402
 from psr_jax.data.schema import ACTION_KEYS, CAMERAS, HISTORY_KEYS, TARGET_KEYS  # noqa: E402
 from psr_jax.psr_vla import PSRVLA, PSRVLAConfig, config_from_dict, config_to_dict, vla_preset  # noqa: E402
+from psr_train import config as cfg_lib  # noqa: E402
+from psr_train import step as step_lib  # noqa: E402
+from psr_train.config import OptimizerConfig  # noqa: E402
+from psr_train.policy import make_sample_fn, model_inputs, run_config, served_params  # noqa: E402
 
 GiB = 2**30
 GOALS_GIB: Mapping[tuple[str, str, int], float] = {
@@ -98,6 +111,35 @@ VARIANTS: Mapping[str, tuple[str, ...]] = {  # `--set` items on the training pre
     "bf16": ("frozen_dtype=bfloat16", "pi05.dtype=bfloat16", "psr.dtype=bfloat16"),
 }
 SERVE_FLOW_STEPS = 10  # openpi's default Euler steps (TrainConfig.eval_flow_steps)
+SERVE_TARGETS = ("cpu", "gpu")
+# XLA's GPU device description (stream_executor GpuTargetConfigProto, text form) of an H100 SXM 80 GB:
+# what a deviceless compile needs instead of querying a device (SM 9.0, 132 SMs, 50 MiB L2, 79.1 GiB).
+H100_TARGET = """
+gpu_device_info {
+  cuda_compute_capability { major: 9 minor: 0 }
+  core_count: 132
+  fpus_per_core: 128
+  threads_per_warp: 32
+  threads_per_block_limit: 1024
+  threads_per_core_limit: 2048
+  block_dim_limit_x: 2147483647
+  block_dim_limit_y: 65535
+  block_dim_limit_z: 65535
+  shared_memory_per_block: 49152
+  shared_memory_per_block_optin: 232448
+  shared_memory_per_core: 233472
+  registers_per_core_limit: 65536
+  registers_per_block_limit: 65536
+  l2_cache_size: 52428800
+  memory_bandwidth: 3352320000000
+  clock_rate_ghz: 1.98
+  device_memory_size: 84929347584
+}
+platform_name: "CUDA"
+dnn_version_info { major: 9 minor: 8 }
+runtime_version { major: 12 minor: 8 }
+device_description_str: "NVIDIA H100 80GB HBM3"
+"""
 PAPER_BATCH = 32  # paper Sec. IV-A
 Params = dict[str, Any]
 
@@ -260,9 +302,72 @@ def training_config(preset: str, stage: str, variant: str, *, remat: bool = True
     return cfg_lib.apply_overrides(config, VARIANTS[variant])
 
 
-def serve_memory(config: PSRVLAConfig, dtype: str, *, log: Callable[[str], None] = print) -> dict[str, Any]:
+class GpuTargetError(ExpectedError, RuntimeError):
+    """`--serve-targets gpu` without JAX's CUDA plugin (the deviceless GPU compile needs its compiler)."""
+
+
+def gpu_target_device() -> Any:
+    """The one device of a deviceless H100 topology (`H100_TARGET`): lowering for it runs XLA's GPU
+    compiler on this machine, no GPU needed."""
+    from jax.experimental import topologies
+
+    try:
+        topology = topologies.get_topology_desc(platform="cuda", target_config=H100_TARGET, topology="1x1x1")
+    except (NotImplementedError, RuntimeError) as err:
+        raise GpuTargetError(
+            f"--serve-targets gpu needs JAX's CUDA plugin for a deviceless GPU compile (pip install "
+            f"\"jax-cuda12-plugin[with-cuda]=={jax.__version__}\"; not a project dependency): {err}") from err
+    return topology.devices[0]
+
+
+_HLO_INSTRUCTION = re.compile(r"^\s*(?:ROOT )?%(\S+) = (\w+)\[([\d,]*)\]\S* ([\w-]+)\((.*)$")
+
+
+def _hlo_computations(hlo_text: str) -> dict[str, list[tuple[str, str, tuple[int, ...], str, str]]]:
+    """Optimized HLO text -> {computation name ("ENTRY" for the entry): [(name, dtype, dims, opcode, rest)]},
+    array-shaped instructions only."""
+    out: dict[str, list] = {}
+    current: list | None = None
+    for line in hlo_text.splitlines():
+        if current is None:
+            if line.endswith("{") and not line.startswith((" ", "HloModule")):
+                head = line.split(" ", 2)
+                name = "ENTRY" if head[0] == "ENTRY" else head[0].lstrip("%")
+                current = out.setdefault(name, [])
+        elif line.strip() == "}":
+            current = None
+        elif m := _HLO_INSTRUCTION.match(line):
+            dims = tuple(int(d) for d in m.group(3).split(",") if d)
+            current.append((m.group(1), m.group(2), dims, m.group(4), m.group(5)))
+    return out
+
+
+def f32_param_copy_bytes(hlo_text: str) -> int:
+    """Bytes of the float32 copies of whole bfloat16 parameters in an optimized program: entry-level
+    instructions (a convert, or a fusion whose body is only a convert) that turn one bf16 entry parameter
+    into an f32 array of its shape. XLA's CPU compiler makes them (see the module docstring); a compiler
+    with bf16 arithmetic has none."""
+    comps = _hlo_computations(hlo_text)
+    pure_converts = {name for name, body in comps.items()
+                     if [op for *_, op, _ in body] == ["parameter", "convert"]}
+    entry = comps.get("ENTRY", [])
+    bf16_params = {name: dims for name, dtype, dims, op, _ in entry if op == "parameter" and dtype == "bf16"}
+    total = 0
+    for _, dtype, dims, op, rest in entry:
+        operands = re.findall(r"%([^\s,()]+)", rest.split(")", 1)[0])
+        if dtype != "f32" or len(operands) != 1 or bf16_params.get(operands[0]) != dims:
+            continue
+        called = re.search(r"calls=%([^\s,]+)", rest)
+        if op == "convert" or (op == "fusion" and called and called.group(1) in pure_converts):
+            total += 4 * math.prod(dims)
+    return total
+
+
+def serve_memory(config: PSRVLAConfig, dtype: str, *, target: str = "cpu",
+                 log: Callable[[str], None] = print) -> dict[str, Any]:
     """Lower + compile the served policy's sampling program (batch 1, one device) from abstract shapes,
-    as `load_policy` runs a policy of `dtype`; memory_analysis() per device."""
+    as `load_policy` runs a policy of `dtype`, with XLA's `target` compiler ("cpu", or "gpu": the
+    deviceless H100 of `gpu_target_device`); memory_analysis() per device."""
     config = config_from_dict(run_config(config_to_dict(config), dtype))
     model = PSRVLA(config, remat=False)  # load_policy's model (no remat: nothing is differentiated)
     params = _cast(served_params(model.abstract_params()), jnp.dtype(dtype))
@@ -270,10 +375,18 @@ def serve_memory(config: PSRVLAConfig, dtype: str, *, log: Callable[[str], None]
              if k not in ("actions", "action_mask", "action_pad_mask")}
     obs, sensors = model_inputs(batch)
     rng = jax.eval_shape(lambda: jax.random.key(0))
+    args = (params, rng, obs, sensors)
+    device = None
+    if target == "gpu":
+        device = gpu_target_device()
+        on_device = jax.sharding.SingleDeviceSharding(device)
+        args = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=on_device), args)
     sample = make_sample_fn(model, SERVE_FLOW_STEPS)
-    log(f"lowering the serving program ({count(params) / 1e9:.3f} B parameters in {dtype}, batch 1) ...")
+    log(f"lowering the serving program ({count(params) / 1e9:.3f} B parameters in {dtype}, batch 1) for "
+        f"{'the CPU' if device is None else device.device_kind} ...")
     t0 = time.perf_counter()
-    lowered = sample.lower(params, rng, obs, sensors)
+    traced = sample.trace(*args)
+    lowered = traced.lower() if device is None else traced.lower(lowering_platforms=("cuda",))
     t1 = time.perf_counter()
     log(f"  lowered in {t1 - t0:.1f} s; compiling it ...")
     compiled = lowered.compile()
@@ -281,40 +394,50 @@ def serve_memory(config: PSRVLAConfig, dtype: str, *, log: Callable[[str], None]
     log(f"  compiled in {t2 - t1:.1f} s")
     mem = memory_of(compiled)
     per_device = mem.pop("bytes_per_device")
-    return {"bytes_per_device": per_device, "gib_per_device": per_device / GiB,
-            **{f"{k}_bytes": v for k, v in mem.items()}, "params": count(params), "params_bytes": nbytes(params),
-            "param_dtype": dtype, "compute_dtype": {"pi05": config.pi05.dtype, "psr": config.psr.dtype},
-            "flow_steps": SERVE_FLOW_STEPS, "cache_z": True, "lower_s": t1 - t0, "compile_s": t2 - t1}
+    row = {"bytes_per_device": per_device, "gib_per_device": per_device / GiB,
+           **{f"{k}_bytes": v for k, v in mem.items()}, "params": count(params), "params_bytes": nbytes(params),
+           "param_dtype": dtype, "compute_dtype": {"pi05": config.pi05.dtype, "psr": config.psr.dtype},
+           "flow_steps": SERVE_FLOW_STEPS, "cache_z": True, "lower_s": t1 - t0, "compile_s": t2 - t1,
+           "compiler": "cpu" if device is None else f"gpu ({device.device_kind}, deviceless)"}
+    if device is None:
+        row["f32_param_copy_bytes"] = f32_param_copy_bytes(compiled.as_text())
+    return row
 
 
 def _key(stage: str, variant: str, preset: str) -> str:
-    if stage == "serve":
-        return f"serve_bytes_{preset}" + ("" if variant == "default" else f"_{variant}")
-    return f"{stage}_bytes_per_device" + ("" if variant == "default" else f"_{variant}")
+    suffix = "" if variant == "default" else f"_{variant}"
+    if stage.startswith("serve"):  # serve (CPU compiler) or serve_gpu
+        return f"serve_bytes_{preset}{suffix}" + stage[len("serve"):]
+    return f"{stage}_bytes_per_device{suffix}"
 
 
 def run(preset: str, devices: int, *, batch_size: int = PAPER_BATCH, variants: tuple[str, ...] = ("default", "bf16"),
         frozen: str = "used", remat: bool = True, mesh_spec: str | None = None,
-        stages: tuple[str, ...] = ("stage1", "stage2", "serve"), log: Callable[[str], None] = print) -> dict[str, Any]:
+        stages: tuple[str, ...] = ("stage1", "stage2", "serve"), serve_targets: tuple[str, ...] = ("cpu",),
+        log: Callable[[str], None] = print) -> dict[str, Any]:
     if len(jax.devices()) != devices:
         raise sh.MeshSpecError(f"--devices {devices}: jax sees {len(jax.devices())} devices (XLA_FLAGS must be set "
                                "before jax is imported: run bench/memory.py as a script)")
-    unknown = sorted(set(variants) - set(VARIANTS)) + sorted(set(stages) - {"stage1", "stage2", "serve"})
+    unknown = (sorted(set(variants) - set(VARIANTS)) + sorted(set(stages) - {"stage1", "stage2", "serve"})
+               + sorted(set(serve_targets) - set(SERVE_TARGETS)))
     if unknown:
-        raise SystemExit(f"bench/memory.py: unknown variants/stages {unknown}")
+        raise SystemExit(f"bench/memory.py: unknown variants/stages/serve targets {unknown}")
     mesh = sh.make_mesh(mesh_spec)
     out: dict[str, Any] = {
         "preset": preset, "devices": devices, "mesh": dict(mesh.shape), "batch_size": batch_size, "frozen": frozen,
         "remat": remat, "platform": jax.devices()[0].platform, "load_before": _load(), "variants": {},
     }
+    if "serve" in stages and "gpu" in serve_targets:
+        gpu_target_device()  # a missing plugin fails before the first compile, not after the CPU's
+    programs = [(s, t) for s in stages for t in (serve_targets if s == "serve" else ("cpu",))]
     for variant in variants:
         rows: dict[str, Any] = {}
-        for stage in stages:
+        for stage, target in programs:
             if stage == "serve":
                 if devices != 1:
                     continue  # the serving program runs on one device
                 tc = training_config(preset, "stage2", variant)
-                r = serve_memory(tc.model, "bfloat16" if variant == "bf16" else "float32", log=log)
+                r = serve_memory(tc.model, "bfloat16" if variant == "bf16" else "float32", target=target, log=log)
             else:
                 tc = training_config(preset, stage, variant, remat=remat)
                 r = step_memory(PSRVLA(tc.model, remat=tc.remat), stage, mesh, batch_size=batch_size,
@@ -323,9 +446,10 @@ def run(preset: str, devices: int, *, batch_size: int = PAPER_BATCH, variants: t
             goal = GOALS_GIB.get((stage, variant, devices))
             r["goal_gib"] = goal
             r["meets_goal"] = None if goal is None else r["bytes_per_device"] <= goal * GiB
-            rows[stage] = r
-            out[_key(stage, variant, preset)] = r["bytes_per_device"]
-            log(f"  {variant} {stage}: {r['gib_per_device']:.2f} GiB per device")
+            program = stage if target == "cpu" else f"{stage}_{target}"
+            rows[program] = r
+            out[_key(program, variant, preset)] = r["bytes_per_device"]
+            log(f"  {variant} {program}: {r['gib_per_device']:.2f} GiB per device")
         out["variants"][variant] = rows
     out["load_after"] = _load()
     return out
@@ -333,17 +457,23 @@ def run(preset: str, devices: int, *, batch_size: int = PAPER_BATCH, variants: t
 
 def format_table(res: Mapping[str, Any]) -> str:
     lines = [f"preset {res['preset']}, {res['devices']} device(s) (mesh {res['mesh']}), batch {res['batch_size']} "
-             f"(serve: 1), frozen {res['frozen']}, remat {res['remat']}",
-             f"{'variant':<8} {'program':<7} {'GiB/dev':>8} {'args':>7} {'out':>7} {'temp':>7} {'alias':>7} "
+             f"(serve: 1), frozen {res['frozen']}, remat {res['remat']}; XLA's CPU compiler unless _gpu",
+             f"{'variant':<8} {'program':<9} {'GiB/dev':>8} {'args':>7} {'out':>7} {'temp':>7} {'alias':>7} "
              f"{'compile s':>9}  dtypes (frozen / pi05 act / psr act; serve: params)  goal"]
+    notes = []
     for variant, rows in res["variants"].items():
         for stage, r in rows.items():
             goal = "-" if r["goal_gib"] is None else f"{r['goal_gib']:.0f} GiB: {'met' if r['meets_goal'] else 'MISSED'}"
             c = r["compute_dtype"]
-            dtypes = (r["param_dtype"] if stage == "serve" else r["frozen_dtype"]) + f" / {c['pi05']} / {c['psr']}"
-            lines.append(f"{variant:<8} {stage:<7} {r['gib_per_device']:8.2f} " + " ".join(
+            serve = stage.startswith("serve")
+            dtypes = (r["param_dtype"] if serve else r["frozen_dtype"]) + f" / {c['pi05']} / {c['psr']}"
+            lines.append(f"{variant:<8} {stage:<9} {r['gib_per_device']:8.2f} " + " ".join(
                 f"{r[f'{k}_bytes'] / GiB:7.2f}" for k in ("argument", "output", "temp", "alias")) +
                 f" {r['compile_s']:9.1f}  {dtypes:<40}  {goal}")
+            if r.get("f32_param_copy_bytes"):
+                notes.append(f"{variant} {stage}: {r['f32_param_copy_bytes'] / GiB:.2f} GiB of the temporaries are "
+                             "float32 copies of whole bfloat16 parameters (the CPU compiler's, see the docstring)")
+    lines += notes
     lines.append(f"load average before {res['load_before']}, after {res['load_after']}")
     return "\n".join(lines)
 
@@ -360,12 +490,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--remat", action=argparse.BooleanOptionalAction, default=True,
                     help="recompute pi0.5's layers in the backward pass (openpi's nothing_saveable)")
     ap.add_argument("--stages", default="stage1,stage2,serve", help="programs: stage1, stage2, serve (D = 1 only)")
+    ap.add_argument("--serve-targets", default="cpu",
+                    help="compilers of the serve program: cpu, gpu (a deviceless H100 compile; needs JAX's CUDA plugin)")
     ap.add_argument("--out", default=None, help="JSON file for the result")
     args = ap.parse_args(argv)
     split = lambda text: tuple(x.strip() for x in text.split(",") if x.strip())  # noqa: E731
-    res = run(args.preset, args.devices, batch_size=args.batch, variants=split(args.variants), frozen=args.frozen,
-              remat=args.remat, mesh_spec=args.mesh, stages=split(args.stages),
-              log=lambda s: print(s, file=sys.stderr, flush=True))
+    try:
+        res = run(args.preset, args.devices, batch_size=args.batch, variants=split(args.variants), frozen=args.frozen,
+                  remat=args.remat, mesh_spec=args.mesh, stages=split(args.stages),
+                  serve_targets=split(args.serve_targets), log=lambda s: print(s, file=sys.stderr, flush=True))
+    except EXPECTED_ERRORS as err:
+        print(f"bench/memory.py: {one_line(err)}", file=sys.stderr)
+        return 2
     print(format_table(res))
     if args.out:
         path = pathlib.Path(args.out)
