@@ -2,6 +2,7 @@
 
     python bench/memory.py --preset paper --devices 8 --out FILE [--batch 32] [--variants default,bf16]
                            [--frozen used|all] [--remat | --no-remat] [--stages stage1,stage2,serve]
+                           [--serve-targets cpu,gpu]
 
 Each stage's whole train step (loss, gradient w.r.t. the stage's trainable subtree only, AdamW update with
 optimizer state for the trainable leaves only: `psr_train.step.make_train_step`, the training program's
@@ -425,7 +426,8 @@ def run(preset: str, devices: int, *, batch_size: int = PAPER_BATCH, variants: t
     mesh = sh.make_mesh(mesh_spec)
     out: dict[str, Any] = {
         "preset": preset, "devices": devices, "mesh": dict(mesh.shape), "batch_size": batch_size, "frozen": frozen,
-        "remat": remat, "platform": jax.devices()[0].platform, "load_before": _load(), "variants": {},
+        "remat": remat, "platform": jax.devices()[0].platform, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "load_before": _load(), "variants": {},
     }
     if "serve" in stages and "gpu" in serve_targets:
         gpu_target_device()  # a missing plugin fails before the first compile, not after the CPU's
