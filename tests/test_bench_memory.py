@@ -91,9 +91,11 @@ def test_bench_writes_both_keys_on_two_devices(tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     r = json.loads(out.read_text())
     assert r["devices"] == 2 and r["mesh"] == {"batch": 1, "fsdp": 2}
+    assert set(r["variants"]) == {"default", "bf16"} and "serve" not in r["variants"]["default"]  # D = 1 only
     for stage in ("stage1", "stage2"):
-        s = r[stage]
+        s = r["variants"]["default"][stage]
         assert r[f"{stage}_bytes_per_device"] == s["bytes_per_device"] > 0
+        assert r[f"{stage}_bytes_per_device_bf16"] == r["variants"]["bf16"][stage]["bytes_per_device"] > 0
         assert s["bytes_per_device"] == s["argument_bytes"] + s["output_bytes"] + s["temp_bytes"] - s["alias_bytes"]
         assert s["alias_bytes"] > 0 and s["optimizer_state_is_two_moments"]
 
