@@ -429,7 +429,7 @@ def run(preset: str, devices: int, *, batch_size: int = PAPER_BATCH, variants: t
         "remat": remat, "platform": jax.devices()[0].platform, "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "load_before": _load(), "variants": {},
     }
-    if "serve" in stages and "gpu" in serve_targets:
+    if devices == 1 and "serve" in stages and "gpu" in serve_targets:
         gpu_target_device()  # a missing plugin fails before the first compile, not after the CPU's
     programs = [(s, t) for s in stages for t in (serve_targets if s == "serve" else ("cpu",))]
     for variant in variants:
