@@ -2,7 +2,7 @@
 
     python bench/memory.py --preset paper --devices 8 --out FILE [--batch 32] [--variants default,bf16]
                            [--frozen used|all] [--remat | --no-remat] [--stages stage1,stage2,serve]
-                           [--serve-targets cpu,gpu]
+                           [--targets cpu,gpu]
 
 Each stage's whole train step (loss, gradient w.r.t. the stage's trainable subtree only, AdamW update with
 optimizer state for the trainable leaves only: `psr_train.step.make_train_step`, the training program's
@@ -31,17 +31,20 @@ under `variants/<variant>/<stage>`.
 `serve` (one device only): the served policy's `sample_actions` program (`psr_train.policy.make_sample_fn`:
 Z and the injection K/V computed once per call, 10 flow steps), batch 1, parameters without the decoder,
 in float32 (default; key `serve_bytes_<preset>`) and as a bf16 policy runs it (`load_policy`: bfloat16
-parameters and activations; key `serve_bytes_<preset>_bf16`). `--serve-targets` names the compilers:
-    cpu  (default) XLA's CPU compiler, as every other row. It has no bfloat16 arithmetic: its
+parameters and activations; key `serve_bytes_<preset>_bf16`).
+
+Compilers (`--targets`, for every program):
+    cpu  (default) XLA's CPU compiler on D simulated devices. It has no bfloat16 arithmetic: its
          float-normalization pass computes bf16 ops in float32, and while-loop-invariant code motion
          then hoists the float32 convert of every stacked (scanned) bf16 weight out of the layer and
-         flow-step loops, so the program holds a float32 copy of nearly all weights.
+         flow-step loops, so a bf16 serving program holds a float32 copy of nearly all weights.
          `f32_param_copy_bytes` (serve rows) sums those copies: entry-level converts of a whole bf16
          parameter to float32 in the optimized HLO.
-    gpu  the same program compiled by XLA's GPU compiler for an H100 (deviceless: `jax.experimental.
+    gpu  the same programs compiled by XLA's GPU compiler for D H100s (deviceless: `jax.experimental.
          topologies` with `H100_TARGET`, no GPU needed; JAX's CUDA plugin must be installed,
-         `pip install "jax-cuda12-plugin[with-cuda]==<jax version>"`, not a project dependency).
-         Keys `serve_bytes_<preset>_gpu` and `serve_bytes_<preset>_bf16_gpu`, rows `serve_gpu`.
+         `pip install "jax-cuda12-plugin[with-cuda]==<jax version>"`, not a project dependency), with
+         `GPU_COMPILER_OPTIONS`. Keys and rows get a `_gpu` suffix (`serve_bytes_<preset>_bf16_gpu`,
+         `stage1_bytes_per_device_gpu`, rows `serve_gpu`, ...).
 
 What each stage holds (paper Sec. III-D; `psr_jax.partition`):
     Stage 1  trainable PSR encoder + decoder (float32 masters, Adam moments); frozen pi0.5 in `frozen_dtype`,
@@ -112,7 +115,10 @@ VARIANTS: Mapping[str, tuple[str, ...]] = {  # `--set` items on the training pre
     "bf16": ("frozen_dtype=bfloat16", "pi05.dtype=bfloat16", "psr.dtype=bfloat16"),
 }
 SERVE_FLOW_STEPS = 10  # openpi's default Euler steps (TrainConfig.eval_flow_steps)
-SERVE_TARGETS = ("cpu", "gpu")
+TARGETS = ("cpu", "gpu")
+# A deviceless compile cannot autotune, and without autotuning XLA's Triton GEMM emitter fails to tile some of
+# the train steps' small matmuls ("Couldn't find output tile sizes"): every GPU program uses cuBLAS GEMMs.
+GPU_COMPILER_OPTIONS: Mapping[str, Any] = {"xla_gpu_enable_triton_gemm": False}
 # XLA's GPU device description (stream_executor GpuTargetConfigProto, text form) of an H100 SXM 80 GB:
 # what a deviceless compile needs instead of querying a device (SM 9.0, 132 SMs, 50 MiB L2, 79.1 GiB).
 H100_TARGET = """
@@ -242,7 +248,8 @@ def memory_of(compiled: Any) -> dict[str, int]:
 
 def step_memory(model: PSRVLA, stage: str, mesh: jax.sharding.Mesh, *, batch_size: int, frozen_dtype: Any,
                 frozen: str, min_size: int = sh.DEFAULT_MIN_SIZE, log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Lower + compile `stage`'s train step on `mesh` from abstract shapes; memory_analysis() per device."""
+    """Lower + compile `stage`'s train step on `mesh` from abstract shapes; memory_analysis() per device.
+    A mesh of `gpu_target_devices` compiles it with XLA's GPU compiler."""
     sh.check_batch_divisible(batch_size, mesh)
     optimizer = paper_optimizer()
     trainable, frozen_tree = stage_trees(model, stage, frozen_dtype=frozen_dtype, frozen=frozen)
@@ -265,7 +272,8 @@ def step_memory(model: PSRVLA, stage: str, mesh: jax.sharding.Mesh, *, batch_siz
     lowered = step.lower(*args)  # as psr train lowers it: explicit shardings, no mesh context
     t1 = time.perf_counter()
     log(f"  lowered in {t1 - t0:.1f} s; compiling the {stage} step (tens of seconds at paper size) ...")
-    compiled = lowered.compile()
+    gpu = mesh.devices.flat[0].platform != "cpu"
+    compiled = lowered.compile(dict(GPU_COMPILER_OPTIONS) if gpu else None)
     t2 = time.perf_counter()
     log(f"  compiled in {t2 - t1:.1f} s")
     mem = memory_of(compiled)
@@ -285,6 +293,7 @@ def step_memory(model: PSRVLA, stage: str, mesh: jax.sharding.Mesh, *, batch_siz
         "batch_bytes": nbytes(batch),
         "lower_s": t1 - t0,
         "compile_s": t2 - t1,
+        "compiler": _compiler(mesh.devices.flat[0]),
     }
 
 
@@ -304,21 +313,25 @@ def training_config(preset: str, stage: str, variant: str, *, remat: bool = True
 
 
 class GpuTargetError(ExpectedError, RuntimeError):
-    """`--serve-targets gpu` without JAX's CUDA plugin (the deviceless GPU compile needs its compiler)."""
+    """`--targets gpu` without JAX's CUDA plugin (the deviceless GPU compile needs its compiler)."""
 
 
-def gpu_target_device() -> Any:
-    """The one device of a deviceless H100 topology (`H100_TARGET`): lowering for it runs XLA's GPU
-    compiler on this machine, no GPU needed."""
+def gpu_target_devices(count: int) -> list[Any]:
+    """The devices of a deviceless topology of `count` H100s on one host (`H100_TARGET`): lowering for
+    them runs XLA's GPU compiler on this machine, no GPU needed."""
     from jax.experimental import topologies
 
     try:
-        topology = topologies.get_topology_desc(platform="cuda", target_config=H100_TARGET, topology="1x1x1")
+        topology = topologies.get_topology_desc(platform="cuda", target_config=H100_TARGET, topology=f"1x1x{count}")
     except (NotImplementedError, RuntimeError) as err:
         raise GpuTargetError(
-            f"--serve-targets gpu needs JAX's CUDA plugin for a deviceless GPU compile (pip install "
+            f"--targets gpu needs JAX's CUDA plugin for a deviceless GPU compile (pip install "
             f"\"jax-cuda12-plugin[with-cuda]=={jax.__version__}\"; not a project dependency): {err}") from err
-    return topology.devices[0]
+    return list(topology.devices)
+
+
+def _compiler(device: Any) -> str:
+    return "cpu" if device.platform == "cpu" else f"gpu ({device.device_kind}, deviceless)"
 
 
 _HLO_INSTRUCTION = re.compile(r"^\s*(?:ROOT )?%(\S+) = (\w+)\[([\d,]*)\]\S* ([\w-]+)\((.*)$")
@@ -367,8 +380,8 @@ def f32_param_copy_bytes(hlo_text: str) -> int:
 def serve_memory(config: PSRVLAConfig, dtype: str, *, target: str = "cpu",
                  log: Callable[[str], None] = print) -> dict[str, Any]:
     """Lower + compile the served policy's sampling program (batch 1, one device) from abstract shapes,
-    as `load_policy` runs a policy of `dtype`, with XLA's `target` compiler ("cpu", or "gpu": the
-    deviceless H100 of `gpu_target_device`); memory_analysis() per device."""
+    as `load_policy` runs a policy of `dtype`, with XLA's `target` compiler ("cpu", or "gpu": a
+    deviceless H100 of `gpu_target_devices`); memory_analysis() per device."""
     config = config_from_dict(run_config(config_to_dict(config), dtype))
     model = PSRVLA(config, remat=False)  # load_policy's model (no remat: nothing is differentiated)
     params = _cast(served_params(model.abstract_params()), jnp.dtype(dtype))
@@ -379,7 +392,7 @@ def serve_memory(config: PSRVLAConfig, dtype: str, *, target: str = "cpu",
     args = (params, rng, obs, sensors)
     device = None
     if target == "gpu":
-        device = gpu_target_device()
+        device = gpu_target_devices(1)[0]
         on_device = jax.sharding.SingleDeviceSharding(device)
         args = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=on_device), args)
     sample = make_sample_fn(model, SERVE_FLOW_STEPS)
@@ -390,7 +403,7 @@ def serve_memory(config: PSRVLAConfig, dtype: str, *, target: str = "cpu",
     lowered = traced.lower() if device is None else traced.lower(lowering_platforms=("cuda",))
     t1 = time.perf_counter()
     log(f"  lowered in {t1 - t0:.1f} s; compiling it ...")
-    compiled = lowered.compile()
+    compiled = lowered.compile(None if device is None else dict(GPU_COMPILER_OPTIONS))
     t2 = time.perf_counter()
     log(f"  compiled in {t2 - t1:.1f} s")
     mem = memory_of(compiled)
@@ -399,39 +412,40 @@ def serve_memory(config: PSRVLAConfig, dtype: str, *, target: str = "cpu",
            **{f"{k}_bytes": v for k, v in mem.items()}, "params": count(params), "params_bytes": nbytes(params),
            "param_dtype": dtype, "compute_dtype": {"pi05": config.pi05.dtype, "psr": config.psr.dtype},
            "flow_steps": SERVE_FLOW_STEPS, "cache_z": True, "lower_s": t1 - t0, "compile_s": t2 - t1,
-           "compiler": "cpu" if device is None else f"gpu ({device.device_kind}, deviceless)"}
+           "compiler": "cpu" if device is None else _compiler(device)}
     if device is None:
         row["f32_param_copy_bytes"] = f32_param_copy_bytes(compiled.as_text())
     return row
 
 
-def _key(stage: str, variant: str, preset: str) -> str:
-    suffix = "" if variant == "default" else f"_{variant}"
-    if stage.startswith("serve"):  # serve (CPU compiler) or serve_gpu
-        return f"serve_bytes_{preset}{suffix}" + stage[len("serve"):]
+def _key(stage: str, variant: str, preset: str, target: str = "cpu") -> str:
+    suffix = ("" if variant == "default" else f"_{variant}") + ("" if target == "cpu" else f"_{target}")
+    if stage == "serve":
+        return f"serve_bytes_{preset}{suffix}"
     return f"{stage}_bytes_per_device{suffix}"
 
 
 def run(preset: str, devices: int, *, batch_size: int = PAPER_BATCH, variants: tuple[str, ...] = ("default", "bf16"),
         frozen: str = "used", remat: bool = True, mesh_spec: str | None = None,
-        stages: tuple[str, ...] = ("stage1", "stage2", "serve"), serve_targets: tuple[str, ...] = ("cpu",),
+        stages: tuple[str, ...] = ("stage1", "stage2", "serve"), targets: tuple[str, ...] = ("cpu",),
         log: Callable[[str], None] = print) -> dict[str, Any]:
     if len(jax.devices()) != devices:
         raise sh.MeshSpecError(f"--devices {devices}: jax sees {len(jax.devices())} devices (XLA_FLAGS must be set "
                                "before jax is imported: run bench/memory.py as a script)")
     unknown = (sorted(set(variants) - set(VARIANTS)) + sorted(set(stages) - {"stage1", "stage2", "serve"})
-               + sorted(set(serve_targets) - set(SERVE_TARGETS)))
+               + sorted(set(targets) - set(TARGETS)))
     if unknown:
-        raise SystemExit(f"bench/memory.py: unknown variants/stages/serve targets {unknown}")
+        raise SystemExit(f"bench/memory.py: unknown variants/stages/targets {unknown}")
     mesh = sh.make_mesh(mesh_spec)
     out: dict[str, Any] = {
         "preset": preset, "devices": devices, "mesh": dict(mesh.shape), "batch_size": batch_size, "frozen": frozen,
         "remat": remat, "platform": jax.devices()[0].platform, "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "load_before": _load(), "variants": {},
     }
-    if devices == 1 and "serve" in stages and "gpu" in serve_targets:
-        gpu_target_device()  # a missing plugin fails before the first compile, not after the CPU's
-    programs = [(s, t) for s in stages for t in (serve_targets if s == "serve" else ("cpu",))]
+    meshes = {"cpu": mesh}
+    if "gpu" in targets:  # a missing plugin fails here, before the first compile
+        meshes["gpu"] = sh.make_mesh(mesh_spec, devices=gpu_target_devices(devices))
+    programs = [(s, t) for s in stages for t in targets]
     for variant in variants:
         rows: dict[str, Any] = {}
         for stage, target in programs:
@@ -442,7 +456,7 @@ def run(preset: str, devices: int, *, batch_size: int = PAPER_BATCH, variants: t
                 r = serve_memory(tc.model, "bfloat16" if variant == "bf16" else "float32", target=target, log=log)
             else:
                 tc = training_config(preset, stage, variant, remat=remat)
-                r = step_memory(PSRVLA(tc.model, remat=tc.remat), stage, mesh, batch_size=batch_size,
+                r = step_memory(PSRVLA(tc.model, remat=tc.remat), stage, meshes[target], batch_size=batch_size,
                                 frozen_dtype=jnp.dtype(tc.frozen_dtype), frozen=frozen, log=log)
                 r.update(frozen_dtype=tc.frozen_dtype, compute_dtype={"pi05": tc.pi05.dtype, "psr": tc.psr.dtype})
             goal = GOALS_GIB.get((stage, variant, devices))
@@ -450,7 +464,7 @@ def run(preset: str, devices: int, *, batch_size: int = PAPER_BATCH, variants: t
             r["meets_goal"] = None if goal is None else r["bytes_per_device"] <= goal * GiB
             program = stage if target == "cpu" else f"{stage}_{target}"
             rows[program] = r
-            out[_key(program, variant, preset)] = r["bytes_per_device"]
+            out[_key(stage, variant, preset, target)] = r["bytes_per_device"]
             log(f"  {variant} {program}: {r['gib_per_device']:.2f} GiB per device")
         out["variants"][variant] = rows
     out["load_after"] = _load()
@@ -460,7 +474,7 @@ def run(preset: str, devices: int, *, batch_size: int = PAPER_BATCH, variants: t
 def format_table(res: Mapping[str, Any]) -> str:
     lines = [f"preset {res['preset']}, {res['devices']} device(s) (mesh {res['mesh']}), batch {res['batch_size']} "
              f"(serve: 1), frozen {res['frozen']}, remat {res['remat']}; XLA's CPU compiler unless _gpu",
-             f"{'variant':<8} {'program':<9} {'GiB/dev':>8} {'args':>7} {'out':>7} {'temp':>7} {'alias':>7} "
+             f"{'variant':<8} {'program':<10} {'GiB/dev':>8} {'args':>7} {'out':>7} {'temp':>7} {'alias':>7} "
              f"{'compile s':>9}  dtypes (frozen / pi05 act / psr act; serve: params)  goal"]
     notes = []
     for variant, rows in res["variants"].items():
@@ -469,7 +483,7 @@ def format_table(res: Mapping[str, Any]) -> str:
             c = r["compute_dtype"]
             serve = stage.startswith("serve")
             dtypes = (r["param_dtype"] if serve else r["frozen_dtype"]) + f" / {c['pi05']} / {c['psr']}"
-            lines.append(f"{variant:<8} {stage:<9} {r['gib_per_device']:8.2f} " + " ".join(
+            lines.append(f"{variant:<8} {stage:<10} {r['gib_per_device']:8.2f} " + " ".join(
                 f"{r[f'{k}_bytes'] / GiB:7.2f}" for k in ("argument", "output", "temp", "alias")) +
                 f" {r['compile_s']:9.1f}  {dtypes:<40}  {goal}")
             if r.get("f32_param_copy_bytes"):
@@ -492,15 +506,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--remat", action=argparse.BooleanOptionalAction, default=True,
                     help="recompute pi0.5's layers in the backward pass (openpi's nothing_saveable)")
     ap.add_argument("--stages", default="stage1,stage2,serve", help="programs: stage1, stage2, serve (D = 1 only)")
-    ap.add_argument("--serve-targets", default="cpu",
-                    help="compilers of the serve program: cpu, gpu (a deviceless H100 compile; needs JAX's CUDA plugin)")
+    ap.add_argument("--targets", default="cpu",
+                    help="XLA compilers: cpu (D simulated devices), gpu (D deviceless H100s; needs JAX's CUDA plugin)")
     ap.add_argument("--out", default=None, help="JSON file for the result")
     args = ap.parse_args(argv)
     split = lambda text: tuple(x.strip() for x in text.split(",") if x.strip())  # noqa: E731
     try:
         res = run(args.preset, args.devices, batch_size=args.batch, variants=split(args.variants), frozen=args.frozen,
                   remat=args.remat, mesh_spec=args.mesh, stages=split(args.stages),
-                  serve_targets=split(args.serve_targets), log=lambda s: print(s, file=sys.stderr, flush=True))
+                  targets=split(args.targets), log=lambda s: print(s, file=sys.stderr, flush=True))
     except EXPECTED_ERRORS as err:
         print(f"bench/memory.py: {one_line(err)}", file=sys.stderr)
         return 2

@@ -163,21 +163,21 @@ _HAS_CUDA_PLUGIN = importlib.util.find_spec("jax_plugins") is not None and \
 @pytest.mark.skipif(_HAS_CUDA_PLUGIN, reason="JAX's CUDA plugin is installed: the gpu target works here")
 def test_gpu_target_without_the_cuda_plugin_is_one_line_and_exit_2(tmp_path):
     res = subprocess.run([sys.executable, str(ROOT / "bench" / "memory.py"), "--preset", "dummy", "--stages", "serve",
-                          "--serve-targets", "cpu,gpu", "--out", str(tmp_path / "m.json")],
+                          "--targets", "cpu,gpu", "--out", str(tmp_path / "m.json")],
                          capture_output=True, text=True, timeout=600)
     assert res.returncode == 2, res.stderr[-3000:]
     lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("bench/memory.py: --serve-targets gpu needs JAX's CUDA plugin")
+    assert len(lines) == 1 and lines[0].startswith("bench/memory.py: --targets gpu needs JAX's CUDA plugin")
     assert not (tmp_path / "m.json").exists()
 
 
 @pytest.mark.skipif(not _HAS_CUDA_PLUGIN, reason="needs JAX's CUDA plugin (pip install jax-cuda12-plugin[with-cuda])")
 def test_serve_program_compiles_for_a_deviceless_h100(tmp_path):
-    """`--serve-targets cpu,gpu` at `dummy` size: both compilers' rows and keys; the GPU program holds the
+    """`--targets cpu,gpu` at `dummy` size, serving: both compilers' rows and keys; the GPU program holds the
     same bf16 arguments and has no float32 copies of them (its temporaries are below the CPU's)."""
     out = tmp_path / "m.json"
     res = subprocess.run([sys.executable, str(ROOT / "bench" / "memory.py"), "--preset", "dummy", "--stages", "serve",
-                          "--variants", "bf16", "--serve-targets", "cpu,gpu", "--out", str(out)],
+                          "--variants", "bf16", "--targets", "cpu,gpu", "--out", str(out)],
                          capture_output=True, text=True, timeout=1200)
     assert res.returncode == 0, res.stderr[-3000:]
     r = json.loads(out.read_text())
