@@ -56,7 +56,7 @@ class DemoConfig:
     # layout from its pi05_seed (native 64 px cameras, 16 tokens each); `sim_tiny` loads the embedded test
     # checkpoint (--fixture) and upsamples every camera to 224 px.
     train_preset: str = "sim"
-    episodes: int = 80  # expert demonstrations generated (80: 64 train, 16 held out)
+    episodes: int = 100  # expert demonstrations generated (100: 80 train, 20 held out)
     heldout_fraction: float = 0.2  # per task, by whole episodes
     image_size: int = 64  # camera pixels in the dataset
     data_seed: int = 0  # demonstration i uses seed data_seed + i
@@ -66,7 +66,7 @@ class DemoConfig:
     # the errors a learned policy makes. 5 mrad: no demonstration failed in 120 (seeds 0-119).
     inject_noise: float | None = 0.005
     steps_stage1: int = 1000
-    steps_stage2: int = 1500
+    steps_stage2: int = 1000  # held-out action MSE stops improving after ~500 (README, "The sim recipe")
     # Extra `--set KEY=VALUE` of each stage on top of the training preset: learning rates, schedule, batch,
     # PSR sizes, e.g. ("optimizer.peak_lr=1e-3", "psr.decoder.residual=true"). The `sim` preset's own rates
     # (Stage 1 1e-3, Stage 2 3e-4, both cosine to a tenth after 100 warmup steps) are the measured ones
