@@ -160,6 +160,10 @@ def stage1_run(run: str, pi05: str | None) -> tuple[Any, pathlib.Path, pathlib.P
         raise EvalError(f"--run {run}: a {config.stage} run; psr eval stage1 evaluates a Stage-1 run's decoder")
     if not (root / PSR_PARAMS).is_dir():
         raise EvalError(f"--run {run}: not a finished Stage-1 run ({root / PSR_PARAMS} is missing)")
+    from psr_train.pi05_source import PI05_PARAMS
+
+    if pi05 is None and (root / PI05_PARAMS).is_dir():  # drawn from the preset's pi05_seed (`sim`)
+        pi05 = str(root / PI05_PARAMS)
     if pi05 is None:
         result = root / "result.json"
         named = _read_json(result, "--run").get("pi05") if result.is_file() else None

@@ -148,3 +148,11 @@ def test_stage2_trains_exactly_stage1s_seed_drawn_pi05(tmp_path):
     tuned = flatten_params({k: served[k] for k in abstract})
     assert max(float(np.abs(np.asarray(tuned[k]) - redrawn[k]).max()) for k in redrawn) < 1e-3
     assert max(float(np.abs(np.asarray(tuned[k]) - other[k]).max()) for k in redrawn) > 0.05
+    # The offline evaluations of `psr reproduce` find the seed-drawn pi0.5 in the run (no --pi05).
+    assert cli.main(["eval", "stage1", "--run", str(s1), "--data", str(data), "--batches", "1",
+                     "--out", str(tmp_path / "s1_eval")]) == 0
+    targets = json.loads((tmp_path / "s1_eval" / "stage1.json").read_text())["targets"]
+    assert set(targets) == {"ft", "effort", "displacement"} and all(np.isfinite(t["mse"]) for t in targets.values())
+    assert cli.main(["eval", "actions", "--policy", r2["policy"], "--data", str(data), "--stride", "50",
+                     "--out", str(tmp_path / "actions.json")]) == 0
+    assert json.loads((tmp_path / "actions.json").read_text())["count"] > 0
