@@ -151,15 +151,14 @@ def _stack(trees: list) -> dict:
 
 
 class _Batched:
-    """The modality-independent and fusion layers run with the streams batched and the layers scanned.
+    """The modality-independent and fusion layers with the three streams batched.
 
     Same parameters (the per-layer, per-stream tree of `ModalityLayer` / `FusionLayer`), same numbers as
     the unrolled modules, less program: the three streams are padded with masked tokens to a common length
     T = max(stream sizes) and stacked [3, b, T, d], so every per-stream sublayer is one vmapped call over
     their stacked parameters (attention of all three streams; the visual and F/T MoE together, each capped
-    at its unpadded stream's capacity; the dense proprio FFN), and each group of identical layers is one
-    `lax.scan` over the layers' stacked parameters. XLA then compiles one body per kind of layer instead of
-    one per layer and stream (issue 17: PSR-VLA's Stage-2 compile time). Masked padding changes nothing:
+    at its unpadded stream's capacity; the dense proprio FFN). XLA then compiles one sublayer per layer
+    instead of one per layer and stream (issue 17: PSR-VLA's Stage-2 compile time). Masked padding changes nothing:
     masked tokens are no attention keys, take no MoE capacity and count in no statistic, and the padded
     rows are dropped before the exchange and before z.
     """
@@ -190,17 +189,28 @@ class _Batched:
         """[3, b, T, d] -> the unpadded streams concatenated [b, N, d] (z's token order)."""
         return jnp.concatenate([sx[i, :, :n] for i, n in enumerate(self.sizes)], axis=1)
 
-    def scan(self, fn, layer_params: list, carry):
-        """`fn(params, carry) -> (carry, out)` over the layers; outs stacked on a leading layer axis."""
-        if len(layer_params) == 1:
-            carry, out = fn(layer_params[0], carry)
-            return carry, jax.tree.map(lambda a: a[None], out)
-        return jax.lax.scan(lambda c, p: fn(p, c), carry, _stack(layer_params))
+    def layers(self, fn, layer_params: list, carry):
+        """`fn(params, carry) -> (carry, out)` over the layers, unrolled; outs stacked on a leading layer axis.
+
+        Not a `lax.scan`: measured on this CPU (issue 17), scanning the two `sim` fusion layers made the
+        encoder's compile slower (the loop's stacked parameters and carried gradients cost more kernels
+        than the second layer body they save)."""
+        outs = []
+        for p in layer_params:
+            carry, out = fn(p, carry)
+            outs.append(out)
+        return carry, jax.tree.map(lambda *a: jnp.stack(a), *outs)
 
     def modality(self, p, sx):
         ps = _stack([p[n] for n in STREAMS])
         sx = jax.vmap(lambda pi, x, m: self.dense.apply({"params": pi}, x, m, True)[0])(ps, sx, self.masks)
         return sx, self.concat(sx)
+
+    def _ffn_args(self, p, idx: list[int], key: str, sx: jax.Array) -> tuple:
+        """Stacked FFN parameters, tokens and masks of the streams `idx`."""
+        ps = _stack([{k: p[STREAMS[i]][k] for k in ("ffn_norm", key)} for i in idx])
+        rows = jnp.asarray(idx)
+        return ps, sx[rows], self.masks[rows]
 
     def fusion(self, p, carry):
         sx, bottleneck = carry
@@ -208,18 +218,17 @@ class _Batched:
         sx = jax.vmap(lambda pi, x, m: self.dense.apply({"params": pi}, x, m, True, method="attend"))(attn, sx, self.masks)
         out = [None] * len(STREAMS)
         stats = None
-        for block, idx, key in ((self.moe, self.moe_idx, "moe"), (self.dense, self.dense_idx, "ffn")):
-            if not idx:
-                continue
-            ps = _stack([{k: p[STREAMS[i]][k] for k in ("ffn_norm", key)} for i in idx])
-            args = (ps, sx[jnp.asarray(idx)], self.masks[jnp.asarray(idx)])
-            if key == "moe":
-                y, stats = jax.vmap(
-                    lambda pi, x, m, c: block.apply({"params": pi}, x, m, True, c, method="feed_forward")
-                )(*args, self.capacity)
-            else:
-                y, _ = jax.vmap(lambda pi, x, m: block.apply({"params": pi}, x, m, True, method="feed_forward"))(*args)
-            for j, i in enumerate(idx):
+        if self.moe_idx:  # the visual and F/T MoE in one call, each stream at its own capacity
+            y, stats = jax.vmap(
+                lambda pi, x, m, c: self.moe.apply({"params": pi}, x, m, True, c, method="feed_forward")
+            )(*self._ffn_args(p, self.moe_idx, "moe", sx), self.capacity)
+            for j, i in enumerate(self.moe_idx):
+                out[i] = y[j]
+        if self.dense_idx:
+            y, _ = jax.vmap(lambda pi, x, m: self.dense.apply({"params": pi}, x, m, True, method="feed_forward"))(
+                *self._ffn_args(p, self.dense_idx, "ffn", sx)
+            )
+            for j, i in enumerate(self.dense_idx):
                 out[i] = y[j]
         sx = jnp.stack(out)
         z, bottleneck = BottleneckExchange(self.cfg).apply(
@@ -231,7 +240,7 @@ class _Batched:
 class PSREncoder(nn.Module):
     """Image tokens + sensorimotor history -> EncoderOutput(z [L, B, N, D], z_mask, route_loss, metrics).
 
-    `batched` (default): the modality-independent and fusion layers run streams-batched and scanned
+    `batched` (default): the modality-independent and fusion layers run with their streams batched
     (`_Batched`) whenever no dropout is drawn; `batched=False`, initialisation and training with dropout
     run the same parameters through the unrolled per-layer modules (the reference the tests compare to,
     and the one whose intermediates `capture_intermediates` sees).
@@ -293,10 +302,10 @@ class PSREncoder(nn.Module):
             run = _Batched(cfg, masks)
             sx = run.stack(streams)
             if modality_names:
-                sx, z_mod = run.scan(run.modality, [params[n] for n in modality_names], sx)
+                sx, z_mod = run.layers(run.modality, [params[n] for n in modality_names], sx)
                 zs.extend(z_mod)
             if fusion_names:
-                (sx, _), (z_fus, stats) = run.scan(run.fusion, [params[n] for n in fusion_names], (sx, bottleneck))
+                (sx, _), (z_fus, stats) = run.layers(run.fusion, [params[n] for n in fusion_names], (sx, bottleneck))
                 zs.extend(z_fus)
                 for li, name in enumerate(fusion_names):
                     for si, stream in enumerate(_MOE_STREAMS):
