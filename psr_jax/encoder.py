@@ -46,7 +46,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 from psr_jax.checks import check_array
 from psr_jax.config import PSRConfig
 from psr_jax.fusion import BottleneckExchange
-from psr_jax.moe import MoEStats, expert_capacity
+from psr_jax.moe import MoEStats
 from psr_jax.streams import StreamBlock
 from psr_jax.tokenizers import FTTokens, ProprioTokens, SensorimotorEmbeddings, VisualSlots
 
@@ -145,109 +145,10 @@ class FusionLayer(nn.Module):
         return z, bottleneck, stats
 
 
-def _stack(trees: list) -> dict:
-    """Parameter trees of identical structure -> one tree whose leaves gain a leading axis."""
-    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
-
-
-class _Batched:
-    """The modality-independent and fusion layers with the three streams batched.
-
-    Same parameters (the per-layer, per-stream tree of `ModalityLayer` / `FusionLayer`), same numbers as
-    the unrolled modules, less program: the three streams are padded with masked tokens to a common length
-    T = max(stream sizes) and stacked [3, b, T, d], so every per-stream sublayer is one vmapped call over
-    their stacked parameters (attention of all three streams; the visual and F/T MoE together, each capped
-    at its unpadded stream's capacity; the dense proprio FFN). XLA then compiles one sublayer per layer
-    instead of one per layer and stream (issue 17: PSR-VLA's Stage-2 compile time). Masked padding changes nothing:
-    masked tokens are no attention keys, take no MoE capacity and count in no statistic, and the padded
-    rows are dropped before the exchange and before z.
-    """
-
-    def __init__(self, cfg: PSRConfig, masks: list[jax.Array]):
-        self.cfg = cfg
-        self.sizes = cfg.stream_sizes
-        self.length = max(self.sizes)
-        self.masks = jnp.stack([self.pad(m) for m in masks])  # [3, b, T]
-        self.z_mask = jnp.concatenate(masks, axis=1)
-        self.dense = StreamBlock(cfg, use_moe=False)
-        self.moe = StreamBlock(cfg, use_moe=True)
-        self.moe_idx = [STREAMS.index(n) for n in _MOE_STREAMS]
-        self.dense_idx = [i for i, n in enumerate(STREAMS) if n not in _MOE_STREAMS]
-        m = cfg.moe
-        self.capacity = jnp.asarray(
-            [expert_capacity(self.sizes[i], m.num_experts, m.top_k, m.capacity_factor) for i in self.moe_idx], jnp.int32
-        )
-
-    def pad(self, x: jax.Array) -> jax.Array:
-        widths = [(0, 0), (0, self.length - x.shape[1])] + [(0, 0)] * (x.ndim - 2)
-        return jnp.pad(x, widths)  # masks pad with False
-
-    def stack(self, streams: list[jax.Array]) -> jax.Array:
-        return jnp.stack([self.pad(x) for x in streams])
-
-    def concat(self, sx: jax.Array) -> jax.Array:
-        """[3, b, T, d] -> the unpadded streams concatenated [b, N, d] (z's token order)."""
-        return jnp.concatenate([sx[i, :, :n] for i, n in enumerate(self.sizes)], axis=1)
-
-    def layers(self, fn, layer_params: list, carry):
-        """`fn(params, carry) -> (carry, out)` over the layers, unrolled; outs stacked on a leading layer axis.
-
-        Not a `lax.scan`: measured on this CPU (issue 17), scanning the two `sim` fusion layers made the
-        encoder's compile slower (the loop's stacked parameters and carried gradients cost more kernels
-        than the second layer body they save)."""
-        outs = []
-        for p in layer_params:
-            carry, out = fn(p, carry)
-            outs.append(out)
-        return carry, jax.tree.map(lambda *a: jnp.stack(a), *outs)
-
-    def modality(self, p, sx):
-        ps = _stack([p[n] for n in STREAMS])
-        sx = jax.vmap(lambda pi, x, m: self.dense.apply({"params": pi}, x, m, True)[0])(ps, sx, self.masks)
-        return sx, self.concat(sx)
-
-    def _ffn_args(self, p, idx: list[int], key: str, sx: jax.Array) -> tuple:
-        """Stacked FFN parameters, tokens and masks of the streams `idx`."""
-        ps = _stack([{k: p[STREAMS[i]][k] for k in ("ffn_norm", key)} for i in idx])
-        rows = jnp.asarray(idx)
-        return ps, sx[rows], self.masks[rows]
-
-    def fusion(self, p, carry):
-        sx, bottleneck = carry
-        attn = _stack([{k: p[n][k] for k in ("attn_norm", "attn")} for n in STREAMS])
-        sx = jax.vmap(lambda pi, x, m: self.dense.apply({"params": pi}, x, m, True, method="attend"))(attn, sx, self.masks)
-        out = [None] * len(STREAMS)
-        stats = None
-        if self.moe_idx:  # the visual and F/T MoE in one call, each stream at its own capacity
-            y, stats = jax.vmap(
-                lambda pi, x, m, c: self.moe.apply({"params": pi}, x, m, True, c, method="feed_forward")
-            )(*self._ffn_args(p, self.moe_idx, "moe", sx), self.capacity)
-            for j, i in enumerate(self.moe_idx):
-                out[i] = y[j]
-        if self.dense_idx:
-            y, _ = jax.vmap(lambda pi, x, m: self.dense.apply({"params": pi}, x, m, True, method="feed_forward"))(
-                *self._ffn_args(p, self.dense_idx, "ffn", sx)
-            )
-            for j, i in enumerate(self.dense_idx):
-                out[i] = y[j]
-        sx = jnp.stack(out)
-        z, bottleneck = BottleneckExchange(self.cfg).apply(
-            {"params": p["exchange"]}, self.concat(sx), self.z_mask, bottleneck, True
-        )
-        return (self.stack(_split(z, self.sizes)), bottleneck), (z, stats)
-
-
 class PSREncoder(nn.Module):
-    """Image tokens + sensorimotor history -> EncoderOutput(z [L, B, N, D], z_mask, route_loss, metrics).
-
-    `batched` (default): the modality-independent and fusion layers run with their streams batched
-    (`_Batched`) whenever no dropout is drawn; `batched=False`, initialisation and training with dropout
-    run the same parameters through the unrolled per-layer modules (the reference the tests compare to,
-    and the one whose intermediates `capture_intermediates` sees).
-    """
+    """Image tokens + sensorimotor history -> EncoderOutput(z [L, B, N, D], z_mask, route_loss, metrics)."""
 
     config: PSRConfig
-    batched: bool = True
 
     @nn.compact
     def __call__(
@@ -288,39 +189,26 @@ class PSREncoder(nn.Module):
         masks = [jnp.ones((b, cfg.num_visual_slots), jnp.bool_), ft_tokens_mask, history_mask]
         z_mask = jnp.concatenate(masks, axis=1)
 
+        zs: list[jax.Array] = []
+        layer = 0
+        for _ in range(cfg.num_modality_layers):
+            layer += 1
+            streams = ModalityLayer(cfg, name=f"layer_{layer}_modality")(streams, masks, deterministic)
+            zs.append(jnp.concatenate(streams, axis=1))
+
         moe_stats: dict[str, MoEStats] = {}
         if cfg.num_fusion_layers:
             bottleneck = self.param(
                 "bottleneck", nn.initializers.normal(0.02), (cfg.num_bottleneck, cfg.width), jnp.float32
             )
             bottleneck = jnp.broadcast_to(bottleneck.astype(dt)[None], (b, cfg.num_bottleneck, cfg.width))
-        modality_names = [f"layer_{i + 1}_modality" for i in range(cfg.num_modality_layers)]
-        fusion_names = [f"layer_{cfg.num_modality_layers + i + 1}_fusion" for i in range(cfg.num_fusion_layers)]
-        zs: list[jax.Array] = []
-        if self.batched and not self.is_initializing() and (deterministic or cfg.dropout == 0.0):
-            params = self.variables["params"]
-            run = _Batched(cfg, masks)
-            sx = run.stack(streams)
-            if modality_names:
-                sx, z_mod = run.layers(run.modality, [params[n] for n in modality_names], sx)
-                zs.extend(z_mod)
-            if fusion_names:
-                (sx, _), (z_fus, stats) = run.layers(run.fusion, [params[n] for n in fusion_names], (sx, bottleneck))
-                zs.extend(z_fus)
-                for li, name in enumerate(fusion_names):
-                    for si, stream in enumerate(_MOE_STREAMS):
-                        moe_stats[f"{name}/{stream}"] = jax.tree.map(lambda a, li=li, si=si: a[li, si], stats)
-            streams = _split(run.concat(sx), cfg.stream_sizes)
-        else:
-            for name in modality_names:
-                streams = ModalityLayer(cfg, name=name)(streams, masks, deterministic)
-                zs.append(jnp.concatenate(streams, axis=1))
-            for name in fusion_names:
-                z, bottleneck, stats = FusionLayer(cfg, name=name)(streams, masks, bottleneck, deterministic)
-                moe_stats.update({f"{name}/{stream}": st for stream, st in stats.items()})
-                zs.append(z)
-                streams = _split(z, cfg.stream_sizes)
-        layer = cfg.num_modality_layers + cfg.num_fusion_layers
+        for _ in range(cfg.num_fusion_layers):
+            layer += 1
+            name = f"layer_{layer}_fusion"
+            z, bottleneck, stats = FusionLayer(cfg, name=name)(streams, masks, bottleneck, deterministic)
+            moe_stats.update({f"{name}/{stream}": st for stream, st in stats.items()})
+            zs.append(z)
+            streams = _split(z, cfg.stream_sizes)
 
         x = jnp.concatenate(streams, axis=1).astype(dt)
         for _ in range(cfg.num_refinement_layers):

@@ -101,7 +101,7 @@ def route(
     logits: Float[Array, "g s e"],
     token_mask: Bool[Array, "g s"],
     top_k: int,
-    capacity: int | Int[Array, ""],
+    capacity: int,
     *,
     renormalize: bool = True,
     confidence_priority: bool = False,
@@ -204,10 +204,6 @@ class MoEFeedForward(nn.Module):
 
     Input tokens are [g, s, d]: one routing group per leading index (the encoder passes one group per
     example and stream). Parameters: `router` f32[d, e], `gate`/`up` [e, d, f], `down` [e, f, d].
-
-    `capacity` (optional, an int or a traced int32 scalar <= the buffer's `expert_capacity(s, ...)`) keeps
-    only positions below it: a stream padded with masked tokens to s rows routes exactly as it would
-    unpadded when given the unpadded stream's capacity (masked tokens take no position).
     """
 
     num_experts: int
@@ -217,9 +213,7 @@ class MoEFeedForward(nn.Module):
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(
-        self, x: jax.Array, token_mask: jax.Array, capacity: int | jax.Array | None = None
-    ) -> tuple[jax.Array, MoEStats]:
+    def __call__(self, x: jax.Array, token_mask: jax.Array) -> tuple[jax.Array, MoEStats]:
         if x.ndim != 3 or token_mask.shape != x.shape[:2] or token_mask.dtype != jnp.bool_:
             raise ValueError(
                 f"MoEFeedForward: expected x float[g, s, d] and token_mask bool[g, s]; got x {x.dtype}"
@@ -228,15 +222,14 @@ class MoEFeedForward(nn.Module):
         x, token_mask = jnp.asarray(x), jnp.asarray(token_mask)
         g, s, d = x.shape
         e, f, dt = self.num_experts, self.hidden, self.dtype
-        buffer = expert_capacity(s, e, self.top_k, self.capacity_factor)
-        capacity = buffer if capacity is None else capacity
+        capacity = expert_capacity(s, e, self.top_k, self.capacity_factor)
         # The router always runs in float32 (routing decisions must not flip with the compute dtype).
         w_router = self.param("router", _router_init, (d, e), jnp.float32)
         logits = jnp.einsum("gsd,de->gse", x.astype(jnp.float32), w_router)
-        routing = route(logits, token_mask, self.top_k, capacity)  # kept: position < capacity <= buffer
+        routing = route(logits, token_mask, self.top_k, capacity)
         w_gate = self.param("gate", _expert_init, (e, d, f), jnp.float32).astype(dt)
         w_up = self.param("up", _expert_init, (e, d, f), jnp.float32).astype(dt)
         w_down = self.param("down", _expert_init, (e, f, d), jnp.float32).astype(dt)
-        buffers = dispatch(x.astype(dt), routing, e, buffer)
+        buffers = dispatch(x.astype(dt), routing, e, capacity)
         y = combine(expert_ffn(buffers, w_gate, w_up, w_down), routing)
         return y, moe_stats(logits, routing, token_mask)

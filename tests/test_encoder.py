@@ -68,11 +68,9 @@ def init_params():
     }
 
 
-def _build(dtype, params, batched=False):
-    """The jitted encoder + decoder + loss forward. `batched=False` (the unrolled per-layer modules) also
-    returns every layer's intermediates; the batched path (the default elsewhere) runs no such modules."""
+def _build(dtype, params):
     cfg = get_config("tiny", dtype=dtype)
-    enc, dec = PSREncoder(cfg, batched=batched), PredictionDecoder(cfg)
+    enc, dec = PSREncoder(cfg), PredictionDecoder(cfg)
     inputs, targets = make_batch(cfg)
 
     def capture(mdl, method_name):
@@ -85,7 +83,7 @@ def _build(dtype, params, batched=False):
         )
         pred = dec.apply(params["decoder"], out.z, out.z_mask)
         loss, metrics = losses.stage1_loss(pred, targets, out.route_loss, cfg)
-        return out, pred, loss, metrics, state.get("intermediates", {})
+        return out, pred, loss, metrics, state["intermediates"]
 
     return cfg, forward, params, inputs, targets
 
@@ -93,12 +91,6 @@ def _build(dtype, params, batched=False):
 @pytest.fixture(scope="module")
 def f32(init_params):
     return _build("float32", init_params)
-
-
-@pytest.fixture(scope="module", params=["unrolled", "batched"])
-def enc(request, init_params):
-    """Both encoder paths on the same parameters (the mask tests hold for each)."""
-    return _build("float32", init_params, batched=request.param == "batched")
 
 
 @pytest.fixture(scope="module")
@@ -258,38 +250,38 @@ def _perturbed(inputs, key, index, value=5.0):
     return new
 
 
-def test_masked_camera_changes_nothing_unmasked_camera_changes_outputs(enc):
-    base = _run(enc)
-    inputs = enc[3]
+def test_masked_camera_changes_nothing_unmasked_camera_changes_outputs(f32):
+    base = _run(f32)
+    inputs = f32[3]
     assert not inputs["image_masks"][2, 1]
-    _same(base, _run(enc, _perturbed(inputs, "image_tokens", (2, 1))))
+    _same(base, _run(f32, _perturbed(inputs, "image_tokens", (2, 1))))
     nan_inputs = {k: np.array(v) for k, v in inputs.items()}
     nan_inputs["image_tokens"][2, 1] = np.nan
-    _same(base, _run(enc, nan_inputs))
-    assert _differs(base, _run(enc, _perturbed(inputs, "image_tokens", (2, 0))))
+    _same(base, _run(f32, nan_inputs))
+    assert _differs(base, _run(f32, _perturbed(inputs, "image_tokens", (2, 0))))
     # every camera of example 0 masked: its slots are the learned queries, whatever the images hold
     blind = {k: np.array(v) for k, v in inputs.items()}
     blind["image_masks"][0] = False
-    blind_out = _run(enc, blind)
+    blind_out = _run(f32, blind)
     assert np.isfinite(blind_out[0]).all()
     blind["image_tokens"][0] = np.nan
-    _same(blind_out, _run(enc, blind))
+    _same(blind_out, _run(f32, blind))
 
 
 @pytest.mark.parametrize("key", ["ft_history", "joint_state_history", "joint_effort_history"])
-def test_masked_history_frame_changes_nothing_unmasked_frame_changes_outputs(enc, key):
-    base = _run(enc)
-    inputs = enc[3]
+def test_masked_history_frame_changes_nothing_unmasked_frame_changes_outputs(f32, key):
+    base = _run(f32)
+    inputs = f32[3]
     assert not inputs["history_mask"][1, :2].any()
-    _same(base, _run(enc, _perturbed(inputs, key, (1, slice(0, 2)))))
-    assert _differs(base, _run(enc, _perturbed(inputs, key, (1, 3))))
+    _same(base, _run(f32, _perturbed(inputs, key, (1, slice(0, 2)))))
+    assert _differs(base, _run(f32, _perturbed(inputs, key, (1, 3))))
 
 
-def test_padded_joint_dims_change_nothing(enc):
-    base = _run(enc)
-    inputs = enc[3]
-    _same(base, _run(enc, _perturbed(inputs, "joint_state_history", (slice(None), slice(None), slice(7, None)))))
-    assert _differs(base, _run(enc, _perturbed(inputs, "joint_state_history", (0, -1, 3))))
+def test_padded_joint_dims_change_nothing(f32):
+    base = _run(f32)
+    inputs = f32[3]
+    _same(base, _run(f32, _perturbed(inputs, "joint_state_history", (slice(None), slice(None), slice(7, None)))))
+    assert _differs(base, _run(f32, _perturbed(inputs, "joint_state_history", (0, -1, 3))))
 
 
 @pytest.mark.parametrize(
@@ -301,29 +293,29 @@ def test_padded_joint_dims_change_nothing(enc):
         ("displacement", (1, slice(7, None)), (2, 0)),
     ],
 )
-def test_padded_target_changes_neither_outputs_nor_loss(enc, key, masked, valid):
-    base = _run(enc)
-    targets = enc[4]
-    _same(base, _run(enc, targets=_perturbed(targets, key, masked)))
-    changed = _run(enc, targets=_perturbed(targets, key, valid))
+def test_padded_target_changes_neither_outputs_nor_loss(f32, key, masked, valid):
+    base = _run(f32)
+    targets = f32[4]
+    _same(base, _run(f32, targets=_perturbed(targets, key, masked)))
+    changed = _run(f32, targets=_perturbed(targets, key, valid))
     np.testing.assert_array_equal(changed[0], base[0])  # targets never reach the model
     assert changed[3] != base[3]
 
 
-def test_examples_are_independent_of_the_rest_of_the_batch(enc):
+def test_examples_are_independent_of_the_rest_of_the_batch(f32):
     # MoE routing groups are per example: example 0's z cannot depend on example 2's inputs.
-    base = _run(enc)
-    inputs = enc[3]
-    changed = _run(enc, _perturbed(inputs, "ft_history", (2,), 3.0))
+    base = _run(f32)
+    inputs = f32[3]
+    changed = _run(f32, _perturbed(inputs, "ft_history", (2,), 3.0))
     np.testing.assert_array_equal(changed[0][:, :2], base[0][:, :2])
     assert not np.array_equal(changed[0][:, 2], base[0][:, 2])
 
 
-def test_route_loss_ignores_masked_tokens(enc):
-    base = _run(enc)
-    inputs = enc[3]
-    assert _run(enc, _perturbed(inputs, "ft_history", (1, 0), 100.0))[4] == base[4]
-    assert _run(enc, _perturbed(inputs, "ft_history", (1, 4), 100.0))[4] != base[4]
+def test_route_loss_ignores_masked_tokens(f32):
+    base = _run(f32)
+    inputs = f32[3]
+    assert _run(f32, _perturbed(inputs, "ft_history", (1, 0), 100.0))[4] == base[4]
+    assert _run(f32, _perturbed(inputs, "ft_history", (1, 4), 100.0))[4] != base[4]
 
 
 def test_z_order_is_visual_ft_proprio():
@@ -356,51 +348,3 @@ def test_joint_mask_may_be_shared_across_the_batch():
     specs[-1] = jax.ShapeDtypeStruct((cfg.action_dim,), jnp.bool_)
     out = jax.eval_shape(lambda *a: PSREncoder(cfg).init_with_output(jax.random.key(0), *a)[0], *specs)
     assert out.z.shape == (cfg.num_layers, B, cfg.num_tokens, cfg.width)
-
-
-# ------------------------------------------------------------------------------------------------
-# The batched path (streams padded and stacked, one vmapped sublayer per layer) against the unrolled
-# per-layer modules: same parameters, same values, gradients and routing metrics.
-
-
-@pytest.mark.parametrize(
-    ("preset", "changes"),
-    [
-        ("tiny", {}),  # 2 modality + 3 fusion + 1 refinement, 4 slots vs 12 sensor tokens (visual padded)
-        # the `sim` PSR-VLA levels, and a capacity that drops tokens: each stream keeps its own capacity
-        ("tiny", {"num_modality_layers": 1, "num_fusion_layers": 2, "num_refinement_layers": 1, "num_visual_slots": 16,
-                  "moe": {"capacity_factor": 0.5}}),
-    ],
-)
-def test_batched_path_equals_the_unrolled_modules(preset, changes):
-    from psr_jax.config import MoEConfig
-
-    moe = changes.pop("moe", None)
-    cfg = get_config(preset, **changes, **({"moe": MoEConfig(**moe)} if moe else {}))
-    changes["moe"] = moe  # parametrize reuses the dict
-    inputs, _ = make_batch(cfg)
-    args = [inputs[k] for k in INPUT_KEYS]
-    params = params_lib.init_encoder_params(cfg, jax.random.key(3))
-
-    def run(batched):
-        def loss(p):
-            out = PSREncoder(cfg, batched=batched).apply(p, *args)
-            return jnp.sum(jnp.square(out.z)) + out.route_loss, out
-
-        return jax.jit(jax.value_and_grad(loss, has_aux=True))(params)
-
-    (l_ref, ref), g_ref = run(False)
-    (l_new, new), g_new = run(True)
-    np.testing.assert_allclose(float(l_new), float(l_ref), rtol=1e-5)
-    np.testing.assert_allclose(np.asarray(new.z), np.asarray(ref.z), rtol=1e-5, atol=1e-5)
-    np.testing.assert_array_equal(np.asarray(new.z_mask), np.asarray(ref.z_mask))
-    assert sorted(new.metrics) == sorted(ref.metrics)
-    for k in ref.metrics:
-        np.testing.assert_allclose(np.asarray(new.metrics[k]), np.asarray(ref.metrics[k]), rtol=1e-5, atol=1e-6, err_msg=k)
-    if moe:
-        dropped = [float(v) for k, v in ref.metrics.items() if k.endswith("dropped_fraction")]
-        assert max(dropped) > 0.1  # the capacity binds, so the per-stream cap is what is being compared
-    flat_ref, flat_new = jax.tree.leaves_with_path(g_ref), jax.tree.leaves(g_new)
-    for (path, a), b in zip(flat_ref, flat_new, strict=True):
-        scale = float(np.abs(np.asarray(a)).max()) + 1e-6
-        np.testing.assert_allclose(np.asarray(b) / scale, np.asarray(a) / scale, atol=1e-5, err_msg=jax.tree_util.keystr(path))
