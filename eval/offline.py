@@ -224,15 +224,16 @@ def evaluate_stage1(
 ) -> tuple[dict[str, dict[str, float]], list[tuple[Mapping[str, Any], Any]]]:
     """(Stage-1 table over `batches`, the first `keep` (batch, Predictions) pairs for plotting)."""
     import jax
-
-    from psr_jax.data.schema import TARGET_KEYS
+    from psr_train.policy import training_targets
 
     predict = jax.jit(lambda p, obs, sensors: stage1_predictions(model, p, obs, sensors))
     total, kept = Stage1Sums(), []
     for batch in batches:
         obs, sensors = inputs(batch)
         pred = jax.device_get(predict(params, obs, sensors))
-        total = total + stage1_error_sums(pred, {k: batch[k] for k in TARGET_KEYS}, batch)
+        # The targets as training scores them: with the task's per-channel masks (ft_mask, effort_mask: an
+        # idle arm's channels are not forecast), or the error would count channels the model never learnt.
+        total = total + stage1_error_sums(pred, training_targets(batch), batch)
         if len(kept) < keep:
             kept.append((batch, pred))
     return total.table(), kept

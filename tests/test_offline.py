@@ -87,6 +87,27 @@ def test_stage1_against_persistence_hand_computed():
     assert shifted["displacement"]["persistence_mse"] == 0.25
 
 
+def test_evaluate_stage1_scores_only_the_channels_training_scores(monkeypatch):
+    """A batch whose task masks its second F/T and effort channel (an idle arm, `ft_mask` / `effort_mask`):
+    `psr eval stage1` counts the first channel only, as the training's held-out rows do (the masked
+    channel's error of 100 would otherwise dominate)."""
+    batch = {
+        "ft_history": np.array([[[1.0, 0.0]]], np.float32), "joint_effort_history": np.array([[[1.0, 0.0]]], np.float32),
+        "history_mask": np.array([[True]]),
+        "future_ft": np.array([[[3.0, 10.0]]], np.float32), "future_effort": np.array([[[2.0, 10.0]]], np.float32),
+        "future_mask": np.array([[True]]), "displacement": np.array([[1.0]], np.float32),
+        "displacement_mask": np.array([[True]]), "displacement_zero": np.array([[0.0]], np.float32),
+        "ft_mask": np.array([[True, False]]), "effort_mask": np.array([[True, False]]),
+    }
+    zeros = Predictions(future_ft=np.zeros((1, 1, 2), np.float32), future_effort=np.zeros((1, 1, 2), np.float32),
+                        displacement=np.zeros((1, 1), np.float32))
+    monkeypatch.setattr(offline, "stage1_predictions", lambda model, params, obs, sensors: zeros)
+    table, _ = offline.evaluate_stage1(None, None, [batch], inputs=lambda b: (None, None))
+    # ft: (3 - 0)^2 = 9 against persistence (3 - 1)^2 = 4; effort: 4 against 1; one element each.
+    assert table["ft"] == {"mse": 9.0, "persistence_mse": 4.0, "relative_reduction": -1.25, "count": 1.0}
+    assert table["effort"] == {"mse": 4.0, "persistence_mse": 1.0, "relative_reduction": -3.0, "count": 1.0}
+
+
 @pytest.mark.parametrize(
     "successes, trials, lo, hi",
     [
