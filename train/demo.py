@@ -206,7 +206,7 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike = DEFAULT_OUT, *,
     out = pathlib.Path(out_dir).expanduser().resolve()
     out.mkdir(parents=True, exist_ok=True)
     fixture = pathlib.Path(fixture).expanduser().resolve()
-    if c.train_preset == "sim_tiny" and not (fixture / "params").is_dir():
+    if not (fixture / "params").is_dir():  # checked for every preset: a wrong --fixture is a mistake to report
         raise FileNotFoundError(f"openpi checkpoint not found at {fixture} (needs params/); pass --fixture")
     stages: dict[str, dict[str, Any]] = {}
     commands: dict[str, str] = {}
