@@ -604,12 +604,12 @@ def reproduce(budget: Budget, tasks: Sequence[str], out: str | os.PathLike, *, p
               log: Callable[[str], None] = print) -> dict[str, Any]:
     """Runs (or resumes) the whole reproduction and writes results.json, report.md and the PNGs."""
     from psr_eval.sim.tasks import TASK_NAMES
-    from psr_train.config import preset
+    from psr_train.config import preset, requires_checkpoint
 
     bad = [t for t in tasks if t not in TASK_NAMES]
     if bad or not tasks:
         raise ConfigError(f"--tasks {','.join(tasks)}: unknown {bad}; available: {list(TASK_NAMES)}")
-    if budget.preset not in ("sim_tiny", "sim") and pi05 is None:  # sim draws its pi0.5 from the preset's seed
+    if pi05 is None and requires_checkpoint(budget.preset, preset(budget.preset, "stage1")):
         raise ConfigError(f"budget {budget.name} trains preset {budget.preset}: pass --pi05 PARAMS_DIR (an openpi checkpoint)")
     if tokenizer is not None:
         tok = pathlib.Path(tokenizer).expanduser()

@@ -326,6 +326,12 @@ PRESETS: Mapping[str, Callable[[Stage], TrainConfig]] = types.MappingProxyType(
     {"sim_tiny": _sim_tiny, "sim": _sim, "paper": _paper})
 
 
+def requires_checkpoint(name: str, config: TrainConfig) -> bool:
+    """True when a run of preset `name` needs `--pi05` (an openpi checkpoint): it neither draws its pi0.5
+    from a seed (`pi05_seed`, `sim`) nor defaults to the embedded test fixture (`sim_tiny`)."""
+    return config.pi05_seed is None and name != "sim_tiny"
+
+
 def preset(name: str, stage: Stage) -> TrainConfig:
     if name not in PRESETS:
         close = difflib.get_close_matches(name, list(PRESETS), n=1)

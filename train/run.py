@@ -67,10 +67,10 @@ class RunPaths:
 
 def _resolve_pi05(path: str | None, config: TrainConfig, preset_name: str) -> pathlib.Path | None:
     if path is None:
+        if cfg_lib.requires_checkpoint(preset_name, config):
+            raise TrainError(f"--pi05 is required with --preset {preset_name} (an openpi checkpoint's params/ directory)")
         if config.pi05_seed is not None:
             return None  # the --init run's or a seed's pi0.5 (psr_train.pi05_source)
-        if preset_name != "sim_tiny":
-            raise TrainError(f"--pi05 is required with --preset {preset_name} (an openpi checkpoint's params/ directory)")
         return cfg_lib.EMBEDDED_PI05 / "params"
     p = pathlib.Path(path).expanduser()
     if str(path).startswith("gs://"):
