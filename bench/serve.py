@@ -2,7 +2,7 @@
 
     python bench/serve.py [--out FILE] [--policy DIR] [--requests 24] [--max-batch 16]
 
-The policy (default: a sim_tiny policy built on the spot, `psr_train.tiny_policy`: the embedded openpi
+The policy (default: a sim_tiny policy built on the spot, `psr_eval.tiny_policy`: the embedded openpi
 pi0.5 + the tiny PSR preset, h = 12, 10 flow steps) is served by `psr serve` as a subprocess on a free
 loopback port; `tests/openpi_client_driver.py` drives it from the openpi-client virtualenv with 1, 4 and
 16 concurrent clients, each a closed loop (next request when the reply came) of one-frame requests with
@@ -50,7 +50,7 @@ DRIVER = ROOT / "tests" / "openpi_client_driver.py"
 
 
 def start_server(policy: pathlib.Path, max_batch: int, batching: str) -> tuple[subprocess.Popen, int, list[str]]:
-    cmd = [sys.executable, "-m", "psr_eval.cli", "serve", "--policy", str(policy), "--port", "0",
+    cmd = [sys.executable, "-m", "psr_eval.programs.cli", "serve", "--policy", str(policy), "--port", "0",
            "--max-batch", str(max_batch), "--batching", batching]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: queue.Queue[str] = queue.Queue()
@@ -165,8 +165,8 @@ def main() -> None:
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".jax_cache"))
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
     os.environ.setdefault("MUJOCO_GL", "egl")
+    from psr_eval.tiny_policy import build_tiny_policy
     from psr_train.policy import load_policy
-    from psr_train.tiny_policy import build_tiny_policy
 
     load_before = os.getloadavg()
     python = ensure_client_venv()

@@ -36,7 +36,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 def run(stage: str, devices: int, data: pathlib.Path, work: pathlib.Path, steps: int, mesh: str,
         preset: str = "sim_tiny", method: str = "psr_vla") -> dict:
     out = work / f"{stage}_{devices}_{preset}_{method}"
-    argv = [sys.executable, "-m", "psr_eval.cli", "train", stage, "--preset", preset, "--data", str(data),
+    argv = [sys.executable, "-m", "psr_eval.programs.cli", "train", stage, "--preset", preset, "--data", str(data),
             "--out", str(out), "--steps", str(steps), "--fresh", "--eval-every", "0", "--save-every", "0", "--log-every", "1",
             "--set", "data.eval_batches=0", "--set", "optimizer.warmup_steps=1", "--set",
             f"optimizer.decay_steps={steps + 1}"]
@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         work = pathlib.Path(tmp)
         data = pathlib.Path(args.data) if args.data else work / "dataset"
         if not args.data:
-            subprocess.run([sys.executable, "-m", "psr_eval.cli", "sim", "generate", "--task", "plug_insertion",
+            subprocess.run([sys.executable, "-m", "psr_eval.programs.cli", "sim", "generate", "--task", "plug_insertion",
                             "--episodes", "4", "--out", str(data), "--image-size", "64", "--heldout-fraction",
                             "0.25"], check=True, capture_output=True,
                            env=dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])))

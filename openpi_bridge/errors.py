@@ -3,8 +3,8 @@
 An expected failure is the user's input or environment at fault, not the program: a missing or wrong path,
 a dataset or checkpoint that is not the needed format, a config that does not match (an unknown preset, a
 policy trained for another task, a resumed run with other settings), an output that already exists. The
-`psr` entry point (`psr_eval.cli.main`) catches exactly `EXPECTED_ERRORS` around every subcommand, prints
-`psr <command>: <message>` on stderr and exits 2; `psr --debug ...` (or `... --debug` after the
+`psr` entry point (`psr_eval.programs.cli.main`) catches exactly `EXPECTED_ERRORS` around every subcommand,
+prints `psr <command>: <message>` on stderr and exits 2; `psr --debug ...` (or `... --debug` after the
 subcommand) re-raises, so the traceback shows. Every other exception is a bug and keeps its traceback.
 
 How to hook in (any package; this module sits in the lowest layer so that every layer can import it):

@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from psr_eval import cli
+from psr_eval.programs import cli
 from psr_eval.sim.action_noise import ARM_CHANNELS, ActionNoise
 from psr_eval.sim.env import EpisodeInfo
 

@@ -1,6 +1,6 @@
 """The console entry point wires every registered subcommand."""
 
-from psr_eval import cli
+from psr_eval.programs import cli
 
 
 def test_parser_builds():

@@ -1,6 +1,6 @@
 """Expected failures of every `psr` command: one line naming the problem, exit status 2, no traceback.
 
-The subprocess cases run the real entry point (`python -m psr_eval.cli`, what the `psr` script calls),
+The subprocess cases run the real entry point (`python -m psr_eval.programs.cli`, what the `psr` script calls),
 all started at once and none reaching a compile; the in-process cases check the handler itself: real
 bugs keep their traceback, and the project's error types are all marked expected.
 """
@@ -13,7 +13,7 @@ import subprocess
 import sys
 
 import pytest
-from psr_eval import cli
+from psr_eval.programs import cli
 from psr_train.policy import PolicyFormatError
 
 from openpi_bridge.checkpoint import CheckpointFormatError, CheckpointMismatchError
@@ -59,7 +59,7 @@ def _cases(tmp: pathlib.Path) -> dict[str, tuple[list[str], str]]:
 
 def _psr(argv: list[str]) -> subprocess.Popen:
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    return subprocess.Popen([sys.executable, "-m", "psr_eval.cli", *argv], stdout=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-m", "psr_eval.programs.cli", *argv], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=env)
 
 

@@ -14,7 +14,7 @@ import shutil
 
 import numpy as np
 import pytest
-from psr_eval.cli import main
+from psr_eval.programs.cli import main
 
 from openpi_bridge.norm_stats import compute_norm_stats, quantile_normalize
 from psr_jax.data.episode import EpisodeError

@@ -21,7 +21,7 @@ import struct
 import numpy as np
 import pytest
 import tensorflow_datasets as tfds
-from psr_eval.cli import main
+from psr_eval.programs.cli import main
 
 from psr_jax.data.importer import import_dataset
 from psr_jax.data.mapping import ImportMapping
@@ -192,7 +192,7 @@ def small_vla():
 @pytest.fixture(scope="module")
 def training_inputs(imported, small_vla, tmp_path_factory):
     """The imported dataset, the model's window config and a tokenizer trained on its prompts."""
-    from psr_train import demo
+    from psr_eval.programs import demo
 
     from openpi_bridge.tokenizer import PaligemmaTokenizer
     from psr_jax.data.loader import LoaderConfig, WindowLoader

@@ -16,7 +16,7 @@ import jax
 import numpy as np
 import pytest
 from conftest import FIXTURES
-from psr_train import demo
+from psr_eval.programs import demo
 from psr_train.policy import PSRPolicy, make_sample_fn, model_inputs
 
 from openpi_bridge.config import GemmaConfig, Pi05Config, SiglipConfig
@@ -177,7 +177,7 @@ def test_stage2_action_metric_by_hand():
 
 
 def test_demo_config_commands_and_cli_wiring(tmp_path):
-    from psr_eval import cli
+    from psr_eval.programs import cli
 
     args = cli.build_parser().parse_args(["demo", "--out", "x", "--steps-stage1", "3", "--preset", "smoke",
                                           "--set1", "psr.width=64"])
@@ -203,7 +203,7 @@ def test_demo_config_commands_and_cli_wiring(tmp_path):
 def test_demo_closed_loop_command_and_summary(tmp_path):
     """>= 10 episodes on the demo's own seed schedule (1000 + i, not reproduce's 10000 + i), the ensembling
     option passed through, and summary.json's closed_loop.successes / .episodes counted from the trials."""
-    from psr_eval import cli
+    from psr_eval.programs import cli
 
     cfg = demo.demo_preset("sim_tiny")
     assert cfg.eval_episodes >= 10 and cfg.eval_seed == 1000 and cfg.ensemble_decay is None
@@ -244,7 +244,7 @@ def test_psr_demo_smoke_end_to_end(tmp_path):
 def test_default_demo_is_the_sim_recipe_with_dart_data(tmp_path):
     """The default demo trains the `sim` preset (no checkpoint: its pi0.5 is drawn from pi05_seed and
     carried from Stage 1 to Stage 2 by --init) on DART demonstrations, and its commands parse as written."""
-    from psr_eval import cli
+    from psr_eval.programs import cli
     from psr_train.run import config_from_args
 
     cfg = demo.demo_preset("default")
@@ -265,7 +265,7 @@ def test_default_demo_is_the_sim_recipe_with_dart_data(tmp_path):
 def test_sim_tiny_demo_stages_share_the_decoder_heads(tmp_path):
     """The default demo's two commands resolve to TrainConfigs whose PSR parts agree (Stage 2's --init reads
     the Stage-1 decoder, so its head options must match), with the residual heads and their history filter."""
-    from psr_eval import cli
+    from psr_eval.programs import cli
     from psr_train.run import config_from_args
 
     cfg = demo.demo_preset("sim_tiny")

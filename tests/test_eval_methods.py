@@ -15,7 +15,7 @@ import pathlib
 
 import numpy as np
 import pytest
-from psr_eval import cli
+from psr_eval.programs import cli
 from test_train import SMALL_PI05, small_training_setup
 
 STEPS = 2

@@ -7,7 +7,7 @@ import pathlib
 
 import jax
 import pytest
-from psr_eval import cli
+from psr_eval.programs import cli
 
 from openpi_bridge.checkpoint import flatten_params
 from openpi_bridge.config import pi05_preset

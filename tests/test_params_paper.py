@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from psr_eval import cli
+from psr_eval.programs import cli
 
 
 def test_paper_preset_counts(capsys):

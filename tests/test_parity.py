@@ -8,7 +8,7 @@ import pathlib
 
 import numpy as np
 import pytest
-from psr_eval import cli
+from psr_eval.programs import cli
 
 from openpi_bridge import parity
 

@@ -18,8 +18,7 @@ import shutil
 import jax
 import numpy as np
 import pytest
-from psr_eval import cli
-from psr_train import demo
+from psr_eval.programs import cli, demo
 from psr_train.policy import PolicyFormatError, PSRPolicy, load_policy, make_sample_fn, save_policy
 
 from openpi_bridge.checkpoint import CheckpointMismatchError, flatten_params, read_param_metadata
@@ -360,7 +359,7 @@ def test_corrupt_policy_params_give_only_the_error_line(trained, tmp_path):
     shutil.copytree(trained["root"], root)
     (data,) = (root / "params" / "d").iterdir()
     data.write_bytes(data.read_bytes()[: data.stat().st_size // 2])
-    run = subprocess.run([sys.executable, "-c", "import sys; from psr_eval.cli import main; sys.exit(main())",
+    run = subprocess.run([sys.executable, "-c", "import sys; from psr_eval.programs.cli import main; sys.exit(main())",
                           "sim", "eval", "--task", TASK, "--policy", str(root), "--episodes", "1"],
                          capture_output=True, text=True, timeout=300)
     assert run.returncode == 2, run.stderr

@@ -12,7 +12,7 @@ import numpy as np
 import optax
 import pytest
 from conftest import FIXTURES
-from psr_eval import cli
+from psr_eval.programs import cli
 
 from openpi_bridge.config import GemmaConfig, Pi05Config, SiglipConfig
 from openpi_bridge.observation import Observation

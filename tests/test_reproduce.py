@@ -8,8 +8,8 @@ import json
 import pathlib
 
 import pytest
-from psr_eval import reproduce as rp
-from psr_eval.cli import main as psr
+from psr_eval.programs import reproduce as rp
+from psr_eval.programs.cli import main as psr
 
 
 def _train_flags(argv: tuple[str, ...]) -> dict[str, list[str]]:

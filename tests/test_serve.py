@@ -24,11 +24,11 @@ import urllib.request
 import msgpack
 import numpy as np
 import pytest
-from psr_eval import cli
+from psr_eval.programs import cli
+from psr_eval.tiny_policy import build_tiny_policy
 from psr_train import serve_wire
 from psr_train.policy import load_policy
 from psr_train.serve_batcher import batch_sizes, plan
-from psr_train.tiny_policy import build_tiny_policy
 
 from openpi_bridge.norm_stats import quantile_unnormalize
 
@@ -70,7 +70,7 @@ def served_ensembled(served):
 
 def serving(root, episode, extra):
     """`psr serve` on `root` with the API key, the message limit and `extra` flags, until the generator ends."""
-    cmd = [sys.executable, "-m", "psr_eval.cli", "serve", "--policy", str(root), "--port", "0", *extra,
+    cmd = [sys.executable, "-m", "psr_eval.programs.cli", "serve", "--policy", str(root), "--port", "0", *extra,
            "--api-key", API_KEY, "--max-message-mb", str(MAX_MESSAGE_MB)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: queue.Queue[str] = queue.Queue()

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from psr_eval import cli
+from psr_eval.programs import cli
 from psr_eval.sim.env import SimConfig, SimEnv
 from psr_eval.sim.evaluate import evaluate, rollout, wilson_interval
 from psr_eval.sim.experts import make_scripted_policy

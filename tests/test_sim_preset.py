@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from psr_eval import cli
+from psr_eval.programs import cli
 from psr_train import config as cfg_lib
 from psr_train import pi05_source
 from psr_train.policy import load_policy

@@ -9,7 +9,7 @@ import types
 
 import numpy as np
 import pytest
-from psr_eval import cli
+from psr_eval.programs import cli
 from psr_eval.sim.action_noise import ActionNoise
 from psr_eval.sim.cartesian import TCP_DELTA_CHANNELS, check_action_space
 from psr_eval.sim.env import EpisodeInfo, SimConfig, SimEnv

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from psr_eval import cli
+from psr_eval.programs import cli
 
 from openpi_bridge.norm_stats import load_norm_stats
 from psr_jax.data.rlds import write_dataset

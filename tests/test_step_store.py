@@ -78,7 +78,7 @@ def test_window_reads_only_its_own_steps_frames(path, monkeypatch):
 
 
 def test_old_dataset_warns_reads_as_before_and_migrates(path, tmp_path, monkeypatch):
-    from psr_eval.cli import main
+    from psr_eval.programs.cli import main
 
     old = tmp_path / "old"
     shutil.copytree(path, old)

@@ -30,7 +30,7 @@ import jax
 import numpy as np
 import pytest
 from conftest import FIXTURES
-from psr_eval import cli
+from psr_eval.programs import cli
 from psr_train import config as cfg_lib
 
 from openpi_bridge.checkpoint import save_params
@@ -115,7 +115,7 @@ def subprocess_env(devices: int) -> dict[str, str]:
 
 def psr_subprocess(*argvs: list[str], devices: int) -> subprocess.Popen:
     """One python process running `psr ARGV` for each argv in turn (one jax start-up for all)."""
-    code = ("import sys, json; from psr_eval.cli import main\n"
+    code = ("import sys, json; from psr_eval.programs.cli import main\n"
             f"for a in json.loads({json.dumps(json.dumps(list(argvs)))}):\n"
             "    rc = main(a)\n    if rc: sys.exit(rc)\n")
     return subprocess.Popen([sys.executable, "-c", code], env=subprocess_env(devices), stdout=subprocess.PIPE,

@@ -679,8 +679,3 @@ def register(subparsers: Any) -> None:
         s.add_argument("--debug", action="store_true", help="show tracebacks of expected errors")
         s.set_defaults(func=_main)
 
-
-if __name__ == "__main__":
-    from psr_eval.cli import main as cli_main
-
-    sys.exit(cli_main(["train", *sys.argv[1:]]))

@@ -15,8 +15,8 @@
                  episodes (10; seeds eval_seed + i = 1000 + i, outside the training seeds and `psr reproduce`'s
                  10000 + i), replanning every R steps, with temporal ensembling if --ensemble-decay is given
 
-Each step is the `psr` command itself (`psr_eval.cli.main` with its argv, in this process), so the demo is
-exactly what a user would type; DIR/summary.json gathers the numbers (stage1.heldout.<target>.mse and
+Each step is the `psr` command itself (`psr_eval.programs.cli.main` with its argv, in this process), so the
+demo is exactly what a user would type; DIR/summary.json gathers the numbers (stage1.heldout.<target>.mse and
 .persistence_mse, stage2.heldout_actions.{untrained,trained,zero_action}, closed_loop.{successes,episodes})
 and a table is printed.
 Every size and rate is a `DemoConfig` field (presets `sim` = default, `sim_tiny`, `smoke`), and `--set1` / `--set2` reach
@@ -39,11 +39,10 @@ import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
+from psr_train.config import EMBEDDED_PI05 as DEFAULT_FIXTURE  # the sim_tiny presets' openpi checkpoint
 from psr_train.prompts import prompt_sentences, train_tokenizer  # noqa: F401  (re-exported for tests)
 from psr_train.temporal_ensemble import parse_decay
 
-_REPO = pathlib.Path(__file__).resolve().parents[1]
-DEFAULT_FIXTURE = _REPO / "tests" / "fixtures" / "openpi_pi05_tiny_a"
 DEFAULT_OUT = "runs/demo"
 
 
@@ -199,7 +198,7 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike = DEFAULT_OUT, *,
              fixture: str | os.PathLike = DEFAULT_FIXTURE, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Runs the five steps (module docstring) and writes `out_dir/summary.json`; returns the summary."""
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from psr_eval.cli import main as psr
+    from psr_eval.programs.cli import main as psr
 
     c = config
     wall0 = time.perf_counter()
@@ -388,7 +387,7 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=_run)
 
 
-if __name__ == "__main__":  # python -m psr_train.demo [flags] == psr demo [flags]
-    from psr_eval.cli import main
+if __name__ == "__main__":  # python -m psr_eval.programs.demo [flags] == psr demo [flags]
+    from psr_eval.programs.cli import main
 
     sys.exit(main(["demo", *sys.argv[1:]]))

@@ -340,7 +340,7 @@ def run_steps(steps: Sequence[Step], out: pathlib.Path, *, psr: Callable[[list[s
               log: Callable[[str], None] = print) -> dict[str, int]:
     """Runs every step whose record is missing or names another command; returns {"ran": n, "skipped": m}."""
     if psr is None:
-        from psr_eval.cli import main as psr
+        from psr_eval.programs.cli import main as psr
     ran = skipped = 0
     for i, step in enumerate(steps, 1):
         record = _record_path(out, step)
@@ -645,7 +645,7 @@ def _main(args: argparse.Namespace) -> int:
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     if args.compile_cache != "none":
         import jax
-        from psr_train.demo import default_compile_cache
+        from psr_eval.programs.demo import default_compile_cache
 
         cache = args.compile_cache or default_compile_cache()
         pathlib.Path(cache).mkdir(parents=True, exist_ok=True)
@@ -670,6 +670,6 @@ def register(subparsers: Any) -> None:
 
 
 if __name__ == "__main__":
-    from psr_eval.cli import main
+    from psr_eval.programs.cli import main
 
     sys.exit(main(["reproduce", *sys.argv[1:]]))

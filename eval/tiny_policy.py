@@ -7,7 +7,8 @@ prompts), the injections' output projections drawn at random (so the PSR path ch
 after Stage 2), saved by `psr_train.policy.save_policy`. Like a policy trained on `psr sim generate` data
 it predicts delta actions (the arm joints relative to the current state, `delta_action_mask`) and masks
 its task's idle-arm inputs (`input_channel_masks`). Untrained: it exists to be served, not to
-succeed at the task.
+succeed at the task. It lives in `psr_eval` because it draws its episode from the simulator
+(`psr_eval.sim`), which `psr_train` may not import.
 """
 
 from __future__ import annotations
@@ -17,7 +18,8 @@ import os
 import pathlib
 from typing import Any
 
-from psr_train.demo import DEFAULT_FIXTURE, prompt_sentences, train_tokenizer
+from psr_train.config import EMBEDDED_PI05
+from psr_train.prompts import prompt_sentences, train_tokenizer
 
 TASK = "plug_insertion"
 
@@ -29,7 +31,7 @@ def build_tiny_policy(
     flow_steps: int = 2,
     image_size: int = 32,
     seed: int = 0,
-    fixture: str | os.PathLike = DEFAULT_FIXTURE,
+    fixture: str | os.PathLike = EMBEDDED_PI05,
 ) -> tuple[pathlib.Path, Any]:
     """Writes the policy to `directory` (replacing it) and returns (its path, the expert episode whose
     observations a test can send; cameras of `image_size` px)."""
@@ -65,7 +67,7 @@ def build_tiny_policy(
     psr = base.psr.replace(history=history, ft_channels=episode.ft.shape[1],
                            effort_channels=episode.joint_effort.shape[1])
     model = PSRVLA(base.replace(psr=psr), remat=False)
-    key = jax.random.key(seed, impl="rbg")  # rbg: compiles faster on a CPU than threefry (see psr_train.demo)
+    key = jax.random.key(seed, impl="rbg")  # rbg: compiles faster on a CPU than threefry
     params = {**load_params(fixture / "params", model.pi05.abstract_params(), dtype=jnp.float32),
               **jax.jit(model.init_psr)(jax.random.fold_in(key, 1))}
     params = perturb_injection(params, seed=seed + 3, scale=0.5)

@@ -26,11 +26,11 @@ _SUBCOMMANDS: tuple[tuple[str, str], ...] = (
     ("params", "psr_jax.params_cli"),
     ("data", "psr_jax.data.stats_cli"),
     ("sim", "psr_eval.sim.cli"),
-    ("demo", "psr_train.demo"),
+    ("demo", "psr_eval.programs.demo"),
     ("train", "psr_train.run"),
     ("serve", "psr_train.serve"),
     ("eval", "psr_eval.eval_cli"),
-    ("reproduce", "psr_eval.reproduce"),
+    ("reproduce", "psr_eval.programs.reproduce"),
 )
 
 
