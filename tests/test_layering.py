@@ -149,6 +149,17 @@ def test_every_package_has_a_layer():
     assert (dirs["psr_eval"] / "programs" / "__init__.py").is_file()
 
 
+def test_pyproject_lists_every_package():
+    # A folder with an __init__.py that `packages` omits works in an editable install but is missing from a wheel.
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {
+        ".".join((name, *init.parent.relative_to(folder).parts))
+        for name, folder in package_dirs().items()
+        for init in folder.rglob("__init__.py")
+    }
+    assert found == listed, f"missing from pyproject: {sorted(found - listed)}; not packages: {sorted(listed - found)}"
+
+
 def test_no_module_imports_a_layer_above_its_own():
     offenders = upward_imports()
     assert not offenders, "\n".join(offenders)
