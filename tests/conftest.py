@@ -11,3 +11,30 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 FIXTURES = _ROOT / "tests" / "fixtures"
+
+
+# ------------------------------------------------------------------------------------------ shared fixtures
+# Built once per session and shared by the test files named; each is a real CLI run (no stand-ins).
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def small_training(tmp_path_factory):
+    """test_train.py's small setup (a 4-episode `psr sim generate` dataset, the small random pi0.5 saved as an
+    openpi checkpoint, a tokenizer, the common --set list): shared by test_train.py and test_eval_methods.py."""
+    from test_train import small_training_setup
+
+    return small_training_setup(tmp_path_factory.mktemp("train"))
+
+
+@pytest.fixture(scope="session")
+def small_stage1_run(small_training):
+    """`psr train stage1` on 1 device (this process, test_train.STEPS steps) on the small setup: the
+    reference of test_train.py's resume and error tests and the run `psr eval stage1` reads in
+    test_eval_methods.py."""
+    import test_train
+
+    out = small_training["root"] / "s1_1"
+    assert test_train.cli.main(test_train.argv(small_training, "stage1", out)) == 0
+    return out

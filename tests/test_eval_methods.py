@@ -16,14 +16,15 @@ import pathlib
 import numpy as np
 import pytest
 from psr_eval import cli
-from test_train import SMALL_PI05, small_training_setup
+from test_train import SMALL_PI05
 
 STEPS = 2
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory):
-    return small_training_setup(tmp_path_factory.mktemp("methods"))
+def env(small_training):
+    """test_train.py's small setup (conftest's, made once per session)."""
+    return small_training
 
 
 def train_argv(env, stage: str, out: pathlib.Path, *extra: str) -> list[str]:
@@ -35,14 +36,13 @@ def train_argv(env, stage: str, out: pathlib.Path, *extra: str) -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def runs(env):
+def runs(env, small_stage1_run):
     root = env["root"]
     out = {}
     for method in ("forcevla", "pi05"):
         out[method] = root / f"run_{method}"
         assert cli.main(train_argv(env, "stage2", out[method], "--method", method)) == 0
-    out["stage1"] = root / "run_stage1"
-    assert cli.main(train_argv(env, "stage1", out["stage1"])) == 0
+    out["stage1"] = small_stage1_run  # test_train.py's 1-device Stage-1 run (conftest's, made once per session)
     return out
 
 

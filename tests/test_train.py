@@ -81,9 +81,10 @@ def small_training_setup(root: pathlib.Path) -> dict:
 
 
 @pytest.fixture(scope="session")
-def setup(tmp_path_factory):
-    """The dataset, the small pi0.5 checkpoint, a tokenizer, the common --set list."""
-    return small_training_setup(tmp_path_factory.mktemp("train"))
+def setup(small_training):
+    """The dataset, the small pi0.5 checkpoint, a tokenizer, the common --set list (conftest's, made once
+    per session with small_training_setup)."""
+    return small_training
 
 
 def argv(setup, stage: str, out: pathlib.Path, *extra: str) -> list[str]:
@@ -129,11 +130,10 @@ def _finish(proc: subprocess.Popen, timeout: float = 600) -> str:
 
 
 @pytest.fixture(scope="session")
-def runs_one(setup):
-    """Stage 1 on 1 device (this process): the reference of the resume and error tests."""
-    root = setup["root"]
-    assert cli.main(argv(setup, "stage1", root / "s1_1")) == 0
-    return {"s1_1": root / "s1_1"}
+def runs_one(small_stage1_run):
+    """Stage 1 on 1 device (this process): the reference of the resume and error tests (conftest's run,
+    shared with test_eval_methods.py)."""
+    return {"s1_1": small_stage1_run}
 
 
 @pytest.fixture(scope="session")
@@ -472,14 +472,18 @@ def test_stage2_writes_a_bfloat16_policy_and_a_finished_run_rewrites_it(setup, t
     from openpi_bridge.checkpoint import flatten_params, read_param_metadata
 
     out = tmp_path / "s2_bf16"
-    assert cli.main(argv(setup, "stage2", out, "--set", "policy.dtype=bfloat16")) == 0
+    # With the EMA of runs_s2_ema: the same compiled train step (the persistent compilation cache serves it);
+    # policy/ holds the served (EMA) parameters, the dtype rule is the same. Stage 2 without an EMA is
+    # test_sim_preset.py's run (and test_eval_methods.py's baselines).
+    ema = ["--set", "optimizer.ema_decay=0.8"]
+    assert cli.main(argv(setup, "stage2", out, *ema, "--set", "policy.dtype=bfloat16")) == 0
     result = json.loads((out / "result.json").read_text())
     assert result["policy_dtype"] == "bfloat16"
     assert json.loads((out / "policy" / "policy.json").read_text())["dtype"] == "bfloat16"
     assert {d.name for _, d in read_param_metadata(out / "policy" / "params").values()} == {"bfloat16"}
     bf16 = load_policy(out / "policy")
     assert bf16.dtype == "bfloat16" and bf16.model.config.pi05.dtype == "bfloat16"
-    assert cli.main(argv(setup, "stage2", out, "--set", "policy.dtype=float32")) == 0
+    assert cli.main(argv(setup, "stage2", out, *ema, "--set", "policy.dtype=float32")) == 0
     assert len(losses(out)) == STEPS  # resumed at its last step: nothing trained again
     f32 = load_policy(out / "policy")
     assert f32.dtype == "float32" and f32.model.config.pi05.dtype == "float32"
