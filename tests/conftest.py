@@ -38,3 +38,14 @@ def small_stage1_run(small_training):
     out = small_training["root"] / "s1_1"
     assert test_train.cli.main(test_train.argv(small_training, "stage1", out)) == 0
     return out
+
+
+@pytest.fixture(scope="session")
+def small_psr_vla():
+    """test_psr_vla.make_model() (the small PSR-VLA, 28 px, 6 layers) and its parameters at init from key 0:
+    shared by test_psr_vla.py and test_train_flag.py (neither changes them in place)."""
+    import jax
+    from test_psr_vla import make_model
+
+    model = make_model()
+    return model, model.init(jax.random.key(0))

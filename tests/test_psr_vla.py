@@ -68,9 +68,8 @@ def make_inputs(model: PSRVLA, seed: int = 0):
 
 
 @pytest.fixture(scope="module")
-def small():
-    model = make_model()
-    params = model.init(jax.random.key(0))
+def small(small_psr_vla):
+    model, params = small_psr_vla  # make_model() at init from key 0 (conftest's, shared with test_train_flag.py)
     return model, params, *make_inputs(model)
 
 

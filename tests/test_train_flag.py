@@ -6,7 +6,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
-from test_psr_vla import make_inputs, make_model
+from test_psr_vla import make_inputs
 
 from openpi_bridge.observation import preprocess_observation
 from psr_jax import partition
@@ -17,10 +17,9 @@ K1, K2 = jax.random.key(1), jax.random.key(2)
 
 
 @pytest.fixture(scope="module")
-def setup():
-    model = make_model()
+def setup(small_psr_vla):
+    model, params = small_psr_vla  # make_model() at init from key 0 (conftest's, shared with test_psr_vla.py)
     dropout_model = PSRVLA(model.config.replace(psr=model.config.psr.replace(dropout=0.3)), remat=False)
-    params = model.init(jax.random.key(0))
     # A fresh pi0.5 has zero-initialised parts (SigLIP head, adaRMS) that hide the images from its loss:
     # random pi0.5 weights, as the parity fixtures use.
     rng = np.random.RandomState(0)
