@@ -196,6 +196,7 @@ def test_masked_input_channels_change_nothing_bit_for_bit():
     norm = TaskNormalizer({a.task: {k: compute_norm_stats(np.concatenate([getattr(a, f), getattr(b, f)]))
                                     for f, k in NORM_KEYS.items()}}).with_displacement_stats([a, b], cfg.prediction_horizon)
     enc = PSREncoder(psr)
+    encode = jax.jit(enc.apply)  # one compile for the four runs below (op by op, every op compiles alone)
     params = params_lib.init_encoder_params(psr, jax.random.key(0))
     tokens = np.random.default_rng(2).normal(size=(1, psr.num_cameras, psr.image_tokens_per_camera,
                                                    psr.image_token_width)).astype(np.float32)
@@ -204,10 +205,10 @@ def test_masked_input_channels_change_nothing_bit_for_bit():
     def run(ep, m):
         streams = prepare_episode(ep, norm, cfg, m)
         w = sensor_window(streams, 6, cfg)
-        out = enc.apply(params, tokens, np.ones((1, psr.num_cameras), bool),
-                        *(w[k][None] for k in ("ft_history", "joint_state_history", "joint_effort_history",
-                                               "history_mask", "joint_mask")),
-                        ft_mask=w["ft_mask"][None], effort_mask=w["effort_mask"][None])
+        out = encode(params, tokens, np.ones((1, psr.num_cameras), bool),
+                     *(w[k][None] for k in ("ft_history", "joint_state_history", "joint_effort_history",
+                                            "history_mask", "joint_mask")),
+                     ft_mask=w["ft_mask"][None], effort_mask=w["effort_mask"][None])
         return w, tokenize(streams, w["state"], tok), [out.z, out.z_mask]
 
     (wa, pa, za), (wb, pb, zb) = run(a, masks), run(b, masks)

@@ -289,7 +289,8 @@ def test_force_reaches_every_action_position(name, vla):
     a padded token's value reaches no other row."""
     out, prefix_out, mask, sensors = _head_outputs(name, vla)
     k = vla.pi05.action_horizon
-    jac = jax.jacobian(lambda ft: out(ft)[0])(jnp.asarray(sensors.ft_history))  # [k, E, B, h, C]
+    # One compiled program (op-by-op, the Jacobian's many small ops each compile on their own).
+    jac = jax.jit(jax.jacobian(lambda ft: out(ft)[0]))(jnp.asarray(sensors.ft_history))  # [k, E, B, h, C]
     per_position = np.sqrt(np.sum(np.square(np.asarray(jac)), axis=(1, 2, 3, 4)))
     assert per_position.shape == (k,)
     assert np.all(per_position > 1e-2 * per_position.max()), per_position
