@@ -11,6 +11,8 @@ Three entry points, all pure functions of a parameter tree (see `partition.py` f
   * `stage2_loss`   pi0.5's flow-matching loss through the augmented action expert; no decoder.
   * `sample_actions` Euler flow with the prefix KV cache; Z and every site's K/V are computed once per
                     call, before the flow loop, and reused by every step (Sec. III-D).
+`stage2_loss`, `velocity` and the flow loop are `conditioned_pi05.ConditionedPi05`'s, shared with the
+baselines of `psr_jax.methods`; PSR-VLA supplies its parameters and hooks (`init_psr`, `pi05_hooks`).
 
 The PSR encoder is traced inside a nested `jax.jit` named `psr_encoder`, so a traced program shows each
 encoder evaluation as one call site (the tests count them).
@@ -35,9 +37,10 @@ from openpi_bridge.config import Pi05Config, pi05_preset
 from openpi_bridge.errors import ConfigError
 from openpi_bridge.gemma import ScannedHook
 from openpi_bridge.observation import Observation, preprocess_observation, validate_observation
-from openpi_bridge.pi05 import Pi05, Prefix
+from openpi_bridge.pi05 import Prefix
 from psr_jax import partition
 from psr_jax.checks import check_array
+from psr_jax.conditioned_pi05 import ConditionedPi05
 from psr_jax.config import PSRConfig, get_config
 from psr_jax.decoder import PredictionDecoder, Predictions
 from psr_jax.encoder import EncoderOutput, PSREncoder
@@ -311,10 +314,18 @@ def validate_sensors(sensors: SensorHistory, config: PSRConfig, batch_size: int)
             raise ValueError(f"{name}: non-finite value {np.asarray(x)[idx]} at index {idx} (batch, frame, channel)")
 
 
+def validate_method_inputs(pi05: Pi05Config, sensors_spec: Any, obs: Observation, sensors: Any) -> None:
+    """Any method's inputs, checked before tracing (contract 5): the observation always; the sensor history
+    (shapes, dtypes, finiteness) when the method reads one (`sensors_spec`: a `PSRConfig` or a
+    `methods.SensorSpec`; None: no sensor input)."""
+    validate_observation(obs, pi05)
+    if sensors_spec is not None:
+        validate_sensors(sensors, sensors_spec, obs.batch_size)
+
+
 def validate_inputs(config: PSRVLAConfig, obs: Observation, sensors: SensorHistory) -> None:
     """Everything PSR-VLA reads, checked before tracing (contract 5)."""
-    validate_observation(obs, config.pi05)
-    validate_sensors(sensors, config.psr, obs.batch_size)
+    validate_method_inputs(config.pi05, config.psr, obs, sensors)
 
 
 # -------------------------------------------------------------------------------------------------
@@ -322,13 +333,15 @@ def validate_inputs(config: PSRVLAConfig, obs: Observation, sensors: SensorHisto
 
 
 @dataclasses.dataclass(frozen=True)
-class PSRVLA:
+class PSRVLA(ConditionedPi05):
+    """Stage 2 and sampling (`ConditionedPi05`) condition pi0.5 through Eq. (3) at `sites`; the prediction
+    decoder is not called there. The encoder's routing loss is Stage 1's only: Stage 2's objective is flow
+    matching alone, and its diagnostics carry the encoder MoE's routing metrics `moe/<layer>/<stream>/...`
+    as Stage 1 reports them. `stage2_loss(train=True)` applies the encoder's dropout from `dropout_key(rng)`
+    where the config has dropout > 0."""
+
     config: PSRVLAConfig
     remat: bool = True
-
-    @functools.cached_property
-    def pi05(self) -> Pi05:
-        return Pi05(self.config.pi05, remat=self.remat)
 
     @functools.cached_property
     def encoder(self) -> PSREncoder:
@@ -381,17 +394,8 @@ class PSRVLA:
         dec = self.decoder.init(k_dec, z, z_mask, history=(s.ft_history, s.joint_effort_history, s.history_mask))["params"]
         return {"psr_encoder": enc, "psr_injection": inj, "psr_decoder": dec}
 
-    def init(self, rng: jax.Array, pi05_params: Params | None = None) -> Params:
-        """PSR-VLA parameters on top of `pi05_params` (a loaded openpi checkpoint) or a fresh pi0.5."""
-        k_pi, k_psr = jax.random.split(rng)
-        base = self.pi05.init(k_pi) if pi05_params is None else dict(pi05_params)
-        unknown = sorted(set(base) - set(partition.PI05_KEYS))
-        if unknown:
-            raise ValueError(f"pi05_params has keys that are not pi0.5's: {unknown}")
-        return {**base, **self.init_psr(k_psr)}
-
-    def abstract_params(self) -> Params:
-        return jax.eval_shape(self.init, jax.random.key(0))
+    def init_extra(self, rng: jax.Array) -> Params:
+        return self.init_psr(rng)
 
     # ---- the PSR encoder and the hook into the action expert ----
 
@@ -458,6 +462,16 @@ class PSRVLA:
 
         return factory
 
+    def pi05_hooks(self, params: Params, sensors: SensorHistory, *, rng: jax.Array | None = None,
+                   sink: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Eq. (3) at the injection sites; with the step key `rng` (training) the encoder's dropout."""
+        return {"hook_factory": self.hook_factory(params, sensors, dropout_rng=None if rng is None else dropout_key(rng),
+                                                  sink=sink),
+                "hook_layers": self.sites.layers}
+
+    def _validate(self, obs: Observation, sensors: SensorHistory) -> None:
+        validate_inputs(self.config, obs, sensors)
+
     # ---- Stage 1 ----
 
     def stage1_loss(
@@ -503,72 +517,12 @@ class PSRVLA:
             pred = add_last_observed(pred, *history)
         return pred
 
-    # ---- Stage 2 and inference ----
+    # ---- inference ----
 
-    def stage2_loss(
-        self,
-        params: Params,
-        rng: jax.Array,
-        obs: Observation,
-        sensors: SensorHistory,
-        actions: Float[Array, "B S A"],
-        *,
-        train: bool = False,
-    ) -> Float[Array, "B S"]:
-        """pi0.5's flow-matching loss (noise/time drawn from `rng` exactly as openpi does) through the
-        augmented action expert (Eq. (3)). The prediction decoder is not called. `train=True` is openpi's
-        `compute_loss(train=True)` (images augmented from its preprocess key) plus the PSR encoder's dropout
-        from `dropout_key(rng)` where the config has dropout > 0."""
-        return self.stage2_loss_and_metrics(params, rng, obs, sensors, actions, train=train)[0]
-
-    def stage2_loss_and_metrics(
-        self,
-        params: Params,
-        rng: jax.Array,
-        obs: Observation,
-        sensors: SensorHistory,
-        actions: Float[Array, "B S A"],
-        *,
-        train: bool = False,
-    ) -> tuple[Float[Array, "B S"], dict[str, jax.Array]]:
-        """`stage2_loss` and its diagnostics: `flow_mse` (its mean) and the encoder MoE's routing metrics
-        `moe/<layer>/<stream>/...` as Stage 1 reports them (expert loads, dropped fraction, ...). The
-        encoder's routing loss is reported by Stage 1 only: Stage 2's objective is flow matching alone."""
-        validate_inputs(self.config, obs, sensors)
-        sink: dict[str, jax.Array] = {}
-        hooks = self.hook_factory(params, sensors, dropout_rng=dropout_key(rng) if train else None, sink=sink)
-        loss = self.pi05.compute_loss(params, rng, obs, actions, hook_factory=hooks, hook_layers=self.sites.layers,
-                                      train=train)
-        return loss, {"flow_mse": jnp.mean(loss), **sink}
-
-    def velocity(
-        self, params: Params, obs: Observation, sensors: SensorHistory, x_t: Float[Array, "B S A"], time: Float[Array, " B"]
-    ) -> Float[Array, "B S A"]:
-        validate_inputs(self.config, obs, sensors)
-        return self.pi05.velocity(params, obs, x_t, time, hook_factory=self.hook_factory(params, sensors), hook_layers=self.sites.layers)
-
-    def sample_actions(
-        self,
-        params: Params,
-        rng: jax.Array,
-        obs: Observation,
-        sensors: SensorHistory,
-        *,
-        num_steps: int = 10,
-        noise: Float[Array, "B S A"] | None = None,
-        cache_z: bool = True,
-    ) -> Float[Array, "B S A"]:
+    def sample_actions(self, params: Params, rng: jax.Array, obs: Observation, sensors: SensorHistory, *,
+                       num_steps: int = 10, noise: Float[Array, "B S A"] | None = None,
+                       cache_z: bool = True) -> Float[Array, "B S A"]:
         """Actions from noise by Euler flow. With `cache_z` (the default and the paper's scheme) Z and
         the injection K/V are computed once; `cache_z=False` recomputes them at every flow step, which
         exists only to measure what the cache saves."""
-        validate_inputs(self.config, obs, sensors)
-        return self.pi05.sample_actions(
-            params,
-            rng,
-            obs,
-            num_steps=num_steps,
-            noise=noise,
-            hook_factory=self.hook_factory(params, sensors),
-            hook_layers=self.sites.layers,
-            hook_per_step=not cache_z,
-        )
+        return self._sample(params, rng, obs, sensors, num_steps, noise, hook_per_step=not cache_z)
