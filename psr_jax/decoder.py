@@ -29,6 +29,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 
 from psr_jax.checks import check_array
 from psr_jax.config import PSRConfig
+from psr_jax.history import last_observed
 from psr_jax.layers import Attention, FeedForward, ResidualDropout, RMSNorm, dense_init
 
 _query_init = nn.initializers.normal(stddev=0.02)
@@ -123,8 +124,6 @@ def history_filter(
     weights: Float[ArrayLike, "p h"], values: Float[ArrayLike, "b h c"], history_mask: Bool[ArrayLike, "b h"]
 ) -> Float[Array, "b p c"]:
     """sum_j weights[p, j] (values[:, j] - last observed) over the frames j with history_mask True."""
-    from psr_jax.losses import last_observed
-
     values, history_mask = jnp.asarray(values, jnp.float32), jnp.asarray(history_mask)
     change = jnp.where(history_mask[..., None], values - last_observed(values, history_mask)[:, None], 0.0)
     return jnp.einsum("ph,bhc->bpc", jnp.asarray(weights, jnp.float32), change)

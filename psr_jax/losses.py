@@ -33,6 +33,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 from psr_jax.checks import check_array
 from psr_jax.config import LossWeights, PSRConfig
 from psr_jax.decoder import Predictions
+from psr_jax.history import last_observed
 
 typecheck = jaxtyping.jaxtyped(typechecker=beartype.beartype)
 
@@ -118,16 +119,6 @@ def stage1_loss(
     loss = w.alpha * mse["ft"] + w.beta * mse["effort"] + w.gamma * mse["displacement"] + w.delta * route_loss
     metrics = {"loss": loss, "route_loss": route_loss, **{f"mse/{k}": v for k, v in mse.items()}}
     return loss, metrics
-
-
-@typecheck
-def last_observed(values: Float[ArrayLike, "b h c"], history_mask: Bool[ArrayLike, "b h"]) -> Float[Array, "b c"]:
-    """The last frame with history_mask True (zeros for an example with no valid frame)."""
-    values, history_mask = jnp.asarray(values), jnp.asarray(history_mask)
-    h = history_mask.shape[1]
-    last = h - 1 - jnp.argmax(history_mask[:, ::-1], axis=1)  # index of the last True
-    picked = jnp.take_along_axis(values, last[:, None, None], axis=1)[:, 0]
-    return jnp.where(jnp.any(history_mask, axis=1)[:, None], picked, 0.0)
 
 
 def persistence_baseline(

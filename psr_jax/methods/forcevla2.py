@@ -43,8 +43,8 @@ import jax.numpy as jnp
 from openpi_bridge.config import Pi05Config
 from openpi_bridge.pi05 import Prefix
 from psr_jax import moe
+from psr_jax.history import last_observed
 from psr_jax.layers import Attention, FeedForward, RMSNorm, dense_init
-from psr_jax.losses import last_observed
 from psr_jax.methods.base import OutputHeadMethod, Params, SensorSpec, record
 
 NAME = "forcevla2"
