@@ -32,12 +32,10 @@ import collections
 import json
 import os
 import pathlib
-import queue
 import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 
 import numpy as np
@@ -49,39 +47,12 @@ from openpi_client_driver import client_env, ensure_client_venv  # noqa: E402  (
 DRIVER = ROOT / "tests" / "openpi_client_driver.py"
 
 
-def start_server(policy: pathlib.Path, max_batch: int, batching: str) -> tuple[subprocess.Popen, int, list[str]]:
-    cmd = [sys.executable, "-m", "psr_eval.cli", "serve", "--policy", str(policy), "--port", "0",
-           "--max-batch", str(max_batch), "--batching", batching]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    lines: queue.Queue[str] = queue.Queue()
-    log: list[str] = []
+def start(policy: pathlib.Path, max_batch: int, batching: str):
+    """`psr serve` on `policy` (`psr_train.serve.start_server`), its progress lines echoed."""
+    from psr_train.serve import start_server
 
-    def pump():
-        for line in proc.stdout:
-            log.append(line)
-            lines.put(line)
-
-    threading.Thread(target=pump, daemon=True).start()
-    deadline = time.monotonic() + 1200
-    while time.monotonic() < deadline and proc.poll() is None:
-        try:
-            line = lines.get(timeout=1)
-        except queue.Empty:
-            continue
-        if line.startswith("psr serve:"):
-            print("   ", line.rstrip(), flush=True)
-        if "serving" in line and "ws://127.0.0.1:" in line:
-            return proc, int(line.split("ws://127.0.0.1:")[1].split()[0]), log
-    proc.kill()
-    raise RuntimeError("psr serve did not come up:\n" + "".join(log[-40:]))
-
-
-def stop_server(proc: subprocess.Popen) -> None:
-    proc.terminate()
-    try:
-        proc.wait(timeout=60)
-    except subprocess.TimeoutExpired:
-        proc.kill()
+    return start_server(policy, ["--max-batch", str(max_batch), "--batching", batching], timeout_s=1200,
+                        echo=lambda line: print("   ", line, flush=True))
 
 
 def drive(python: pathlib.Path, port: int, observations: list[dict], clients: int, requests: int,
@@ -193,7 +164,8 @@ def main() -> None:
         batch_ms = batch_call_ms({"chunked": policy, "unchunked": unchunked(load_policy(root))}, batch, key)
         load_batch = [load_batch, os.getloadavg()]
         print(f"    {json.dumps(batch_ms)}", flush=True)
-        proc, port, log = start_server(root, args.max_batch, "measured")
+        server = start(root, args.max_batch, "measured")
+        port = server.port
         try:
             # 1 client, interleaved with the bare call: rounds of (3 bare calls, one client connection
             # sending 4 requests, its first dropped), so that load changes hit both alike.
@@ -226,16 +198,16 @@ def main() -> None:
                  ".get_server_metadata()['batch_call_ms']))"],
                 env=client_env(), capture_output=True, text=True, timeout=120, check=True).stdout)
         finally:
-            stop_server(proc)
-        proc, port, _ = start_server(root, args.max_batch, "greedy")
+            server.stop()
+        server = start(root, args.max_batch, "greedy")
         try:
             n = max(args.requests // 3, 2)
             print(f"  16 clients x {n} requests, greedy batching", flush=True)
-            greedy = drive(python, port, observations, 16, n, tmp)
+            greedy = drive(python, server.port, observations, 16, n, tmp)
             print(f"    {json.dumps({k: v for k, v in greedy.items() if k not in ('latencies', 'model_ms')})}",
                   flush=True)
         finally:
-            stop_server(proc)
+            server.stop()
     for r in (*runs.values(), greedy):
         r.pop("latencies", None)
         r.pop("model_ms", None)

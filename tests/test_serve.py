@@ -13,11 +13,8 @@ from __future__ import annotations
 
 import json
 import pathlib
-import queue
 import subprocess
 import sys
-import threading
-import time
 import urllib.error
 import urllib.request
 
@@ -27,6 +24,7 @@ import pytest
 from psr_eval import cli
 from psr_train import serve_wire
 from psr_train.policy import load_policy
+from psr_train.serve import ServeStartError, start_server
 from psr_train.serve_batcher import batch_sizes, plan
 from psr_train.tiny_policy import build_tiny_policy
 
@@ -70,36 +68,12 @@ def served_ensembled(served):
 
 def serving(root, episode, extra):
     """`psr serve` on `root` with the API key, the message limit and `extra` flags, until the generator ends."""
-    cmd = [sys.executable, "-m", "psr_eval.cli", "serve", "--policy", str(root), "--port", "0", *extra,
-           "--api-key", API_KEY, "--max-message-mb", str(MAX_MESSAGE_MB)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    lines: queue.Queue[str] = queue.Queue()
-    log: list[str] = []
-
-    def pump():
-        for line in proc.stdout:
-            log.append(line)
-            lines.put(line)
-
-    threading.Thread(target=pump, daemon=True).start()
-    port, deadline = None, time.monotonic() + 600
-    while port is None and time.monotonic() < deadline and proc.poll() is None:
-        try:
-            line = lines.get(timeout=1)
-        except queue.Empty:
-            continue
-        if "serving" in line and "ws://127.0.0.1:" in line:
-            port = int(line.split("ws://127.0.0.1:")[1].split()[0])
-    if port is None:
-        proc.kill()
-        pytest.fail("psr serve did not come up:\n" + "".join(log[-40:]))
-    yield dict(root=root, episode=episode, port=port, proc=proc, log=log)
-    proc.terminate()
     try:
-        proc.wait(timeout=30)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-    assert proc.returncode == 0, "".join(log[-40:])
+        server = start_server(root, [*extra, "--api-key", API_KEY, "--max-message-mb", str(MAX_MESSAGE_MB)])
+    except ServeStartError as e:
+        pytest.fail(str(e))
+    yield dict(root=root, episode=episode, port=server.port, proc=server.proc, log=server.log)
+    assert server.stop(timeout_s=30) == 0, server.tail()
 
 
 @pytest.fixture(scope="module")

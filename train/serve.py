@@ -45,6 +45,10 @@ Security: binds loopback unless told otherwise; with `--api-key` (or PSR_SERVE_A
 handshake without the header `Authorization: Api-Key KEY` is refused (HTTP 401). msgpack only, no pickle;
 frames over `--max-message-mb` are answered with an error (frames over twice that close the connection,
 code 1009, before they are read).
+
+As a subprocess (tests, benchmarks): `start_server(policy_dir, flags)` runs this program
+(`python -m psr_train.serve`, the same flags as `psr serve`) on a free loopback port and returns a
+`ServedPolicy` handle (its port, its output so far; `stop()` ends it).
 """
 
 from __future__ import annotations
@@ -52,16 +56,21 @@ from __future__ import annotations
 import argparse
 import asyncio
 import concurrent.futures
+import dataclasses
 import hmac
 import http
 import ipaddress
 import logging
 import os
+import pathlib
+import queue
 import signal
+import subprocess
 import sys
+import threading
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -326,10 +335,15 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: Any) -> None:
-    from psr_train.temporal_ensemble import add_ensemble_flag
-
     p = subparsers.add_parser("serve", help="serve a saved policy over openpi's websocket protocol",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(p)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags of `psr serve` (and of `python -m psr_train.serve`)."""
+    from psr_train.temporal_ensemble import add_ensemble_flag
+
     p.add_argument("--policy", required=True, metavar="POLICY_DIR", help="a saved policy (psr demo writes OUT/policy)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback only)")
     p.add_argument("--port", type=_port, default=8000, help="port (0: any free port, printed when ready)")
@@ -344,3 +358,74 @@ def register(subparsers: Any) -> None:
                    help="largest request frame answered (MiB); frames over twice this close the connection")
     add_ensemble_flag(p, "; per connection, needs one frame per message")
     p.set_defaults(func=_run)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """`python -m psr_train.serve FLAGS`: the program `psr serve FLAGS` runs, without the `psr` entry point
+    above this package (what `start_server` launches)."""
+    parser = argparse.ArgumentParser(prog="psr serve", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    return _run(parser.parse_args(argv))
+
+
+@dataclasses.dataclass
+class ServedPolicy:
+    """A running serve subprocess (`start_server`): its port on 127.0.0.1 and every line it has printed
+    (stdout and stderr, read on by a thread while it runs)."""
+
+    proc: subprocess.Popen
+    port: int
+    log: list[str]
+
+    def tail(self, lines: int = 40) -> str:
+        return "".join(self.log[-lines:])
+
+    def stop(self, timeout_s: float = 60) -> int:
+        """SIGTERM (the server closes its connections and exits 0), killed after `timeout_s`; its exit code."""
+        self.proc.terminate()
+        try:
+            self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        return self.proc.returncode
+
+
+class ServeStartError(RuntimeError):
+    """The serve subprocess exited, or did not print its port in time (the message ends with its output)."""
+
+
+def start_server(policy_dir: str | os.PathLike, flags: Sequence[str] = (), *, timeout_s: float = 600,
+                 echo: Callable[[str], None] | None = None) -> ServedPolicy:
+    """The saved policy at `policy_dir` served with `flags` (those of `psr serve`) by a subprocess on a free
+    loopback port, returned once it listens (after its warm-up compiles). `echo` gets each of its
+    `psr serve: ...` progress lines while it starts."""
+    cmd = [sys.executable, "-m", "psr_train.serve", "--policy", str(pathlib.Path(policy_dir)), "--port", "0", *flags]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: queue.Queue[str] = queue.Queue()
+    output: list[str] = []
+
+    def pump() -> None:  # keeps reading after start-up, so that a full pipe never blocks the server
+        for line in proc.stdout:
+            output.append(line)
+            lines.put(line)
+
+    threading.Thread(target=pump, daemon=True).start()
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            line = lines.get(timeout=1)
+        except queue.Empty:
+            continue
+        if echo is not None and line.startswith("psr serve:"):
+            echo(line.rstrip())
+        if "serving" in line and "ws://127.0.0.1:" in line:
+            return ServedPolicy(proc, int(line.split("ws://127.0.0.1:")[1].split()[0]), output)
+    proc.kill()
+    proc.wait()
+    raise ServeStartError("psr serve did not come up:\n" + "".join(output[-40:]))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
