@@ -18,8 +18,6 @@ import ast
 import pathlib
 import tomllib
 
-import pytest
-
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 # Bottom to top. A module belongs to the longest entry that is its name or a prefix of it (psr_eval.programs.cli:
@@ -165,7 +163,6 @@ def test_no_module_imports_a_layer_above_its_own():
     assert not offenders, "\n".join(offenders)
 
 
-@pytest.mark.xfail(strict=True, reason="copies20 breaks it")
 def test_no_import_cycle_between_modules():
     cycles = import_cycles(import_graph())
     assert not cycles, "\n".join(" <-> ".join(c) for c in cycles)
