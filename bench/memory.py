@@ -99,12 +99,13 @@ import optax  # noqa: E402
 from psr_train import config as cfg_lib  # noqa: E402
 from psr_train import step as step_lib  # noqa: E402
 from psr_train.config import OptimizerConfig  # noqa: E402
-from psr_train.policy import make_sample_fn, model_inputs, run_config, served_params  # noqa: E402
+from psr_train.policy import make_sample_fn, run_config, served_params  # noqa: E402
 
 from openpi_bridge.errors import EXPECTED_ERRORS, ExpectedError, one_line  # noqa: E402
 from psr_jax import partition  # noqa: E402
 from psr_jax import sharding as sh  # noqa: E402
 from psr_jax.data.schema import ACTION_KEYS, CAMERAS, HISTORY_KEYS, TARGET_KEYS  # noqa: E402
+from psr_jax.model_inputs import model_inputs  # noqa: E402
 from psr_jax.psr_vla import PSRVLA, PSRVLAConfig, config_from_dict, config_to_dict, vla_preset  # noqa: E402
 
 GiB = 2**30

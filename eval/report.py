@@ -14,7 +14,9 @@ import itertools
 from collections.abc import Mapping
 from typing import Any
 
-from psr_eval.offline import TARGETS, intervals_overlap
+from psr_eval.offline import intervals_overlap
+
+from psr_jax.heldout import TARGETS
 
 
 def _row(cells: list[str]) -> str:

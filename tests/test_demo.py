@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from conftest import FIXTURES
 from psr_train import demo
-from psr_train.policy import PSRPolicy, make_sample_fn, model_inputs
+from psr_train.policy import PSRPolicy, make_sample_fn
 
 from openpi_bridge.config import GemmaConfig, Pi05Config, SiglipConfig
 from openpi_bridge.norm_stats import compute_norm_stats, quantile_unnormalize
@@ -25,6 +25,7 @@ from openpi_bridge.tokenizer import PaligemmaTokenizer
 from psr_jax.data.episode import Episode
 from psr_jax.data.normalization import NORM_KEYS, TaskNormalizer
 from psr_jax.data.windowing import WindowConfig, make_window
+from psr_jax.model_inputs import model_inputs
 from psr_jax.psr_vla import PSRVLA, tiny_config_for
 
 TASK = "plug_insertion"

@@ -26,8 +26,8 @@ History between replans: with a replan interval r > 1 the evaluator asks for a c
 it tells the policy every other observation through `observe(observation)`, so the ring buffer holds
 consecutive 30 Hz frames as in training.
 
-`model_inputs` / `training_targets` convert a loader batch (`psr_jax.data.schema`) into the model's
-`Observation`, `SensorHistory` and Stage-1 targets; the training programs use the same functions.
+A window becomes the model's input by `psr_jax.model_inputs.model_inputs`, the conversion the training
+programs and `psr eval` use.
 
 A trained policy on disk (`save_policy` writes it, `load_policy` reads it back as a `PSRPolicy`,
 `psr sim eval --policy DIR` evaluates it):
@@ -104,7 +104,6 @@ from psr_jax.data.delta_actions import (
 )
 from psr_jax.data.loader import stack_windows
 from psr_jax.data.normalization import NORM_KEYS, TaskNormalizer
-from psr_jax.data.schema import CHANNEL_MASK_KEYS, TARGET_KEYS
 from psr_jax.data.windowing import (
     INPUT_MASK_FIELDS,
     EpisodeStreams,
@@ -116,6 +115,7 @@ from psr_jax.data.windowing import (
 )
 from psr_jax.methods import DEFAULT_METHOD, SensorSpec, method_from_dict, method_to_dict
 from psr_jax.methods.base import validate_method_inputs
+from psr_jax.model_inputs import model_inputs
 from psr_jax.psr_vla import PSRVLA, SensorHistory, validate_inputs
 
 Params = dict[str, Any]
@@ -123,30 +123,6 @@ Tokenizer = Callable[[str, np.ndarray], tuple[np.ndarray, np.ndarray]]
 SampleFn = Callable[[Params, jax.Array, Observation, SensorHistory], jax.Array]
 BatchSampleFn = Callable[[Params, list[jax.Array], Observation, SensorHistory], jax.Array]
 SENSOR_FIELDS: tuple[str, str, str] = ("ft", "joint_state", "joint_effort")
-
-
-def model_inputs(batch: Mapping[str, Any]) -> tuple[Observation, SensorHistory]:
-    """A batch of windows (schema keys, leading axis B) -> pi0.5's `Observation` and the sensor history."""
-    missing = [k for k in ("images", "image_masks", "state", "tokenized_prompt", "tokenized_prompt_mask") if k not in batch]
-    if missing:
-        raise ConfigError(f"batch lacks observation keys {missing} (build the loader with images and a tokenizer); "
-                         f"has {sorted(batch)}")
-    obs = Observation(
-        images=dict(batch["images"]),
-        image_masks=dict(batch["image_masks"]),
-        state=batch["state"],
-        tokenized_prompt=batch["tokenized_prompt"],
-        tokenized_prompt_mask=batch["tokenized_prompt_mask"],
-    )
-    return obs, SensorHistory.from_batch(batch)
-
-
-def training_targets(batch: Mapping[str, Any]) -> dict[str, Any]:
-    """The Stage-1 targets of a batch (Eq. (1): future F/T, future effort, terminal displacement + masks)."""
-    missing = [k for k in TARGET_KEYS if k not in batch]
-    if missing:
-        raise ConfigError(f"batch lacks target keys {missing}; has {sorted(batch)}")
-    return {k: batch[k] for k in TARGET_KEYS} | {k: batch[k] for k in CHANNEL_MASK_KEYS if k in batch}
 
 
 def make_sample_fn(model: Any, num_steps: int = 10) -> SampleFn:

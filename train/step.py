@@ -36,9 +36,8 @@ LossFn = Callable[[Params, jax.Array, Batch], tuple[jax.Array, Mapping[str, jax.
 def make_loss_fns(model: Any) -> dict[str, LossFn]:
     """{"stage1": Eq. (1) with pi0.5 frozen, "stage2": flow matching of the run's method}, both in
     the step's form `(params, rng, batch) -> (loss, metrics)`. The one place the model's losses are called."""
-    from psr_train.policy import model_inputs, training_targets
-
     from psr_jax.methods import stage2_loss_and_metrics
+    from psr_jax.model_inputs import model_inputs, training_targets
 
     def stage1(params: Params, rng: jax.Array, batch: Batch):
         obs, sensors = model_inputs(batch)
