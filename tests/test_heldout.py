@@ -131,7 +131,7 @@ def test_training_rows_equal_psr_eval_stage1(small):
         assert rows[f"eval/{t}/count"] == table[t]["count"] > 0
         assert rows[f"eval/{t}/mse"] == table[t]["mse"] and rows[f"eval/{t}/persistence_mse"] == table[t]["persistence_mse"]
         assert table[t]["relative_reduction"] == pytest.approx(1 - rows[f"eval/{t}/ratio"], rel=1e-12)
-    assert rows["eval/ft/count"] == 12 * 6  # 4 + 2 valid steps x 12 F/T channels (the masked steps count nothing)
+    assert rows["eval/ft/count"] == 2 * 6 * 12  # 2 batches x (4 + 2) valid steps x 12 F/T channels
 
 
 def test_training_rows_equal_psr_eval_actions(small):
@@ -141,5 +141,5 @@ def test_training_rows_equal_psr_eval_actions(small):
     assert rows == {"eval/action_mse": res["model"]["mse"], "eval/action_l1": res["model"]["l1"],
                     "eval/zero_action_mse": res["zero_action"]["mse"], "eval/zero_action_l1": res["zero_action"]["l1"],
                     "eval/count": res["model"]["count"]}
-    assert rows["eval/count"] == 5 * (3 + 2)  # 5 action-mask dims x the steps inside the episodes
+    assert rows["eval/count"] == 2 * 5 * (3 + 2)  # 2 batches x 5 action-mask dims x the steps inside the episodes
     assert offline.evaluate_actions(model, params, batches, seed=4, num_steps=2)["model"] != res["model"]  # the noise
