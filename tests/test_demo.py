@@ -162,6 +162,8 @@ def test_stage1_eval_persistence_predicts_the_normalized_zero_displacement(serve
 def test_stage2_action_metric_by_hand():
     from psr_train import evaluation
 
+    from psr_jax import heldout
+
     batch = {
         "actions": np.array([[[1.0, 2.0, 9.0], [3.0, 4.0, 9.0]]], np.float32),  # [B=1, k=2, A=3]; dim 2 padding
         "action_mask": np.array([[True, True, False]]),
@@ -169,9 +171,9 @@ def test_stage2_action_metric_by_hand():
     }
     pred = np.array([[[0.0, 4.0, 0.0], [0.0, 0.0, 0.0]]], np.float32)
     # valid: step 0, dims 0-1 -> errors -1, 2: SE 5, AE 3, count 2
-    assert [float(x) for x in evaluation.action_errors(pred, batch)] == [5.0, 3.0, 2.0]
+    assert [float(x) for x in heldout.action_errors(pred, batch)] == [5.0, 3.0, 2.0]
     sums = {"model": (5.0, 3.0, 2.0), "zero_action": (5.0, 3.0, 2.0)}  # zero action: errors -1, -2
-    assert [float(x) for x in evaluation.action_errors(np.zeros_like(pred), batch)] == [5.0, 3.0, 2.0]
+    assert [float(x) for x in heldout.action_errors(np.zeros_like(pred), batch)] == [5.0, 3.0, 2.0]
     row = evaluation.stage2_heldout(lambda p, r, b: sums, None, [batch, batch], jax.random.key(0))
     assert row == {"eval/action_mse": 2.5, "eval/action_l1": 1.5, "eval/zero_action_mse": 2.5,
                    "eval/zero_action_l1": 1.5, "eval/count": 4.0}
