@@ -38,8 +38,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from openpi_bridge.observation import preprocess_observation
 from psr_jax.losses import TARGETS, persistence_baseline, prediction_sse
 from psr_jax.model_inputs import model_inputs, training_targets
+from psr_jax.psr_vla import validate_inputs
 
 Inputs = Callable[[Mapping[str, Any]], tuple[Any, Any]]
 
@@ -183,9 +185,6 @@ def stage1_error_sums(pred: Any, targets: Mapping[str, Any], history: Mapping[st
 
 def stage1_predictions(model: Any, params: Any, obs: Any, sensors: Any) -> Any:
     """The prediction decoder's output of a PSR-VLA model (the path of its `stage1_loss`, deterministic)."""
-    from openpi_bridge.observation import preprocess_observation
-    from psr_jax.psr_vla import validate_inputs
-
     validate_inputs(model.config, obs, sensors)
     obs = preprocess_observation(obs, model.config.pi05)
     tokens, masks = model.pi05.embed_images(params, obs)
