@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from conftest import FIXTURES
 from psr_eval.programs import demo
-from psr_train.policy import PSRPolicy, make_sample_fn, model_inputs
+from psr_train.policy import PSRPolicy, make_sample_fn
 
 from openpi_bridge.config import GemmaConfig, Pi05Config, SiglipConfig
 from openpi_bridge.norm_stats import compute_norm_stats, quantile_unnormalize
@@ -25,6 +25,7 @@ from openpi_bridge.tokenizer import PaligemmaTokenizer
 from psr_jax.data.episode import Episode
 from psr_jax.data.normalization import NORM_KEYS, TaskNormalizer
 from psr_jax.data.windowing import WindowConfig, make_window
+from psr_jax.model_inputs import model_inputs
 from psr_jax.psr_vla import PSRVLA, tiny_config_for
 
 TASK = "plug_insertion"
@@ -161,6 +162,8 @@ def test_stage1_eval_persistence_predicts_the_normalized_zero_displacement(serve
 def test_stage2_action_metric_by_hand():
     from psr_train import evaluation
 
+    from psr_jax import heldout
+
     batch = {
         "actions": np.array([[[1.0, 2.0, 9.0], [3.0, 4.0, 9.0]]], np.float32),  # [B=1, k=2, A=3]; dim 2 padding
         "action_mask": np.array([[True, True, False]]),
@@ -168,9 +171,9 @@ def test_stage2_action_metric_by_hand():
     }
     pred = np.array([[[0.0, 4.0, 0.0], [0.0, 0.0, 0.0]]], np.float32)
     # valid: step 0, dims 0-1 -> errors -1, 2: SE 5, AE 3, count 2
-    assert [float(x) for x in evaluation.action_errors(pred, batch)] == [5.0, 3.0, 2.0]
+    assert [float(x) for x in heldout.action_errors(pred, batch)] == [5.0, 3.0, 2.0]
     sums = {"model": (5.0, 3.0, 2.0), "zero_action": (5.0, 3.0, 2.0)}  # zero action: errors -1, -2
-    assert [float(x) for x in evaluation.action_errors(np.zeros_like(pred), batch)] == [5.0, 3.0, 2.0]
+    assert [float(x) for x in heldout.action_errors(np.zeros_like(pred), batch)] == [5.0, 3.0, 2.0]
     row = evaluation.stage2_heldout(lambda p, r, b: sums, None, [batch, batch], jax.random.key(0))
     assert row == {"eval/action_mse": 2.5, "eval/action_l1": 1.5, "eval/zero_action_mse": 2.5,
                    "eval/zero_action_l1": 1.5, "eval/count": 4.0}

@@ -11,6 +11,7 @@ import pytest
 from psr_eval import offline, plots
 from test_psr_vla import make_inputs, small_pi05
 
+from psr_jax import heldout
 from psr_jax.decoder import Predictions
 from psr_jax.methods import get_method
 from psr_jax.psr_vla import PSRVLA, tiny_config_for
@@ -27,31 +28,31 @@ def _action_example():
 def test_action_errors_hand_computed():
     actions, action_mask, pad = _action_example()
     # Valid targets: 1, 3 (example 0) and -1 (example 1); the NaN sits in an invalid entry.
-    s = offline.action_error_sums(np.full(actions.shape, 0.5, np.float32), actions, action_mask, pad)
+    s = heldout.action_error_sums(np.full(actions.shape, 0.5, np.float32), actions, action_mask, pad)
     # errors 0.5-1, 0.5-3, 0.5+1 = -0.5, -2.5, 1.5
     assert (s.se, s.ae, s.count) == (0.25 + 6.25 + 2.25, 0.5 + 2.5 + 1.5, 3.0)
     assert s.mse == pytest.approx(8.75 / 3) and s.l1 == pytest.approx(4.5 / 3)
     # A per-example action mask [B, A] selects per example.
     per_example = np.array([[True, False], [False, True]])
-    s2 = offline.action_error_sums(np.zeros_like(actions), actions, per_example, pad)
+    s2 = heldout.action_error_sums(np.zeros_like(actions), actions, per_example, pad)
     assert (s2.se, s2.ae, s2.count) == (1.0 + 9.0 + 0.0, 4.0, 3.0)  # 1, 3 and dim 1 of example 1: 0
     # Batches are summed, then divided once (not a mean of per-batch MSEs).
-    total = s + offline.ErrorSums(se=4.0, ae=2.0, count=1.0)
+    total = s + heldout.ErrorSums(se=4.0, ae=2.0, count=1.0)
     assert total.mse == pytest.approx((8.75 + 4.0) / 4) and total.l1 == pytest.approx((4.5 + 2.0) / 4)
-    assert math.isnan(offline.ErrorSums().mse)
+    assert math.isnan(heldout.ErrorSums().mse)
     with pytest.raises(ValueError, match="action_pad_mask: expected shape \\[2, 3\\], got \\[2, 2\\]"):
-        offline.action_error_sums(actions, actions, action_mask, pad[:, :2])
+        heldout.action_error_sums(actions, actions, action_mask, pad[:, :2])
 
 
 def test_raw_channel_errors_hand_computed():
     """Per channel over the valid steps only (every channel counts: the raw layout has no action mask)."""
     actions, _, pad = _action_example()
     target = np.nan_to_num(actions)
-    se, count = offline.raw_channel_se(np.zeros_like(target), target, pad)
+    se, count = heldout.raw_channel_se(np.zeros_like(target), target, pad)
     # Valid steps: (0, 0), (0, 1), (1, 0) -> channel 0: 1 + 9 + 1 = 11, channel 1: 4 + 16 + 0 = 20.
     assert se.tolist() == [11.0, 20.0] and count == 3.0
     with pytest.raises(ValueError, match="target: expected shape \\[2, 3, 2\\], got \\[2, 3, 1\\]"):
-        offline.raw_channel_se(target, target[..., :1], pad)
+        heldout.raw_channel_se(target, target[..., :1], pad)
 
 
 def test_stage1_against_persistence_hand_computed():
@@ -74,15 +75,15 @@ def test_stage1_against_persistence_hand_computed():
         future_effort=np.zeros((1, 2, 1), np.float32),
         displacement=np.array([[0.5, 0.0]], np.float32),
     )
-    table = offline.stage1_error_sums(pred, targets, history).table()
+    table = heldout.stage1_error_sums(pred, targets, history).table()
     assert table["ft"] == {"mse": 0.25, "persistence_mse": 1.0, "relative_reduction": 0.75, "count": 1.0}
     assert table["effort"] == {"mse": 4.0, "persistence_mse": 1.0, "relative_reduction": -3.0, "count": 1.0}
     assert table["displacement"] == {"mse": 0.25, "persistence_mse": 1.0, "relative_reduction": 0.75, "count": 1.0}
     # Two batches pool their sums.
-    both = (offline.stage1_error_sums(pred, targets, history) + offline.stage1_error_sums(pred, targets, history)).table()
+    both = (heldout.stage1_error_sums(pred, targets, history) + heldout.stage1_error_sums(pred, targets, history)).table()
     assert both["ft"]["count"] == 2.0 and both["ft"]["mse"] == 0.25
     # Persistence's zero displacement is normalize(0) (targets["displacement_zero"]), not a literal 0.
-    shifted = offline.stage1_error_sums(pred, {**targets, "displacement_zero": np.array([[0.5, 3.0]], np.float32)},
+    shifted = heldout.stage1_error_sums(pred, {**targets, "displacement_zero": np.array([[0.5, 3.0]], np.float32)},
                                         history).table()
     assert shifted["displacement"]["persistence_mse"] == 0.25
 
@@ -101,7 +102,7 @@ def test_evaluate_stage1_scores_only_the_channels_training_scores(monkeypatch):
     }
     zeros = Predictions(future_ft=np.zeros((1, 1, 2), np.float32), future_effort=np.zeros((1, 1, 2), np.float32),
                         displacement=np.zeros((1, 1), np.float32))
-    monkeypatch.setattr(offline, "stage1_predictions", lambda model, params, obs, sensors: zeros)
+    monkeypatch.setattr(heldout, "stage1_predictions", lambda model, params, obs, sensors: zeros)
     table, _ = offline.evaluate_stage1(None, None, [batch], inputs=lambda b: (None, None))
     # ft: (3 - 0)^2 = 9 against persistence (3 - 1)^2 = 4; effort: 4 against 1; one element each.
     assert table["ft"] == {"mse": 9.0, "persistence_mse": 4.0, "relative_reduction": -1.25, "count": 1.0}
@@ -232,5 +233,5 @@ def test_report_tables():
     ]
     md2 = report.table_ii({"psr_vla": {"t": {"mse": 0.1, "l1": 0.25}}, "no_stage1": {"t": {"mse": 0.2, "l1": 0.3}}})
     assert md2.splitlines()[0] == "| ablation | t MSE | t L1 |" and "| no_stage1 | 0.2000 | 0.3000 |" in md2
-    s1 = {t: {"mse": 0.25, "persistence_mse": 1.0, "relative_reduction": 0.75} for t in offline.TARGETS}
+    s1 = {t: {"mse": 0.25, "persistence_mse": 1.0, "relative_reduction": 0.75} for t in heldout.TARGETS}
     assert "| t | ft | 0.2500 | 1.0000 | +75.0% |" in report.stage1_table({"t": s1})
