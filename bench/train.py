@@ -30,6 +30,8 @@ import subprocess
 import sys
 import tempfile
 
+from psr_train.run_files import CONFIG, METRICS
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
@@ -53,11 +55,11 @@ def run(stage: str, devices: int, data: pathlib.Path, work: pathlib.Path, steps:
     proc = subprocess.run(argv, env=env, capture_output=True, text=True)
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(argv)} failed:\n{proc.stderr[-3000:]}")
-    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    rows = [json.loads(line) for line in (out / METRICS).read_text().splitlines() if line.strip()]
     rates = [r["steps_per_s"] for r in rows if "steps_per_s" in r][2:]
     m = re.search(r"compiling the Stage-\d step: done in ([\d.]+) s", proc.stderr)
     plan = re.search(r"step total\s+([\d.]+ [GM]iB)", proc.stderr)
-    batch = json.loads((out / "config.json").read_text())["data"]["batch_size"]
+    batch = json.loads((out / CONFIG).read_text())["data"]["batch_size"]
     return {"stage": stage, "devices": devices, "mesh": mesh or "fsdp=all", "steps": steps, "preset": preset,
             "method": method, "batch_size": batch,
             "steps_per_s": statistics.median(rates) if rates else float("nan"),

@@ -145,7 +145,7 @@ def _read_json(path: pathlib.Path, what: str) -> dict[str, Any]:
 def stage1_run(run: str, pi05: str | None) -> tuple[Any, pathlib.Path, pathlib.Path]:
     """(TrainConfig, the run directory, the pi0.5 params directory) of a finished Stage-1 run."""
     from psr_train.config import TrainConfig
-    from psr_train.run import CONFIG, PSR_PARAMS
+    from psr_train.run_files import CONFIG, PI05_PARAMS, PSR_PARAMS, RESULT
 
     root = pathlib.Path(run).expanduser()
     if not root.is_dir():
@@ -160,12 +160,10 @@ def stage1_run(run: str, pi05: str | None) -> tuple[Any, pathlib.Path, pathlib.P
         raise EvalError(f"--run {run}: a {config.stage} run; psr eval stage1 evaluates a Stage-1 run's decoder")
     if not (root / PSR_PARAMS).is_dir():
         raise EvalError(f"--run {run}: not a finished Stage-1 run ({root / PSR_PARAMS} is missing)")
-    from psr_train.pi05_source import PI05_PARAMS
-
     if pi05 is None and (root / PI05_PARAMS).is_dir():  # drawn from the preset's pi05_seed (`sim`)
         pi05 = str(root / PI05_PARAMS)
     if pi05 is None:
-        result = root / "result.json"
+        result = root / RESULT
         named = _read_json(result, "--run").get("pi05") if result.is_file() else None
         if named is None:
             raise EvalError(f"--run {run}: the run does not name its pi0.5 checkpoint (no 'pi05' in {result}); "
@@ -180,7 +178,7 @@ def stage1_run(run: str, pi05: str | None) -> tuple[Any, pathlib.Path, pathlib.P
 
 
 def _run_normalizer(root: pathlib.Path) -> Any:
-    from psr_train.run import NORM_STATS
+    from psr_train.run_files import NORM_STATS
 
     from openpi_bridge.norm_stats import load_norm_stats
     from psr_jax.data.normalization import TaskNormalizer
@@ -204,7 +202,7 @@ def eval_stage1(run: str, data: str, out: str, *, split: str = "heldout", batche
     import jax
     import jax.numpy as jnp
     from psr_eval import offline, plots
-    from psr_train.run import PSR_PARAMS, TOKENIZER
+    from psr_train.run_files import PSR_PARAMS, TOKENIZER
 
     from openpi_bridge.checkpoint import CheckpointFormatError, CheckpointMismatchError, load_params
     from openpi_bridge.tokenizer import PaligemmaTokenizer

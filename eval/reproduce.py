@@ -45,6 +45,8 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
+from psr_train.run_files import POLICY, RESULT
+
 from openpi_bridge.errors import ConfigError, ExpectedError
 
 REPORT = "report.md"
@@ -267,10 +269,10 @@ def plan(budget: Budget, tasks: Sequence[str], out: pathlib.Path, pi05: str | No
                                                               b.stage2_steps(get_task(task).difficulty),
                                                               (*b.set_stage2, *tok_set, *r.sets), extra)))
             steps.append(Step(task, f"{r.name}/actions", (
-                "eval", "actions", "--policy", str(run_dir / "policy"), "--data", data, "--stride", str(b.eval_stride),
+                "eval", "actions", "--policy", str(run_dir / POLICY), "--data", data, "--stride", str(b.eval_stride),
                 "--seed", "0", "--out", str(run_dir / "actions.json"))))
             if r.closed_loop:
-                steps.append(Step(task, f"{r.name}/closed_loop", _sim_eval(b, task, str(run_dir / "policy"),
+                steps.append(Step(task, f"{r.name}/closed_loop", _sim_eval(b, task, str(run_dir / POLICY),
                                                                            run_dir / "closed_loop.json")))
         for ref in REFERENCES:
             steps.append(Step(task, f"reference/{ref}", _sim_eval(b, task, ref, root / "reference" / f"{ref}.json")))
@@ -398,7 +400,7 @@ def collect(budget: Budget, tasks: Sequence[str], out: pathlib.Path, steps: Sequ
         runs[task] = {}
         for r in budget.runs():
             run_dir = root / r.name
-            result = _read(run_dir / "result.json")
+            result = _read(run_dir / RESULT)
             actions = _read(run_dir / "actions.json")
             entry: dict[str, Any] = {
                 "method": r.method, "ablation": r.ablation, "run_dir": str(run_dir), "init": "stage1" if r.stage1_init else "none",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from psr_train import evaluation, logs
+from psr_train import evaluation, logs, run_files
 
 
 def _strict(line: str):
@@ -33,6 +33,6 @@ def test_masked_stream_is_null_with_count_zero(tmp_path):
     log.write({"step": 0, **out})
     log.write(logs.metrics_row(1, {"loss": np.float32(1.5)}, steps_per_s=float("nan")))
     log.close()
-    rows = [_strict(line) for line in (tmp_path / logs.METRICS_FILE).read_text().splitlines()]
+    rows = [_strict(line) for line in (tmp_path / run_files.METRICS).read_text().splitlines()]
     assert rows[0]["eval/effort/ratio"] is None and rows[0]["eval/effort/count"] == 0
     assert rows[1] == {"step": 1, "loss": 1.5, "steps_per_s": None}

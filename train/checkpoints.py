@@ -23,10 +23,9 @@ from typing import Any
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+from psr_train.run_files import CHECKPOINTS
 
 from openpi_bridge.errors import ExpectedError
-
-CHECKPOINTS = "checkpoints"
 
 
 class CheckpointError(ExpectedError, ValueError):

@@ -40,6 +40,7 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from psr_train.prompts import prompt_sentences, train_tokenizer  # noqa: F401  (re-exported for tests)
+from psr_train.run_files import METRICS, POLICY
 from psr_train.temporal_ensemble import parse_decay
 
 _REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -152,7 +153,7 @@ def _load() -> float:
 
 def read_metrics(run_dir: pathlib.Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """(training rows, evaluation rows) of a run's metrics.jsonl."""
-    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    rows = [json.loads(line) for line in (run_dir / METRICS).read_text().splitlines() if line.strip()]
     evals = [r for r in rows if any(k.startswith("eval/") for k in r)]
     return [r for r in rows if "loss" in r], evals
 
@@ -224,7 +225,7 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike = DEFAULT_OUT, *,
     run("data", data_argv(c, out))
     run("stage1", stage_argv("stage1", c, out, fixture))
     run("stage2", stage_argv("stage2", c, out, fixture))
-    policy_dir = out / "stage2" / "policy"
+    policy_dir = out / "stage2" / POLICY
     eval_argv = closed_loop_argv(c, policy_dir)
     run("closed_loop", [*eval_argv, "--out", str(out / "closed_loop.json")])
 

@@ -23,9 +23,7 @@ from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
 import numpy as np
-
-METRICS_FILE = "metrics.jsonl"
-TB_DIR = "tb"
+from psr_train.run_files import METRICS, TENSORBOARD
 
 
 def say(text: str) -> None:
@@ -85,7 +83,7 @@ class MetricsLog:
 
     def __init__(self, run_dir: str | os.PathLike, *, resume_step: int | None, enabled: bool = True):
         self.enabled = enabled
-        self.path = pathlib.Path(run_dir) / METRICS_FILE
+        self.path = pathlib.Path(run_dir) / METRICS
         self._tb = None
         if not enabled:
             return
@@ -98,7 +96,7 @@ class MetricsLog:
         try:
             from tensorboardX import SummaryWriter
 
-            self._tb = SummaryWriter(str(pathlib.Path(run_dir) / TB_DIR))
+            self._tb = SummaryWriter(str(pathlib.Path(run_dir) / TENSORBOARD))
         except ImportError:
             say("tensorboardX is not installed: no TensorBoard events (pip install tensorboardX)")
         self._file = self.path.open("a")

@@ -21,9 +21,10 @@ import dataclasses
 import pathlib
 from typing import Any, Literal
 
+from psr_train.run_files import PI05_PARAMS
+
 from openpi_bridge.errors import ExpectedError
 
-PI05_PARAMS = "pi05_params"  # a run's seed-drawn pi0.5 (openpi_bridge.checkpoint layout)
 # The key of the draw: threefry whatever the run's rng_impl, so that a seed means one pi0.5.
 PI05_KEY_IMPL = "threefry2x32"
 

@@ -38,15 +38,11 @@ from typing import Any
 
 from psr_train import config as cfg_lib
 from psr_train.config import STAGES, TrainConfig
+from psr_train.run_files import CONFIG, NORM_STATS, POLICY, PSR_PARAMS, RESULT, TOKENIZER
 
 from openpi_bridge.errors import ExpectedError
 
 STAGE_TITLE = {"stage1": "Stage-1", "stage2": "Stage-2"}
-PSR_PARAMS = "psr_params"  # Stage 1's trained encoder + decoder (openpi_bridge.checkpoint layout)
-POLICY = "policy"
-TOKENIZER = "tokenizer.model"
-CONFIG = "config.json"
-NORM_STATS = "norm_stats"
 
 
 class TrainError(ExpectedError, ValueError):
@@ -522,7 +518,7 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
             result["policy"] = str(out / POLICY)
             result["policy_dtype"] = config.policy.dtype
         if main:
-            (out / "result.json").write_text(json.dumps(result, indent=1, default=float) + "\n")
+            (out / RESULT).write_text(json.dumps(result, indent=1, default=float) + "\n")
         log(f"psr train {stage}: {end} steps in {result['wall_s']:.1f} s; outputs in {out}")
         return result
     finally:
