@@ -19,7 +19,9 @@ written. Multi-host: `--coordinator HOST:PORT --num-processes N --process-id I` 
 variables) call `jax.distributed.initialize` before any device is touched; every process reads only its
 rows of each global batch and the step sees one global array.
 
-Layout of RUN_DIR: `checkpoints.py` (checkpoints, config, norm stats, tokenizer), `logs.py` (metrics).
+The names inside RUN_DIR: `run_files.py`. `train()` lists the program's phases (resolve the run, the mesh
+and the run directory, the parameters, the data, restore or initialize the state, compile, the loop in
+`loop.py`, finish).
 """
 
 from __future__ import annotations
@@ -27,14 +29,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import os
 import pathlib
 import shutil
 import sys
 import time
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import Any, NamedTuple
 
 from psr_train import config as cfg_lib
 from psr_train.config import STAGES, TrainConfig
@@ -117,8 +118,10 @@ def _one_line(e: BaseException) -> str:
     return " ".join(str(e).split())[:400] or type(e).__name__
 
 
-def _run_state(out: pathlib.Path, fresh: bool) -> str:
-    """'new' | 'resume' | 'restart' (a run dir with no checkpoint) for RUN_DIR; errors for a foreign dir."""
+def run_state(out: pathlib.Path, fresh: bool) -> str:
+    """What RUN_DIR holds, so what the run does: 'new' (nothing there), 'fresh' (--fresh: emptied first),
+    'resume' (it holds a checkpoint: from the latest), 'restart' (a run directory with no checkpoint yet:
+    from step 0); an error for a file, and (without --fresh) for a directory that is not a run's."""
     from psr_train.checkpoints import existing_steps
 
     if not out.exists():
@@ -137,7 +140,7 @@ def _run_state(out: pathlib.Path, fresh: bool) -> str:
 
 
 # -------------------------------------------------------------------------------------------------
-# The program
+# The program: train() and its phases, in the order it runs them
 
 
 def _distributed(args: argparse.Namespace) -> None:
@@ -166,42 +169,76 @@ def _train_tokenizer(ds, normalizer, out_path: pathlib.Path, vocab: int) -> path
 
 def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_name: str = "",
           log: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Runs (or resumes) one stage; returns a summary (final metrics, last evaluation, output paths)."""
-    import jax
-    import jax.numpy as jnp
-    from jax.experimental import multihost_utils
-    from psr_train import evaluation, logs, pi05_source
-    from psr_train import step as step_lib
-    from psr_train.checkpoints import CheckpointError, RunCheckpoints, existing_steps
+    """Runs (or resumes) one stage; returns a summary (final metrics, last evaluation, output paths).
 
-    from openpi_bridge.checkpoint import (
-        CheckpointFormatError,
-        CheckpointMismatchError,
-        load_params,
-        save_params,
-    )
-    from openpi_bridge.norm_stats import save_norm_stats
-    from openpi_bridge.tokenizer import PaligemmaTokenizer
-    from psr_jax import partition
-    from psr_jax import sharding as sh
-    from psr_jax.data.loader import LoaderConfig, WindowLoader
-    from psr_jax.data.normalization import TaskNormalizer
-    from psr_jax.data.rlds import HELDOUT, TRAIN
-    from psr_jax.data.windowing import WindowConfig
-    from psr_jax.methods import count_params, get_method
+    The body is the list of the program's phases, each a function below (the loop: psr_train.loop)."""
+    import contextlib
+
+    import jax
+    from psr_train import logs, loop
+    from psr_train.checkpoints import RunCheckpoints
 
     t_start = time.perf_counter()
     main = jax.process_index() == 0
     log = log or (logs.say if main else (lambda s: None))
-    stage, title = config.stage, STAGE_TITLE[config.stage]
-    out = paths.out.expanduser().resolve()
 
-    # ---------------------------------------------------------------- checks (nothing written yet)
+    run = resolve_run(config, paths, fresh=fresh)  # every check; nothing written yet
+    config = run.config
+    mesh = build_mesh(config)
+    normalizer = _dataset_normalizer(run.dataset)
+    tokenizer = write_run_dir(run, normalizer, main=main, log=log)
+    _log_run(run, mesh, log)
+
+    k_init, k_run, k_eval = jax.random.split(jax.random.key(config.seed, impl=config.rng_impl), 3)
+    model, num_params, trainable, frozen = initial_params(run, mesh, k_init, log)
+    layout = state_layout(config, trainable, frozen, mesh, k_run)
+    data = build_data(run, mesh, normalizer, tokenizer)
+    with contextlib.ExitStack() as closing:
+        ckpts = RunCheckpoints(run.out, save_every=config.save_every, keep=config.keep)
+        closing.callback(ckpts.close)
+        closing.callback(data.loader.close)
+        state = restore_or_init(run, ckpts, layout, trainable, data.loader, log)
+        del trainable  # the state holds its own copy
+        step = compile_step(model, config, layout, state, frozen, data.example_batch, mesh, log)
+        run_eval = heldout_evaluation(model, config, layout, frozen, data, mesh, k_eval)
+        metrics_log = logs.MetricsLog(run.out, resume_step=run.resume_step, enabled=main)
+        closing.callback(metrics_log.close)
+        try:
+            end = loop.train_loop(config, state, step=step, frozen=frozen, loader=data.loader, ckpts=ckpts,
+                                  run_eval=run_eval, metrics_log=metrics_log, resume_step=run.resume_step,
+                                  title=STAGE_TITLE[config.stage], log=log, main=main)
+        except loop.DivergedError as e:
+            raise TrainError(str(e)) from None
+        return finish(run, end, model=model, frozen=frozen, data=data, num_params=num_params, mesh=mesh,
+                      k_eval=k_eval, t_start=t_start, main=main, log=log)
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """One run as the start checks resolved it (before anything in RUN_DIR is written)."""
+
+    config: TrainConfig  # resolved against the dataset (psr_train.config.resolve_data), as config.json records
+    paths: RunPaths
+    out: pathlib.Path  # RUN_DIR, absolute
+    mode: str  # run_state's answer: 'new' | 'fresh' | 'resume' | 'restart'
+    resume_step: int | None  # the latest checkpoint's step when resuming, else None
+    dataset: Any  # psr_jax.data.rlds.RLDSDataset, checked by _check_dataset
+    pi05_from: Any  # psr_train.pi05_source.Pi05Source
+
+
+def resolve_run(config: TrainConfig, paths: RunPaths, *, fresh: bool) -> Run:
+    """Every start check, writing nothing: the tokenizer a PaliGemma vocabulary needs, RUN_DIR's state
+    (`run_state`), the dataset and the config resolved against it, --init and --pi05, where pi0.5 comes
+    from (psr_train.pi05_source), and a resumed run's config against its config.json."""
+    from psr_train import pi05_source
+    from psr_train.checkpoints import existing_steps
+
+    out = paths.out.expanduser().resolve()
     if config.requires_tokenizer and config.data.tokenizer is None:
         raise TrainError(f"data.tokenizer is required: pi05.vocab_size {config.pi05.vocab_size} is PaliGemma's "
                          f"vocabulary; pass --set data.tokenizer=PATH (PaliGemma's SentencePiece model, the file "
                          f"openpi downloads as paligemma_tokenizer.model)")
-    mode = _run_state(out, fresh)
+    mode = run_state(out, fresh)
     ds = _check_dataset(paths.data, config)
     config = cfg_lib.resolve_data(config, ds)  # the dataset's delta mask / action space, as config.json records
     if paths.init is not None and config.method != "psr_vla":
@@ -226,31 +263,59 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
                                  + (f" (and {len(diff) - 5} more)" if len(diff) > 5 else "")
                                  + "; pass the same --set values (and --method), or --fresh to start over")
         resume_step = existing_steps(out)[-1]
+    return Run(config=config, paths=paths, out=out, mode=mode, resume_step=resume_step, dataset=ds,
+               pi05_from=pi05_from)
+
+
+def build_mesh(config: TrainConfig) -> Any:
+    """The device mesh of `sharding.mesh` (batch x fsdp), checked to divide the global batch."""
+    from psr_jax import sharding as sh
 
     mesh = sh.make_mesh(sh.MeshShape.parse(config.sharding.mesh))
     sh.check_batch_divisible(config.data.batch_size, mesh)
-    normalizer = TaskNormalizer({t: ds.norm_stats(t) for t in ds.tasks})
+    return mesh
 
-    # Tokenizer: given, reused from the run / the Stage-1 run, or trained on the prompts (test checkpoints).
+
+def _dataset_normalizer(ds: Any) -> Any:
+    from psr_jax.data.normalization import TaskNormalizer
+
+    return TaskNormalizer({t: ds.norm_stats(t) for t in ds.tasks})
+
+
+def tokenizer_source(config: TrainConfig, paths: RunPaths, out: pathlib.Path, mode: str) -> pathlib.Path | None:
+    """The SentencePiece model the run tokenizes its prompts with: `data.tokenizer` when given, else the
+    resumed run's own, else the --init run's; None: train one on the prompts (a test checkpoint's vocabulary)."""
     if config.data.tokenizer is not None:
-        tok_source = pathlib.Path(config.data.tokenizer).expanduser()
-        if not tok_source.is_file():
-            raise TrainError(f"data.tokenizer {tok_source}: no such file")
-    elif mode == "resume" and (out / TOKENIZER).is_file():
-        tok_source = out / TOKENIZER
-    elif paths.init is not None and (paths.init / TOKENIZER).is_file():
-        tok_source = paths.init / TOKENIZER
-    else:
-        tok_source = None
+        given = pathlib.Path(config.data.tokenizer).expanduser()
+        if not given.is_file():
+            raise TrainError(f"data.tokenizer {given}: no such file")
+        return given
+    if mode == "resume" and (out / TOKENIZER).is_file():
+        return out / TOKENIZER
+    if paths.init is not None and (paths.init / TOKENIZER).is_file():
+        return paths.init / TOKENIZER
+    return None
 
-    # ---------------------------------------------------------------- the run directory
-    if mode == "fresh":
+
+def write_run_dir(run: Run, normalizer: Any, *, main: bool, log: Callable[[str], None]) -> Any:
+    """RUN_DIR's fixed files (psr_train.run_files): emptied first with --fresh; a run that starts from step
+    0 writes config.json and the norm stats; the tokenizer is copied in (or trained on the prompts). Only
+    process 0 writes, the others wait for it. Returns the tokenizer, checked against pi05.vocab_size."""
+    import jax
+    from jax.experimental import multihost_utils
+
+    from openpi_bridge.norm_stats import save_norm_stats
+    from openpi_bridge.tokenizer import PaligemmaTokenizer
+
+    config, out, ds = run.config, run.out, run.dataset
+    tok_source = tokenizer_source(config, run.paths, out, run.mode)
+    if run.mode == "fresh":
         if main:
             for child in out.iterdir():
                 shutil.rmtree(child) if child.is_dir() else child.unlink()
     if main:
         out.mkdir(parents=True, exist_ok=True)
-        if mode in ("new", "fresh", "restart"):
+        if run.mode in ("new", "fresh", "restart"):
             (out / CONFIG).write_text(json.dumps(config.to_dict(), indent=1) + "\n")
             for task in ds.tasks:
                 save_norm_stats(out / NORM_STATS / task, ds.norm_stats(task))
@@ -266,13 +331,40 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
     if tokenizer.vocab_size > config.pi05.vocab_size:
         raise TrainError(f"tokenizer {out / TOKENIZER} has {tokenizer.vocab_size} pieces, pi05.vocab_size is "
                          f"{config.pi05.vocab_size}")
+    return tokenizer
 
-    log(f"psr train {stage}: {mode} run in {out}")
-    log("config: " + json.dumps(config.to_dict()))
+
+def _log_run(run: Run, mesh: Any, log: Callable[[str], None]) -> None:
+    import jax
+
+    log(f"psr train {run.config.stage}: {run.mode} run in {run.out}")
+    log("config: " + json.dumps(run.config.to_dict()))
     log(f"devices: {jax.device_count()} ({jax.process_count()} processes); mesh batch={mesh.shape['batch']} x "
-        f"fsdp={mesh.shape['fsdp']}; global batch {config.data.batch_size}")
+        f"fsdp={mesh.shape['fsdp']}; global batch {run.config.data.batch_size}")
 
-    # ---------------------------------------------------------------- model and parameters
+
+class InitialParams(NamedTuple):
+    model: Any  # the method (psr_jax.methods.get_method)
+    num_params: dict[str, int]  # per parameter group and "total"
+    trainable: Any  # the stage's trainable top-level keys (ShapeDtypeStructs when resuming: the restore target)
+    frozen: Any  # the frozen part the stage's loss reads (psr_jax.partition.frozen_used)
+
+
+def initial_params(run: Run, mesh: Any, k_init: Any, log: Callable[[str], None]) -> InitialParams:
+    """The method's parameters on the mesh, before the optimizer: pi0.5 from its source (`pi05_from`) and
+    the method's own leaves freshly initialized (Stage 2 --init: Stage 1's encoder). A resumed run gets
+    shapes instead wherever its checkpoint holds the leaves (the restore target): its own leaves, and all of
+    pi0.5 when the stage trains all of it (Stage 2), whose base checkpoint is then not read at all."""
+    import jax
+    import jax.numpy as jnp
+    from psr_train import pi05_source
+
+    from openpi_bridge.checkpoint import CheckpointFormatError, CheckpointMismatchError, load_params
+    from psr_jax import partition
+    from psr_jax import sharding as sh
+    from psr_jax.methods import count_params, get_method
+
+    config, stage, paths, resume_step = run.config, run.config.stage, run.paths, run.resume_step
     model = get_method(config.method, config.model, remat=config.remat)
     abstract = model.abstract_params()
     if stage == "stage2":
@@ -281,7 +373,6 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
     num_params["total"] = count_params(abstract)
     log(f"method {config.method}: {num_params['total']:,} parameters ("
         + ", ".join(f"{g} {n:,}" for g, n in num_params.items() if g != "total") + ")")
-    trainable_keys = [k for k in abstract if partition.is_trainable(k, stage)]
     frozen_dtype = jnp.dtype(config.frozen_dtype)
 
     def abstract_of(tree, dtype_of):
@@ -300,16 +391,14 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
                             pi05_sharding)
     else:
         try:
-            pi05 = pi05_source.load(pi05_from, config.pi05, pi05_abstract, dtype=pi05_dtype, out=out,
+            pi05 = pi05_source.load(run.pi05_from, config.pi05, pi05_abstract, dtype=pi05_dtype, out=run.out,
                                     shardings=pi05_sharding)
         except (FileNotFoundError, CheckpointFormatError, CheckpointMismatchError) as e:
-            raise TrainError(f"pi0.5 from {pi05_from.describe()}: {_one_line(e)}") from None
-        log(f"pi0.5 from {pi05_from.describe()}")
+            raise TrainError(f"pi0.5 from {run.pi05_from.describe()}: {_one_line(e)}") from None
+        log(f"pi0.5 from {run.pi05_from.describe()}")
 
     psr_abstract = {k: abstract[k] for k in abstract if k not in partition.PI05_KEYS}
     psr_sharding = sh.param_shardings(psr_abstract, mesh, min_size)
-    base_key = jax.random.key(config.seed, impl=config.rng_impl)
-    k_init, k_run, k_eval = jax.random.split(base_key, 3)
     if resume_step is None:
         psr = jax.jit(lambda k: _init_method_leaves(model, k, psr_abstract), out_shardings=psr_sharding)(k_init)
         if paths.init is not None:  # Stage 2 from Stage 1: its trained encoder (fresh injections)
@@ -322,26 +411,64 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
             psr["psr_encoder"] = loaded["psr_encoder"]
     else:
         psr = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), psr_abstract, psr_sharding)
-    params = {**pi05, **psr}
-    trainable, frozen = partition.split(params, stage)
+    trainable, frozen = partition.split({**pi05, **psr}, stage)
     # Only the frozen part the stage's loss reads stays on the devices (Stage 1: SigLIP, not the Gemma
     # mixture; Stage 2: nothing, the decoder was never loaded). bench/memory.py shows what this saves.
-    frozen = partition.frozen_used(frozen, stage)
-    del pi05
-    frozen_sharding = jax.tree.map(lambda x: x.sharding, frozen)
+    return InitialParams(model, num_params, trainable, partition.frozen_used(frozen, stage))
+
+
+@dataclasses.dataclass(frozen=True)
+class StateLayout:
+    """The optimizer and where the training state lives: its shapes and shardings (and the frozen tree's)."""
+
+    optimizer: Any  # optax.GradientTransformation (config.optimizer.make())
+    schedule: Any  # the learning-rate schedule the step logs
+    ema_decay: float | None
+    rng_data: Any  # key data of the run's step key
+    abstract: Any  # TrainState of ShapeDtypeStructs
+    sharding: Any  # TrainState of shardings (rng replicated)
+    frozen_sharding: Any
+
+
+def state_layout(config: TrainConfig, trainable: Any, frozen: Any, mesh: Any, k_run: Any) -> StateLayout:
+    """The optimizer of `config.optimizer` and the state's shapes and shardings for `trainable`."""
+    import jax
+    from psr_train import step as step_lib
+
+    from psr_jax import sharding as sh
 
     optimizer = config.optimizer.make()
-    schedule = config.optimizer.schedule()
-    ema_decay = config.optimizer.ema_decay
     rng_data = jax.random.key_data(k_run)
+    ema_decay = config.optimizer.ema_decay
     abs_state = step_lib.abstract_state(
         jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), trainable), optimizer, rng_data,
         ema=ema_decay is not None)
-    state_sharding = step_lib.state_shardings(abs_state, mesh, min_size)
-    state_sharding = state_sharding.replace(rng=sh.replicated(mesh))
+    state_sharding = step_lib.state_shardings(abs_state, mesh, config.sharding.min_size)
+    return StateLayout(optimizer=optimizer, schedule=config.optimizer.schedule(), ema_decay=ema_decay,
+                       rng_data=rng_data, abstract=abs_state,
+                       sharding=state_sharding.replace(rng=sh.replicated(mesh)),
+                       frozen_sharding=jax.tree.map(lambda x: x.sharding, frozen))
 
-    # ---------------------------------------------------------------- data
-    d = config.data
+
+@dataclasses.dataclass(frozen=True)
+class RunData:
+    """The training batches and the held-out ones, with what the served policy must know about them."""
+
+    loader: Any  # WindowLoader over the train split (its normalizer: `normalizer`)
+    normalizer: Any  # the loader's (with the stats it computed: delta actions)
+    window_config: Any
+    input_masks: dict[str, Any] | None  # per task (data.input_channel_masks == "dataset"), else None
+    held_batches: list[Any]  # data.eval_batches of the held-out split ([]: no evaluation)
+    example_batch: Any  # the shapes and shardings the step compiles for
+
+
+def build_data(run: Run, mesh: Any, normalizer: Any, tokenizer: Any) -> RunData:
+    """The train split's loader (sharded onto the mesh) and the held-out batches the evaluations read."""
+    from psr_jax.data.loader import LoaderConfig, WindowLoader
+    from psr_jax.data.rlds import HELDOUT, TRAIN
+    from psr_jax.data.windowing import WindowConfig
+
+    config, ds, d = run.config, run.dataset, run.config.data
     window_config = WindowConfig.from_psr(config.psr, image_size=config.pi05.image_resolution,
                                           delta_action_mask=d.delta_action_mask)
     input_masks = {t: ds.input_channel_masks(t) for t in ds.tasks} if d.input_channel_masks == "dataset" else None
@@ -356,46 +483,64 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
                                    normalizer=normalizer, tokenizer=tokenizer.tokenize, mesh=mesh,
                                    input_masks=input_masks)
     except (ValueError, KeyError) as e:
-        raise TrainError(f"--data {paths.data}: {_one_line(e)}") from None
+        raise TrainError(f"--data {run.paths.data}: {_one_line(e)}") from None
     n_eval = min(d.eval_batches, held_loader.batches_per_epoch)
     held_batches = [held_loader.build_batch(0, b) for b in range(n_eval)]  # eval_batches=0: no evaluation
     held_loader.close()
     example_batch = held_batches[0] if held_batches else loader.build_batch(0, 0)
-    batch_sharding = jax.tree.map(lambda x: x.sharding, example_batch)
+    return RunData(loader=loader, normalizer=normalizer, window_config=window_config, input_masks=input_masks,
+                   held_batches=held_batches, example_batch=example_batch)
 
-    # ---------------------------------------------------------------- state: fresh or restored
-    ckpts = RunCheckpoints(out, save_every=config.save_every, keep=config.keep)
+
+def restore_or_init(run: Run, ckpts: Any, layout: StateLayout, trainable: Any, loader: Any,
+                    log: Callable[[str], None]) -> Any:
+    """The training state: a resumed run's latest checkpoint (its config checked against this run's, the
+    loader put back where it stopped, the step checked), else a fresh state of `trainable`."""
+    import jax
+    from psr_train import step as step_lib
+    from psr_train.checkpoints import CheckpointError
+
+    step = run.resume_step
     try:
-        if resume_step is not None:
-            target = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abs_state,
-                                  state_sharding)
-            stored_cfg = ckpts.read_config(resume_step)
-            diff = cfg_lib.config_differences(stored_cfg, config.to_dict())
-            if diff:
-                raise TrainError(f"checkpoint {ckpts.root / str(resume_step)}: config differs: {'; '.join(diff[:5])}")
-            state, loader_state = ckpts.restore(resume_step, target)
-            try:
-                loader.restore(loader_state)
-            except (ValueError, KeyError) as e:
-                raise TrainError(f"checkpoint {ckpts.root / str(resume_step)}: loader state: {_one_line(e)}") from None
-            if int(state.step) != resume_step:
-                raise TrainError(f"checkpoint {ckpts.root / str(resume_step)} holds step {int(state.step)}")
-            log(f"resumed from {ckpts.root / str(resume_step)} (step {resume_step}, loader epoch "
-                f"{loader_state['epoch']} batch {loader_state['batch']})")
-        else:
-            state = step_lib.init_state(trainable, optimizer, rng_data, state_sharding, ema=ema_decay is not None)
+        if step is None:
+            return step_lib.init_state(trainable, layout.optimizer, layout.rng_data, layout.sharding,
+                                       ema=layout.ema_decay is not None)
+        where = ckpts.root / str(step)
+        target = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), layout.abstract,
+                              layout.sharding)
+        diff = cfg_lib.config_differences(ckpts.read_config(step), run.config.to_dict())
+        if diff:
+            raise TrainError(f"checkpoint {where}: config differs: {'; '.join(diff[:5])}")
+        state, loader_state = ckpts.restore(step, target)
+        try:
+            loader.restore(loader_state)
+        except (ValueError, KeyError) as e:
+            raise TrainError(f"checkpoint {where}: loader state: {_one_line(e)}") from None
+        if int(state.step) != step:
+            raise TrainError(f"checkpoint {where} holds step {int(state.step)}")
+        log(f"resumed from {where} (step {step}, loader epoch {loader_state['epoch']} batch {loader_state['batch']})")
+        return state
     except CheckpointError as e:
-        ckpts.close()
-        loader.close()
         raise TrainError(str(e)) from None
-    del trainable, params
 
-    # ---------------------------------------------------------------- compile, memory plan
-    loss_fn = step_lib.make_loss_fns(model)[stage]
-    step_fn = step_lib.make_train_step(loss_fn, optimizer, schedule, rng_impl=config.rng_impl, mesh=mesh,
-                                       state_sharding=state_sharding, frozen_sharding=frozen_sharding,
-                                       batch_sharding=batch_sharding, ema_decay=ema_decay)
-    with logs.announce(f"compiling the {title} step", log):
+
+def compile_step(model: Any, config: TrainConfig, layout: StateLayout, state: Any, frozen: Any,
+                 example_batch: Any, mesh: Any, log: Callable[[str], None]) -> Any:
+    """The stage's train step (psr_train.step), compiled for the state and batch shardings; logs the
+    per-device memory plan."""
+    import jax
+    from psr_train import logs
+    from psr_train import step as step_lib
+
+    from psr_jax import sharding as sh
+
+    loss_fn = step_lib.make_loss_fns(model)[config.stage]
+    step_fn = step_lib.make_train_step(loss_fn, layout.optimizer, layout.schedule, rng_impl=config.rng_impl,
+                                       mesh=mesh, state_sharding=layout.sharding,
+                                       frozen_sharding=layout.frozen_sharding,
+                                       batch_sharding=jax.tree.map(lambda x: x.sharding, example_batch),
+                                       ema_decay=layout.ema_decay)
+    with logs.announce(f"compiling the {STAGE_TITLE[config.stage]} step", log):
         compiled = step_fn.lower(state, frozen, example_batch).compile()
     log(logs.memory_plan(compiled, {
         "trainable parameters": sh.bytes_per_device(state.trainable),
@@ -403,9 +548,26 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
         **({"parameter EMA": sh.bytes_per_device(state.ema)} if state.ema is not None else {}),
         "frozen parameters": sh.bytes_per_device(frozen),
     }))
+    return compiled
 
-    eval_params_sharding = (state_sharding.trainable, frozen_sharding)
-    if stage == "stage1":
+
+def heldout_evaluation(model: Any, config: TrainConfig, layout: StateLayout, frozen: Any, data: RunData,
+                       mesh: Any, k_eval: Any) -> Callable[[Any], dict[str, float]] | None:
+    """state -> the `eval/` row of the held-out batches (psr_train.evaluation: Stage 1's errors against
+    persistence, Stage 2's action errors), on the served parameters; None without held-out batches."""
+    import jax
+    from psr_train import evaluation
+    from psr_train import step as step_lib
+
+    from psr_jax import partition
+    from psr_jax import sharding as sh
+
+    if not data.held_batches:
+        return None
+    held_batches = data.held_batches
+    batch_sharding = jax.tree.map(lambda x: x.sharding, data.example_batch)
+    eval_params_sharding = (layout.sharding.trainable, layout.frozen_sharding)
+    if config.stage == "stage1":
         ev = evaluation.make_stage1_eval(model)
         ev_jit = jax.jit(lambda t, f, b: ev(partition.merge(t, f), b),
                          in_shardings=(*eval_params_sharding, batch_sharding), out_shardings=sh.replicated(mesh))
@@ -422,111 +584,48 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
         def run_eval(st) -> dict[str, float]:
             return evaluation.stage2_heldout(lambda p, r, b: ev_jit(p[0], p[1], r, b),
                                              (step_lib.served_trainable(st), frozen), held_batches, k_eval)
+    return run_eval
 
-    metrics_log = logs.MetricsLog(out, resume_step=resume_step, enabled=main)
-    first_eval = [True]
 
-    def evaluate_now(st, step: int) -> dict[str, float]:
-        if not held_batches:
-            return {}
-        if first_eval[0]:
-            with logs.announce(f"compiling the {title} held-out evaluation", log):
-                row = run_eval(st)
-            first_eval[0] = False
-        else:
-            row = run_eval(st)
-        metrics_log.write({"step": step, **row})
-        return row
+def finish(run: Run, end: Any, *, model: Any, frozen: Any, data: RunData, num_params: Mapping[str, int],
+           mesh: Any, k_eval: Any, t_start: float, main: bool, log: Callable[[str], None]) -> dict[str, Any]:
+    """The stage's outputs from the served parameters (the EMA when kept): Stage 1's RUN_DIR/psr_params/
+    (encoder + decoder, --init of Stage 2), Stage 2's RUN_DIR/policy/; then RUN_DIR/result.json, returned."""
+    import jax
+    from psr_train import step as step_lib
 
-    # ---------------------------------------------------------------- the loop
-    # Several CPU devices in one process: orbax's background write and the next step's all-reduces were seen
-    # to deadlock (one device thread missing from the rendezvous), so the save completes before the next step.
-    cpu_collectives = jax.default_backend() == "cpu" and jax.local_device_count() > 1
-    start = int(resume_step or 0)
-    last_eval: dict[str, float] = {}
-    if start == 0:
-        last_eval = evaluate_now(state, 0)
-        log("held-out before training: " + _fmt_eval(last_eval))
-    progress = logs.Progress(config.steps, start, f"{stage}", enabled=main)
-    last: dict[str, Any] = {}
-    t_last, n_since = time.perf_counter(), 0
-    steps_per_s = float("nan")
-    first_loss = None
-    try:
-        for n in range(start, config.steps):
-            batch = next(loader)
-            state, metrics = compiled(state, frozen, batch)
-            n_since += 1
-            step = n + 1
-            if step % config.log_every == 0 or step == config.steps:
-                host = jax.device_get(metrics)
-                now = time.perf_counter()
-                steps_per_s = n_since / max(now - t_last, 1e-9)
-                t_last, n_since = now, 0
-                for key in ("loss", "grad_norm"):
-                    if not math.isfinite(float(host[key])):
-                        raise TrainError(f"{key} became {float(host[key])} at step {step}; lower "
-                                         f"optimizer.peak_lr or check the data")
-                row = logs.metrics_row(step, host, steps_per_s=steps_per_s)
-                metrics_log.write(row)
-                last = row
-                first_loss = row["loss"] if first_loss is None else first_loss
-                progress.update(step, float(host["loss"]), float(host["learning_rate"]), steps_per_s)
-            if config.eval_every and step % config.eval_every == 0 and step != config.steps:
-                last_eval = evaluate_now(state, step)
-                progress.write(f"step {step} held-out: " + _fmt_eval(last_eval))
-            if config.save_every and step % config.save_every == 0 and step != config.steps:
-                # The step's collectives finish before orbax copies the state to the host: with simulated CPU
-                # devices an in-flight all-reduce and the copy can otherwise starve each other's threads.
-                jax.block_until_ready(state)
-                ckpts.save(step, state, loader.state(), config.to_dict())
-                if cpu_collectives:  # see below
-                    ckpts.wait()
-        progress.close()
-        end = int(state.step)
-        if end > start or resume_step is None:
-            last_eval = evaluate_now(state, end)
-        if ckpts.latest_step() != end:
-            jax.block_until_ready(state)
-            ckpts.save(end, state, loader.state(), config.to_dict())
-        ckpts.wait()
-        log(f"held-out after {end} steps: " + _fmt_eval(last_eval))
+    from openpi_bridge.checkpoint import save_params
 
-        # ---------------------------------------------------------------- outputs
-        result: dict[str, Any] = {"stage": stage, "method": config.method, "num_params": num_params,
-                                  "run_dir": str(out), "data": str(paths.data), "pi05": pi05_from.describe(),
-                                  "init": None if paths.init is None else str(paths.init), "steps": end, "final": last,
-                                  "first_loss": first_loss, "heldout": last_eval,
-                                  "sharding": sharding_report(state, frozen, mesh),
-                                  "wall_s": time.perf_counter() - t_start}
-        served = step_lib.served_trainable(state)  # the EMA when the run keeps one (optimizer.ema_decay)
-        if stage == "stage1":  # every process takes part (orbax), each writing its shards
-            save_params(out / PSR_PARAMS, {k: served[k] for k in ("psr_encoder", "psr_decoder")}, overwrite=True)
-            result["psr_params"] = str(out / PSR_PARAMS)
-        if stage == "stage2":  # every process takes part (orbax), each writing its shards, as psr_params/
-            from psr_train.policy import save_policy
+    config, out, stage, paths, ds = run.config, run.out, run.config.stage, run.paths, run.dataset
+    result: dict[str, Any] = {"stage": stage, "method": config.method, "num_params": num_params,
+                              "run_dir": str(out), "data": str(paths.data), "pi05": run.pi05_from.describe(),
+                              "init": None if paths.init is None else str(paths.init), "steps": end.steps,
+                              "final": end.last, "first_loss": end.first_loss, "heldout": end.heldout,
+                              "sharding": sharding_report(end.state, frozen, mesh),
+                              "wall_s": time.perf_counter() - t_start}
+    served = step_lib.served_trainable(end.state)  # the EMA when the run keeps one (optimizer.ema_decay)
+    if stage == "stage1":  # every process takes part (orbax), each writing its shards
+        save_params(out / PSR_PARAMS, {k: served[k] for k in ("psr_encoder", "psr_decoder")}, overwrite=True)
+        result["psr_params"] = str(out / PSR_PARAMS)
+    if stage == "stage2":  # every process takes part (orbax), each writing its shards, as psr_params/
+        from psr_train.policy import save_policy
 
-            full = {**frozen, **served}  # the global arrays (the EMA if kept), never gathered on one host
-            task = ds.tasks[0]
-            save_policy(out / POLICY, model=model, params=full, task=task,
-                        norm_stats_dir_or_stats=normalizer.task_stats(task), tokenizer_model_path=out / TOKENIZER,
-                        window_config=window_config, num_steps=config.eval_flow_steps,
-                        action_space=d.action_space, input_masks=(input_masks or {}).get(task),
-                        rng=jax.random.fold_in(k_eval, 10**6), overwrite=True,
-                        norm_stats_by_task={t: normalizer.task_stats(t) for t in ds.tasks},
-                        camera_image_size=tuple(ds.spec.image_size), dtype=config.policy.dtype)
-            result["policy"] = str(out / POLICY)
-            result["policy_dtype"] = config.policy.dtype
-        if main:
-            (out / RESULT).write_text(json.dumps(result, indent=1, default=float) + "\n")
-        log(f"psr train {stage}: {end} steps in {result['wall_s']:.1f} s; outputs in {out}")
-        return result
-    finally:
-        progress.close()
-        metrics_log.close()
-        loader.close()
-        ckpts.close()
-        del trainable_keys
+        full = {**frozen, **served}  # the global arrays (the EMA if kept), never gathered on one host
+        task = ds.tasks[0]
+        normalizer = data.normalizer
+        save_policy(out / POLICY, model=model, params=full, task=task,
+                    norm_stats_dir_or_stats=normalizer.task_stats(task), tokenizer_model_path=out / TOKENIZER,
+                    window_config=data.window_config, num_steps=config.eval_flow_steps,
+                    action_space=config.data.action_space, input_masks=(data.input_masks or {}).get(task),
+                    rng=jax.random.fold_in(k_eval, 10**6), overwrite=True,
+                    norm_stats_by_task={t: normalizer.task_stats(t) for t in ds.tasks},
+                    camera_image_size=tuple(ds.spec.image_size), dtype=config.policy.dtype)
+        result["policy"] = str(out / POLICY)
+        result["policy_dtype"] = config.policy.dtype
+    if main:
+        (out / RESULT).write_text(json.dumps(result, indent=1, default=float) + "\n")
+    log(f"psr train {stage}: {end.steps} steps in {result['wall_s']:.1f} s; outputs in {out}")
+    return result
 
 
 def _init_method_leaves(model: Any, rng: Any, keep: Mapping[str, Any]) -> dict[str, Any]:
@@ -561,23 +660,6 @@ def sharding_report(state: Any, frozen: Any, mesh: Any) -> dict[str, Any]:
     return {"fsdp": f, "batch": mesh.shape["batch"], "fsdp_sharded_leaves": len(ratios),
             "max_bytes_ratio": max(ratios) if ratios else None, "sharded_bytes": sharded_bytes,
             "total_bytes": total_bytes}
-
-
-def _fmt_eval(row: Mapping[str, float]) -> str:
-    if not row:
-        return "(no held-out evaluation: data.eval_batches=0)"
-    if "eval/action_mse" in row:
-        if not row.get("eval/count"):
-            return "(no unmasked action in the held-out batches)"
-        return (f"action MSE {row['eval/action_mse']:.4f} L1 {row['eval/action_l1']:.4f} (zero action MSE "
-                f"{row['eval/zero_action_mse']:.4f} L1 {row['eval/zero_action_l1']:.4f})")
-    parts = []
-    for k in ("ft", "effort", "displacement"):
-        if row.get(f"eval/{k}/count") == 0:  # a stream the dataset lacks: masked, no error to show
-            parts.append(f"{k} masked")
-        elif f"eval/{k}/mse" in row:
-            parts.append(f"{k} {row[f'eval/{k}/mse']:.4f} (persistence {row[f'eval/{k}/persistence_mse']:.4f})")
-    return "MSE " + ", ".join(parts)
 
 
 # -------------------------------------------------------------------------------------------------
