@@ -351,20 +351,13 @@ class InitialParams(NamedTuple):
 
 
 def initial_params(run: Run, mesh: Any, k_init: Any, log: Callable[[str], None]) -> InitialParams:
-    """The method's parameters on the mesh, before the optimizer: pi0.5 from its source (`pi05_from`) and
-    the method's own leaves freshly initialized (Stage 2 --init: Stage 1's encoder). A resumed run gets
-    shapes instead wherever its checkpoint holds the leaves (the restore target): its own leaves, and all of
-    pi0.5 when the stage trains all of it (Stage 2), whose base checkpoint is then not read at all."""
-    import jax
-    import jax.numpy as jnp
-    from psr_train import pi05_source
-
-    from openpi_bridge.checkpoint import CheckpointFormatError, CheckpointMismatchError, load_params
+    """The method's parameters on the mesh, before the optimizer: pi0.5 (`_pi05_params`) and the method's
+    own leaves (`_method_params`), split into the stage's trainable and frozen parts. A resumed run gets
+    shapes (the restore target) wherever its checkpoint holds the leaves."""
     from psr_jax import partition
-    from psr_jax import sharding as sh
     from psr_jax.methods import count_params, get_method
 
-    config, stage, paths, resume_step = run.config, run.config.stage, run.paths, run.resume_step
+    config, stage = run.config, run.config.stage
     model = get_method(config.method, config.model, remat=config.remat)
     abstract = model.abstract_params()
     if stage == "stage2":
@@ -373,6 +366,26 @@ def initial_params(run: Run, mesh: Any, k_init: Any, log: Callable[[str], None])
     num_params["total"] = count_params(abstract)
     log(f"method {config.method}: {num_params['total']:,} parameters ("
         + ", ".join(f"{g} {n:,}" for g, n in num_params.items() if g != "total") + ")")
+    pi05 = _pi05_params(run, abstract, mesh, log)
+    psr = _method_params(run, model, abstract, mesh, k_init)
+    trainable, frozen = partition.split({**pi05, **psr}, stage)
+    # Only the frozen part the stage's loss reads stays on the devices (Stage 1: SigLIP, not the Gemma
+    # mixture; Stage 2: nothing, the decoder was never loaded). bench/memory.py shows what this saves.
+    return InitialParams(model, num_params, trainable, partition.frozen_used(frozen, stage))
+
+
+def _pi05_params(run: Run, abstract: Mapping[str, Any], mesh: Any, log: Callable[[str], None]) -> dict[str, Any]:
+    """pi0.5's leaves in the stage's dtype (Stage 1: frozen_dtype; Stage 2: pi05.param_dtype), read from
+    `run.pi05_from`; only shapes when resuming a stage that trains all of pi0.5 (Stage 2)."""
+    import jax
+    import jax.numpy as jnp
+    from psr_train import pi05_source
+
+    from openpi_bridge.checkpoint import CheckpointFormatError, CheckpointMismatchError
+    from psr_jax import partition
+    from psr_jax import sharding as sh
+
+    config, stage = run.config, run.config.stage
     frozen_dtype = jnp.dtype(config.frozen_dtype)
 
     def abstract_of(tree, dtype_of):
@@ -382,39 +395,48 @@ def initial_params(run: Run, mesh: Any, k_init: Any, log: Callable[[str], None])
     pi05_dtype = jnp.dtype(config.pi05.param_dtype) if stage == "stage2" else frozen_dtype
     pi05_abstract = abstract_of(pi05_abstract, lambda x: pi05_dtype if jnp.issubdtype(x.dtype, jnp.floating)
                                 else x.dtype)
-    min_size = config.sharding.min_size
-    pi05_sharding = sh.param_shardings(pi05_abstract, mesh, min_size)
-    if resume_step is not None and all(partition.is_trainable(k, stage) for k in pi05_abstract):
+    pi05_sharding = sh.param_shardings(pi05_abstract, mesh, config.sharding.min_size)
+    if run.resume_step is not None and all(partition.is_trainable(k, stage) for k in pi05_abstract):
         # Resuming a stage that trains all of pi0.5 (Stage 2): the checkpoint holds every leaf, so the base
         # checkpoint is not read at all (only shapes: the restore target).
-        pi05 = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), pi05_abstract,
+        return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), pi05_abstract,
                             pi05_sharding)
-    else:
-        try:
-            pi05 = pi05_source.load(run.pi05_from, config.pi05, pi05_abstract, dtype=pi05_dtype, out=run.out,
-                                    shardings=pi05_sharding)
-        except (FileNotFoundError, CheckpointFormatError, CheckpointMismatchError) as e:
-            raise TrainError(f"pi0.5 from {run.pi05_from.describe()}: {_one_line(e)}") from None
-        log(f"pi0.5 from {run.pi05_from.describe()}")
+    try:
+        pi05 = pi05_source.load(run.pi05_from, config.pi05, pi05_abstract, dtype=pi05_dtype, out=run.out,
+                                shardings=pi05_sharding)
+    except (FileNotFoundError, CheckpointFormatError, CheckpointMismatchError) as e:
+        raise TrainError(f"pi0.5 from {run.pi05_from.describe()}: {_one_line(e)}") from None
+    log(f"pi0.5 from {run.pi05_from.describe()}")
+    return pi05
 
+
+def _method_params(run: Run, model: Any, abstract: Mapping[str, Any], mesh: Any, k_init: Any) -> dict[str, Any]:
+    """The method's own leaves (PSR-VLA's encoder, injections, decoder; a baseline's head), freshly drawn
+    from `k_init` (Stage 2 --init: Stage 1's trained encoder in place of the fresh one); only shapes when
+    resuming (the checkpoint holds them)."""
+    import jax
+    import jax.numpy as jnp
+
+    from openpi_bridge.checkpoint import CheckpointFormatError, CheckpointMismatchError, load_params
+    from psr_jax import partition
+    from psr_jax import sharding as sh
+
+    paths, min_size = run.paths, run.config.sharding.min_size
     psr_abstract = {k: abstract[k] for k in abstract if k not in partition.PI05_KEYS}
     psr_sharding = sh.param_shardings(psr_abstract, mesh, min_size)
-    if resume_step is None:
-        psr = jax.jit(lambda k: _init_method_leaves(model, k, psr_abstract), out_shardings=psr_sharding)(k_init)
-        if paths.init is not None:  # Stage 2 from Stage 1: its trained encoder (fresh injections)
-            enc_abstract = {"psr_encoder": abstract["psr_encoder"], "psr_decoder": model.abstract_params()["psr_decoder"]}
-            try:
-                loaded = load_params(paths.init / PSR_PARAMS, enc_abstract, dtype=jnp.float32,
-                                     shardings=sh.param_shardings(enc_abstract, mesh, min_size))
-            except (FileNotFoundError, CheckpointFormatError, CheckpointMismatchError) as e:
-                raise TrainError(f"--init {paths.init}: {_one_line(e)} (Stage 1 ran with another psr config?)") from None
-            psr["psr_encoder"] = loaded["psr_encoder"]
-    else:
-        psr = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), psr_abstract, psr_sharding)
-    trainable, frozen = partition.split({**pi05, **psr}, stage)
-    # Only the frozen part the stage's loss reads stays on the devices (Stage 1: SigLIP, not the Gemma
-    # mixture; Stage 2: nothing, the decoder was never loaded). bench/memory.py shows what this saves.
-    return InitialParams(model, num_params, trainable, partition.frozen_used(frozen, stage))
+    if run.resume_step is not None:
+        return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), psr_abstract,
+                            psr_sharding)
+    psr = jax.jit(lambda k: _init_method_leaves(model, k, psr_abstract), out_shardings=psr_sharding)(k_init)
+    if paths.init is not None:  # Stage 2 from Stage 1: its trained encoder (fresh injections)
+        enc_abstract = {"psr_encoder": abstract["psr_encoder"], "psr_decoder": model.abstract_params()["psr_decoder"]}
+        try:
+            loaded = load_params(paths.init / PSR_PARAMS, enc_abstract, dtype=jnp.float32,
+                                 shardings=sh.param_shardings(enc_abstract, mesh, min_size))
+        except (FileNotFoundError, CheckpointFormatError, CheckpointMismatchError) as e:
+            raise TrainError(f"--init {paths.init}: {_one_line(e)} (Stage 1 ran with another psr config?)") from None
+        psr["psr_encoder"] = loaded["psr_encoder"]
+    return psr
 
 
 @dataclasses.dataclass(frozen=True)
