@@ -140,38 +140,47 @@ def test_params_and_state_are_initialized_for_a_new_run_and_restored_for_a_resum
         assert not any(np.any(np.asarray(x)) for x in jax.tree.leaves(state.opt_state))  # Adam's moments, count
         next(data.loader), next(data.loader)
         moved = state.replace(step=jnp.int32(2), trainable=jax.tree.map(lambda x: x + 1, state.trainable))
+        other = json.loads(json.dumps(run.config.to_dict()))
+        other["optimizer"]["peak_lr"] = 0.5
         ckpts.save(2, moved, data.loader.state(), run.config.to_dict())
+        ckpts.save(3, moved.replace(step=jnp.int32(3)), data.loader.state(), other)  # another config
+        ckpts.save(4, moved, data.loader.state(), run.config.to_dict())  # holds step 2
         ckpts.wait()
-
-        resumed = run_lib.resolve_run(config, _paths(setup, out), fresh=False)
-        assert (resumed.mode, resumed.resume_step) == ("resume", 2)
-        log.clear()
-        _, _, target, frozen_again = run_lib.initial_params(resumed, mesh, k_init, log.append)
-        assert all(isinstance(x, jax.ShapeDtypeStruct) for x in jax.tree.leaves(target))  # the restore target
-        jax.tree.map(np.testing.assert_array_equal, frozen_again, frozen)  # Stage 1 reads its frozen pi0.5 again
-        assert f"pi0.5 from {setup['pi05']}" in log
-        loader = run_lib.build_data(resumed, mesh, normalizer, tokenizer).loader
-        try:
-            restored = run_lib.restore_or_init(resumed, ckpts, layout, target, loader, log.append)
-            assert int(restored.step) == 2 and loader.state() == data.loader.state()
-            jax.tree.map(np.testing.assert_array_equal, restored.trainable, moved.trainable)
-            assert any(line.startswith(f"resumed from {ckpts.root / '2'} (step 2, loader epoch") for line in log)
-
-            other = json.loads(json.dumps(run.config.to_dict()))
-            other["optimizer"]["peak_lr"] = 0.5
-            ckpts.save(3, moved.replace(step=jnp.int32(3)), data.loader.state(), other)
-            ckpts.save(4, moved, data.loader.state(), run.config.to_dict())  # holds step 2
-            ckpts.wait()
-            at = {s: dataclasses.replace(resumed, resume_step=s) for s in (3, 4)}
-            with pytest.raises(TrainError, match=r"checkpoint .*3: config differs: optimizer.peak_lr"):
-                run_lib.restore_or_init(at[3], ckpts, layout, target, loader, log.append)
-            with pytest.raises(TrainError, match=r"checkpoint .*4 holds step 2"):
-                run_lib.restore_or_init(at[4], ckpts, layout, target, loader, log.append)
-        finally:
-            loader.close()
+        loader_state = data.loader.state()
     finally:
         data.loader.close()
         ckpts.close()
+
+    resumed = run_lib.resolve_run(config, _paths(setup, out), fresh=False)  # a new run on RUN_DIR
+    assert (resumed.mode, resumed.resume_step) == ("resume", 4)  # the latest checkpoint
+    log.clear()
+    _, _, target, frozen_again = run_lib.initial_params(resumed, mesh, k_init, log.append)
+    assert all(isinstance(x, jax.ShapeDtypeStruct) for x in jax.tree.leaves(target))  # the restore target
+    jax.tree.map(np.testing.assert_array_equal, frozen_again, frozen)  # Stage 1 reads its frozen pi0.5 again
+    assert f"pi0.5 from {setup['pi05']}" in log
+    loader = run_lib.build_data(resumed, mesh, normalizer, tokenizer).loader
+
+    def restore(step: int):  # as a resumed run does: a checkpoint manager of its own, one restore
+        ckpts = RunCheckpoints(out, save_every=2, keep=5)
+        try:
+            return run_lib.restore_or_init(dataclasses.replace(resumed, resume_step=step), ckpts, layout, target,
+                                           loader, log.append)
+        finally:
+            ckpts.close()
+
+    try:
+        restored = restore(2)
+        assert int(restored.step) == 2 and loader.state() == loader_state
+        jax.tree.map(np.testing.assert_array_equal, restored.trainable, moved.trainable)
+        jax.tree.map(np.testing.assert_array_equal, restored.opt_state, moved.opt_state)
+        assert any(line.startswith(f"resumed from {out.resolve() / CHECKPOINTS / '2'} (step 2, loader epoch")
+                   for line in log), log
+        with pytest.raises(TrainError, match=r"checkpoint .*3: config differs: optimizer.peak_lr"):
+            restore(3)
+        with pytest.raises(TrainError, match=r"checkpoint .*4 holds step 2"):
+            restore(4)
+    finally:
+        loader.close()
 
 
 def test_stage2_resume_reads_no_pi05_and_a_new_stage2_run_starts_from_stage1s_encoder(setup, tmp_path):
