@@ -77,7 +77,9 @@ class RunCheckpoints:
         """(state, loader state) of checkpoint `step`; `abstract_state` holds ShapeDtypeStructs with shardings."""
         path = self.root / str(step)
         try:
-            meta = self.manager.item_metadata(step)["state"]
+            # Read with a handler of its own: a fresh manager (a resumed run's) knows no handler for "state" before
+            # its first restore, and would give no metadata, so the shape check below would never run.
+            meta = ocp.StandardCheckpointHandler().metadata(path / "state")
         except Exception as e:
             raise CheckpointError(f"checkpoint {path} is unreadable: {_short(e)}") from None
         if meta is not None:
@@ -105,13 +107,24 @@ def _short(e: Exception) -> str:
     return f"{type(e).__name__}: {text[:300]}"
 
 
+def _path_name(path: tuple) -> str:
+    """'opt_state/1/0/mu/a': one spelling for a pytree path, whether a level is a dict key, a dataclass or
+    NamedTuple attribute or a sequence index (orbax's metadata stores optax's NamedTuple states as dicts)."""
+    def part(k):
+        for attr in ("key", "name", "idx"):
+            if hasattr(k, attr):
+                return str(getattr(k, attr))
+        return str(k)
+    return "/".join(part(k) for k in path)
+
+
 def _tree_differences(stored: Any, abstract: Any) -> list[str]:
     """Paths whose shape / dtype differ, or that exist on one side only."""
     def flat(tree):
         out = {}
         for path, leaf in jax.tree_util.tree_leaves_with_path(tree, is_leaf=lambda x: hasattr(x, "shape")):
             if hasattr(leaf, "shape"):
-                out[jax.tree_util.keystr(path)] = (tuple(leaf.shape), np.dtype(leaf.dtype).name)
+                out[_path_name(path)] = (tuple(leaf.shape), np.dtype(leaf.dtype).name)
         return out
 
     try:
