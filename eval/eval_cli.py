@@ -55,6 +55,7 @@ from typing import Any
 import numpy as np
 
 from openpi_bridge.errors import ExpectedError
+from psr_jax.cli_types import positive_int
 
 STAGE1_FILE = "stage1.json"
 PLOT_WINDOWS = 3  # Stage-1 windows drawn
@@ -374,13 +375,6 @@ def eval_actions(policy_dir: str, data: str, out: str, *, split: str = "heldout"
 # CLI
 
 
-def _positive(value: str) -> int:
-    n = int(value)
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return n
-
-
 def _stage1_main(args: argparse.Namespace) -> int:
     eval_stage1(args.run, args.data, args.out, split=args.split, batches=args.batches, pi05=args.pi05, fps=args.fps)
     return 0
@@ -400,7 +394,7 @@ def register(subparsers: Any) -> None:
     s.add_argument("--run", required=True, help="a finished psr train stage1 run directory")
     s.add_argument("--data", required=True, help="dataset directory")
     s.add_argument("--split", default="heldout", help="split to evaluate (default heldout)")
-    s.add_argument("--batches", type=_positive, default=None, help="evaluate only the first N batches")
+    s.add_argument("--batches", type=positive_int, default=None, help="evaluate only the first N batches")
     s.add_argument("--pi05", default=None, help="pi0.5 params directory (default: the one the run names)")
     s.add_argument("--fps", type=float, default=30.0, help="control rate for the plots' time axis (default 30)")
     s.add_argument("--out", required=True, help="output directory (stage1.json and PNGs)")
@@ -410,10 +404,10 @@ def register(subparsers: Any) -> None:
     a.add_argument("--data", required=True, help="dataset directory")
     a.add_argument("--split", default="heldout", help="split to evaluate (default heldout)")
     a.add_argument("--seed", type=int, default=0, help="flow-noise seed (default 0)")
-    a.add_argument("--stride", type=_positive, default=1, help="one window every S steps (default 1)")
-    a.add_argument("--max-episodes", type=_positive, default=None, help="only the first N episodes")
-    a.add_argument("--batch-size", type=_positive, default=8, help="windows per model call (default 8)")
-    a.add_argument("--num-steps", type=_positive, default=None, help="flow steps (default: the policy's)")
+    a.add_argument("--stride", type=positive_int, default=1, help="one window every S steps (default 1)")
+    a.add_argument("--max-episodes", type=positive_int, default=None, help="only the first N episodes")
+    a.add_argument("--batch-size", type=positive_int, default=8, help="windows per model call (default 8)")
+    a.add_argument("--num-steps", type=positive_int, default=None, help="flow steps (default: the policy's)")
     a.add_argument("--out", required=True, help="output JSON file")
     a.set_defaults(func=_actions_main)
 

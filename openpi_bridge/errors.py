@@ -21,6 +21,12 @@ the model is a bug and must keep its traceback. Raise a marked error where user 
 
 from __future__ import annotations
 
+import difflib
+from collections.abc import Mapping
+from typing import TypeVar
+
+T = TypeVar("T")
+
 
 class ExpectedError(Exception):
     """Marker base: an expected failure caused by the user's input or environment (see the module docstring)."""
@@ -52,3 +58,13 @@ def one_line(err: BaseException) -> str:
         more = len(lines) - 1
         text = lines[0][:_MAX_LINE] + (f" ... ({more} more lines; --debug shows all)" if more else " ...")
     return text
+
+
+def lookup(registry: Mapping[str, T], name: str, kind: str) -> T:
+    """`registry[name]`, or a ConfigError naming what is available and the closest match (a preset registry's
+    one lookup: `lookup(PRESETS, "papr", "training preset")` -> "... 'papr' not found; ... Did you mean 'paper'?")."""
+    if name not in registry:
+        close = difflib.get_close_matches(name, list(registry), n=1)
+        hint = f" Did you mean {close[0]!r}?" if close else ""
+        raise ConfigError(f"{kind} {name!r} not found; available: {sorted(registry)}.{hint}")
+    return registry[name]

@@ -14,7 +14,6 @@ shape; its open widths were chosen so that the PSR encoder has 1.17 B parameters
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import math
 import types
 from collections.abc import Callable, Mapping
@@ -22,7 +21,7 @@ from typing import Any, Literal
 
 import jax.numpy as jnp
 
-from openpi_bridge.errors import ConfigError
+from openpi_bridge.errors import ConfigError, lookup
 
 DType = Literal["float32", "bfloat16"]
 _DTYPES: Mapping[str, Any] = types.MappingProxyType({"float32": jnp.float32, "bfloat16": jnp.bfloat16})
@@ -266,9 +265,5 @@ CPU policy of the simulated suite (with pi05_sim)."""
 
 def get_config(name: str, **overrides: Any) -> PSRConfig:
     """The preset `name`, with optional field overrides (`get_config("tiny", dtype="bfloat16")`)."""
-    if name not in PRESETS:
-        close = difflib.get_close_matches(name, list(PRESETS), n=1)
-        hint = f" Did you mean {close[0]!r}?" if close else ""
-        raise ConfigError(f"PSR preset {name!r} not found; available: {sorted(PRESETS)}.{hint}")
-    cfg = PRESETS[name]()
+    cfg = lookup(PRESETS, name, "PSR preset")()
     return cfg.replace(**overrides) if overrides else cfg

@@ -21,7 +21,6 @@ encoder evaluation as one call site (the tests count them).
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import functools
 import typing
 from collections.abc import Callable, Mapping
@@ -34,7 +33,7 @@ from flax import struct
 from jaxtyping import Array, Bool, Float
 
 from openpi_bridge.config import Pi05Config, pi05_preset
-from openpi_bridge.errors import ConfigError
+from openpi_bridge.errors import ConfigError, lookup
 from openpi_bridge.gemma import ScannedHook
 from openpi_bridge.observation import Observation, preprocess_observation, validate_observation
 from openpi_bridge.pi05 import Prefix
@@ -145,11 +144,7 @@ PRESETS: Mapping[str, Callable[[], PSRVLAConfig]] = {"paper": _paper, "mid": _mi
 
 
 def vla_preset(name: str) -> PSRVLAConfig:
-    if name not in PRESETS:
-        close = difflib.get_close_matches(name, list(PRESETS), n=1)
-        hint = f" Did you mean {close[0]!r}?" if close else ""
-        raise ConfigError(f"PSR-VLA preset {name!r} not found; available: {sorted(PRESETS)}.{hint}")
-    return PRESETS[name]()
+    return lookup(PRESETS, name, "PSR-VLA preset")()
 
 
 def levels_for_expert_depth(expert_depth: int, levels: int = 6) -> dict[str, int]:

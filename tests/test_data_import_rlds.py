@@ -192,7 +192,7 @@ def small_vla():
 @pytest.fixture(scope="module")
 def training_inputs(imported, small_vla, tmp_path_factory):
     """The imported dataset, the model's window config and a tokenizer trained on its prompts."""
-    from psr_eval.programs import demo
+    from psr_train import prompts
 
     from openpi_bridge.tokenizer import PaligemmaTokenizer
     from psr_jax.data.loader import LoaderConfig, WindowLoader
@@ -201,8 +201,8 @@ def training_inputs(imported, small_vla, tmp_path_factory):
     ds = RLDSDataset(imported[1])
     window_config = WindowConfig.from_psr(small_vla.config.psr, image_size=(28, 28))
     with WindowLoader(ds, window_config, LoaderConfig(batch_size=4, shuffle=False, prefetch=0)) as loader:
-        sentences = demo.prompt_sentences(ds.episodes("train"), loader.normalizer)
-    tokenizer = PaligemmaTokenizer(demo.train_tokenizer(sentences, tmp_path_factory.mktemp("tok") / "spm", 512), max_len=48)
+        sentences = prompts.prompt_sentences(ds.episodes("train"), loader.normalizer)
+    tokenizer = PaligemmaTokenizer(prompts.train_tokenizer(sentences, tmp_path_factory.mktemp("tok") / "spm", 512), max_len=48)
     return ds, window_config, tokenizer
 
 

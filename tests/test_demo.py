@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from conftest import FIXTURES
 from psr_eval.programs import demo
+from psr_train import prompts
 from psr_train.policy import PSRPolicy, make_sample_fn
 
 from openpi_bridge.config import GemmaConfig, Pi05Config, SiglipConfig
@@ -56,8 +57,8 @@ def served(tmp_path_factory):
               "action": episode.action}
     normalizer = TaskNormalizer({TASK: {NORM_KEYS[f]: compute_norm_stats(x, key=f) for f, x in fields.items()}})
     normalizer = normalizer.with_displacement_stats([episode], 4)  # p = the small pi0.5's action horizon
-    sentences = demo.prompt_sentences([episode], normalizer)
-    tok_path = demo.train_tokenizer(sentences, tmp_path_factory.mktemp("tok") / "spm", 512)
+    sentences = prompts.prompt_sentences([episode], normalizer)
+    tok_path = prompts.train_tokenizer(sentences, tmp_path_factory.mktemp("tok") / "spm", 512)
     base = tiny_config_for(_small_pi05(vocab=512))
     model = PSRVLA(base.replace(psr=base.psr.replace(history=H, effort_channels=14)), remat=False)
     tokenizer = PaligemmaTokenizer(tok_path, max_len=48)

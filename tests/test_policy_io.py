@@ -19,6 +19,7 @@ import jax
 import numpy as np
 import pytest
 from psr_eval.programs import cli, demo
+from psr_train import prompts
 from psr_train.policy import PolicyFormatError, PSRPolicy, load_policy, make_sample_fn, save_policy
 
 from openpi_bridge.checkpoint import CheckpointMismatchError, flatten_params, read_param_metadata
@@ -99,7 +100,7 @@ def trained(tmp_path_factory):
               "action": episode.action}
     stats = {NORM_KEYS[f]: compute_norm_stats(x, key=f) for f, x in fields.items()}
     normalizer = TaskNormalizer({TASK: stats})
-    tok_path = demo.train_tokenizer(demo.prompt_sentences([episode], normalizer),
+    tok_path = prompts.train_tokenizer(prompts.prompt_sentences([episode], normalizer),
                                     tmp_path_factory.mktemp("tok") / "spm", 512)
     base = tiny_config_for(_small_pi05())
     model = PSRVLA(base.replace(psr=base.psr.replace(history=H, effort_channels=14)), remat=False)

@@ -38,6 +38,7 @@ from typing import Any, Literal
 
 from openpi_bridge.config import PALIGEMMA_VOCAB_SIZE, Pi05Config, pi05_preset
 from openpi_bridge.errors import ConfigError as _BaseConfigError
+from openpi_bridge.errors import lookup
 from psr_jax.config import PSRConfig, get_config
 from psr_jax.injection import InjectionConfig
 from psr_jax.psr_vla import PSRVLAConfig, tiny_config_for, vla_preset
@@ -333,11 +334,7 @@ def requires_checkpoint(name: str, config: TrainConfig) -> bool:
 
 
 def preset(name: str, stage: Stage) -> TrainConfig:
-    if name not in PRESETS:
-        close = difflib.get_close_matches(name, list(PRESETS), n=1)
-        hint = f" Did you mean {close[0]!r}?" if close else ""
-        raise ConfigError(f"training preset {name!r} not found; available: {sorted(PRESETS)}.{hint}")
-    return PRESETS[name](stage)
+    return lookup(PRESETS, name, "training preset")(stage)
 
 
 # -------------------------------------------------------------------------------------------------

@@ -42,6 +42,7 @@ from psr_train.config import STAGES, TrainConfig
 from psr_train.run_files import CONFIG, NORM_STATS, POLICY, PSR_PARAMS, RESULT, TOKENIZER
 
 from openpi_bridge.errors import ExpectedError
+from psr_jax.cli_types import nonnegative_int, positive_int
 
 STAGE_TITLE = {"stage1": "Stage-1", "stage2": "Stage-2"}
 
@@ -732,20 +733,6 @@ def _main(args: argparse.Namespace) -> int:
             jax.distributed.shutdown()
 
 
-def _positive(value: str) -> int:
-    n = int(value)
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return n
-
-
-def _nonnegative(value: str) -> int:
-    n = int(value)
-    if n < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
-    return n
-
-
 def register(subparsers: Any) -> None:
     p = subparsers.add_parser("train", help="Stage 1 / Stage 2 training (sharded, checkpointed, resumable)",
                               description=__doc__.split("\n\n")[0])
@@ -763,19 +750,19 @@ def register(subparsers: Any) -> None:
             s.add_argument("--method", default=None, help="the Stage-2 method: pi05, forcevla, forcevla2 or psr_vla "
                                                           "(default psr_vla; the paper's baselines, psr_jax.methods)")
         s.add_argument("--out", required=True, help="run directory (resumed if it holds checkpoints)")
-        s.add_argument("--steps", type=_positive, default=None)
+        s.add_argument("--steps", type=positive_int, default=None)
         s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                        help="override a config field by its dotted path, e.g. psr.width=64, optimizer.peak_lr=1e-4")
         s.add_argument("--mesh", default=None, help="batch=B,fsdp=F (default: every device on fsdp)")
-        s.add_argument("--save-every", type=_nonnegative, default=None)
-        s.add_argument("--keep", type=_positive, default=None)
-        s.add_argument("--log-every", type=_positive, default=None)
-        s.add_argument("--eval-every", type=_nonnegative, default=None)
+        s.add_argument("--save-every", type=nonnegative_int, default=None)
+        s.add_argument("--keep", type=positive_int, default=None)
+        s.add_argument("--log-every", type=positive_int, default=None)
+        s.add_argument("--eval-every", type=nonnegative_int, default=None)
         s.add_argument("--fresh", action="store_true", help="discard an existing run in --out")
         s.add_argument("--coordinator", default=None, help="multi-host: HOST:PORT of process 0 "
                        "(or JAX_COORDINATOR_ADDRESS; with JAX_NUM_PROCESSES and JAX_PROCESS_ID)")
-        s.add_argument("--num-processes", type=_positive, default=None)
-        s.add_argument("--process-id", type=_nonnegative, default=None)
+        s.add_argument("--num-processes", type=positive_int, default=None)
+        s.add_argument("--process-id", type=nonnegative_int, default=None)
         s.add_argument("--debug", action="store_true", help="show tracebacks of expected errors")
         s.set_defaults(func=_main)
 

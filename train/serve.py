@@ -75,6 +75,8 @@ from typing import Any
 
 import numpy as np
 
+from psr_jax.cli_types import positive_float, positive_int
+
 log = logging.getLogger("psr.serve")
 API_KEY_ENV = "PSR_SERVE_API_KEY"
 DEFAULT_MAX_MESSAGE_MB = 8.0
@@ -271,25 +273,11 @@ def _is_loopback(host: str) -> bool:
         return False
 
 
-def _positive(value: str) -> int:
-    n = int(value)
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
-    return n
-
-
 def _port(value: str) -> int:
     n = int(value)
     if not 0 <= n <= 65535:
         raise argparse.ArgumentTypeError(f"must be in 0..65535, got {n}")
     return n
-
-
-def _megabytes(value: str) -> float:
-    x = float(value)
-    if not x > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
-    return x
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -348,13 +336,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback only)")
     p.add_argument("--port", type=_port, default=8000, help="port (0: any free port, printed when ready)")
     p.add_argument("--api-key", default=None, help=f"require 'Authorization: Api-Key KEY' (default ${API_KEY_ENV})")
-    p.add_argument("--max-batch", type=_positive, default=8, help="most requests batched into one model call")
+    p.add_argument("--max-batch", type=positive_int, default=8, help="most requests batched into one model call")
     p.add_argument("--batching", choices=("measured", "greedy"), default="measured",
                    help="measured: batch only where the warm-up timings say it is faster; greedy: every "
                         "request waiting (see psr_train.serve_batcher)")
     p.add_argument("--dtype", choices=("float32", "bfloat16"), default=None,
                    help="run the policy in this dtype (default: the dtype it was saved in, policy.json)")
-    p.add_argument("--max-message-mb", type=_megabytes, default=DEFAULT_MAX_MESSAGE_MB,
+    p.add_argument("--max-message-mb", type=positive_float, default=DEFAULT_MAX_MESSAGE_MB,
                    help="largest request frame answered (MiB); frames over twice this close the connection")
     add_ensemble_flag(p, "; per connection, needs one frame per message")
     p.set_defaults(func=_run)

@@ -41,6 +41,8 @@ from typing import Any
 import numpy as np
 from jaxtyping import Float
 
+from psr_jax.cli_types import nonnegative_float
+
 
 @dataclasses.dataclass(frozen=True)
 class EnsembleConfig:
@@ -58,20 +60,9 @@ class EnsembleConfig:
         return w / w.sum()
 
 
-def parse_decay(value: str) -> float:
-    """`--ensemble-decay`'s argparse type: a finite number >= 0."""
-    try:
-        x = float(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {value!r}") from None
-    if not (math.isfinite(x) and x >= 0):
-        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {value!r}")
-    return x
-
-
 def add_ensemble_flag(parser: argparse.ArgumentParser, note: str = "") -> None:
     """`--ensemble-decay M` (default None: off), the one spelling of this option in every command."""
-    parser.add_argument("--ensemble-decay", type=parse_decay, default=None, metavar="M",
+    parser.add_argument("--ensemble-decay", type=nonnegative_float, default=None, metavar="M",
                         help="temporal ensembling of overlapping chunks (ACT): weights exp(-M i), i = 0 the oldest "
                              f"prediction{note} (default: off)")
 

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import difflib
 import json
 import math
 import os
@@ -40,9 +39,10 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from psr_train.config import EMBEDDED_PI05 as DEFAULT_FIXTURE  # the sim_tiny presets' openpi checkpoint
-from psr_train.prompts import prompt_sentences, train_tokenizer  # noqa: F401  (re-exported for tests)
 from psr_train.run_files import METRICS, POLICY
-from psr_train.temporal_ensemble import parse_decay
+
+from openpi_bridge.errors import lookup
+from psr_jax.cli_types import nonnegative_float, nonnegative_int, positive_int
 
 DEFAULT_OUT = "runs/demo"
 
@@ -136,11 +136,7 @@ PRESETS = {**PRESETS, "default": PRESETS["sim"]}
 
 
 def demo_preset(name: str, **overrides: Any) -> DemoConfig:
-    if name not in PRESETS:
-        close = difflib.get_close_matches(name, list(PRESETS), n=1)
-        hint = f" Did you mean {close[0]!r}?" if close else ""
-        raise ValueError(f"demo preset {name!r} not found; available: {sorted(PRESETS)}.{hint}")
-    return PRESETS[name]().replace(**overrides)
+    return lookup(PRESETS, name, "demo preset")().replace(**overrides)
 
 
 def _load() -> float:
@@ -315,29 +311,15 @@ def default_compile_cache() -> str:
     return os.path.join(base, "psr-jax", "xla")
 
 
-def _positive(value: str) -> int:
-    n = int(value)
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return n
-
-
-def _nonnegative(value: str) -> int:
-    n = int(value)
-    if n < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value}")
-    return n
-
-
 _FLAGS: tuple[tuple[str, str, Any], ...] = (
-    ("--steps-stage1", "steps_stage1", _positive),
-    ("--steps-stage2", "steps_stage2", _positive),
-    ("--episodes", "episodes", _positive),
-    ("--data-seed", "data_seed", _nonnegative),
-    ("--image-size", "image_size", _positive),
-    ("--eval-episodes", "eval_episodes", _positive),
-    ("--replan-interval", "replan_interval", _positive),
-    ("--ensemble-decay", "ensemble_decay", parse_decay),
+    ("--steps-stage1", "steps_stage1", positive_int),
+    ("--steps-stage2", "steps_stage2", positive_int),
+    ("--episodes", "episodes", positive_int),
+    ("--data-seed", "data_seed", nonnegative_int),
+    ("--image-size", "image_size", positive_int),
+    ("--eval-episodes", "eval_episodes", positive_int),
+    ("--replan-interval", "replan_interval", positive_int),
+    ("--ensemble-decay", "ensemble_decay", nonnegative_float),
 )
 
 

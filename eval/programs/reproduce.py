@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import difflib
 import json
 import math
 import os
@@ -47,7 +46,7 @@ from typing import Any
 
 from psr_train.run_files import POLICY, RESULT
 
-from openpi_bridge.errors import ConfigError, ExpectedError
+from openpi_bridge.errors import ConfigError, ExpectedError, lookup
 
 REPORT = "report.md"
 RESULTS = "results.json"
@@ -177,11 +176,7 @@ BUDGETS: Mapping[str, Callable[[], Budget]] = {"smoke": _smoke, "cpu": _cpu, "pa
 
 
 def get_budget(name: str) -> Budget:
-    if name not in BUDGETS:
-        close = difflib.get_close_matches(name, list(BUDGETS), n=1)
-        hint = f" Did you mean {close[0]!r}?" if close else ""
-        raise ConfigError(f"budget {name!r} not found; available: {sorted(BUDGETS)}.{hint}")
-    return BUDGETS[name]()
+    return lookup(BUDGETS, name, "budget")()
 
 
 @dataclasses.dataclass(frozen=True)

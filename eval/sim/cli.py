@@ -41,6 +41,7 @@ from psr_eval.sim.cartesian import ACTION_SPACES, require_same_space
 from psr_eval.sim.tasks import TASK_NAMES
 
 from openpi_bridge.errors import ConfigError
+from psr_jax.cli_types import nonnegative_float, positive_int
 
 DEFAULT_IMAGE_SIZE = 128  # camera pixels of psr sim generate / eval / snapshot unless told otherwise
 
@@ -204,13 +205,6 @@ def _snapshot(args: argparse.Namespace) -> int:
     return 0
 
 
-def _positive(value: str) -> int:
-    n = int(value)
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return n
-
-
 def _intervals(value: str) -> tuple[int, ...]:
     """`R` or a comma list `R1,R2,...` of positive, distinct replan intervals."""
     try:
@@ -222,16 +216,6 @@ def _intervals(value: str) -> tuple[int, ...]:
     return out
 
 
-def _nonnegative_float(value: str) -> float:
-    try:
-        x = float(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {value!r}") from None
-    if not (x >= 0 and x < float("inf")):
-        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {value!r}")
-    return x
-
-
 def register(subparsers: Any) -> None:
     from psr_train.temporal_ensemble import add_ensemble_flag
 
@@ -240,37 +224,37 @@ def register(subparsers: Any) -> None:
 
     gen = sub.add_parser("generate", help="expert demonstrations -> RLDS dataset + norm stats")
     gen.add_argument("--task", required=True, choices=TASK_NAMES)
-    gen.add_argument("--episodes", required=True, type=_positive, help="successful demonstrations to write")
+    gen.add_argument("--episodes", required=True, type=positive_int, help="successful demonstrations to write")
     gen.add_argument("--out", required=True, help="dataset directory to create")
     gen.add_argument("--seed", type=int, default=0, help="first seed (attempt i uses seed + i)")
-    gen.add_argument("--image-size", type=_positive, default=DEFAULT_IMAGE_SIZE, help="camera image side P (pixels)")
+    gen.add_argument("--image-size", type=positive_int, default=DEFAULT_IMAGE_SIZE, help="camera image side P (pixels)")
     gen.add_argument("--heldout-fraction", type=float, default=0.1, help="per-task held-out fraction")
     gen.add_argument("--keep-failures", action="store_true", help="also write failed attempts")
     gen.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
     gen.add_argument("--action-space", choices=ACTION_SPACES, default="joint",
                      help="joint: absolute joint-position targets (rad); tcp_delta: tool-tip position deltas (m) "
                           "solved by IK in the env (default joint)")
-    gen.add_argument("--inject-noise", type=_nonnegative_float, default=None, metavar="SIGMA",
+    gen.add_argument("--inject-noise", type=nonnegative_float, default=None, metavar="SIGMA",
                      help="DART: execute the expert's action + N(0, SIGMA^2) on the arm channels (radians for joint, "
                           "metres for tcp_delta), one draw per --noise-period steps, and record the clean action; "
                           "failed attempts are kept")
-    gen.add_argument("--noise-period", type=_positive, default=10,
+    gen.add_argument("--noise-period", type=positive_int, default=10,
                      help="control steps per --inject-noise draw (default 10, a chunk executed open loop)")
     gen.set_defaults(func=_generate)
 
     ev = sub.add_parser("eval", help="closed-loop success rate with a 95%% Wilson interval")
     ev.add_argument("--task", required=True, choices=TASK_NAMES)
     ev.add_argument("--policy", required=True, help="scripted | blind | hold (stay at the start pose) | PATH (a trained policy directory)")
-    ev.add_argument("--episodes", required=True, type=_positive)
+    ev.add_argument("--episodes", required=True, type=positive_int)
     ev.add_argument("--seed", type=int, default=0, help="first seed (episode i uses seed + i)")
     ev.add_argument("--replan-interval", type=_intervals, default=(1,), metavar="R[,R2,...]",
                     help="actions executed per chunk; a comma list evaluates each on the same seeds")
-    ev.add_argument("--image-size", type=_positive, default=None,
+    ev.add_argument("--image-size", type=positive_int, default=None,
                     help=f"camera image side P (default: a policy's training resolution, else {DEFAULT_IMAGE_SIZE})")
     ev.add_argument("--video", default=None, help="directory for one video per episode")
     ev.add_argument("--out", default=None, help="JSON file for the result")
-    ev.add_argument("--max-steps", type=_positive, default=None, help="episode step limit (default: the task's)")
-    ev.add_argument("--action-noise", type=_nonnegative_float, default=None, metavar="SIGMA",
+    ev.add_argument("--max-steps", type=positive_int, default=None, help="episode step limit (default: the task's)")
+    ev.add_argument("--action-noise", type=nonnegative_float, default=None, metavar="SIGMA",
                     help="add N(0, SIGMA^2) to every arm channel (radians for joint, metres for tcp_delta), "
                          "one draw per --replan-interval steps")
     ev.add_argument("--action-space", choices=ACTION_SPACES, default=None,
@@ -284,5 +268,5 @@ def register(subparsers: Any) -> None:
     snap.add_argument("--out", required=True, help="directory for <task>_<camera>.png")
     snap.add_argument("--seed", type=int, default=0)
     snap.add_argument("--step", type=int, default=45, help="expert control steps before the snapshot")
-    snap.add_argument("--image-size", type=_positive, default=DEFAULT_IMAGE_SIZE)
+    snap.add_argument("--image-size", type=positive_int, default=DEFAULT_IMAGE_SIZE)
     snap.set_defaults(func=_snapshot)

@@ -16,14 +16,8 @@ import pathlib
 import sys
 from typing import Any
 
+from psr_jax.cli_types import positive_float
 from psr_jax.data.importer import FORMATS, PAPER_FPS, PAPER_MIN_STEPS
-
-
-def _positive(text: str) -> float:
-    v = float(text)
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return v
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -86,7 +80,7 @@ def register(sub: Any) -> None:
     p.add_argument("--map", required=True, metavar="MAP.json", help="mapping file (docs/data_import.md)")
     p.add_argument("src", help="source directory (LeRobot dataset root, or tfds/RLDS dataset directory)")
     p.add_argument("out", help="output dataset directory (must not exist unless --overwrite)")
-    p.add_argument("--fps", type=_positive, default=PAPER_FPS, help="target rate (default 30, the paper's)")
+    p.add_argument("--fps", type=positive_float, default=PAPER_FPS, help="target rate (default 30, the paper's)")
     p.add_argument("--heldout-fraction", type=float, default=0.1, help="per-task held-out fraction (default 0.1)")
     p.add_argument("--skip-bad-episodes", action="store_true", help="skip (and count) episodes that fail, instead of stopping")
     p.add_argument("--min-steps", type=int, default=PAPER_MIN_STEPS,

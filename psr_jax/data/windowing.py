@@ -42,7 +42,6 @@ Shape letters: t episode steps; h history; k action horizon; p prediction horizo
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import types
 from collections.abc import Callable, Collection, Mapping
 from typing import Any, Literal
@@ -50,6 +49,7 @@ from typing import Any, Literal
 import numpy as np
 from jaxtyping import Bool, Float, UInt8
 
+from openpi_bridge.errors import lookup
 from openpi_bridge.norm_stats import NormStats, quantile_normalize
 from psr_jax.data.delta_actions import is_delta, resolve_mask, to_delta
 from psr_jax.data.episode import Episode, EpisodeError
@@ -121,11 +121,7 @@ PRESETS: Mapping[str, Callable[[], WindowConfig]] = types.MappingProxyType({
 
 
 def get_window_config(name: str, **overrides: Any) -> WindowConfig:
-    if name not in PRESETS:
-        close = difflib.get_close_matches(name, list(PRESETS), n=1)
-        hint = f" Did you mean {close[0]!r}?" if close else ""
-        raise ValueError(f"window preset {name!r} not found; available: {sorted(PRESETS)}.{hint}")
-    cfg = PRESETS[name]()
+    cfg = lookup(PRESETS, name, "window preset")()
     return cfg.replace(**overrides) if overrides else cfg
 
 
