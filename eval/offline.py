@@ -27,6 +27,24 @@ from psr_jax import heldout
 from psr_jax.model_inputs import model_inputs
 
 
+# The jitted programs, memoized per (model, ...): the models are frozen dataclasses, equal when their configs
+# are, so evaluating several parameter sets of one model in a process (`psr reproduce` runs every step in
+# this one process: one method's `psr eval actions` on every task, one config) traces and compiles once,
+# not once per call.
+@functools.lru_cache(maxsize=32)
+def _stage2_program(model: Any, num_steps: int, inputs: Callable) -> Callable:
+    import jax
+
+    return jax.jit(functools.partial(heldout.stage2_batch, model, num_steps=num_steps, inputs=inputs))
+
+
+@functools.lru_cache(maxsize=32)
+def _stage1_program(model: Any, inputs: Callable, predict: Callable) -> Callable:
+    import jax
+
+    return jax.jit(functools.partial(heldout.stage1_batch, model, inputs=inputs, predict=predict))
+
+
 def evaluate_actions(
     model: Any,
     params: Any,
@@ -51,7 +69,7 @@ def evaluate_actions(
     """
     import jax
 
-    evaluate = jax.jit(functools.partial(heldout.stage2_batch, model, num_steps=num_steps, inputs=inputs))
+    evaluate = _stage2_program(model, num_steps, inputs)
     references = dict(references or {})
     sums = {name: heldout.ErrorSums() for name in ("model", "zero_action", *references)}
     raw_se: dict[str, Any] = {name: 0.0 for name in sums}
@@ -93,7 +111,7 @@ def evaluate_stage1(
     jitted program (`heldout.stage1_batch`)."""
     import jax
 
-    evaluate = jax.jit(functools.partial(heldout.stage1_batch, model, inputs=inputs, predict=heldout.stage1_predictions))
+    evaluate = _stage1_program(model, inputs, heldout.stage1_predictions)
     total, kept = heldout.Stage1Sums(), []
     for batch in batches:
         batch_sums, pred = jax.device_get(evaluate(params, batch))

@@ -191,13 +191,16 @@ def test_masked_input_channels_change_nothing_bit_for_bit():
     from psr_eval.sim.generate import input_channel_masks
 
     masks = input_channel_masks("plug_insertion")
-    psr = get_config("tiny").replace(ft_channels=12, effort_channels=14, action_dim=16)
+    # One encoder layer of each kind (modality-independent, fusion, refinement) and 4 image tokens per camera:
+    # every path the channel masks could leak through, at half the tiny preset's compile.
+    psr = get_config("tiny").replace(ft_channels=12, effort_channels=14, action_dim=16, image_tokens_per_camera=4,
+                                     num_modality_layers=1, num_fusion_layers=1, num_refinement_layers=1)
     cfg = WindowConfig.from_psr(psr, image_size=(8, 8))
     norm = TaskNormalizer({a.task: {k: compute_norm_stats(np.concatenate([getattr(a, f), getattr(b, f)]))
                                     for f, k in NORM_KEYS.items()}}).with_displacement_stats([a, b], cfg.prediction_horizon)
     enc = PSREncoder(psr)
     encode = jax.jit(enc.apply)  # one compile for the four runs below (op by op, every op compiles alone)
-    params = params_lib.init_encoder_params(psr, jax.random.key(0))
+    params = params_lib.init_encoder_params(psr, jax.random.key(0, impl="rbg"))  # rbg: a faster init compile
     tokens = np.random.default_rng(2).normal(size=(1, psr.num_cameras, psr.image_tokens_per_camera,
                                                    psr.image_token_width)).astype(np.float32)
     tok = lambda prompt, state: (np.round(np.asarray(state) * 100).astype(np.int32), np.ones(len(state), bool))  # noqa: E731

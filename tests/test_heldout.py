@@ -11,10 +11,11 @@ import numpy as np
 import pytest
 from psr_eval import offline
 from psr_train import evaluation
-from test_psr_vla import make_inputs, make_model
+from test_psr_vla import make_inputs, small_pi05
 
 from psr_jax import heldout
 from psr_jax.decoder import Predictions
+from psr_jax.psr_vla import PSRVLA, tiny_config_for
 
 
 def _stage1_example():
@@ -115,11 +116,25 @@ def _batch(model, seed: int) -> dict:
             "action_pad_mask": np.array([[True, True, True, False], [True, True, False, False]])}
 
 
+def shallow_vla():
+    """test_psr_vla's small PSR-VLA config two layers deep (two PSR levels, one injection after each layer):
+    the drivers' numbers do not depend on the depth, and its programs compile in a fraction of the time."""
+    pi05 = small_pi05()
+    return tiny_config_for(pi05.replace(paligemma=dataclasses.replace(pi05.paligemma, depth=2),
+                                        action_expert=dataclasses.replace(pi05.action_expert, depth=2)))
+
+
+def numpy_params(model, seed: int = 0):
+    """Parameters drawn by numpy at the shapes and dtypes of `model.init`'s (N(0, 0.05^2); the injections'
+    output projections non-zero, so the PSR path acts): no init program to compile."""
+    rng = np.random.default_rng(seed)
+    return jax.tree.map(lambda a: (0.05 * rng.standard_normal(a.shape)).astype(a.dtype), model.abstract_params())
+
+
 @pytest.fixture(scope="module")
 def small():
-    model = make_model()
-    params = jax.jit(model.init)(jax.random.key(0))
-    return model, params, [_batch(model, 0), _batch(model, 1)]
+    model = PSRVLA(shallow_vla(), remat=False)
+    return model, numpy_params(model), [_batch(model, 0), _batch(model, 1)]
 
 
 def test_training_rows_equal_psr_eval_stage1(small):

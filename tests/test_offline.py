@@ -9,12 +9,13 @@ import jax
 import numpy as np
 import pytest
 from psr_eval import offline, plots
-from test_psr_vla import make_inputs, small_pi05
+from test_heldout import numpy_params, shallow_vla
+from test_psr_vla import make_inputs
 
 from psr_jax import heldout
 from psr_jax.decoder import Predictions
 from psr_jax.methods import get_method
-from psr_jax.psr_vla import PSRVLA, tiny_config_for
+from psr_jax.psr_vla import PSRVLA
 
 
 def _action_example():
@@ -189,15 +190,16 @@ class _ZeroModel:
 
 def test_evaluate_actions_is_reproducible():
     """Two runs with the same seed agree exactly; the zero action's error is the masked target energy."""
-    vla = tiny_config_for(small_pi05())
+    vla = shallow_vla()  # two layers deep, parameters drawn by numpy: reproducibility depends on neither
     obs, sensors, _, actions = make_inputs(PSRVLA(vla, remat=False))
     model = get_method("pi05", vla, remat=False)
-    params = jax.jit(model.init)(jax.random.key(0))
+    params = numpy_params(model)
     pad = np.array([[True, True, True, False], [True, True, False, False]])
     mask = np.array([True] * 5 + [False] * 3)
     batch = {"actions": actions, "action_mask": mask, "action_pad_mask": pad, "obs": obs, "sensors": sensors}
+    inputs = lambda b: (b["obs"], b["sensors"])  # noqa: E731  (one function: every call below shares one program)
     run = lambda seed: offline.evaluate_actions(model, params, [batch, batch], seed=seed, num_steps=2,  # noqa: E731
-                                                inputs=lambda b: (b["obs"], b["sensors"]))
+                                                inputs=inputs)
     a, b = run(0), run(0)
     assert a == b and a["batches"] == 2
     valid = mask[None, None, :] & pad[:, :, None]
@@ -208,12 +210,11 @@ def test_evaluate_actions_is_reproducible():
     # In raw units (an affine to_raw, here 3 channels scaled by 2, 4, 0.5): per channel rmse = scale x the
     # normalized rmse over the valid steps, which the zero action's error pins down exactly.
     scale = np.array([2.0, 4.0, 0.5])
-    raw = offline.evaluate_actions(model, params, [batch, batch], seed=0, num_steps=2,
-                                   inputs=lambda b: (b["obs"], b["sensors"]),
+    raw = offline.evaluate_actions(model, params, [batch, batch], seed=0, num_steps=2, inputs=inputs,
                                    to_raw=lambda x, b: np.asarray(x)[..., :3] * scale + 1.0)
     assert raw["model"] == a["model"] and raw["raw"]["count"] == 2 * pad.sum()
     zero_raw = offline.evaluate_actions(_ZeroModel(np.shape(actions)), params, [batch, batch], seed=0, num_steps=2,
-                                        inputs=lambda b: (b["obs"], b["sensors"]),
+                                        inputs=inputs,
                                         to_raw=lambda x, b: np.asarray(x)[..., :3] * scale + 1.0)
     steps = pad[:, :, None]
     want = scale * np.sqrt(np.sum(np.where(steps, np.asarray(actions)[..., :3], 0.0) ** 2, axis=(0, 1)) / pad.sum())
