@@ -3,6 +3,7 @@ from Stage 1's run, the head camera's geometric augmentation measured and off, a
 
 from __future__ import annotations
 
+import functools
 import json
 
 import augmax
@@ -14,6 +15,7 @@ from psr_eval.programs import cli
 from psr_train import config as cfg_lib
 from psr_train import pi05_source
 from psr_train.policy import load_policy
+from test_heldout import numpy_params
 
 from openpi_bridge.checkpoint import flatten_params, load_params
 from openpi_bridge.config import pi05_preset
@@ -45,7 +47,7 @@ def test_sim_preset_sizes():
 def test_siglip_sees_64px_cameras_natively_16_tokens_each():
     cfg = pi05_preset("pi05_sim")
     model = Pi05(cfg, remat=False)
-    params = jax.jit(model.init)(jax.random.key(0))
+    params = numpy_params(model)  # init's shapes (what this test checks) without compiling the whole init
     assert params["PaliGemma"]["img"]["embedding"]["kernel"].shape == (16, 16, 3, 64)
     assert params["PaliGemma"]["img"]["pos_embedding"].shape == (1, 16, 64)
     rng = np.random.default_rng(0)
@@ -71,11 +73,15 @@ def _centroid(img: np.ndarray) -> np.ndarray:
     return np.stack([(w * y).sum((-2, -1)) / w.sum((-2, -1)), (w * x).sum((-2, -1)) / w.sum((-2, -1))], -1)
 
 
+@functools.cache
+def _augment_program(geometry: float):
+    """The jitted, vmapped crop/rotation chain of one geometry scale (one trace and compile per scale)."""
+    return jax.jit(jax.vmap(augmax.Chain(*geometric_transforms(64, 64, geometry)), in_axes=(0, None)))
+
+
 def _rms_shift_px(geometry: float, cy: float, cx: float, draws: int = 256) -> float:
-    chain = augmax.Chain(*geometric_transforms(64, 64, geometry))
     image = _blob(cy, cx)
-    out = np.asarray(jax.jit(jax.vmap(chain, in_axes=(0, None)))(jax.random.split(jax.random.key(0), draws),
-                                                                 jnp.asarray(image)))
+    out = np.asarray(_augment_program(geometry)(jax.random.split(jax.random.key(0), draws), jnp.asarray(image)))
     shift = np.linalg.norm(_centroid(out) - _centroid(image)[None], axis=-1)
     return float(np.sqrt(np.mean(shift**2)))
 
@@ -119,15 +125,24 @@ def test_pi05_source_rule(tmp_path):
         pi05_source.choose(None, init=None, out=out, resuming=False, seed=None)
 
 
+# The `sim` preset one layer deep (pi0.5's Gemma pair and SigLIP, one PSR level): the seed-drawn pi0.5 path
+# (no --pi05, 64 px, 16 tokens per camera, the sim's channels) is the preset's, at a fraction of its compile
+# time; what Stage 2 --init takes from Stage 1 does not depend on the depth.
+SHALLOW = ("pi05.paligemma.depth=1", "pi05.action_expert.depth=1", "pi05.siglip.depth=1",
+           "psr.num_modality_layers=0", "psr.num_fusion_layers=1", "psr.num_refinement_layers=0")
+
+
 def test_stage2_trains_exactly_stage1s_seed_drawn_pi05(tmp_path):
     """`psr train stage1 --preset sim` (no --pi05) writes its pi0.5; `stage2 --init` fine-tunes those very
-    weights (not a redraw of its own seed), one step each on tiny 64 px data, finite losses."""
+    weights (not a redraw of its own seed), one step each on tiny 64 px data (the preset made shallow,
+    `SHALLOW`), finite losses."""
     data = tmp_path / "data"
     assert cli.main(["sim", "generate", "--task", "plug_insertion", "--episodes", "2", "--out", str(data),
                      "--image-size", "64", "--heldout-fraction", "0.5"]) == 0
     common = ["--preset", "sim", "--data", str(data), "--steps", "1", "--eval-every", "0", "--save-every", "0",
               "--set", "data.eval_batches=0", "--set", "data.batch_size=2", "--set", "data.prefetch=0",
-              "--set", "optimizer.warmup_steps=0", "--set", "optimizer.decay_steps=2"]
+              "--set", "optimizer.warmup_steps=0", "--set", "optimizer.decay_steps=2",
+              *(x for item in SHALLOW for x in ("--set", item))]
     s1, s2 = tmp_path / "s1", tmp_path / "s2"
     assert cli.main(["train", "stage1", *common, "--out", str(s1), "--set", "pi05_seed=7"]) == 0
     # Stage 2's own preset seed is 0; with --init it must still take Stage 1's seed-7 draw.
@@ -135,7 +150,9 @@ def test_stage2_trains_exactly_stage1s_seed_drawn_pi05(tmp_path):
     r1, r2 = (json.loads((d / "result.json").read_text()) for d in (s1, s2))
     assert r1["pi05"] == "seed 7" and r2["pi05"] == str(s1.resolve() / pi05_source.PI05_PARAMS)
     assert np.isfinite(r1["final"]["loss"]) and np.isfinite(r2["final"]["loss"])
-    cfg = cfg_lib.preset("sim", "stage1").pi05
+    cfg = cfg_lib.apply_overrides(cfg_lib.preset("sim", "stage1"), SHALLOW).pi05
+    assert cfg == cfg_lib.TrainConfig.from_dict(json.loads((s1 / "config.json").read_text())).pi05  # the run's
+    assert (cfg.action_expert.depth, cfg.image_resolution, cfg.num_image_tokens) == (1, (64, 64), 16)
     abstract = Pi05(cfg).abstract_params()
     written = flatten_params(load_params(s1 / pi05_source.PI05_PARAMS, abstract))
     redrawn = flatten_params(jax.device_get(pi05_source.draw(cfg, 7, None)))
