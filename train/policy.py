@@ -76,6 +76,7 @@ from __future__ import annotations
 import collections
 import copy
 import dataclasses
+import functools
 import json
 import os
 import pathlib
@@ -125,6 +126,11 @@ BatchSampleFn = Callable[[Params, list[jax.Array], Observation, SensorHistory], 
 SENSOR_FIELDS: tuple[str, str, str] = ("ft", "joint_state", "joint_effort")
 
 
+# One jitted program per (model, num_steps), memoized: the models are frozen dataclasses, equal when their
+# configs are, so every policy of one config loaded in a process (`psr reproduce` runs every step in
+# one process: one method's `psr sim eval` on every task) shares one trace and one compile instead of
+# re-tracing and re-lowering the whole sampler at every load.
+@functools.lru_cache(maxsize=32)
 def make_sample_fn(model: Any, num_steps: int = 10) -> SampleFn:
     """`sample(params, rng, obs, sensors) -> float32[B, k, A]`, jitted (one compile per batch shape)."""
 
@@ -134,6 +140,7 @@ def make_sample_fn(model: Any, num_steps: int = 10) -> SampleFn:
     return jax.jit(sample)
 
 
+@functools.lru_cache(maxsize=32)
 def make_batch_sample_fn(model: Any, num_steps: int = 10) -> BatchSampleFn:
     """`sample(params, keys, obs, sensors) -> float32[B, k, A]` for B = len(keys) requests stacked in one
     batch, jitted (one compile per B). Row b's flow noise is drawn from keys[b] exactly as a batch-of-1
