@@ -75,20 +75,11 @@ def _say(msg: str) -> None:
 
 
 def _dataset(path: str, split: str):
-    from psr_jax.data.rlds import SPLITS, RLDSDataset
+    from psr_jax.data.rlds import SPLITS, open_dataset
 
-    p = pathlib.Path(path).expanduser()
-    if not p.is_dir():
-        raise EvalError(f"--data {path}: no such directory")
-    try:
-        ds = RLDSDataset(p)
-    except ExpectedError as e:
-        raise EvalError(f"--data {path}: not a readable dataset ({' '.join(str(e).split())})") from None
     if split not in SPLITS:
         raise EvalError(f"--split {split!r}: expected one of {list(SPLITS)}")
-    if split not in ds.splits or not ds.entries(split):
-        raise EvalError(f"--data {path}: has no {split!r} episodes (splits: {list(ds.splits)})")
-    return ds
+    return open_dataset(path, (split,), error=EvalError)
 
 
 def _check_tasks(ds: Any, split: str, tasks: Sequence[str], what: str, limit: int | None = None) -> None:

@@ -81,20 +81,9 @@ def _resolve_pi05(path: str | None, config: TrainConfig, preset_name: str) -> pa
 
 
 def _check_dataset(path: pathlib.Path, config: TrainConfig):
-    from psr_jax.data.rlds import HELDOUT, TRAIN, RLDSDataset
+    from psr_jax.data.rlds import HELDOUT, TRAIN, open_dataset
 
-    if not path.exists():
-        raise TrainError(f"--data {path}: no such directory")
-    try:
-        ds = RLDSDataset(path)
-    except Exception as e:
-        raise TrainError(f"--data {path}: not a readable dataset ({_one_line(e)})") from None
-    for split in (TRAIN, HELDOUT):
-        if split not in ds.splits or not ds.entries(split):
-            # The hint names the command that wrote this dataset (an import records its report in the manifest).
-            how = ("psr data import --heldout-fraction > 0 (and enough episodes per task to hold one out)"
-                   if "import" in ds.manifest else "psr sim generate --heldout-fraction > 0")
-            raise TrainError(f"--data {path}: has no {split!r} episodes (splits: {list(ds.splits)}); write it with {how}")
+    ds = open_dataset(path, (TRAIN, HELDOUT), error=TrainError)
     first = ds.sensor_episode(TRAIN, 0)
     want = {"ft": config.psr.ft_channels, "joint_effort": config.psr.effort_channels}
     key = {"ft": "psr.ft_channels", "joint_effort": "psr.effort_channels"}

@@ -588,6 +588,30 @@ def _stack_rows(rows: list[Mapping[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def open_dataset(path: str | os.PathLike, splits: Collection[str], *, error: type[Exception] = DatasetError,
+                 flag: str = "--data") -> RLDSDataset:
+    """The dataset a program's `flag` names, each of `splits` holding episodes. Every problem is one `error`
+    naming the flag and the path: no such directory, not a readable dataset (whatever tfds raised, on one
+    line), or an empty split (for the held-out split, with the command that writes one)."""
+    p = pathlib.Path(path).expanduser()
+    if not p.is_dir():
+        raise error(f"{flag} {path}: no such directory")
+    try:
+        ds = RLDSDataset(p)
+    except Exception as e:  # tfds and array_record raise their own types for a damaged dataset
+        raise error(f"{flag} {path}: not a readable dataset ({' '.join(str(e).split())[:400]})") from None
+    for split in splits:
+        if split in ds.splits and ds.entries(split):
+            continue
+        how = ""
+        if split == HELDOUT:  # an import records its report in the manifest: name the command that wrote it
+            how = ("; write it with " + ("psr data import --heldout-fraction > 0 (and enough episodes per task to "
+                                         "hold one out)" if "import" in ds.manifest else
+                                         "psr sim generate --heldout-fraction > 0"))
+        raise error(f"{flag} {path}: has no {split!r} episodes (splits: {list(ds.splits)}){how}")
+    return ds
+
+
 class RLDSDataset:
     """Random access to a dataset written by `write_dataset` (array_record; no TensorFlow).
 
