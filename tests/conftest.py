@@ -49,3 +49,19 @@ def small_psr_vla():
 
     model = make_model()
     return model, model.init(jax.random.key(0))
+
+
+@pytest.fixture(scope="session")
+def random_params():
+    """`draw(abstract, seed, scale=0.2)`: N(0, scale²) in every leaf of an abstract parameter tree, drawn by
+    numpy, for tests whose property holds for any parameters (test_channel_masks.py, test_data_import_rlds.py):
+    nothing to compile (an init compiles one random draw per leaf, ~0.1 s each on CPU), and unlike a fresh
+    init no gate or norm starts at zero, so every path the masks must cut carries a signal."""
+    import jax
+    import numpy as np
+
+    def draw(abstract, seed: int, scale: float = 0.2):
+        rng = np.random.RandomState(seed)
+        return jax.tree.map(lambda a: (scale * rng.standard_normal(a.shape)).astype(a.dtype), abstract)
+
+    return draw

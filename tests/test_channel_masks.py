@@ -54,11 +54,13 @@ def make_batch(cfg, seed=0):
 
 
 @pytest.fixture(scope="module")
-def model():
+def model(random_params):
     cfg = get_config("tiny")
     enc, dec = PSREncoder(cfg), PredictionDecoder(cfg)
-    params = {"encoder": params_lib.init_encoder_params(cfg, jax.random.key(0)),
-              "decoder": params_lib.init_decoder_params(cfg, jax.random.key(1))}
+    # The masks must hold for any parameters: random ones (no init to compile), the init's variable trees.
+    key = jax.random.key(0)
+    params = {"encoder": random_params(jax.eval_shape(lambda k: params_lib.init_encoder_params(cfg, k), key), 0),
+              "decoder": random_params(jax.eval_shape(lambda k: params_lib.init_decoder_params(cfg, k), key), 1)}
 
     @jax.jit
     def forward(params, inputs, targets):

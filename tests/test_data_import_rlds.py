@@ -206,7 +206,7 @@ def training_inputs(imported, small_vla, tmp_path_factory):
     return ds, window_config, tokenizer
 
 
-def test_windows_load_and_run_through_the_stage1_loss_with_masked_channels(training_inputs, small_vla):
+def test_windows_load_and_run_through_the_stage1_loss_with_masked_channels(training_inputs, small_vla, random_params):
     import jax
     from psr_train.step import make_loss_fns
 
@@ -221,7 +221,7 @@ def test_windows_load_and_run_through_the_stage1_loss_with_masked_channels(train
     np.testing.assert_array_equal(batch["effort_mask"], np.zeros((4, 20), bool))  # no efforts
     assert batch["image_masks"]["base_0_rgb"].all() and not batch["image_masks"]["left_wrist_0_rgb"].any()
 
-    params = jax.jit(model.init)(jax.random.key(0, impl="rbg"))
+    params = random_params(model.abstract_params(), 0)  # the masks must hold for any parameters (no init to compile)
     stage1 = jax.jit(make_loss_fns(model)["stage1"])
     loss, metrics = stage1(params, jax.random.key(1, impl="rbg"), batch)
     assert np.isfinite(float(loss)) and float(metrics["mse/ft"]) > 0
