@@ -93,7 +93,7 @@ def test_not_a_fixture_directory(tmp_path):
 # Its reference values are this model's own outputs, so this checks the plumbing, not openpi parity.
 
 
-def _write_fixture(root: pathlib.Path, perturb: str | None = None, depth: int = 2) -> None:
+def _write_fixture(root: pathlib.Path, depth: int = 2) -> None:
     import jax
     import jax.numpy as jnp
 
@@ -139,8 +139,6 @@ def _write_fixture(root: pathlib.Path, perturb: str | None = None, depth: int = 
     reference.update({n: np.asarray(out[n]) for n in parity.OUTPUT_NAMES if n != "joint/positions"})
     reference.update({parity.GRAD_PREFIX + p: np.asarray(g) for p, g in flatten_params(out["grads"]).items()})
     reference.update({parity.BF16_PREFIX + n: np.asarray(out_bf16[n]) for n in parity.BF16_NAMES})
-    if perturb:
-        reference[perturb] = reference[perturb] * 1.001
     np.savez(root / "reference.npz", **reference)
     meta = {
         "config": {"pi0_config": {"pi05": True, "action_dim": 8, "action_horizon": 4, "max_token_len": 6, "dtype": "float32"},
@@ -153,9 +151,16 @@ def _write_fixture(root: pathlib.Path, perturb: str | None = None, depth: int = 
     (root / "meta.json").write_text(json.dumps(meta))
 
 
-def test_another_fixture_shape(tmp_path):
-    _write_fixture(tmp_path)
-    report = parity.run_parity(tmp_path)
+@pytest.fixture(scope="module")
+def other_fixture(tmp_path_factory):
+    """The fixture of another shape, written once (its outputs compile once) for the two tests below."""
+    root = tmp_path_factory.mktemp("other_fixture")
+    _write_fixture(root)
+    return root
+
+
+def test_another_fixture_shape(other_fixture):
+    report = parity.run_parity(other_fixture)
     assert report.passed, report.format_table()
     assert report.skipped == ("joint/positions",)
     assert report.worst_rel < 1e-6
@@ -164,9 +169,16 @@ def test_another_fixture_shape(tmp_path):
     assert {"bf16params/v_t", "bf16params/sample_actions"} <= names
 
 
-def test_off_output_fails_the_run(tmp_path, capsys):
-    _write_fixture(tmp_path, perturb="sample_actions")
-    assert cli.main(["parity", str(tmp_path)]) == 1
+def test_off_output_fails_the_run(other_fixture, tmp_path, capsys):
+    import shutil
+
+    off = tmp_path / "off"
+    shutil.copytree(other_fixture, off)
+    with np.load(off / "reference.npz") as npz:
+        reference = dict(npz)
+    reference["sample_actions"] = reference["sample_actions"] * 1.001  # one output 0.1 % off
+    np.savez(off / "reference.npz", **reference)
+    assert cli.main(["parity", str(off)]) == 1
     table = capsys.readouterr().out
     assert "sample_actions " in table and "FAIL" in table and "FAILED" in table
 
