@@ -131,8 +131,9 @@ def test_cli_eval_bad_policy_path_is_a_named_error(tmp_path, capsys):
 
 
 def test_cli_eval_video(tmp_path):
+    # 60 of the blind policy's 300 timeout steps: enough frames for the check below.
     rc = cli.main(["sim", "eval", "--task", "plug_insertion", "--policy", "blind", "--episodes", "1",
-                   "--image-size", "24", "--video", str(tmp_path / "vid")])
+                   "--image-size", "24", "--max-steps", "60", "--video", str(tmp_path / "vid")])
     assert rc == 0
     files = sorted(p.name for p in (tmp_path / "vid").iterdir())
     assert files and all(f.startswith("plug_insertion_seed00000_") for f in files)
