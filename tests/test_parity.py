@@ -230,7 +230,8 @@ def test_tiny_config_for_every_expert_depth_and_alignment(depth):
                               image_masks={c: jnp.ones((b,), bool) for c in keys}, state=jnp.zeros((b, 8)),
                               tokenized_prompt=jnp.zeros((b, 6), jnp.int32), tokenized_prompt_mask=jnp.ones((b, 6), bool))
             v = jax.eval_shape(lambda p, obs=obs, model=model, b=b: model.velocity(
-                p, obs, random_sensors(model, b), jnp.zeros((b, 4, 8)), jnp.full((b,), 0.5)), model.abstract_params())
+                p, obs, random_sensors(model, b), jnp.zeros((b, 4, 8)), jnp.full((b,), 0.5)),
+                {**model.pi05.abstract_params(), **psr_params})  # = model.abstract_params(), init_psr traced once
             assert v.shape == (b, 4, 8)
 
 
