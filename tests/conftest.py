@@ -55,7 +55,7 @@ def small_psr_vla():
 def random_params():
     """`draw(abstract, seed, scale=0.2)`: N(0, scale²) in every leaf of an abstract parameter tree, drawn by
     numpy, for tests whose property holds for any parameters (test_channel_masks.py, test_data_import_rlds.py):
-    nothing to compile (an init compiles one random draw per leaf, ~0.1 s each on CPU), and unlike a fresh
+    nothing to compile (an init compiles one random draw per leaf: 0.3 s each here at load 9), and unlike a fresh
     init no gate or norm starts at zero, so every path the masks must cut carries a signal."""
     import jax
     import numpy as np
