@@ -124,17 +124,13 @@ def shallow_vla():
                                         action_expert=dataclasses.replace(pi05.action_expert, depth=2)))
 
 
-def numpy_params(model, seed: int = 0):
-    """Parameters drawn by numpy at the shapes and dtypes of `model.init`'s (N(0, 0.05^2); the injections'
-    output projections non-zero, so the PSR path acts): no init program to compile."""
-    rng = np.random.default_rng(seed)
-    return jax.tree.map(lambda a: (0.05 * rng.standard_normal(a.shape)).astype(a.dtype), model.abstract_params())
-
-
 @pytest.fixture(scope="module")
-def small():
+def small(random_params):
+    """The shallow small PSR-VLA with parameters drawn by numpy (conftest's `random_params`; the injections'
+    output projections non-zero, so the PSR path acts): whether the drivers agree holds for any parameters,
+    and no init program is compiled."""
     model = PSRVLA(shallow_vla(), remat=False)
-    return model, numpy_params(model), [_batch(model, 0), _batch(model, 1)]
+    return model, random_params(model.abstract_params(), 0, scale=0.05), [_batch(model, 0), _batch(model, 1)]
 
 
 def test_training_rows_equal_psr_eval_stage1(small):

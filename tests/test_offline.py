@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 from psr_eval import offline, plots
-from test_heldout import numpy_params, shallow_vla
+from test_heldout import shallow_vla
 from test_psr_vla import make_inputs
 
 from psr_jax import heldout
@@ -188,12 +188,12 @@ class _ZeroModel:
         return jax.numpy.zeros(self.shape)
 
 
-def test_evaluate_actions_is_reproducible():
+def test_evaluate_actions_is_reproducible(random_params):
     """Two runs with the same seed agree exactly; the zero action's error is the masked target energy."""
     vla = shallow_vla()  # two layers deep, parameters drawn by numpy: reproducibility depends on neither
     obs, sensors, _, actions = make_inputs(PSRVLA(vla, remat=False))
     model = get_method("pi05", vla, remat=False)
-    params = numpy_params(model)
+    params = random_params(model.abstract_params(), 0, scale=0.05)
     pad = np.array([[True, True, True, False], [True, True, False, False]])
     mask = np.array([True] * 5 + [False] * 3)
     batch = {"actions": actions, "action_mask": mask, "action_pad_mask": pad, "obs": obs, "sensors": sensors}

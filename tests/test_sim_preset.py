@@ -15,7 +15,6 @@ from psr_eval.programs import cli
 from psr_train import config as cfg_lib
 from psr_train import pi05_source
 from psr_train.policy import load_policy
-from test_heldout import numpy_params
 
 from openpi_bridge.checkpoint import flatten_params, load_params
 from openpi_bridge.config import pi05_preset
@@ -44,10 +43,10 @@ def test_sim_preset_sizes():
     assert 0.25 < count_params(a["psr_encoder"]) / n_pi05 < 0.45
 
 
-def test_siglip_sees_64px_cameras_natively_16_tokens_each():
+def test_siglip_sees_64px_cameras_natively_16_tokens_each(random_params):
     cfg = pi05_preset("pi05_sim")
     model = Pi05(cfg, remat=False)
-    params = numpy_params(model)  # init's shapes (what this test checks) without compiling the whole init
+    params = random_params(model.abstract_params(), 0)  # init's shapes (what this test checks), no init compile
     assert params["PaliGemma"]["img"]["embedding"]["kernel"].shape == (16, 16, 3, 64)
     assert params["PaliGemma"]["img"]["pos_embedding"].shape == (1, 16, 64)
     rng = np.random.default_rng(0)
