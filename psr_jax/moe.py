@@ -145,11 +145,11 @@ def dispatch(
     g, s, d = x.shape
     slots = _slots(routing, capacity, num_experts)  # [g,s,k]
     token_id = jnp.broadcast_to(jnp.arange(s, dtype=jnp.int32)[None, :, None], slots.shape)
-    # table[g, slot] = token filling it, or s (the zero row) if empty. Duplicate writes hit only the trash slot.
+    # table[g, slot] = token filling it, or s (no such row: gathers zeros) if empty. Duplicate writes hit only the trash slot.
     table = jnp.full((g, num_experts * capacity + 1), s, dtype=jnp.int32)
     table = table.at[jnp.arange(g)[:, None, None], slots].set(token_id)[:, :-1]
-    x_pad = jnp.concatenate([x, jnp.zeros((g, 1, d), x.dtype)], axis=1)
-    buffers = jax.vmap(lambda xp, t: xp[t])(x_pad, table)  # [g, e*c, d]
+    # Row s does not exist: an empty slot's out-of-range gather is filled with zeros.
+    buffers = jax.vmap(lambda xg, t: jnp.take(xg, t, axis=0, mode="fill", fill_value=0))(x, table)  # [g, e*c, d]
     return buffers.reshape(g, num_experts, capacity, d)
 
 
@@ -157,38 +157,40 @@ def combine(y: Float[Array, "g e c d"], routing: Routing) -> Float[Array, "g s d
     """Gather every token's kept expert outputs back and weight them by their gates."""
     g, e, c, d = y.shape
     slots = _slots(routing, c, e)  # [g,s,k]
-    y_pad = jnp.concatenate([y.reshape(g, e * c, d), jnp.zeros((g, 1, d), y.dtype)], axis=1)
-    gathered = jax.vmap(lambda yp, sl: yp[sl])(y_pad, slots)  # [g,s,k,d]
+    # The trash slot e * c is out of range: a dropped assignment's gather is filled with zeros.
+    gathered = jax.vmap(lambda yg, sl: jnp.take(yg, sl, axis=0, mode="fill", fill_value=0))(y.reshape(g, e * c, d), slots)
     weight = jnp.where(routing.kept, routing.gate, 0.0).astype(y.dtype)
     return jnp.einsum("gskd,gsk->gsd", gathered, weight)
 
 
 @typecheck
 def moe_stats(logits: Float[Array, "g s e"], routing: Routing, token_mask: Bool[Array, "g s"]) -> MoEStats:
-    """Aux losses and diagnostics over the valid tokens (see module docstring for the formulas)."""
+    """Aux losses and diagnostics over the valid tokens (see module docstring for the formulas).
+
+    Every statistic is a masked sum over the tokens, so all of them come from one reduction of a per-token
+    feature vector (one compiled kernel instead of one per statistic: docs/compile.md)."""
     e = logits.shape[-1]
     top_k = routing.expert_index.shape[-1]
     m = token_mask.astype(jnp.float32)
-    n_valid = jnp.maximum(jnp.sum(m), 1.0)
-    first = jax.nn.one_hot(routing.expert_index[..., 0], e, dtype=jnp.float32) * m[..., None]
-    f = jnp.sum(first, axis=(0, 1)) / n_valid
-    p_mean = jnp.sum(routing.probs * m[..., None], axis=(0, 1)) / n_valid
-    load_balance = e * jnp.sum(f * p_mean)
+    first = jax.nn.one_hot(routing.expert_index[..., 0], e, dtype=jnp.float32)  # [g, s, e]
+    kept = jnp.sum(jax.nn.one_hot(routing.expert_index, e, dtype=jnp.float32) * routing.kept[..., None], axis=2)
     lse = jax.nn.logsumexp(logits.astype(jnp.float32), axis=-1)
-    z_loss = jnp.sum(jnp.square(lse) * m) / n_valid
-    kept_choice = jax.nn.one_hot(routing.expert_index, e, dtype=jnp.float32) * routing.kept[..., None]
-    n_kept = jnp.sum(routing.kept.astype(jnp.float32))
-    expert_load = jnp.sum(kept_choice, axis=(0, 1, 2)) / jnp.maximum(n_kept, 1.0)
-    n_assign = jnp.maximum(jnp.sum(m) * top_k, 1.0)
-    dropped = (jnp.sum(m) * top_k - n_kept) / n_assign
     entropy = jnp.sum(jax.scipy.special.entr(routing.probs), axis=-1)
-    router_entropy = jnp.sum(entropy * m) / n_valid
+    per_token = [first * m[..., None], routing.probs * m[..., None], kept, (jnp.square(lse) * m)[..., None],
+                 (entropy * m)[..., None], m[..., None]]  # fmt: skip
+    sums = jnp.sum(jnp.concatenate(per_token, axis=-1), axis=(0, 1))
+    first_sum, p_sum, kept_sum = sums[:e], sums[e : 2 * e], sums[2 * e : 3 * e]
+    z_sum, entropy_sum, n_tokens = sums[3 * e], sums[3 * e + 1], sums[3 * e + 2]
+    n_valid = jnp.maximum(n_tokens, 1.0)
+    load_balance = e * jnp.sum((first_sum / n_valid) * (p_sum / n_valid))
+    n_kept = jnp.sum(kept_sum)
+    n_assign = n_tokens * top_k
     return MoEStats(
         load_balance_loss=load_balance,
-        router_z_loss=z_loss,
-        expert_load=expert_load,
-        dropped_fraction=dropped,
-        router_entropy=router_entropy,
+        router_z_loss=z_sum / n_valid,
+        expert_load=kept_sum / jnp.maximum(n_kept, 1.0),
+        dropped_fraction=(n_assign - n_kept) / jnp.maximum(n_assign, 1.0),
+        router_entropy=entropy_sum / n_valid,
     )
 
 
