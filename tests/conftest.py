@@ -22,7 +22,8 @@ import pytest  # noqa: E402
 @pytest.fixture(scope="session")
 def small_training(tmp_path_factory):
     """test_train.py's small setup (a 4-episode `psr sim generate` dataset, the small random pi0.5 saved as an
-    openpi checkpoint, a tokenizer, the common --set list): shared by test_train.py and test_eval_methods.py."""
+    openpi checkpoint, a tokenizer, the common --set list): shared by test_train.py, test_eval_methods.py and
+    test_run_phases.py."""
     from test_train import small_training_setup
 
     return small_training_setup(tmp_path_factory.mktemp("train"))

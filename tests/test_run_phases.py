@@ -18,12 +18,12 @@ from psr_train import run as run_lib
 from psr_train.checkpoints import RunCheckpoints
 from psr_train.run import RunPaths, TrainError
 from psr_train.run_files import CHECKPOINTS, CONFIG, NORM_STATS, TOKENIZER
-from test_train import small_training_setup
 
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
-    return small_training_setup(tmp_path_factory.mktemp("phases"))
+def setup(small_training):
+    """test_train.py's small setup (conftest's, made once per session: these tests only read it)."""
+    return small_training
 
 
 def _config(setup, stage: str = "stage1", *sets: str) -> cfg_lib.TrainConfig:

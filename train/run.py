@@ -360,15 +360,16 @@ def initial_params(run: Run, mesh: Any, k_init: Any, log: Callable[[str], None])
 
     config, stage = run.config, run.config.stage
     model = get_method(config.method, config.model, remat=config.remat)
-    abstract = model.abstract_params()
+    every = model.abstract_params()  # the method's whole tree (traced once: the init below reuses it)
+    abstract = every
     if stage == "stage2":
-        abstract = {k: v for k, v in abstract.items() if k != "psr_decoder"}  # never loaded in Stage 2
+        abstract = {k: v for k, v in every.items() if k != "psr_decoder"}  # never loaded in Stage 2
     num_params = {g: count_params(sub) for g, sub in partition.groups(abstract).items()}
     num_params["total"] = count_params(abstract)
     log(f"method {config.method}: {num_params['total']:,} parameters ("
         + ", ".join(f"{g} {n:,}" for g, n in num_params.items() if g != "total") + ")")
     pi05 = _pi05_params(run, abstract, mesh, log)
-    psr = _method_params(run, model, abstract, mesh, k_init)
+    psr = _method_params(run, model, abstract, every, mesh, k_init)
     trainable, frozen = partition.split({**pi05, **psr}, stage)
     # Only the frozen part the stage's loss reads stays on the devices (Stage 1: SigLIP, not the Gemma
     # mixture; Stage 2: nothing, the decoder was never loaded). bench/memory.py shows what this saves.
@@ -411,10 +412,11 @@ def _pi05_params(run: Run, abstract: Mapping[str, Any], mesh: Any, log: Callable
     return pi05
 
 
-def _method_params(run: Run, model: Any, abstract: Mapping[str, Any], mesh: Any, k_init: Any) -> dict[str, Any]:
-    """The method's own leaves (PSR-VLA's encoder, injections, decoder; a baseline's head), freshly drawn
-    from `k_init` (Stage 2 --init: Stage 1's trained encoder in place of the fresh one); only shapes when
-    resuming (the checkpoint holds them)."""
+def _method_params(run: Run, model: Any, abstract: Mapping[str, Any], every: Mapping[str, Any], mesh: Any,
+                   k_init: Any) -> dict[str, Any]:
+    """The method's own leaves of `abstract` (PSR-VLA's encoder, injections, decoder; a baseline's head),
+    freshly drawn from `k_init` (Stage 2 --init: Stage 1's trained encoder in place of the fresh one); only
+    shapes when resuming (the checkpoint holds them). `every`: the method's whole tree (`abstract_params`)."""
     import jax
     import jax.numpy as jnp
 
@@ -424,13 +426,17 @@ def _method_params(run: Run, model: Any, abstract: Mapping[str, Any], mesh: Any,
 
     paths, min_size = run.paths, run.config.sharding.min_size
     psr_abstract = {k: abstract[k] for k in abstract if k not in partition.PI05_KEYS}
-    psr_sharding = sh.param_shardings(psr_abstract, mesh, min_size)
     if run.resume_step is not None:
         return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), psr_abstract,
-                            psr_sharding)
-    psr = jax.jit(lambda k: _init_method_leaves(model, k, psr_abstract), out_shardings=psr_sharding)(k_init)
+                            sh.param_shardings(psr_abstract, mesh, min_size))
+    # One init program for both stages: every fresh leaf of the method is drawn (the same values as drawing
+    # only the stage's: each top-level key has its own split of k_init) and Stage 2 drops the decoder after,
+    # so Stage 1 and Stage 2 of one config and mesh compile it once (the persistent compilation cache).
+    own = {k: every[k] for k in every if k not in partition.PI05_KEYS}
+    fresh = jax.jit(lambda k: _init_method_leaves(model, k, own), out_shardings=sh.param_shardings(own, mesh, min_size))
+    psr = {k: v for k, v in fresh(k_init).items() if k in psr_abstract}
     if paths.init is not None:  # Stage 2 from Stage 1: its trained encoder (fresh injections)
-        enc_abstract = {"psr_encoder": abstract["psr_encoder"], "psr_decoder": model.abstract_params()["psr_decoder"]}
+        enc_abstract = {"psr_encoder": every["psr_encoder"], "psr_decoder": every["psr_decoder"]}
         try:
             loaded = load_params(paths.init / PSR_PARAMS, enc_abstract, dtype=jnp.float32,
                                  shardings=sh.param_shardings(enc_abstract, mesh, min_size))
