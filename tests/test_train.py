@@ -2,7 +2,7 @@
 
 Everything runs the real CLI on a tiny dataset written by `psr sim generate` (4 episodes, 32 px) and a
 small random pi0.5 (28 px images: 4 tokens per camera, 6 layers, width 32) saved as an openpi `params/`
-checkpoint, both made once per session. Runs with several simulated CPU devices are subprocesses, since
+checkpoint, both made once per session, with a 3-layer PSR encoder. Runs with several simulated CPU devices are subprocesses, since
 the device count (XLA_FLAGS) must be set before jax is imported.
 
     1 device      stage1 5 steps, stage2 5 steps (--init none)          in this process
@@ -59,6 +59,9 @@ def small_overrides(tokenizer: pathlib.Path) -> list[str]:
     return items + [
         "psr.horizon=4", "psr.action_dim=16", "psr.image_token_width=32", "psr.image_tokens_per_camera=4",
         "psr.history=3", f"data.tokenizer={tokenizer}", "data.eval_batches=0", "data.prefetch=0",
+        # One layer of each encoder stage (modality, fusion, refinement: 3 levels, 3 injection sites in the
+        # expert's 6 layers): every code path of the program, less XLA compilation than 2+3+1.
+        "psr.num_modality_layers=1", "psr.num_fusion_layers=1",
         "sharding.min_size=64", "eval_flow_steps=2", "optimizer.warmup_steps=2", "optimizer.decay_steps=20",
     ]
 

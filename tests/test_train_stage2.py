@@ -88,10 +88,10 @@ def test_stage2_on_two_devices_equals_one_device(setup, runs_s2_ema):
                  _policy_params(runs_s2_ema))
 
 
-def test_stage2_writes_a_bfloat16_policy_and_a_finished_run_rewrites_it(setup, tmp_path):
+def test_stage2_writes_a_bfloat16_policy_and_a_finished_run_rewrites_it(setup, tmp_path, capsys):
     """`--set policy.dtype=bfloat16`: policy/ holds bfloat16 parameters and loads in bfloat16; rerunning the
     finished run with policy.dtype=float32 (a field that may change on resume) rewrites it in float32,
-    with the same values to bfloat16 precision."""
+    with the same values to bfloat16 precision, and compiles no train step (it takes none)."""
     from psr_train.policy import load_policy
 
     from openpi_bridge.checkpoint import flatten_params, read_param_metadata
@@ -107,8 +107,11 @@ def test_stage2_writes_a_bfloat16_policy_and_a_finished_run_rewrites_it(setup, t
     assert {d.name for _, d in read_param_metadata(out / "policy" / "params").values()} == {"bfloat16"}
     bf16 = load_policy(out / "policy")
     assert bf16.dtype == "bfloat16" and bf16.model.config.pi05.dtype == "bfloat16"
+    capsys.readouterr()
     assert cli.main(argv(setup, "stage2", out, *EMA, "--set", "policy.dtype=float32")) == 0
     assert len(losses(out)) == STEPS  # resumed at its last step: nothing trained again
+    err = capsys.readouterr().err
+    assert "resumed from" in err and "compiling the Stage-2 step" not in err, err[-2000:]
     f32 = load_policy(out / "policy")
     assert f32.dtype == "float32" and f32.model.config.pi05.dtype == "float32"
     lo, hi = flatten_params(bf16.params), flatten_params(f32.params)

@@ -200,7 +200,9 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
         closing.callback(data.loader.close)
         state = restore_or_init(run, ckpts, layout, trainable, data.loader, log)
         del trainable  # the state holds its own copy
-        step = compile_step(model, config, layout, state, frozen, data.example_batch, mesh, log)
+        # A finished run rerun (e.g. to rewrite its policy in another policy.dtype) takes no step: no compile.
+        step = (compile_step(model, config, layout, state, frozen, data.example_batch, mesh, log)
+                if (run.resume_step or 0) < config.steps else None)
         run_eval = heldout_evaluation(model, config, layout, frozen, data, mesh, k_eval)
         metrics_log = logs.MetricsLog(run.out, resume_step=run.resume_step, enabled=main)
         closing.callback(metrics_log.close)
