@@ -2,8 +2,8 @@
 
 Everything runs the real CLI on a tiny dataset written by `psr sim generate` (4 episodes, 32 px) and a
 small random pi0.5 (28 px images: 4 tokens per camera, 6 layers, width 32) saved as an openpi `params/`
-checkpoint, both made once per session, with a 3-layer PSR encoder. Runs with several simulated CPU devices are subprocesses, since
-the device count (XLA_FLAGS) must be set before jax is imported.
+checkpoint, both made once per session, with a 3-layer PSR encoder. Runs with several simulated CPU
+devices are subprocesses, since the device count (XLA_FLAGS) must be set before jax is imported.
 
     1 device      stage1 5 steps, stage2 5 steps (--init none)          in this process
     8 devices     the same, --mesh batch=2,fsdp=4                       one subprocess
