@@ -42,10 +42,11 @@ def small_stage1_run(small_training):
 
 @pytest.fixture(scope="session")
 def small_psr_vla():
-    """test_psr_vla.make_model() (the small PSR-VLA, 28 px, 6 layers) and its parameters at init from key 0:
-    shared by test_psr_vla.py and test_train_flag.py (neither changes them in place)."""
+    """test_psr_vla.make_model(depth=SHARED_DEPTH) (the small PSR-VLA, 28 px, 3 layers) and its parameters
+    at init from key 0: shared by test_psr_vla.py and test_train_flag.py (neither changes them in place).
+    The init is one compiled program (op by op it compiles a few hundred small ones)."""
     import jax
-    from test_psr_vla import make_model
+    from test_psr_vla import SHARED_DEPTH, make_model
 
-    model = make_model()
-    return model, model.init(jax.random.key(0))
+    model = make_model(depth=SHARED_DEPTH)
+    return model, jax.jit(model.init)(jax.random.key(0))

@@ -12,7 +12,7 @@ import numpy as np
 import optax
 import pytest
 from conftest import FIXTURES
-from test_psr_vla import _count_calls, make_inputs, small_pi05
+from test_psr_vla import SHARED_DEPTH, _count_calls, make_inputs, small_pi05
 
 from openpi_bridge.checkpoint import load_params
 from openpi_bridge.parity import TOLERANCE, compare, load_fixture
@@ -29,7 +29,9 @@ NEW_KEYS = {"pi05": set(), "forcevla": {"forcevla"}, "forcevla2": {"forcevla2"}}
 
 @pytest.fixture(scope="module")
 def vla():
-    return tiny_config_for(small_pi05())
+    # The shallow small pi0.5 of test_psr_vla.py: the heads sit on the expert's output, none of the checks
+    # here depends on the depth.
+    return tiny_config_for(small_pi05(SHARED_DEPTH))
 
 
 @pytest.fixture(scope="module")
@@ -101,7 +103,7 @@ def fixture_outputs():
     for name, head in (("forcevla", {"out_init": "zeros"}), ("forcevla2", {})):
         model = get_method(name, vla, **head)
         pi05_params = load_params(fx.root / "params", model.pi05.abstract_params(), dtype=jnp.float32)
-        params = model.init(jax.random.key(0), pi05_params)
+        params = jax.jit(model.init)(jax.random.key(0), pi05_params)  # one compile (op by op: hundreds)
 
         @jax.jit
         def run(params, model=model):
@@ -129,7 +131,7 @@ def trained(vla, inputs):
     runs = {}
     for name in BASELINES:
         model = get_method(name, vla, remat=False)
-        params = model.init(jax.random.key(0))
+        params = jax.jit(model.init)(jax.random.key(0))
         trainable, frozen = partition.split(params, "stage2")
         tx = optax.adamw(1e-2)
         opt = tx.init(trainable)
@@ -258,9 +260,14 @@ def _head_outputs(name, vla, prompt_tokens: int = 1):
     from openpi_bridge.pi05 import Prefix
 
     model = get_method(name, vla)
-    head = model.init_head(jax.random.key(3))
-    keys = iter(jax.random.split(jax.random.key(4), len(jax.tree.leaves(head))))
-    head = jax.tree.map(lambda x: x + 0.1 * jax.random.normal(next(keys), x.shape, x.dtype), head)
+
+    @jax.jit  # one compile (op by op, the head's init and the noise compile each op on its own)
+    def random_head(rng, noise_rng):
+        head = model.init_head(rng)
+        keys = iter(jax.random.split(noise_rng, len(jax.tree.leaves(head))))
+        return jax.tree.map(lambda x: x + 0.1 * jax.random.normal(next(keys), x.shape, x.dtype), head)
+
+    head = random_head(jax.random.key(3), jax.random.key(4))
     p = vla.pi05
     n_img = len(p.image_keys) * p.num_image_tokens
     n = n_img + p.max_token_len
@@ -302,9 +309,9 @@ def test_force_reaches_every_action_position(name, vla):
         padded = np.flatnonzero(~np.asarray(mask[0]))
         assert len(padded) >= k  # every one of the last k rows but the force token's is padding
         # Changing one padded prefix token changes no other row of the head's output (keys masked).
-        head = model.init_head(jax.random.key(3))
+        head = jax.jit(model.init_head)(jax.random.key(3))
         ft_now = jnp.asarray(sensors.ft_history[:, -1])
-        y1, _ = model.head.apply({"params": head}, prefix_out, mask, ft_now)
-        y2, _ = model.head.apply({"params": head}, prefix_out.at[:, padded[0]].add(10.0), mask, ft_now)
+        apply = jax.jit(lambda h, x: model.head.apply({"params": h}, x, mask, ft_now)[0])  # one program, both inputs
+        y1, y2 = apply(head, prefix_out), apply(head, prefix_out.at[:, padded[0]].add(10.0))
         change = np.abs(np.asarray(y2 - y1)).max(axis=(0, 2))
         assert change[padded[0]] > 0 and np.all(np.delete(change, padded[0]) == 0), change

@@ -22,14 +22,20 @@ from psr_jax.psr_vla import PSRVLA, SensorHistory, tiny_config_for
 from psr_jax.vla_parity import perturb_injection, random_sensors
 
 B = 2
+# The depth of the small model most tests here share (conftest's small_psr_vla, test_train_flag.py,
+# test_methods.py): 3 expert layers give the encoder one layer of each kind (modality-independent, fusion,
+# refinement: levels_for_expert_depth) and three injection sites, which is all that gradient isolation,
+# the train flag or scanned-vs-segmented injection need; half the layers of 6 to compile (the encoder and a
+# segmented expert are unrolled per level). The alignment test keeps the paper's 6 levels.
+SHARED_DEPTH = 3
 
 
-def small_pi05() -> Pi05Config:
+def small_pi05(depth: int = 6) -> Pi05Config:
     """A pi0.5 small enough to differentiate in seconds: 28 px images (4 tokens per camera)."""
-    gemma = GemmaConfig(width=32, depth=6, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=8)
+    gemma = GemmaConfig(width=32, depth=depth, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=8)
     return Pi05Config(
         paligemma=gemma,
-        action_expert=GemmaConfig(width=16, depth=6, mlp_dim=32, num_heads=2, num_kv_heads=1, head_dim=8),
+        action_expert=GemmaConfig(width=16, depth=depth, mlp_dim=32, num_heads=2, num_kv_heads=1, head_dim=8),
         siglip=SiglipConfig(width=16, depth=1, mlp_dim=32, num_heads=2, patch_size=(14, 14)),
         action_dim=8,
         action_horizon=4,
@@ -40,8 +46,8 @@ def small_pi05() -> Pi05Config:
     )
 
 
-def make_model(alignment: str = "default") -> PSRVLA:
-    return PSRVLA(tiny_config_for(small_pi05(), alignment=alignment), remat=False)
+def make_model(alignment: str = "default", depth: int = 6) -> PSRVLA:
+    return PSRVLA(tiny_config_for(small_pi05(depth), alignment=alignment), remat=False)
 
 
 def make_inputs(model: PSRVLA, seed: int = 0):
@@ -135,20 +141,38 @@ def _dict_keys(path):
     return [p.key for p in path if isinstance(p, jax.tree_util.DictKey)]
 
 
-def test_stage2_trains_all_but_decoder(small):
+STAGE2_KEY = jax.random.key(3)
+SAMPLE_STEPS = 5
+
+
+@pytest.fixture(scope="module")
+def stage2(small):
+    """One compiled program for the Stage-2 quantities the tests below read (each is compiled once): at init
+    (zero injection output projections) PSR-VLA's Stage-2 loss, pi0.5's own loss on the same key and the
+    diagnostics variant; with the injections perturbed (non-zero, so that gradients reach the encoder
+    through them) the mean loss, its gradient, and actions sampled with Z cached (the default)."""
     model, params, obs, sensors, _, actions = small
-    pi05_only = {k: params[k] for k in partition.PI05_KEYS}
+    bumped = perturb_injection(params)
 
     @jax.jit
     def run(params, bumped, pi05_only):
-        loss = lambda p: jnp.mean(model.stage2_loss(p, jax.random.key(3), obs, sensors, actions))  # noqa: E731
-        ours = model.stage2_loss(params, jax.random.key(3), obs, sensors, actions)
-        base = model.pi05.compute_loss(pi05_only, jax.random.key(3), obs, actions)
-        with_metrics = model.stage2_loss_and_metrics(params, jax.random.key(3), obs, sensors, actions)
-        return jax.grad(loss)(bumped), ours, base, with_metrics
+        loss = lambda p: jnp.mean(model.stage2_loss(p, STAGE2_KEY, obs, sensors, actions))  # noqa: E731
+        value, grads = jax.value_and_grad(loss)(bumped)
+        return dict(
+            ours=model.stage2_loss(params, STAGE2_KEY, obs, sensors, actions),
+            base=model.pi05.compute_loss(pi05_only, STAGE2_KEY, obs, actions),
+            with_metrics=model.stage2_loss_and_metrics(params, STAGE2_KEY, obs, sensors, actions),
+            bumped_loss=value,
+            bumped_grads=grads,
+            bumped_sample=model.sample_actions(bumped, jax.random.key(0), obs, sensors, num_steps=SAMPLE_STEPS),
+        )
 
-    # Non-zero injections (perturbed), so that gradients reach the encoder through them.
-    grads, ours, base, (loss_m, metrics) = run(params, perturb_injection(params), pi05_only)
+    return bumped, run(params, bumped, {k: params[k] for k in partition.PI05_KEYS})
+
+
+def test_stage2_trains_all_but_decoder(stage2):
+    _, out = stage2
+    grads, ours, base, (loss_m, metrics) = out["bumped_grads"], out["ours"], out["base"], out["with_metrics"]
     # The diagnostics variant: the same loss bit for bit, plus the encoder MoE's routing metrics as Stage 1
     # reports them (expert loads of every MoE layer and stream, dropped fractions).
     np.testing.assert_array_equal(np.asarray(loss_m), np.asarray(ours))
@@ -164,10 +188,11 @@ def test_stage2_trains_all_but_decoder(small):
 
 
 @pytest.mark.parametrize("alignment", ALIGNMENTS)
-def test_alignment_wires_levels_to_sites(alignment, small):
-    _, base_params, obs, sensors, *_ = small
-    model = make_model(alignment)
-    params = perturb_injection(model.init(jax.random.key(0), {k: base_params[k] for k in partition.PI05_KEYS}))
+def test_alignment_wires_levels_to_sites(alignment):
+    # The paper's 6 levels and 6 expert layers (the tables below); only the injection's parameters are read:
+    # PSR-VLA's init(key 0) of them (its PSR part's key), one compiled init.
+    model = make_model(alignment, depth=6)
+    params = perturb_injection(jax.jit(model.init_psr)(jax.random.split(jax.random.key(0))[1]))
     n_sites = len(model.sites.layers)
     h = jax.random.normal(jax.random.key(5), (B, model.config.pi05.action_horizon, model.config.pi05.action_expert.width))
     z = jax.random.normal(jax.random.key(6), (model.config.psr.num_layers, B, model.config.psr.num_tokens, model.config.psr.width))
@@ -211,24 +236,21 @@ def _count_calls(jaxpr, name, inside_loop=False):
 
 
 @pytest.mark.parametrize("cache_z", [True, False])
-def test_encoder_runs_once_per_sample_actions(cache_z, small):
+def test_encoder_runs_once_per_sample_actions(cache_z, small, stage2):
     model, params, obs, sensors, *_ = small
 
     def sample(p):
-        return model.sample_actions(p, jax.random.key(0), obs, sensors, num_steps=5, cache_z=cache_z)
+        return model.sample_actions(p, jax.random.key(0), obs, sensors, num_steps=SAMPLE_STEPS, cache_z=cache_z)
 
     jaxpr = jax.make_jaxpr(sample)(params).jaxpr
     outside, inside = _count_calls(jaxpr, "psr_encoder")
     assert (outside, inside) == ((1, 0) if cache_z else (0, 1))
     if cache_z:
-        # Caching changes where Z is computed, not what is computed.
-        @jax.jit
-        def both(p):
-            again = model.sample_actions(p, jax.random.key(0), obs, sensors, num_steps=5, cache_z=False)
-            return sample(p), again
-
-        a, b = both(perturb_injection(params))
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
+        # Caching changes where Z is computed, not what is computed (the cached sample: stage2's program).
+        bumped, out = stage2
+        again = jax.jit(lambda p: model.sample_actions(p, jax.random.key(0), obs, sensors, num_steps=SAMPLE_STEPS,
+                                                       cache_z=False))(bumped)
+        np.testing.assert_allclose(np.asarray(out["bumped_sample"]), np.asarray(again), rtol=1e-5, atol=1e-5)
 
 
 def test_bad_observations_raise_named_errors(small):
@@ -264,19 +286,18 @@ def test_bad_observations_raise_named_errors(small):
 
 
 
-def test_scanned_injection_equals_the_segmented_one(small):
+def test_scanned_injection_equals_the_segmented_one(small, stage2):
     """PSR-VLA's hook is a ScannedHook: the action expert stays one scan with Eq. (3) in its body. It must
     compute what the same hook computes between scan segments (the layout before), in the training loss,
-    its gradient and in sampling, with the injections perturbed so that they matter."""
+    its gradient and in sampling, with the injections perturbed so that they matter. The scanned side is
+    PSR-VLA's own Stage-2 loss and sampling (stage2's program); only the segmented side compiles here."""
     from openpi_bridge.gemma import ScannedHook
 
-    model, params, obs, sensors, _, actions = small
-    params = perturb_injection(params)
+    model, _, obs, sensors, _, actions = small
+    params, out = stage2
 
-    def factory_of(p, split: bool):
+    def split_factory(p):
         scanned = model.hook_factory(p, sensors)
-        if not split:
-            return scanned
 
         def factory(prefix):
             hook = scanned(prefix)
@@ -285,19 +306,17 @@ def test_scanned_injection_equals_the_segmented_one(small):
 
         return factory
 
-    def loss(p, split):
-        per_step = model.pi05.compute_loss(p, jax.random.key(1), obs, actions, hook_factory=factory_of(p, split),
+    def loss(p):
+        per_step = model.pi05.compute_loss(p, STAGE2_KEY, obs, actions, hook_factory=split_factory(p),
                                            hook_layers=model.sites.layers)
         return jnp.mean(per_step)
 
-    value = jax.jit(jax.value_and_grad(loss), static_argnums=1)
-    (l_scan, g_scan), (l_split, g_split) = value(params, False), value(params, True)
+    l_split, g_split = jax.jit(jax.value_and_grad(loss))(params)
+    l_scan, g_scan = out["bumped_loss"], out["bumped_grads"]
     np.testing.assert_allclose(float(l_scan), float(l_split), rtol=1e-6)
     assert float(optax.tree.norm(g_scan["psr_injection"])) > 0
     for a, b in zip(jax.tree.leaves(g_scan), jax.tree.leaves(g_split), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
-    noise = jax.random.normal(jax.random.key(2), actions.shape)
-    sample = jax.jit(lambda p, split: model.pi05.sample_actions(p, None, obs, noise=noise, hook_factory=factory_of(
-        p, split), hook_layers=model.sites.layers), static_argnums=1)
-    np.testing.assert_allclose(np.asarray(sample(params, False)), np.asarray(sample(params, True)), rtol=1e-5,
-                               atol=1e-6)
+    sample = jax.jit(lambda p: model.pi05.sample_actions(p, jax.random.key(0), obs, num_steps=SAMPLE_STEPS,
+                                                         hook_factory=split_factory(p), hook_layers=model.sites.layers))
+    np.testing.assert_allclose(np.asarray(out["bumped_sample"]), np.asarray(sample(params)), rtol=1e-5, atol=1e-6)

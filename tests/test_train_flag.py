@@ -53,8 +53,9 @@ def test_stage1_train_flag(setup):
     s1_drop, _ = setup["dropout"]
     evals = [float(s1(params, k, False)) for k in (K1, K2)]
     assert evals[0] == evals[1]
-    np.testing.assert_allclose(evals[0], float(setup["model"].stage1_loss(params, setup["obs"], setup["sensors"],
-                                                                          make_inputs(setup["model"])[2])[0]), rtol=1e-6)
+    # ... and equal to the loss without any key (one compiled forward: op by op it compiles each op).
+    no_rng = jax.jit(lambda p: setup["model"].stage1_loss(p, setup["obs"], setup["sensors"], make_inputs(setup["model"])[2])[0])
+    np.testing.assert_allclose(evals[0], float(no_rng(params)), rtol=1e-6)
     trains = [float(s1(params, k, True)) for k in (K1, K2)]
     assert trains[0] != trains[1] and trains[0] != evals[0]  # augmentation (tiny preset: dropout 0)
     assert float(s1(params, K1, True)) == trains[0]  # a pure function of the key
@@ -90,7 +91,7 @@ def test_residual_decoder_is_wired_into_stage1(setup):
     psr = model.config.psr
     res = PSRVLA(model.config.replace(psr=psr.replace(decoder=psr.decoder.__class__(
         **{**psr.decoder.__dict__, "residual": True}))), remat=False)
-    params = {**setup["params"], **res.init_psr(jax.random.key(0))}
+    params = {**setup["params"], **jax.jit(res.init_psr)(jax.random.key(0))}
     _, targets = make_inputs(model)[1:3]
     sensors = setup["sensors"]
     _, metrics = jax.jit(lambda p: res.stage1_loss(p, setup["obs"], sensors, targets))(params)
