@@ -103,7 +103,7 @@ def fixture_outputs():
     for name, head in (("forcevla", {"out_init": "zeros"}), ("forcevla2", {})):
         model = get_method(name, vla, **head)
         pi05_params = load_params(fx.root / "params", model.pi05.abstract_params(), dtype=jnp.float32)
-        params = jax.jit(model.init)(jax.random.key(0), pi05_params)  # one compile (op by op: hundreds)
+        params = model.init(jax.random.key(0), pi05_params)
 
         @jax.jit
         def run(params, model=model):
@@ -125,16 +125,23 @@ def test_identity_at_init_on_openpi_fixture(name, fixture_outputs):
 
 
 @pytest.fixture(scope="module")
-def trained(vla, inputs):
-    """Each baseline at init and after two AdamW steps on one batch (one compiled step per method)."""
+def trained(vla, inputs, small_psr_vla):
+    """Each baseline at init and after two AdamW steps on one batch (one compiled step per method).
+
+    `model.init(key 0)` draws pi0.5's part as `pi05.init(split(key 0)[0])`, as PSR-VLA's init does: with the
+    same pi0.5 config that is conftest's shared small PSR-VLA's, so its pi0.5 part is passed in (compiling
+    pi0.5's init once per baseline costs more than a training step) and only the heads are drawn here."""
+    shared_model, shared_params = small_psr_vla
+    assert shared_model.config.pi05 == vla.pi05
+    pi05_params = {k: shared_params[k] for k in partition.PI05_KEYS}
     obs, sensors, _, actions = inputs
     runs = {}
     for name in BASELINES:
         model = get_method(name, vla, remat=False)
-        params = jax.jit(model.init)(jax.random.key(0))
+        params = model.init(jax.random.key(0), pi05_params)
         trainable, frozen = partition.split(params, "stage2")
         tx = optax.adamw(1e-2)
-        opt = tx.init(trainable)
+        opt = jax.jit(tx.init)(trainable)  # one compile (op by op: one per leaf shape)
 
         @jax.jit
         def step(trainable, opt, model=model, frozen=frozen, tx=tx):

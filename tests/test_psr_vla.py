@@ -126,12 +126,12 @@ def test_stage1_gradients_never_reach_pi05(small):
     for key in partition.PI05_KEYS:
         for leaf in jax.tree.leaves(grads[key]):
             assert not np.any(np.asarray(leaf)), f"pi0.5 leaf under {key} got a Stage-1 gradient"
-    assert float(optax.tree.norm(grads["psr_encoder"])) > 0
-    assert float(optax.tree.norm(grads["psr_decoder"])) > 0
+    assert _norm(grads["psr_encoder"]) > 0
+    assert _norm(grads["psr_decoder"]) > 0
 
     # The training split differentiates only the trainable part and plans no optimizer state for pi0.5.
     assert set(split_grads) == {"psr_encoder", "psr_decoder"}
-    opt_state = optax.adamw(1e-4).init(trainable)
+    opt_state = jax.eval_shape(optax.adamw(1e-4).init, trainable)  # its tree (nothing to compile)
     state_keys = {k for path, _ in jax.tree_util.tree_leaves_with_path(opt_state) for k in _dict_keys(path)}
     assert not state_keys & set(partition.PI05_KEYS)
     assert "psr_encoder" in state_keys
@@ -139,6 +139,11 @@ def test_stage1_gradients_never_reach_pi05(small):
 
 def _dict_keys(path):
     return [p.key for p in path if isinstance(p, jax.tree_util.DictKey)]
+
+
+def _norm(tree) -> float:
+    """The global L2 norm of a tree, in numpy (eager jnp would compile once per leaf shape)."""
+    return float(np.sqrt(sum(np.sum(np.square(np.asarray(x, np.float64))) for x in jax.tree.leaves(tree))))
 
 
 STAGE2_KEY = jax.random.key(3)
@@ -182,17 +187,18 @@ def test_stage2_trains_all_but_decoder(stage2):
     assert float(metrics["flow_mse"]) == pytest.approx(float(np.mean(ours)))
     assert all(not np.any(np.asarray(x)) for x in jax.tree.leaves(grads["psr_decoder"]))
     for key in ("psr_encoder", "psr_injection", "PaliGemma", "action_in_proj"):
-        assert float(optax.tree.norm(grads[key])) > 0, key
+        assert _norm(grads[key]) > 0, key
     # At init (zero output projections) Stage 2 equals pi0.5's own loss.
     np.testing.assert_allclose(np.asarray(ours), np.asarray(base), rtol=1e-6, atol=1e-6)
 
 
 @pytest.mark.parametrize("alignment", ALIGNMENTS)
 def test_alignment_wires_levels_to_sites(alignment):
-    # The paper's 6 levels and 6 expert layers (the tables below); only the injection's parameters are read:
-    # PSR-VLA's init(key 0) of them (its PSR part's key), one compiled init.
+    # The paper's 6 levels and 6 expert layers (the tables below). Only the injection's parameters are read:
+    # PSR-VLA's init(key 0) of them, compiled alone (the rest of the init is dead code, dropped before XLA).
     model = make_model(alignment, depth=6)
-    params = perturb_injection(jax.jit(model.init_psr)(jax.random.split(jax.random.key(0))[1]))
+    injection = jax.jit(lambda k: model.init_psr(k)["psr_injection"])(jax.random.split(jax.random.key(0))[1])
+    params = perturb_injection({"psr_injection": injection})
     n_sites = len(model.sites.layers)
     h = jax.random.normal(jax.random.key(5), (B, model.config.pi05.action_horizon, model.config.pi05.action_expert.width))
     z = jax.random.normal(jax.random.key(6), (model.config.psr.num_layers, B, model.config.psr.num_tokens, model.config.psr.width))
@@ -314,7 +320,7 @@ def test_scanned_injection_equals_the_segmented_one(small, stage2):
     l_split, g_split = jax.jit(jax.value_and_grad(loss))(params)
     l_scan, g_scan = out["bumped_loss"], out["bumped_grads"]
     np.testing.assert_allclose(float(l_scan), float(l_split), rtol=1e-6)
-    assert float(optax.tree.norm(g_scan["psr_injection"])) > 0
+    assert _norm(g_scan["psr_injection"]) > 0
     for a, b in zip(jax.tree.leaves(g_scan), jax.tree.leaves(g_split), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
     sample = jax.jit(lambda p: model.pi05.sample_actions(p, jax.random.key(0), obs, num_steps=SAMPLE_STEPS,

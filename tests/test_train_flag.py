@@ -39,8 +39,10 @@ def setup(small_psr_vla):
 
 def test_augmented_images_depend_on_the_step_key(setup):
     model, obs = setup["model"], setup["obs"]
-    aug = [preprocess_observation(obs, model.config.pi05, rng=augmentation_key(k), train=True) for k in (K1, K2)]
-    plain = preprocess_observation(obs, model.config.pi05)
+    # Compiled (op by op, the augmentation compiles each of its ops): one program for both keys.
+    augment = jax.jit(lambda k: preprocess_observation(obs, model.config.pi05, rng=augmentation_key(k), train=True))
+    aug = [augment(k) for k in (K1, K2)]
+    plain = jax.jit(lambda: preprocess_observation(obs, model.config.pi05))()
     for cam in model.config.pi05.image_keys:
         assert not np.allclose(aug[0].images[cam], aug[1].images[cam]), cam
         assert not np.allclose(aug[0].images[cam], plain.images[cam]), cam
@@ -91,12 +93,15 @@ def test_residual_decoder_is_wired_into_stage1(setup):
     psr = model.config.psr
     res = PSRVLA(model.config.replace(psr=psr.replace(decoder=psr.decoder.__class__(
         **{**psr.decoder.__dict__, "residual": True}))), remat=False)
-    params = {**setup["params"], **jax.jit(res.init_psr)(jax.random.key(0))}
+    # A fresh residual decoder on the shared (fresh) encoder and injections: the decoder is what differs, and
+    # compiling only its init (the rest is dead code, dropped before XLA) spares compiling the encoder's.
+    decoder = jax.jit(lambda k: res.init_psr(k)["psr_decoder"])(jax.random.key(0))
+    params = {**setup["params"], "psr_decoder": decoder}
     _, targets = make_inputs(model)[1:3]
     sensors = setup["sensors"]
     _, metrics = jax.jit(lambda p: res.stage1_loss(p, setup["obs"], sensors, targets))(params)
-    base = losses.persistence_baseline(sensors.ft_history, sensors.joint_effort_history, sensors.history_mask,
-                                       psr.horizon, np.zeros((2, psr.action_dim), np.float32))
-    want = losses.prediction_mse(base, targets)
+    want = jax.jit(lambda: losses.prediction_mse(losses.persistence_baseline(  # one compile, not one per op
+        sensors.ft_history, sensors.joint_effort_history, sensors.history_mask, psr.horizon,
+        np.zeros((2, psr.action_dim), np.float32)), targets))()
     np.testing.assert_allclose(float(metrics["mse/ft"]), float(want["ft"]), rtol=1e-6)
     np.testing.assert_allclose(float(metrics["mse/effort"]), float(want["effort"]), rtol=1e-6)
