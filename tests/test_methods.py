@@ -103,7 +103,7 @@ def fixture_outputs():
     for name, head in (("forcevla", {"out_init": "zeros"}), ("forcevla2", {})):
         model = get_method(name, vla, **head)
         pi05_params = load_params(fx.root / "params", model.pi05.abstract_params(), dtype=jnp.float32)
-        params = model.init(jax.random.key(0), pi05_params)
+        params = jax.jit(model.init)(jax.random.key(0), pi05_params)  # the head's init: one compile, not one per op
 
         @jax.jit
         def run(params, model=model):
@@ -138,7 +138,7 @@ def trained(vla, inputs, small_psr_vla):
     runs = {}
     for name in BASELINES:
         model = get_method(name, vla, remat=False)
-        params = model.init(jax.random.key(0), pi05_params)
+        params = jax.jit(model.init)(jax.random.key(0), pi05_params)  # the head's init, compiled once
         trainable, frozen = partition.split(params, "stage2")
         tx = optax.adamw(1e-2)
         opt = jax.jit(tx.init)(trainable)  # one compile (op by op: one per leaf shape)
