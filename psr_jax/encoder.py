@@ -6,10 +6,6 @@
                 then the bottleneck exchange of Eq. (2) over x = [v; f; p]
     layer 6     refinement: one StreamBlock over all N tokens together (dense FFN)
 
-Where the visual stream is shorter than the sensor streams (`sim`), its per-stream blocks run on it padded
-with masked tokens to their length (`stream_pad_length`): one block shape, so XLA compiles one set of kernels
-for all three streams; outputs are unchanged up to float32 summation order.
-
 z_i is the full token set after layer i, in the order [visual slots; F/T tokens; proprio tokens], so
 every z_i is [B, N, D] with N = num_visual_slots + 2 h. Bottleneck tokens are not part of z (Eq. (2) defines
 z_i on the modality tokens; the bottleneck is a workspace): the first fusion layer starts from a learned
@@ -117,19 +113,6 @@ def _split(x: jax.Array, sizes: tuple[int, ...]) -> list[jax.Array]:
     return list(jnp.split(x, bounds, axis=1))
 
 
-def stream_pad_length(config: PSRConfig) -> int | None:
-    """The length the per-stream blocks pad their stream to (`StreamBlock.pad_to`), or None.
-
-    The visual stream is padded to the sensor streams' length when it is shorter (`sim`: 8 slots -> 12
-    frames), so that all three streams' blocks have one shape and XLA compiles their kernels once (compile
-    time follows the number of distinct kernels: docs/compile.md); z and every output are unchanged. A
-    longer visual stream (`paper`: 64 slots) is never padded, nor are the sensor streams, and with dropout
-    nothing is (the dropout draws would change with the shape)."""
-    if config.dropout > 0 or config.num_visual_slots >= config.num_sensor_tokens:
-        return None
-    return config.num_sensor_tokens
-
-
 class ModalityLayer(nn.Module):
     """Layers 1-2: each stream runs its own block and attends only within itself."""
 
@@ -138,7 +121,7 @@ class ModalityLayer(nn.Module):
     @nn.compact
     def __call__(self, streams, masks, deterministic):
         return [
-            StreamBlock(self.config, pad_to=stream_pad_length(self.config), name=name)(x, m, deterministic)[0]
+            StreamBlock(self.config, use_moe=False, name=name)(x, m, deterministic)[0]
             for name, x, m in zip(STREAMS, streams, masks, strict=True)
         ]
 
@@ -152,8 +135,7 @@ class FusionLayer(nn.Module):
     def __call__(self, streams, masks, bottleneck, deterministic):
         out, stats = [], {}
         for name, x, m in zip(STREAMS, streams, masks, strict=True):
-            x, st = StreamBlock(self.config, use_moe=name in _MOE_STREAMS, pad_to=stream_pad_length(self.config),
-                                name=name)(x, m, deterministic)
+            x, st = StreamBlock(self.config, use_moe=name in _MOE_STREAMS, name=name)(x, m, deterministic)
             out.append(x)
             if st is not None:
                 stats[name] = st

@@ -206,11 +206,6 @@ class MoEFeedForward(nn.Module):
 
     Input tokens are [g, s, d]: one routing group per leading index (the encoder passes one group per
     example and stream). Parameters: `router` f32[d, e], `gate`/`up` [e, d, f], `down` [e, f, d].
-
-    `group_size` (default s): the token count the capacity is computed for, when a group arrives padded
-    with masked tokens to a longer s (the encoder pads its visual stream to the sensor streams' length so
-    that both compile to the same kernels). The capacity is then that of the unpadded group, exactly as
-    without padding; the buffers keep the padded group's size, their extra slots always empty.
     """
 
     num_experts: int
@@ -218,7 +213,6 @@ class MoEFeedForward(nn.Module):
     hidden: int
     capacity_factor: float
     dtype: Any = jnp.float32
-    group_size: int | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, token_mask: jax.Array) -> tuple[jax.Array, MoEStats]:
@@ -230,10 +224,7 @@ class MoEFeedForward(nn.Module):
         x, token_mask = jnp.asarray(x), jnp.asarray(token_mask)
         g, s, d = x.shape
         e, f, dt = self.num_experts, self.hidden, self.dtype
-        if self.group_size is not None and not 1 <= self.group_size <= s:
-            raise ValueError(f"MoEFeedForward: group_size must be in [1, s={s}], got {self.group_size}")
-        capacity = expert_capacity(self.group_size or s, e, self.top_k, self.capacity_factor)
-        buffer = expert_capacity(s, e, self.top_k, self.capacity_factor)  # >= capacity
+        capacity = expert_capacity(s, e, self.top_k, self.capacity_factor)
         # The router always runs in float32 (routing decisions must not flip with the compute dtype).
         w_router = self.param("router", _router_init, (d, e), jnp.float32)
         logits = jnp.einsum("gsd,de->gse", x.astype(jnp.float32), w_router)
@@ -241,6 +232,6 @@ class MoEFeedForward(nn.Module):
         w_gate = self.param("gate", _expert_init, (e, d, f), jnp.float32).astype(dt)
         w_up = self.param("up", _expert_init, (e, d, f), jnp.float32).astype(dt)
         w_down = self.param("down", _expert_init, (e, f, d), jnp.float32).astype(dt)
-        buffers = dispatch(x.astype(dt), routing, e, buffer)
+        buffers = dispatch(x.astype(dt), routing, e, capacity)
         y = combine(expert_ffn(buffers, w_gate, w_up, w_down), routing)
         return y, moe_stats(logits, routing, token_mask)

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import flax.linen as nn
 import jax
-import jax.numpy as jnp
 
 from psr_jax.config import PSRConfig
 from psr_jax.layers import Attention, FeedForward, ResidualDropout, RMSNorm
@@ -30,19 +29,10 @@ class StreamBlock(nn.Module):
 
     config: PSRConfig
     use_moe: bool = False
-    # Run on the stream padded with masked zero tokens to this length, cut back after (None: as it is).
-    # Padded tokens are masked keys (attention weight exactly 0) and never routed by the MoE, whose
-    # capacity stays that of the unpadded stream: the outputs are the unpadded block's up to float32
-    # summation order. The encoder pads its streams to one length so that XLA compiles their kernels once.
-    pad_to: int | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, mask: jax.Array, deterministic: bool) -> tuple[jax.Array, MoEStats | None]:
         cfg, dt = self.config, self.config.compute_dtype
-        n = x.shape[1]
-        pad = 0 if self.pad_to is None else max(self.pad_to - n, 0)
-        if pad:
-            x, mask = jnp.pad(x, ((0, 0), (0, pad), (0, 0))), jnp.pad(mask, ((0, 0), (0, pad)))
         y = RMSNorm(cfg.norm_eps, dt, name="attn_norm")(x)
         y = Attention(cfg.num_heads, cfg.head_dim, dt, name="attn")(y, y, mask)
         x = x + ResidualDropout(cfg.dropout)(y, deterministic)
@@ -50,9 +40,10 @@ class StreamBlock(nn.Module):
         stats = None
         if self.use_moe:
             moe = cfg.moe
-            y, stats = MoEFeedForward(moe.num_experts, moe.top_k, cfg.mlp_dim, moe.capacity_factor, dt,
-                                      group_size=n if pad else None, name="moe")(y, mask)
+            y, stats = MoEFeedForward(moe.num_experts, moe.top_k, cfg.mlp_dim, moe.capacity_factor, dt, name="moe")(
+                y, mask
+            )
         else:
             y = FeedForward(cfg.mlp_dim, dt, name="ffn")(y)
         x = x + ResidualDropout(cfg.dropout)(y, deterministic)
-        return x[:, :n], stats
+        return x, stats

@@ -181,24 +181,3 @@ def test_compiled_flops_of_top2_are_at_most_0_6_of_all_four_experts():
     ratio = flops(lambda p, x, m: layer.apply(p, x, m)[0], params, x, mask) / flops(all_experts, params, x)
     assert ratio <= 0.6, ratio
     assert ratio >= 0.45, ratio  # the two chosen experts' work is really done
-
-
-def test_group_size_keeps_the_unpadded_capacity(layer_fns):
-    """A group padded with masked tokens and `group_size` = its real length routes, drops and outputs
-    exactly what the unpadded group does (the encoder pads its visual stream this way)."""
-    _, tight_apply, params = layer_fns
-    x = jax.random.normal(jax.random.key(5), (3, 8, D))
-    mask = jnp.ones((3, 8), bool).at[1, 6:].set(False)
-    y, st = tight_apply(params, x, mask)
-    padded = MoEFeedForward(num_experts=E, top_k=K, hidden=F, capacity_factor=1.0, group_size=8)
-    y_pad, st_pad = jax.jit(padded.apply)(params, jnp.pad(x, ((0, 0), (0, 4), (0, 0))), jnp.pad(mask, ((0, 0), (0, 4))))
-    # capacity 4 of 8 tokens (not 6 of 12): the same choices are dropped (reference: _reference_moe)
-    y_ref, kept = _reference_moe(_np_params(params), np.asarray(x, np.float64), np.asarray(mask), 4)
-    assert not kept.all()  # the capacity binds
-    np.testing.assert_allclose(np.asarray(y_pad[:, :8]), y_ref, rtol=1e-4, atol=1e-5)
-    np.testing.assert_allclose(np.asarray(y_pad[:, :8]), np.asarray(y), rtol=1e-5, atol=1e-6)
-    for a, b in zip(jax.tree.leaves(st_pad), jax.tree.leaves(st), strict=True):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
-    with pytest.raises(ValueError, match="group_size"):
-        MoEFeedForward(num_experts=E, top_k=K, hidden=F, capacity_factor=1.0, group_size=13).init(
-            jax.random.key(0), x, mask)
