@@ -43,6 +43,7 @@ import jax.numpy as jnp
 from flax import struct
 from jaxtyping import Array, Bool, Float, Int
 
+from openpi_bridge.batched_random import batched_init
 from openpi_bridge.config import Pi05Config
 from openpi_bridge.gemma import ExpertHook, GemmaMixture, KVCache, Params, split_groups
 from openpi_bridge.observation import Observation, preprocess_observation
@@ -181,6 +182,7 @@ class Pi05:
         c = self.config
         return Siglip(config=c.siglip, out_width=c.paligemma.width, dtype_mm=c.dtype, remat=self.remat)
 
+    @batched_init
     def init(self, rng: jax.Array) -> Params:
         """Fresh parameters in `config.param_dtype` with openpi's initializers (openpi's tree layout)."""
         c = self.config

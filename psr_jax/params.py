@@ -14,6 +14,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from openpi_bridge.batched_random import batched_random
 from psr_jax.config import PSRConfig
 from psr_jax.decoder import PredictionDecoder
 from psr_jax.encoder import PSREncoder
@@ -66,13 +67,13 @@ def init_encoder_params(config: PSRConfig, key: jax.Array) -> Any:
     the same program (and hits the persistent compilation cache).
     """
     model = PSREncoder(config)
-    return jax.jit(lambda k: model.init(k, *_zeros(encoder_input_specs(config))))(key)
+    return jax.jit(batched_random(lambda k: model.init(k, *_zeros(encoder_input_specs(config)))))(key)
 
 
 def init_decoder_params(config: PSRConfig, key: jax.Array) -> Any:
     """Initialised decoder variables ({"params": ...}), like `init_encoder_params`."""
     model = PredictionDecoder(config)
-    return jax.jit(lambda k: model.init(k, *_zeros(decoder_input_specs(config))))(key)
+    return jax.jit(batched_random(lambda k: model.init(k, *_zeros(decoder_input_specs(config)))))(key)
 
 
 def count_params(tree: Any) -> int:

@@ -32,6 +32,7 @@ import numpy as np
 from flax import struct
 from jaxtyping import Array, Bool, Float
 
+from openpi_bridge.batched_random import batched_init
 from openpi_bridge.config import Pi05Config, pi05_preset
 from openpi_bridge.errors import ConfigError, lookup
 from openpi_bridge.gemma import ScannedHook
@@ -378,6 +379,7 @@ class PSRVLA(ConditionedPi05):
         h = jnp.zeros((batch, p.action_horizon, p.action_expert.width), jnp.float32)
         return image_tokens, jnp.ones((batch, c.num_cameras), jnp.bool_), sensors, z, z_mask, h
 
+    @batched_init
     def init_psr(self, rng: jax.Array) -> Params:
         """Fresh PSR parameters: encoder, injection (zero output projections), decoder."""
         k_enc, k_inj, k_dec = jax.random.split(rng, 3)

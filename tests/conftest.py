@@ -13,6 +13,22 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 FIXTURES = _ROOT / "tests" / "fixtures"
 
 
+# The files that take longest on a cold compile cache, longest first (measured with --durations on a fresh
+# clone). xdist (`--dist loadfile`) hands whole files to the two workers in collection order (pyproject passes
+# --no-loadscope-reorder, which would otherwise sort files by their number of tests and start these few-test,
+# long files last), so no long file starts near the end and leaves one worker running alone.
+LONGEST_FIRST = (
+    "test_train.py", "test_train_stage2.py", "test_eval_methods.py", "test_sim_preset.py", "test_methods.py",
+    "test_psr_vla.py", "test_policy_io.py", "test_serve.py", "test_train_flag.py", "test_demo.py",
+    "test_parity.py", "test_cli_errors.py", "test_encoder.py", "test_stage1_learning.py", "test_pi05.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: files stay whole, the rest in order
+
+
 # ------------------------------------------------------------------------------------------ shared fixtures
 # Built once per session and shared by the test files named; each is a real CLI run (no stand-ins).
 

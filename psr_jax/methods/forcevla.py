@@ -47,6 +47,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from openpi_bridge.batched_random import batched_init
 from openpi_bridge.config import Pi05Config
 from openpi_bridge.pi05 import Prefix
 from psr_jax import moe
@@ -197,6 +198,7 @@ class ForceVLA(OutputHeadMethod):
             jnp.zeros((batch, s.ft_channels), jnp.float32),
         )
 
+    @batched_init
     def init_head(self, rng: jax.Array) -> Params:
         return self.head.init(rng, *self._example())["params"]
 

@@ -40,6 +40,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from openpi_bridge.batched_random import batched_init
 from openpi_bridge.config import Pi05Config
 from openpi_bridge.pi05 import Prefix
 from psr_jax import moe
@@ -179,6 +180,7 @@ class ForceVLA2(OutputHeadMethod):
     def moe_head(self) -> CrossScaleMoE:
         return CrossScaleMoE(self.config.head.num_experts, self._dims()["hidden"])
 
+    @batched_init
     def init_head(self, rng: jax.Array) -> Params:
         p, s = self.config.pi05, self.config.sensors
         k_ctx, k_moe = jax.random.split(rng)

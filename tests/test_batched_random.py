@@ -1,0 +1,108 @@
+"""`openpi_bridge.batched_random`: the gathered random draws give the unbatched program's values (bits
+exactly; a float transform within one ulp where XLA folds constants differently), and compile fewer kernels."""
+
+from __future__ import annotations
+
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from openpi_bridge.batched_random import SMALL_DRAW, batched_init, batched_random
+from psr_jax.config import get_config
+from psr_jax.decoder import PredictionDecoder
+from psr_jax.encoder import PSREncoder
+from psr_jax.params import decoder_input_specs, encoder_input_specs, init_decoder_params, init_encoder_params
+
+# Small, odd, 3-D, a scalar, an empty one and one above SMALL_DRAW (drawn in its own shape).
+SHAPES = [(3, 4), (10, 32), (7,), (2, 3, 5), (), (0, 4), (SMALL_DRAW + 3,), (32, 32), (3, 4)]
+
+
+def _draws(draw):
+    def f(key):
+        keys = jax.random.split(key, len(SHAPES))
+        return [draw(k, s) for k, s in zip(keys, SHAPES, strict=True)]
+
+    return f
+
+
+@pytest.mark.parametrize("name, draw", [
+    ("bits", lambda k, s: jax.random.bits(k, s)),
+    ("uniform", lambda k, s: jax.random.uniform(k, s, minval=-0.5, maxval=2.0)),
+    ("normal", lambda k, s: jax.random.normal(k, s) * 0.02),
+    ("truncated_normal", lambda k, s: jax.random.truncated_normal(k, -2.0, 2.0, s) * 0.3),
+    ("fold_in", lambda k, s: jax.random.normal(jax.random.fold_in(k, 7), s)),
+])
+def test_gathered_draws_equal_the_unbatched_ones_bit_for_bit(name, draw):
+    ref = jax.jit(_draws(draw))(jax.random.key(5))
+    got = jax.jit(batched_random(_draws(draw)))(jax.random.key(5))
+    for r, g, shape in zip(ref, got, SHAPES, strict=True):
+        assert g.shape == shape and g.dtype == r.dtype
+        np.testing.assert_array_equal(np.asarray(g), np.asarray(r), err_msg=f"{name} {shape}")
+
+
+def test_a_scale_per_leaf_is_within_one_ulp():
+    """Per-leaf constant scales are stacked, so XLA cannot fold sqrt(2) * scale into one constant as it
+    does per leaf: equal within one ulp (most elements exactly)."""
+    def f(key):
+        keys = jax.random.split(key, 4)
+        return [jax.random.normal(k, (8, 16)) * (0.01 * (i + 1)) for i, k in enumerate(keys)]
+
+    ref, got = jax.jit(f)(jax.random.key(0)), jax.jit(batched_random(f))(jax.random.key(0))
+    for r, g in zip(ref, got, strict=True):
+        np.testing.assert_array_max_ulp(np.asarray(g), np.asarray(r), maxulp=1)
+
+
+def test_draws_inside_a_scan_and_eager_calls_are_unchanged():
+    def f(key, x):
+        def body(c, k):
+            return c + jax.random.normal(k, (3,)), jax.random.uniform(k, (2, 2))
+        c, ys = jax.lax.scan(body, x, jax.random.split(key, 4))
+        return {"c": c, "ys": ys, "extra": jax.random.normal(key, (5, 5))}
+
+    x = jnp.arange(3.0)
+    ref = jax.jit(f)(jax.random.key(1), x)
+    got = batched_random(f)(jax.random.key(1), x)  # eagerly: equation by equation
+    jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), ref, got)
+
+
+def test_psr_encoder_and_decoder_init_equal_flax_init_and_compile_fewer_kernels():
+    # One modality and one fusion layer (the MoE's): every kind of leaf, at a third of the reference's compile.
+    cfg = get_config("tiny").replace(num_modality_layers=1, num_fusion_layers=1, num_refinement_layers=0)
+    key = jax.random.key(3)
+    for ours, model, specs in ((init_encoder_params, PSREncoder(cfg), encoder_input_specs),
+                               (init_decoder_params, PredictionDecoder(cfg), decoder_input_specs)):
+        def flax_init(k, model=model, specs=specs):
+            return model.init(k, *[jnp.zeros(s.shape, s.dtype) for s in specs(cfg)])
+
+        plain = jax.jit(flax_init).lower(key).compile()
+        gathered = jax.jit(batched_random(flax_init)).lower(key).compile()
+        ref, got = plain(key), ours(cfg, key)
+        jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), gathered(key), got)
+        assert jax.tree.structure(ref) == jax.tree.structure(got)
+        exact = 0
+        for r, g in zip(jax.tree.leaves(ref), jax.tree.leaves(got), strict=True):
+            np.testing.assert_array_max_ulp(np.asarray(g), np.asarray(r), maxulp=1)
+            exact += bool(np.array_equal(np.asarray(g), np.asarray(r)))
+        assert exact >= len(jax.tree.leaves(ref)) // 2  # the guarantee is one ulp; most leaves are exact
+
+        def fusions(compiled):
+            return len(re.findall(r"= \S+ fusion\(", compiled.as_text()))
+
+        assert fusions(gathered) < 0.5 * fusions(plain), (fusions(gathered), fusions(plain))
+
+
+def test_batched_init_decorates_a_method_and_keeps_the_outer_shardings():
+    class Model:
+        @batched_init
+        def init(self, rng):
+            k1, k2 = jax.random.split(rng)
+            return {"w": jax.random.normal(k1, (4, 6)), "b": jax.random.uniform(k2, (6,))}
+
+    sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    out = jax.jit(Model().init, out_shardings=sharding)(jax.random.key(0))
+    k1, k2 = jax.random.split(jax.random.key(0))
+    np.testing.assert_array_equal(np.asarray(out["w"]), np.asarray(jax.jit(lambda k: jax.random.normal(k, (4, 6)))(k1)))
+    assert out["b"].sharding == sharding and Model().init(jax.random.key(0))["b"].shape == (6,)
