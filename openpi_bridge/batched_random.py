@@ -20,9 +20,9 @@ inlined; `scan`, `custom_jvp_call` and other higher-order equations re-bound who
 them are not gathered). Draws above `SMALL_DRAW` elements are left alone, so a paper-size init keeps its
 per-leaf, shard-local draws and their memory profile.
 
-The bits are identical. A float transform is identical too, except where a per-leaf scale meets a
-constant factor: XLA folds e.g. `sqrt(2) * 0.02` into one constant for one leaf but not across a stack
-of leaves with different scales, so such a leaf is within one ulp (tests/test_batched_random.py).
+The bits are identical. A float transform is identical too, except where XLA would fold two constant
+factors into one for a leaf alone (e.g. normal's `sqrt(2)` and a `0.02` scale) but cannot for the rows of
+a stack that leaves with other scales share: such a leaf is within one ulp (tests/test_batched_random.py).
 
     >>> params = jax.jit(batched_random(model.init))(jax.random.key(0))   # ~ jax.jit(model.init)(...)
 

@@ -8,39 +8,46 @@ import re
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from openpi_bridge.batched_random import SMALL_DRAW, batched_init, batched_random
 from psr_jax.config import get_config
 from psr_jax.decoder import PredictionDecoder
-from psr_jax.encoder import PSREncoder
-from psr_jax.params import decoder_input_specs, encoder_input_specs, init_decoder_params, init_encoder_params
+from psr_jax.params import decoder_input_specs, init_decoder_params
 
 # Small, odd, 3-D, a scalar, an empty one and one above SMALL_DRAW (drawn in its own shape).
 SHAPES = [(3, 4), (10, 32), (7,), (2, 3, 5), (), (0, 4), (SMALL_DRAW + 3,), (32, 32), (3, 4)]
 
 
-def _draws(draw):
-    def f(key):
-        keys = jax.random.split(key, len(SHAPES))
-        return [draw(k, s) for k, s in zip(keys, SHAPES, strict=True)]
+DRAWS = {
+    "bits": lambda k, s: jax.random.bits(k, s),
+    "uniform": lambda k, s: jax.random.uniform(k, s, minval=-0.5, maxval=2.0),
+    "normal": lambda k, s: jax.random.normal(k, s) * 0.02,
+    "truncated_normal": lambda k, s: jax.random.truncated_normal(k, -2.0, 2.0, s) * 0.3,
+    "fold_in": lambda k, s: jax.random.normal(jax.random.fold_in(k, 7), s),
+}
 
-    return f
+
+def _every_draw(key):
+    keys = jax.random.split(key, len(DRAWS) * len(SHAPES)).reshape(len(DRAWS), len(SHAPES))
+    return {name: [draw(k, s) for k, s in zip(keys[i], SHAPES, strict=True)] for i, (name, draw) in enumerate(DRAWS.items())}
 
 
-@pytest.mark.parametrize("name, draw", [
-    ("bits", lambda k, s: jax.random.bits(k, s)),
-    ("uniform", lambda k, s: jax.random.uniform(k, s, minval=-0.5, maxval=2.0)),
-    ("normal", lambda k, s: jax.random.normal(k, s) * 0.02),
-    ("truncated_normal", lambda k, s: jax.random.truncated_normal(k, -2.0, 2.0, s) * 0.3),
-    ("fold_in", lambda k, s: jax.random.normal(jax.random.fold_in(k, 7), s)),
-])
-def test_gathered_draws_equal_the_unbatched_ones_bit_for_bit(name, draw):
-    ref = jax.jit(_draws(draw))(jax.random.key(5))
-    got = jax.jit(batched_random(_draws(draw)))(jax.random.key(5))
-    for r, g, shape in zip(ref, got, SHAPES, strict=True):
-        assert g.shape == shape and g.dtype == r.dtype
-        np.testing.assert_array_equal(np.asarray(g), np.asarray(r), err_msg=f"{name} {shape}")
+def test_gathered_draws_are_the_unbatched_draws():
+    """The bits exactly; the floats made from them within one ulp (XLA folds `sqrt(2) * 0.02` for a leaf
+    alone but not for the rows of a stack that other leaves share), and most of them exactly."""
+    ref = jax.jit(_every_draw)(jax.random.key(5))
+    got = jax.jit(batched_random(_every_draw))(jax.random.key(5))
+    exact = 0
+    for name in DRAWS:
+        for r, g, shape in zip(ref[name], got[name], SHAPES, strict=True):
+            r, g = np.asarray(r), np.asarray(g)
+            assert g.shape == shape and g.dtype == r.dtype
+            if name == "bits":
+                np.testing.assert_array_equal(g, r, err_msg=f"{name} {shape}")
+            else:
+                np.testing.assert_array_max_ulp(g, r, maxulp=1)
+            exact += bool(np.array_equal(g, r))
+    assert exact >= 0.75 * len(DRAWS) * len(SHAPES), exact
 
 
 def test_a_scale_per_leaf_is_within_one_ulp():
@@ -68,30 +75,31 @@ def test_draws_inside_a_scan_and_eager_calls_are_unchanged():
     jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), ref, got)
 
 
-def test_psr_encoder_and_decoder_init_equal_flax_init_and_compile_fewer_kernels():
-    # One modality and one fusion layer (the MoE's): every kind of leaf, at a third of the reference's compile.
-    cfg = get_config("tiny").replace(num_modality_layers=1, num_fusion_layers=1, num_refinement_layers=0)
+def test_psr_decoder_init_equals_flax_init_and_compiles_fewer_kernels():
+    """The decoder has every initializer the encoder uses (truncated normal, normal queries, zeros, ones);
+    its plain flax init is the reference (the encoder's would only cost more compile)."""
+    cfg = get_config("tiny")
     key = jax.random.key(3)
-    for ours, model, specs in ((init_encoder_params, PSREncoder(cfg), encoder_input_specs),
-                               (init_decoder_params, PredictionDecoder(cfg), decoder_input_specs)):
-        def flax_init(k, model=model, specs=specs):
-            return model.init(k, *[jnp.zeros(s.shape, s.dtype) for s in specs(cfg)])
+    model = PredictionDecoder(cfg)
 
-        plain = jax.jit(flax_init).lower(key).compile()
-        gathered = jax.jit(batched_random(flax_init)).lower(key).compile()
-        ref, got = plain(key), ours(cfg, key)
-        jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), gathered(key), got)
-        assert jax.tree.structure(ref) == jax.tree.structure(got)
-        exact = 0
-        for r, g in zip(jax.tree.leaves(ref), jax.tree.leaves(got), strict=True):
-            np.testing.assert_array_max_ulp(np.asarray(g), np.asarray(r), maxulp=1)
-            exact += bool(np.array_equal(np.asarray(g), np.asarray(r)))
-        assert exact >= len(jax.tree.leaves(ref)) // 2  # the guarantee is one ulp; most leaves are exact
+    def flax_init(k):
+        return model.init(k, *[jnp.zeros(s.shape, s.dtype) for s in decoder_input_specs(cfg)])
 
-        def fusions(compiled):
-            return len(re.findall(r"= \S+ fusion\(", compiled.as_text()))
+    plain = jax.jit(flax_init).lower(key).compile()
+    gathered = jax.jit(batched_random(flax_init)).lower(key).compile()
+    ref, got = plain(key), init_decoder_params(cfg, key)
+    jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), gathered(key), got)
+    assert jax.tree.structure(ref) == jax.tree.structure(got)
+    exact = 0
+    for r, g in zip(jax.tree.leaves(ref), jax.tree.leaves(got), strict=True):
+        np.testing.assert_array_max_ulp(np.asarray(g), np.asarray(r), maxulp=1)
+        exact += bool(np.array_equal(np.asarray(g), np.asarray(r)))
+    assert exact >= len(jax.tree.leaves(ref)) // 2  # the guarantee is one ulp; most leaves are exact
 
-        assert fusions(gathered) < 0.5 * fusions(plain), (fusions(gathered), fusions(plain))
+    def fusions(compiled):
+        return len(re.findall(r"= \S+ fusion\(", compiled.as_text()))
+
+    assert fusions(gathered) < 0.5 * fusions(plain), (fusions(gathered), fusions(plain))
 
 
 def test_batched_init_decorates_a_method_and_keeps_the_outer_shardings():
