@@ -14,6 +14,7 @@ import pytest
 from conftest import FIXTURES
 from test_psr_vla import SHARED_DEPTH, _count_calls, make_inputs, small_pi05
 
+from openpi_bridge.batched_random import batched_random
 from openpi_bridge.checkpoint import load_params
 from openpi_bridge.parity import TOLERANCE, compare, load_fixture
 from psr_jax import moe, partition
@@ -268,7 +269,8 @@ def _head_outputs(name, vla, prompt_tokens: int = 1):
 
     model = get_method(name, vla)
 
-    @jax.jit  # one compile (op by op, the head's init and the noise compile each op on its own)
+    @jax.jit  # one compile (op by op, the head's init and the noise compile each op on its own) ...
+    @batched_random  # ... with the noise draws of all leaves gathered (openpi_bridge.batched_random)
     def random_head(rng, noise_rng):
         head = model.init_head(rng)
         keys = iter(jax.random.split(noise_rng, len(jax.tree.leaves(head))))
