@@ -122,13 +122,6 @@ _ELEMENTWISE = frozenset({
 })
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class _Shared:
-    """A size-1 constant operand that every equation of a lane group shares."""
-
-    value: Any
-
-
 @dataclasses.dataclass(frozen=True)
 class _Lane:
     """Row `row` of the stacked array `stack` (K, m): the value is its first size(shape) elements, reshaped."""
