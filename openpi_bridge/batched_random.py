@@ -129,7 +129,6 @@ class _Lane:
     stack: int  # id of the stacked array in `_Evaluator.stacks`
     row: int
     shape: tuple[int, ...]
-    dtype: Any
 
 
 def _bucket(n: int) -> int:
@@ -197,7 +196,7 @@ class _Evaluator:
     def new_stack(self, stacked: Any, shapes: list[tuple[int, ...]]) -> list[_Lane]:
         sid = len(self.stacks)
         self.stacks[sid] = stacked
-        return [_Lane(sid, j, shape, stacked.dtype) for j, shape in enumerate(shapes)]
+        return [_Lane(sid, j, shape) for j, shape in enumerate(shapes)]
 
     def finish(self, node: _Node, outs: list[Any]) -> None:
         for i, v in zip(node.outs, outs, strict=True):
