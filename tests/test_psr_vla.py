@@ -104,21 +104,12 @@ def test_parameter_partition(small):
         partition.group_of("mystery")
 
 
-def test_stage1_gradients_never_reach_pi05(small):
-    model, params, obs, sensors, targets, _ = small
+def test_stage1_gradients_never_reach_pi05(small, stage2):
+    model, params, *_ = small
     trainable, frozen = partition.split(params, "stage1")
-
     used = partition.frozen_used(frozen, "stage1")  # SigLIP only: what Stage 1 reads
     assert set(used) == {"PaliGemma"} and set(used["PaliGemma"]) == {"img"}
-
-    @jax.jit
-    def both_grads(params, trainable, frozen, used):
-        full = jax.grad(lambda p: model.stage1_loss(p, obs, sensors, targets)[0])(params)
-        split = jax.grad(lambda t: model.stage1_loss(partition.merge(t, frozen), obs, sensors, targets)[0])(trainable)
-        narrow = jax.value_and_grad(lambda t: model.stage1_loss(partition.merge(t, used), obs, sensors, targets)[0])
-        return full, split, narrow(trainable), model.stage1_loss(params, obs, sensors, targets)[0]
-
-    grads, split_grads, (narrow_loss, narrow_grads), loss = both_grads(params, trainable, frozen, used)
+    grads, split_grads, (narrow_loss, narrow_grads), loss = stage2[1]["stage1"]  # stage2's program
     assert float(narrow_loss) == float(loss)
     for a, b in zip(jax.tree.leaves(split_grads), jax.tree.leaves(narrow_grads), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -150,29 +141,66 @@ STAGE2_KEY = jax.random.key(3)
 SAMPLE_STEPS = 5
 
 
+def _segmented_factory(model, sensors):
+    """PSR-VLA's hook factory with each ScannedHook turned into a plain hook, so that the mixture splits its
+    scan at every injection site (the layout before the scanned injection)."""
+    from openpi_bridge.gemma import ScannedHook
+
+    def split_factory(p):
+        scanned = model.hook_factory(p, sensors)
+
+        def factory(prefix):
+            hook = scanned(prefix)
+            assert isinstance(hook, ScannedHook)
+            return lambda j, h: hook.fn(j, h)
+
+        return factory
+
+    return split_factory
+
+
 @pytest.fixture(scope="module")
 def stage2(small):
-    """One compiled program for the Stage-2 quantities the tests below read (each is compiled once): at init
-    (zero injection output projections) PSR-VLA's Stage-2 loss, pi0.5's own loss on the same key and the
-    diagnostics variant; with the injections perturbed (non-zero, so that gradients reach the encoder
-    through them) the mean loss, its gradient, and actions sampled with Z cached (the default)."""
-    model, params, obs, sensors, _, actions = small
+    """One compiled program for every quantity the tests below compare (XLA compiles a program's distinct
+    kernels once, and these all run the same small model: one program compiles in a fraction of the time
+    of one per test). At init (zero injection output projections): PSR-VLA's Stage-2 loss, pi0.5's own loss
+    on the same key, the diagnostics variant, and the Stage-1 gradients three ways (all parameters, the
+    training split, the split with only the frozen leaves Stage 1 reads). With the injections perturbed
+    (non-zero, so that gradients reach the encoder through them): the mean Stage-2 loss and its gradient
+    and actions sampled with Z cached (the default) and recomputed, and the same loss, gradient and
+    sampling with the expert's scan split at every injection site."""
+    model, params, obs, sensors, targets, actions = small
     bumped = perturb_injection(params)
+    trainable, frozen = partition.split(params, "stage1")
+    used = partition.frozen_used(frozen, "stage1")
+    segmented = _segmented_factory(model, sensors)
 
     @jax.jit
-    def run(params, bumped, pi05_only):
+    def run(params, bumped, pi05_only, trainable, frozen, used):
         loss = lambda p: jnp.mean(model.stage2_loss(p, STAGE2_KEY, obs, sensors, actions))  # noqa: E731
         value, grads = jax.value_and_grad(loss)(bumped)
+        s1 = lambda p: model.stage1_loss(p, obs, sensors, targets)[0]  # noqa: E731
+        split_loss = lambda p: jnp.mean(model.pi05.compute_loss(  # noqa: E731
+            p, STAGE2_KEY, obs, actions, hook_factory=segmented(p), hook_layers=model.sites.layers))
+        sample = lambda p, **kw: model.sample_actions(p, jax.random.key(0), obs, sensors,  # noqa: E731
+                                                      num_steps=SAMPLE_STEPS, **kw)
         return dict(
             ours=model.stage2_loss(params, STAGE2_KEY, obs, sensors, actions),
             base=model.pi05.compute_loss(pi05_only, STAGE2_KEY, obs, actions),
             with_metrics=model.stage2_loss_and_metrics(params, STAGE2_KEY, obs, sensors, actions),
             bumped_loss=value,
             bumped_grads=grads,
-            bumped_sample=model.sample_actions(bumped, jax.random.key(0), obs, sensors, num_steps=SAMPLE_STEPS),
+            bumped_sample=sample(bumped),
+            bumped_sample_uncached=sample(bumped, cache_z=False),
+            segmented=jax.value_and_grad(split_loss)(bumped),
+            segmented_sample=model.pi05.sample_actions(bumped, jax.random.key(0), obs, num_steps=SAMPLE_STEPS,
+                                                       hook_factory=segmented(bumped),
+                                                       hook_layers=model.sites.layers),
+            stage1=(jax.grad(s1)(params), jax.grad(lambda t: s1(partition.merge(t, frozen)))(trainable),
+                    jax.value_and_grad(lambda t: s1(partition.merge(t, used)))(trainable), s1(params)),
         )
 
-    return bumped, run(params, bumped, {k: params[k] for k in partition.PI05_KEYS})
+    return bumped, run(params, bumped, {k: params[k] for k in partition.PI05_KEYS}, trainable, frozen, used)
 
 
 def test_stage2_trains_all_but_decoder(stage2):
@@ -253,10 +281,9 @@ def test_encoder_runs_once_per_sample_actions(cache_z, small, stage2):
     assert (outside, inside) == ((1, 0) if cache_z else (0, 1))
     if cache_z:
         # Caching changes where Z is computed, not what is computed (the cached sample: stage2's program).
-        bumped, out = stage2
-        again = jax.jit(lambda p: model.sample_actions(p, jax.random.key(0), obs, sensors, num_steps=SAMPLE_STEPS,
-                                                       cache_z=False))(bumped)
-        np.testing.assert_allclose(np.asarray(out["bumped_sample"]), np.asarray(again), rtol=1e-5, atol=1e-5)
+        _, out = stage2
+        np.testing.assert_allclose(np.asarray(out["bumped_sample"]), np.asarray(out["bumped_sample_uncached"]),
+                                   rtol=1e-5, atol=1e-5)
 
 
 def test_bad_observations_raise_named_errors(small):
@@ -292,37 +319,17 @@ def test_bad_observations_raise_named_errors(small):
 
 
 
-def test_scanned_injection_equals_the_segmented_one(small, stage2):
+def test_scanned_injection_equals_the_segmented_one(stage2):
     """PSR-VLA's hook is a ScannedHook: the action expert stays one scan with Eq. (3) in its body. It must
     compute what the same hook computes between scan segments (the layout before), in the training loss,
-    its gradient and in sampling, with the injections perturbed so that they matter. The scanned side is
-    PSR-VLA's own Stage-2 loss and sampling (stage2's program); only the segmented side compiles here."""
-    from openpi_bridge.gemma import ScannedHook
-
-    model, _, obs, sensors, _, actions = small
-    params, out = stage2
-
-    def split_factory(p):
-        scanned = model.hook_factory(p, sensors)
-
-        def factory(prefix):
-            hook = scanned(prefix)
-            assert isinstance(hook, ScannedHook)
-            return lambda j, h: hook.fn(j, h)  # a plain hook: the mixture splits its scan at every site
-
-        return factory
-
-    def loss(p):
-        per_step = model.pi05.compute_loss(p, STAGE2_KEY, obs, actions, hook_factory=split_factory(p),
-                                           hook_layers=model.sites.layers)
-        return jnp.mean(per_step)
-
-    l_split, g_split = jax.jit(jax.value_and_grad(loss))(params)
+    its gradient and in sampling, with the injections perturbed so that they matter (both sides: stage2's
+    program)."""
+    _, out = stage2
+    l_split, g_split = out["segmented"]
     l_scan, g_scan = out["bumped_loss"], out["bumped_grads"]
     np.testing.assert_allclose(float(l_scan), float(l_split), rtol=1e-6)
     assert _norm(g_scan["psr_injection"]) > 0
     for a, b in zip(jax.tree.leaves(g_scan), jax.tree.leaves(g_split), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
-    sample = jax.jit(lambda p: model.pi05.sample_actions(p, jax.random.key(0), obs, num_steps=SAMPLE_STEPS,
-                                                         hook_factory=split_factory(p), hook_layers=model.sites.layers))
-    np.testing.assert_allclose(np.asarray(out["bumped_sample"]), np.asarray(sample(params)), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(out["bumped_sample"]), np.asarray(out["segmented_sample"]), rtol=1e-5,
+                               atol=1e-6)

@@ -26,15 +26,20 @@ def setup(small_psr_vla):
     params = {k: jax.tree.map(lambda a: (0.2 * rng.standard_normal(a.shape)).astype(np.float32), v)
               if k in partition.PI05_KEYS else v for k, v in params.items()}
     obs, sensors, targets, actions = make_inputs(model)
+    return dict(model=model, dropout_model=dropout_model, params=params, obs=obs, sensors=sensors,
+                targets=targets, actions=actions)
 
-    def losses(m):
-        s1 = jax.jit(lambda p, rng, train: m.stage1_loss(p, obs, sensors, targets, rng=rng, train=train)[0],
-                     static_argnums=2)
-        s2 = jax.jit(lambda p, rng, train: m.stage2_loss(p, rng, obs, sensors, actions, train=train), static_argnums=2)
-        return s1, s2
 
-    return dict(model=model, params=params, obs=obs, sensors=sensors, actions=actions, plain=losses(model),
-                dropout=losses(dropout_model))
+def one_program(losses):
+    """`losses(params, k1, k2) -> {name: loss}` compiled as one program and called twice (the second call
+    shows each loss is a pure function of its inputs). Every loss a test compares is one output of that
+    program: the models share their kernels, and XLA compiles a program's distinct kernels once, so one
+    program of all of them compiles in a fraction of the time of one program per loss (test_train_flag.py
+    compiled seven)."""
+    def run(params):
+        f = jax.jit(losses)
+        return [jax.tree.map(np.asarray, f(params, K1, K2)) for _ in range(2)]
+    return run
 
 
 def test_augmented_images_depend_on_the_step_key(setup):
@@ -50,39 +55,48 @@ def test_augmented_images_depend_on_the_step_key(setup):
 
 
 def test_stage1_train_flag(setup):
-    params = setup["params"]
-    s1, _ = setup["plain"]
-    s1_drop, _ = setup["dropout"]
-    evals = [float(s1(params, k, False)) for k in (K1, K2)]
+    model, dropout_model, obs, sensors, targets = (setup[k] for k in ("model", "dropout_model", "obs", "sensors",
+                                                                      "targets"))
+
+    def losses(p, k1, k2):
+        s1 = lambda m, k, train: m.stage1_loss(p, obs, sensors, targets, rng=k, train=train)[0]  # noqa: E731
+        return {"eval": [s1(model, k1, False), s1(model, k2, False)],
+                "no_rng": model.stage1_loss(p, obs, sensors, targets)[0],  # the loss without any key
+                "train": [s1(model, k1, True), s1(model, k2, True)],
+                "drop_eval": s1(dropout_model, k1, False), "drop_train": s1(dropout_model, k1, True)}
+
+    got, again = one_program(losses)(setup["params"])
+    evals, trains = [float(x) for x in got["eval"]], [float(x) for x in got["train"]]
     assert evals[0] == evals[1]
-    # ... and equal to the loss without any key (one compiled forward: op by op it compiles each op).
-    no_rng = jax.jit(lambda p: setup["model"].stage1_loss(p, setup["obs"], setup["sensors"], make_inputs(setup["model"])[2])[0])
-    np.testing.assert_allclose(evals[0], float(no_rng(params)), rtol=1e-6)
-    trains = [float(s1(params, k, True)) for k in (K1, K2)]
+    np.testing.assert_allclose(evals[0], float(got["no_rng"]), rtol=1e-6)
     assert trains[0] != trains[1] and trains[0] != evals[0]  # augmentation (tiny preset: dropout 0)
-    assert float(s1(params, K1, True)) == trains[0]  # a pure function of the key
+    assert float(again["train"][0]) == trains[0]  # a pure function of the key
     # Dropout 0.3: off in evaluation, on in training with the same augmentation key.
-    assert float(s1_drop(params, K1, False)) == evals[0]
-    assert float(s1_drop(params, K1, True)) != trains[0]
+    assert float(got["drop_eval"]) == evals[0]
+    assert float(got["drop_train"]) != trains[0]
     with pytest.raises(ValueError, match="needs the step key rng"):
-        setup["model"].stage1_loss(params, setup["obs"], setup["sensors"], make_inputs(setup["model"])[2], train=True)
+        model.stage1_loss(setup["params"], obs, sensors, targets, train=True)
 
 
 def test_stage2_train_flag_is_openpis_compute_loss_train(setup):
-    model, params, obs, sensors, actions = (setup[k] for k in ("model", "params", "obs", "sensors", "actions"))
-    _, s2 = setup["plain"]
-    _, s2_drop = setup["dropout"]
-    ev = np.asarray(s2(params, K1, False))
-    tr = np.asarray(s2(params, K1, True))
-    assert not np.allclose(ev, tr)
-    np.testing.assert_array_equal(np.asarray(s2(params, K1, False)), ev)
-    # With dropout 0 the training loss is openpi's compute_loss(train=True) through the injections exactly.
-    want = jax.jit(lambda p: model.pi05.compute_loss(p, K1, obs, actions, hook_factory=model.hook_factory(p, sensors),
-                                                     hook_layers=model.sites.layers, train=True))(params)
-    np.testing.assert_allclose(tr, np.asarray(want), rtol=1e-6, atol=1e-7)
+    model, dropout_model, obs, sensors, actions = (setup[k] for k in ("model", "dropout_model", "obs", "sensors",
+                                                                      "actions"))
+
+    def losses(p, k1, k2):
+        s2 = lambda m, p, train: m.stage2_loss(p, k1, obs, sensors, actions, train=train)  # noqa: E731
+        bumped = perturb_injection(p)
+        return {"eval": s2(model, p, False), "train": s2(model, p, True),
+                # With dropout 0 the training loss is openpi's compute_loss(train=True) through the injections.
+                "openpi": model.pi05.compute_loss(p, k1, obs, actions, hook_factory=model.hook_factory(p, sensors),
+                                                  hook_layers=model.sites.layers, train=True),
+                "bumped_train": s2(model, bumped, True), "bumped_drop_train": s2(dropout_model, bumped, True)}
+
+    got, again = one_program(losses)(setup["params"])
+    assert not np.allclose(got["eval"], got["train"])
+    np.testing.assert_array_equal(again["eval"], got["eval"])
+    np.testing.assert_allclose(got["train"], got["openpi"], rtol=1e-6, atol=1e-7)
     # Encoder dropout reaches the loss once the injections are non-zero (they start at zero: identity).
-    bumped = perturb_injection(params)
-    assert not np.allclose(np.asarray(s2_drop(bumped, K1, True)), np.asarray(s2(bumped, K1, True)))
+    assert not np.allclose(got["bumped_drop_train"], got["bumped_train"])
 
 
 def test_residual_decoder_is_wired_into_stage1(setup):
