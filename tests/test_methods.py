@@ -94,26 +94,26 @@ def test_route_options_hand_example():
 
 @pytest.fixture(scope="module")
 def fixture_outputs():
-    """Velocity and sampled actions of each baseline at init on the fixture's pi0.5 weights."""
+    """Velocity and sampled actions of each baseline at init on the fixture's pi0.5 weights: both heads'
+    inits in one compiled program, both baselines' outputs in another (they share pi0.5's kernels, which XLA
+    compiles once per program)."""
     fx = load_fixture(FIXTURES / "openpi_pi05_tiny_a")
     vla = tiny_config_for(fx.config)
     obs, ref = fx.observation(), fx.reference
     sensors = random_sensors(PSRVLA(vla), obs.batch_size)
-    out = {}
     # (plain pi0.5 is `Pi05` itself, whose parity tests/test_parity.py covers; test_identity_vs_pi05 below)
-    for name, head in (("forcevla", {"out_init": "zeros"}), ("forcevla2", {})):
-        model = get_method(name, vla, **head)
-        pi05_params = load_params(fx.root / "params", model.pi05.abstract_params(), dtype=jnp.float32)
-        params = jax.jit(model.init)(jax.random.key(0), pi05_params)  # the head's init: one compile, not one per op
+    models = {"forcevla": get_method("forcevla", vla, out_init="zeros"), "forcevla2": get_method("forcevla2", vla)}
+    pi05_params = load_params(fx.root / "params", models["forcevla"].pi05.abstract_params(), dtype=jnp.float32)
+    params = jax.jit(lambda key, p: {n: m.init(key, p) for n, m in models.items()})(jax.random.key(0), pi05_params)
 
-        @jax.jit
-        def run(params, model=model):
-            v = model.velocity(params, obs, sensors, ref["x_t"], ref["time"])
-            a = model.sample_actions(params, jax.random.key(0), obs, sensors, num_steps=fx.num_steps, noise=ref["noise"])
-            return v, a
+    @jax.jit
+    def run(params):
+        return {n: (m.velocity(params[n], obs, sensors, ref["x_t"], ref["time"]),
+                    m.sample_actions(params[n], jax.random.key(0), obs, sensors, num_steps=fx.num_steps,
+                                     noise=ref["noise"]))
+                for n, m in models.items()}
 
-        out[name] = jax.device_get(run(params))
-    return out, ref
+    return jax.device_get(run(params)), ref
 
 
 @pytest.mark.parametrize("name", ["forcevla", "forcevla2"])
@@ -127,7 +127,9 @@ def test_identity_at_init_on_openpi_fixture(name, fixture_outputs):
 
 @pytest.fixture(scope="module")
 def trained(vla, inputs, small_psr_vla):
-    """Each baseline at init and after two AdamW steps on one batch (one compiled step per method).
+    """Each baseline at init and after two AdamW steps on one batch: the three inits in one compiled program,
+    the three baselines' two steps in another (they share pi0.5's kernels, which XLA compiles once per
+    program; one step program per baseline compiled them three times).
 
     `model.init(key 0)` draws pi0.5's part as `pi05.init(split(key 0)[0])`, as PSR-VLA's init does: with the
     same pi0.5 config that is conftest's shared small PSR-VLA's, so its pi0.5 part is passed in (compiling
@@ -136,30 +138,34 @@ def trained(vla, inputs, small_psr_vla):
     assert shared_model.config.pi05 == vla.pi05
     pi05_params = {k: shared_params[k] for k in partition.PI05_KEYS}
     obs, sensors, _, actions = inputs
-    runs = {}
-    for name in BASELINES:
-        model = get_method(name, vla, remat=False)
-        params = jax.jit(model.init)(jax.random.key(0), pi05_params)  # the head's init, compiled once
-        trainable, frozen = partition.split(params, "stage2")
-        tx = optax.adamw(1e-2)
-        opt = jax.jit(tx.init)(trainable)  # one compile (op by op: one per leaf shape)
+    models = {name: get_method(name, vla, remat=False) for name in BASELINES}
+    params = jax.jit(lambda key, p: {n: m.init(key, p) for n, m in models.items()})(jax.random.key(0), pi05_params)
+    split = {name: partition.split(params[name], "stage2") for name in BASELINES}  # (trainable, frozen)
+    tx = optax.adamw(1e-2)
 
-        @jax.jit
-        def step(trainable, opt, model=model, frozen=frozen, tx=tx):
-            def loss_fn(t):
-                per_step, metrics = stage2_loss_and_metrics(
-                    model, partition.merge(t, frozen), jax.random.key(1), obs, sensors, actions, train=False
-                )
-                return jnp.mean(per_step), metrics
+    def step(name, trainable, opt):
+        def loss_fn(t):
+            per_step, metrics = stage2_loss_and_metrics(
+                models[name], partition.merge(t, split[name][1]), jax.random.key(1), obs, sensors, actions,
+                train=False)
+            return jnp.mean(per_step), metrics
 
-            (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(trainable)
-            updates, opt = tx.update(grads, opt, trainable)
-            return optax.apply_updates(trainable, updates), opt, grads, metrics
+        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(trainable)
+        updates, opt = tx.update(grads, opt, trainable)
+        return optax.apply_updates(trainable, updates), opt, grads, metrics
 
-        t1, opt1, g1, m1 = step(trainable, opt)
-        t2, _, g2, m2 = step(t1, opt1)
-        runs[name] = dict(model=model, params=params, frozen=frozen, after=t2, grads=(g1, g2), metrics=(m1, m2))
-    return runs
+    @jax.jit
+    def two_steps(trainables):
+        out = {}
+        for name, t in trainables.items():
+            t1, opt1, g1, m1 = step(name, t, tx.init(t))
+            t2, _, g2, m2 = step(name, t1, opt1)
+            out[name] = dict(after=t2, grads=(g1, g2), metrics=(m1, m2))
+        return out
+
+    runs = two_steps({name: split[name][0] for name in BASELINES})
+    return {name: dict(model=models[name], params=params[name], frozen=split[name][1], **runs[name])
+            for name in BASELINES}
 
 
 @pytest.mark.parametrize("name", BASELINES)
