@@ -30,16 +30,14 @@ def setup(small_psr_vla):
                 targets=targets, actions=actions)
 
 
-def one_program(losses):
-    """`losses(params, k1, k2) -> {name: loss}` compiled as one program and called twice (the second call
-    shows each loss is a pure function of its inputs). Every loss a test compares is one output of that
+def one_program(losses, params):
+    """`losses(params, k1, k2) -> {name: loss}` compiled as one program and run twice on `params` (the second
+    run shows each loss is a pure function of its inputs). Every loss a test compares is one output of that
     program: the models share their kernels, and XLA compiles a program's distinct kernels once, so one
     program of all of them compiles in a fraction of the time of one program per loss (test_train_flag.py
     compiled seven)."""
-    def run(params):
-        f = jax.jit(losses)
-        return [jax.tree.map(np.asarray, f(params, K1, K2)) for _ in range(2)]
-    return run
+    f = jax.jit(losses)
+    return [jax.tree.map(np.asarray, f(params, K1, K2)) for _ in range(2)]
 
 
 def test_augmented_images_depend_on_the_step_key(setup):
@@ -65,7 +63,7 @@ def test_stage1_train_flag(setup):
                 "train": [s1(model, k1, True), s1(model, k2, True)],
                 "drop_eval": s1(dropout_model, k1, False), "drop_train": s1(dropout_model, k1, True)}
 
-    got, again = one_program(losses)(setup["params"])
+    got, again = one_program(losses, setup["params"])
     evals, trains = [float(x) for x in got["eval"]], [float(x) for x in got["train"]]
     assert evals[0] == evals[1]
     np.testing.assert_allclose(evals[0], float(got["no_rng"]), rtol=1e-6)
@@ -91,7 +89,7 @@ def test_stage2_train_flag_is_openpis_compute_loss_train(setup):
                                                   hook_layers=model.sites.layers, train=True),
                 "bumped_train": s2(model, bumped, True), "bumped_drop_train": s2(dropout_model, bumped, True)}
 
-    got, again = one_program(losses)(setup["params"])
+    got, again = one_program(losses, setup["params"])
     assert not np.allclose(got["eval"], got["train"])
     np.testing.assert_array_equal(again["eval"], got["eval"])
     np.testing.assert_allclose(got["train"], got["openpi"], rtol=1e-6, atol=1e-7)
@@ -111,8 +109,7 @@ def test_residual_decoder_is_wired_into_stage1(setup):
     # compiling only its init (the rest is dead code, dropped before XLA) spares compiling the encoder's.
     decoder = jax.jit(lambda k: res.init_psr(k)["psr_decoder"])(jax.random.key(0))
     params = {**setup["params"], "psr_decoder": decoder}
-    _, targets = make_inputs(model)[1:3]
-    sensors = setup["sensors"]
+    sensors, targets = setup["sensors"], setup["targets"]
     _, metrics = jax.jit(lambda p: res.stage1_loss(p, setup["obs"], sensors, targets))(params)
     want = jax.jit(lambda: losses.prediction_mse(losses.persistence_baseline(  # one compile, not one per op
         sensors.ft_history, sensors.joint_effort_history, sensors.history_mask, psr.horizon,
