@@ -18,7 +18,7 @@ FIXTURES = _ROOT / "tests" / "fixtures"
 # --no-loadscope-reorder, which would otherwise sort files by their number of tests and start these few-test,
 # long files last), so no long file starts near the end and leaves one worker running alone.
 LONGEST_FIRST = (
-    "test_train.py", "test_train_stage2.py", "test_eval_methods.py", "test_sim_preset.py", "test_methods.py",
+    "test_train.py", "test_train_stage2.py", "test_eval_methods.py", "test_methods.py",
     "test_psr_vla.py", "test_policy_io.py", "test_serve.py", "test_train_flag.py", "test_demo.py",
     "test_parity.py", "test_cli_errors.py", "test_encoder.py", "test_stage1_learning.py", "test_pi05.py",
 )

@@ -1,5 +1,6 @@
 """The `sim` policy preset (issue 17 item 3): native 64 px SigLIP, a seed-drawn pi0.5 that Stage 2 takes
-from Stage 1's run, the head camera's geometric augmentation measured and off, a Stage-2 step on tiny data."""
+from Stage 1's run (end to end on test_train.py's small setup; in the preset itself, slow), the head camera's
+geometric augmentation measured and off."""
 
 from __future__ import annotations
 
@@ -131,7 +132,11 @@ SHALLOW = ("pi05.paligemma.depth=1", "pi05.action_expert.depth=1", "pi05.siglip.
            "psr.num_modality_layers=0", "psr.num_fusion_layers=1", "psr.num_refinement_layers=0")
 
 
-def test_stage2_trains_exactly_stage1s_seed_drawn_pi05(tmp_path):
+# Slow: two `psr train` compiles of the `sim` preset's own programs (64 px SigLIP, the sim's channels),
+# ~2 minutes of the default suite. The default suite checks the same seed-drawn pi0.5 path end to end on
+# test_train.py's small setup (the test below), whose programs the other training tests compile anyway.
+@pytest.mark.slow
+def test_stage2_trains_exactly_stage1s_seed_drawn_pi05_in_the_sim_preset(tmp_path):
     """`psr train stage1 --preset sim` (no --pi05) writes its pi0.5; `stage2 --init` fine-tunes those very
     weights (not a redraw of its own seed), one step each on tiny 64 px data (the preset made shallow,
     `SHALLOW`), finite losses."""
@@ -170,5 +175,53 @@ def test_stage2_trains_exactly_stage1s_seed_drawn_pi05(tmp_path):
     targets = json.loads((tmp_path / "s1_eval" / "stage1.json").read_text())["targets"]
     assert set(targets) == {"ft", "effort", "displacement"} and all(np.isfinite(t["mse"]) for t in targets.values())
     assert cli.main(["eval", "actions", "--policy", r2["policy"], "--data", str(data), "--stride", "50",
+                     "--out", str(tmp_path / "actions.json")]) == 0
+    assert json.loads((tmp_path / "actions.json").read_text())["count"] > 0
+
+
+def test_stage2_trains_exactly_stage1s_seed_drawn_pi05(small_training, tmp_path):
+    """The seed-drawn pi0.5 path end to end on test_train.py's small setup (the `sim_tiny` preset with its
+    small pi0.5, 32 px): `psr train stage1` without --pi05 and with `pi05_seed=7` writes that draw to its run;
+    `stage2 --init` (no --pi05) fine-tunes those very weights, not a redraw of its own seed; `psr eval stage1`
+    and `psr eval actions` find the pi0.5 in the run (no --pi05), as `psr reproduce` calls them. The train
+    steps are the ones test_train.py and test_train_stage2.py compile (the persistent cache serves them)."""
+    from test_train import SMALL_PI05, argv
+
+    setup = small_training
+    s1, s2 = tmp_path / "s1", tmp_path / "s2"
+
+    def without_pi05(a: list[str]) -> list[str]:
+        i = a.index("--pi05")
+        return a[:i] + a[i + 2:]
+
+    assert cli.main(without_pi05(argv(setup, "stage1", s1, "--steps", "2", "--set", "pi05_seed=7"))) == 0
+    # Stage 2 has a seed of its own (0, as the `sim` preset sets it); with --init it must still take Stage 1's
+    # seed-7 draw.
+    a2 = without_pi05(argv(setup, "stage2", s2, "--steps", "2", "--set", "optimizer.ema_decay=0.8",
+                           "--set", "pi05_seed=0"))
+    a2[a2.index("--init") + 1] = str(s1)
+    assert cli.main(a2) == 0
+    r1, r2 = (json.loads((d / "result.json").read_text()) for d in (s1, s2))
+    assert r1["pi05"] == "seed 7" and r2["pi05"] == str(s1.resolve() / pi05_source.PI05_PARAMS)
+    assert np.isfinite(r1["final"]["loss"]) and np.isfinite(r2["final"]["loss"])
+    cfg = cfg_lib.TrainConfig.from_dict(json.loads((s1 / "config.json").read_text())).pi05
+    assert cfg == SMALL_PI05
+    abstract = Pi05(cfg).abstract_params()
+    written = flatten_params(load_params(s1 / pi05_source.PI05_PARAMS, abstract))
+    redrawn = flatten_params(jax.device_get(pi05_source.draw(cfg, 7, None)))
+    for k, v in redrawn.items():  # the file is the seed's draw, bit for bit
+        np.testing.assert_array_equal(np.asarray(written[k]), np.asarray(v), err_msg=k)
+    other = flatten_params(jax.device_get(pi05_source.draw(cfg, 0, None)))
+    assert any(not np.array_equal(other[k], redrawn[k]) for k in redrawn)  # seed 0 would have differed
+    # Stage 2's policy (the EMA of two Adam steps, decay 0.8): near Stage 1's pi0.5, far from seed 0's (1.09).
+    served = load_policy(r2["policy"]).params
+    tuned = flatten_params({k: served[k] for k in abstract})
+    assert max(float(np.abs(np.asarray(tuned[k]) - redrawn[k]).max()) for k in redrawn) < 1e-3  # measured 7.6e-5
+    assert max(float(np.abs(np.asarray(tuned[k]) - other[k]).max()) for k in redrawn) > 0.05
+    assert cli.main(["eval", "stage1", "--run", str(s1), "--data", str(setup["data"]), "--batches", "2",
+                     "--out", str(tmp_path / "s1_eval")]) == 0
+    targets = json.loads((tmp_path / "s1_eval" / "stage1.json").read_text())["targets"]
+    assert set(targets) == {"ft", "effort", "displacement"} and all(np.isfinite(t["mse"]) for t in targets.values())
+    assert cli.main(["eval", "actions", "--policy", r2["policy"], "--data", str(setup["data"]), "--stride", "3",
                      "--out", str(tmp_path / "actions.json")]) == 0
     assert json.loads((tmp_path / "actions.json").read_text())["count"] > 0

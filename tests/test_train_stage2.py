@@ -99,7 +99,7 @@ def test_stage2_writes_a_bfloat16_policy_and_a_finished_run_rewrites_it(setup, t
     out = tmp_path / "s2_bf16"
     # With the EMA of runs_s2_ema: the same compiled train step (the persistent compilation cache serves it);
     # policy/ holds the served (EMA) parameters, the dtype rule is the same. Stage 2 without an EMA is
-    # test_sim_preset.py's run (and test_eval_methods.py's baselines).
+    # test_eval_methods.py's baselines' (and test_sim_preset.py's slow run of the `sim` preset).
     assert cli.main(argv(setup, "stage2", out, *EMA, "--set", "policy.dtype=bfloat16")) == 0
     result = json.loads((out / "result.json").read_text())
     assert result["policy_dtype"] == "bfloat16"
