@@ -27,12 +27,13 @@ a stack that leaves with other scales share: such a leaf is within one ulp (test
     >>> params = jax.jit(batched_random(model.init))(jax.random.key(0))   # ~ jax.jit(model.init)(...)
 
 Works under `jax.jit` (with `out_shardings`) and eagerly; `fun` must be traceable by `jax.make_jaxpr`
-with its keyword arguments static.
+with its keyword arguments static. For shapes only, `eval_shape` skips the gathering (one trace, not two).
 """
 
 from __future__ import annotations
 
 import collections
+import contextvars
 import dataclasses
 import functools
 import math
@@ -48,6 +49,8 @@ from jax.extend import core as jex_core
 # bigger ones keep their own shape (and sharding). Our choice.
 SMALL_DRAW = 1 << 16
 _GATHERED = frozenset({"random_bits", "random_fold_in", "random_split"})
+# Set only inside `eval_shape` below: every `batched_random` runs the plain function it wraps.
+_SHAPES_ONLY: contextvars.ContextVar[bool] = contextvars.ContextVar("batched_random_shapes_only", default=False)
 _INLINED = frozenset({"jit", "pjit"})
 
 
@@ -315,8 +318,9 @@ def batched_random(fun: Callable[..., Any]) -> Callable[..., Any]:
 
     @functools.wraps(fun)
     def wrapped(*args: Any, **kwargs: Any) -> Any:
-        if not jax.config.jax_threefry_partitionable:
-            return fun(*args, **kwargs)  # the prefix identity of small draws needs partitionable threefry
+        if _SHAPES_ONLY.get() or not jax.config.jax_threefry_partitionable:
+            # (the prefix identity of small draws needs partitionable threefry)
+            return fun(*args, **kwargs)
         closed, out_shape = jax.make_jaxpr(functools.partial(fun, **kwargs), return_shape=True)(*args)
         program = _Program()
         in_ids = [program.fresh() for _ in closed.jaxpr.invars]
@@ -325,6 +329,19 @@ def batched_random(fun: Callable[..., Any]) -> Callable[..., Any]:
         return jax.tree.unflatten(jax.tree.structure(out_shape), flat)
 
     return wrapped
+
+
+def eval_shape(fun: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+    """`jax.eval_shape(fun, *args, **kwargs)` with every `batched_random` inside `fun` running the plain
+    function it wraps. Gathering the draws changes no shape or dtype, and without it an init is traced
+    once instead of twice (its jaxpr, then the gathered re-evaluation): `abstract_params()` of pi0.5 and
+    of the methods, which every `psr` command calls, takes about half the time. Nothing is compiled or
+    cached here (each `batched_random` call makes its jaxpr afresh), so no later init sees the plain trace."""
+    token = _SHAPES_ONLY.set(True)
+    try:
+        return jax.eval_shape(fun, *args, **kwargs)
+    finally:
+        _SHAPES_ONLY.reset(token)
 
 
 def batched_init(method: Callable[..., Any]) -> Callable[..., Any]:

@@ -43,6 +43,7 @@ import jax.numpy as jnp
 from flax import struct
 from jaxtyping import Array, Bool, Float, Int
 
+from openpi_bridge import batched_random
 from openpi_bridge.batched_random import batched_init
 from openpi_bridge.config import Pi05Config
 from openpi_bridge.gemma import ExpertHook, GemmaMixture, KVCache, Params, split_groups
@@ -202,7 +203,7 @@ class Pi05:
 
     def abstract_params(self) -> Params:
         """The parameter tree as `jax.ShapeDtypeStruct`s (shape evaluation only, nothing allocated)."""
-        return jax.eval_shape(self.init, jax.random.key(0))
+        return batched_random.eval_shape(self.init, jax.random.key(0))
 
     # ---------------------------------------------------------------------------------------------
     # Embedding

@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from openpi_bridge import batched_random
 from openpi_bridge.observation import Observation
 from openpi_bridge.pi05 import Pi05
 from psr_jax import partition
@@ -77,7 +78,7 @@ class ConditionedPi05:
         return {**base, **self.init_extra(k_extra)}
 
     def abstract_params(self) -> Params:
-        return jax.eval_shape(self.init, jax.random.key(0))
+        return batched_random.eval_shape(self.init, jax.random.key(0))  # traced once (see there)
 
     # ---- Stage 2 and inference ----
 

@@ -8,7 +8,9 @@ import re
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
+from openpi_bridge import batched_random as batched_random_lib
 from openpi_bridge.batched_random import SMALL_DRAW, batched_init, batched_random
 from psr_jax.config import get_config
 from psr_jax.decoder import PredictionDecoder
@@ -114,3 +116,37 @@ def test_batched_init_decorates_a_method_and_keeps_the_outer_shardings():
     k1, k2 = jax.random.split(jax.random.key(0))
     np.testing.assert_array_equal(np.asarray(out["w"]), np.asarray(jax.jit(lambda k: jax.random.normal(k, (4, 6)))(k1)))
     assert out["b"].sharding == sharding and Model().init(jax.random.key(0))["b"].shape == (6,)
+
+
+def test_eval_shape_runs_the_plain_function_and_changes_no_later_init(monkeypatch):
+    """`batched_random.eval_shape` gives `jax.eval_shape`'s shapes without the gathered re-evaluation (which
+    is made to fail here), resets itself after an error, and leaves the next real init gathered."""
+    class Model:
+        @batched_init
+        def init(self, rng):
+            k1, k2 = jax.random.split(rng)
+            return {"w": jax.random.normal(k1, (4, 6)), "b": jax.random.uniform(k2, (6,), jnp.bfloat16)}
+
+    model, key = Model(), jax.random.key(0)
+    gathered = jax.eval_shape(model.init, key)
+    real = batched_random_lib._Evaluator
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("gathered inside eval_shape")
+
+    monkeypatch.setattr(batched_random_lib, "_Evaluator", refuse)
+    shapes = batched_random_lib.eval_shape(model.init, key)
+    assert jax.tree.map(lambda x: (x.shape, x.dtype), shapes) == jax.tree.map(lambda x: (x.shape, x.dtype), gathered)
+
+    def broken(rng):
+        model.init(rng)
+        raise ValueError("inside")
+
+    with pytest.raises(ValueError, match="inside"):
+        batched_random_lib.eval_shape(broken, key)
+    with pytest.raises(AssertionError, match="gathered inside eval_shape"):  # outside: gathered again
+        model.init(key)
+    monkeypatch.setattr(batched_random_lib, "_Evaluator", real)
+    k1, _ = jax.random.split(key)
+    np.testing.assert_array_equal(np.asarray(model.init(key)["w"]),
+                                  np.asarray(jax.jit(lambda k: jax.random.normal(k, (4, 6)))(k1)))
