@@ -49,9 +49,9 @@ from jax.extend import core as jex_core
 # bigger ones keep their own shape (and sharding). Our choice.
 SMALL_DRAW = 1 << 16
 _GATHERED = frozenset({"random_bits", "random_fold_in", "random_split"})
+_INLINED = frozenset({"jit", "pjit"})
 # Set only inside `eval_shape` below: every `batched_random` runs the plain function it wraps.
 _SHAPES_ONLY: contextvars.ContextVar[bool] = contextvars.ContextVar("batched_random_shapes_only", default=False)
-_INLINED = frozenset({"jit", "pjit"})
 
 
 @dataclasses.dataclass(eq=False)
@@ -335,8 +335,9 @@ def eval_shape(fun: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
     """`jax.eval_shape(fun, *args, **kwargs)` with every `batched_random` inside `fun` running the plain
     function it wraps. Gathering the draws changes no shape or dtype, and without it an init is traced
     once instead of twice (its jaxpr, then the gathered re-evaluation): `abstract_params()` of pi0.5 and
-    of the methods, which every `psr` command calls, takes about half the time. Nothing is compiled or
-    cached here (each `batched_random` call makes its jaxpr afresh), so no later init sees the plain trace."""
+    of the methods, which every `psr` command calls, takes 30-60% less time. `fun` must not be, or call, a
+    `jax.jit` object that is called again later (its trace cache would keep the plain trace); `batched_init`
+    jits afresh on every call, so the decorated inits are safe (tests/test_batched_random.py)."""
     token = _SHAPES_ONLY.set(True)
     try:
         return jax.eval_shape(fun, *args, **kwargs)
