@@ -132,6 +132,39 @@ SHALLOW = ("pi05.paligemma.depth=1", "pi05.action_expert.depth=1", "pi05.siglip.
            "psr.num_modality_layers=0", "psr.num_fusion_layers=1", "psr.num_refinement_layers=0")
 
 
+def _check_seed_drawn_runs(s1, s2, data, tmp_path, *, batches: int, stride: int):
+    """The checks both tests below make on Stage 1's run `s1` (pi0.5 drawn from seed 7) and Stage 2's `s2`
+    (--init s1): each names its pi0.5, finite losses, the written pi0.5 is the seed's draw bit for bit (seed
+    0's differs), Stage 2's policy is near Stage 1's pi0.5 and far from seed 0's, and `psr eval stage1` /
+    `psr eval actions` (as `psr reproduce` calls them) find the pi0.5 in the run. Returns the run's pi0.5
+    config."""
+    r1, r2 = (json.loads((d / "result.json").read_text()) for d in (s1, s2))
+    assert r1["pi05"] == "seed 7" and r2["pi05"] == str(s1.resolve() / pi05_source.PI05_PARAMS)
+    assert np.isfinite(r1["final"]["loss"]) and np.isfinite(r2["final"]["loss"])
+    cfg = cfg_lib.TrainConfig.from_dict(json.loads((s1 / "config.json").read_text())).pi05  # the run's
+    abstract = Pi05(cfg).abstract_params()
+    written = flatten_params(load_params(s1 / pi05_source.PI05_PARAMS, abstract))
+    redrawn = flatten_params(jax.device_get(pi05_source.draw(cfg, 7, None)))
+    for k, v in redrawn.items():  # the file is the seed's draw, bit for bit
+        np.testing.assert_array_equal(np.asarray(written[k]), np.asarray(v), err_msg=k)
+    other = flatten_params(jax.device_get(pi05_source.draw(cfg, 0, None)))
+    assert any(not np.array_equal(other[k], redrawn[k]) for k in redrawn)  # seed 0 would have differed
+    # Stage 2's policy: Adam steps of at most ~1e-3 away from Stage 1's pi0.5 (the sim preset: one step at
+    # 3e-4; the small setup: the EMA of two, decay 0.8, measured 7.6e-5), far from seed 0's (1.09).
+    served = load_policy(r2["policy"]).params
+    tuned = flatten_params({k: served[k] for k in abstract})
+    assert max(float(np.abs(np.asarray(tuned[k]) - redrawn[k]).max()) for k in redrawn) < 1e-3
+    assert max(float(np.abs(np.asarray(tuned[k]) - other[k]).max()) for k in redrawn) > 0.05
+    assert cli.main(["eval", "stage1", "--run", str(s1), "--data", str(data), "--batches", str(batches),
+                     "--out", str(tmp_path / "s1_eval")]) == 0
+    targets = json.loads((tmp_path / "s1_eval" / "stage1.json").read_text())["targets"]
+    assert set(targets) == {"ft", "effort", "displacement"} and all(np.isfinite(t["mse"]) for t in targets.values())
+    assert cli.main(["eval", "actions", "--policy", r2["policy"], "--data", str(data), "--stride", str(stride),
+                     "--out", str(tmp_path / "actions.json")]) == 0
+    assert json.loads((tmp_path / "actions.json").read_text())["count"] > 0
+    return cfg
+
+
 # Slow: two `psr train` compiles of the `sim` preset's own programs (64 px SigLIP, the sim's channels),
 # ~2 minutes of the default suite. The default suite checks the same seed-drawn pi0.5 path end to end on
 # test_train.py's small setup (the test below), whose programs the other training tests compile anyway.
@@ -151,32 +184,9 @@ def test_stage2_trains_exactly_stage1s_seed_drawn_pi05_in_the_sim_preset(tmp_pat
     assert cli.main(["train", "stage1", *common, "--out", str(s1), "--set", "pi05_seed=7"]) == 0
     # Stage 2's own preset seed is 0; with --init it must still take Stage 1's seed-7 draw.
     assert cli.main(["train", "stage2", *common, "--init", str(s1), "--out", str(s2)]) == 0
-    r1, r2 = (json.loads((d / "result.json").read_text()) for d in (s1, s2))
-    assert r1["pi05"] == "seed 7" and r2["pi05"] == str(s1.resolve() / pi05_source.PI05_PARAMS)
-    assert np.isfinite(r1["final"]["loss"]) and np.isfinite(r2["final"]["loss"])
-    cfg = cfg_lib.apply_overrides(cfg_lib.preset("sim", "stage1"), SHALLOW).pi05
-    assert cfg == cfg_lib.TrainConfig.from_dict(json.loads((s1 / "config.json").read_text())).pi05  # the run's
+    cfg = _check_seed_drawn_runs(s1, s2, data, tmp_path, batches=1, stride=50)
+    assert cfg == cfg_lib.apply_overrides(cfg_lib.preset("sim", "stage1"), SHALLOW).pi05
     assert (cfg.action_expert.depth, cfg.image_resolution, cfg.num_image_tokens) == (1, (64, 64), 16)
-    abstract = Pi05(cfg).abstract_params()
-    written = flatten_params(load_params(s1 / pi05_source.PI05_PARAMS, abstract))
-    redrawn = flatten_params(jax.device_get(pi05_source.draw(cfg, 7, None)))
-    for k, v in redrawn.items():  # the file is the seed's draw, bit for bit
-        np.testing.assert_array_equal(np.asarray(written[k]), np.asarray(v), err_msg=k)
-    other = flatten_params(jax.device_get(pi05_source.draw(cfg, 0, None)))
-    assert any(not np.array_equal(other[k], redrawn[k]) for k in redrawn)  # seed 0 would have differed
-    # Stage 2's policy: one Adam step (learning rate 3e-4) away from Stage 1's pi0.5, far from seed 0's.
-    served = load_policy(r2["policy"]).params
-    tuned = flatten_params({k: served[k] for k in abstract})
-    assert max(float(np.abs(np.asarray(tuned[k]) - redrawn[k]).max()) for k in redrawn) < 1e-3
-    assert max(float(np.abs(np.asarray(tuned[k]) - other[k]).max()) for k in redrawn) > 0.05
-    # The offline evaluations of `psr reproduce` find the seed-drawn pi0.5 in the run (no --pi05).
-    assert cli.main(["eval", "stage1", "--run", str(s1), "--data", str(data), "--batches", "1",
-                     "--out", str(tmp_path / "s1_eval")]) == 0
-    targets = json.loads((tmp_path / "s1_eval" / "stage1.json").read_text())["targets"]
-    assert set(targets) == {"ft", "effort", "displacement"} and all(np.isfinite(t["mse"]) for t in targets.values())
-    assert cli.main(["eval", "actions", "--policy", r2["policy"], "--data", str(data), "--stride", "50",
-                     "--out", str(tmp_path / "actions.json")]) == 0
-    assert json.loads((tmp_path / "actions.json").read_text())["count"] > 0
 
 
 def test_stage2_trains_exactly_stage1s_seed_drawn_pi05(small_training, tmp_path):
@@ -201,27 +211,4 @@ def test_stage2_trains_exactly_stage1s_seed_drawn_pi05(small_training, tmp_path)
                            "--set", "pi05_seed=0"))
     a2[a2.index("--init") + 1] = str(s1)
     assert cli.main(a2) == 0
-    r1, r2 = (json.loads((d / "result.json").read_text()) for d in (s1, s2))
-    assert r1["pi05"] == "seed 7" and r2["pi05"] == str(s1.resolve() / pi05_source.PI05_PARAMS)
-    assert np.isfinite(r1["final"]["loss"]) and np.isfinite(r2["final"]["loss"])
-    cfg = cfg_lib.TrainConfig.from_dict(json.loads((s1 / "config.json").read_text())).pi05
-    assert cfg == SMALL_PI05
-    abstract = Pi05(cfg).abstract_params()
-    written = flatten_params(load_params(s1 / pi05_source.PI05_PARAMS, abstract))
-    redrawn = flatten_params(jax.device_get(pi05_source.draw(cfg, 7, None)))
-    for k, v in redrawn.items():  # the file is the seed's draw, bit for bit
-        np.testing.assert_array_equal(np.asarray(written[k]), np.asarray(v), err_msg=k)
-    other = flatten_params(jax.device_get(pi05_source.draw(cfg, 0, None)))
-    assert any(not np.array_equal(other[k], redrawn[k]) for k in redrawn)  # seed 0 would have differed
-    # Stage 2's policy (the EMA of two Adam steps, decay 0.8): near Stage 1's pi0.5, far from seed 0's (1.09).
-    served = load_policy(r2["policy"]).params
-    tuned = flatten_params({k: served[k] for k in abstract})
-    assert max(float(np.abs(np.asarray(tuned[k]) - redrawn[k]).max()) for k in redrawn) < 1e-3  # measured 7.6e-5
-    assert max(float(np.abs(np.asarray(tuned[k]) - other[k]).max()) for k in redrawn) > 0.05
-    assert cli.main(["eval", "stage1", "--run", str(s1), "--data", str(setup["data"]), "--batches", "2",
-                     "--out", str(tmp_path / "s1_eval")]) == 0
-    targets = json.loads((tmp_path / "s1_eval" / "stage1.json").read_text())["targets"]
-    assert set(targets) == {"ft", "effort", "displacement"} and all(np.isfinite(t["mse"]) for t in targets.values())
-    assert cli.main(["eval", "actions", "--policy", r2["policy"], "--data", str(setup["data"]), "--stride", "3",
-                     "--out", str(tmp_path / "actions.json")]) == 0
-    assert json.loads((tmp_path / "actions.json").read_text())["count"] > 0
+    assert _check_seed_drawn_runs(s1, s2, setup["data"], tmp_path, batches=2, stride=3) == SMALL_PI05
