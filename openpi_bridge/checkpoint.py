@@ -197,8 +197,11 @@ class _SettlingPolicy(asyncio.DefaultEventLoopPolicy):
 
 
 @contextlib.contextmanager
-def _settled_reads() -> Iterator[None]:
-    """orbax reads inside this block run on `_SettlingLoop`s (the previous loop policy is restored after)."""
+def settled_reads() -> Iterator[None]:
+    """orbax reads inside this block run on `_SettlingLoop`s (the previous loop policy is restored after).
+
+    For every read that may meet a damaged directory: pi0.5 checkpoints here, and the training run's own
+    checkpoints (`psr_train.checkpoints`), whose failed reads leave orbax's other reads in flight alike."""
     previous = asyncio.get_event_loop_policy()
     asyncio.set_event_loop_policy(_SettlingPolicy())
     try:
@@ -222,7 +225,7 @@ def _item_metadata(path: epath.Path) -> Any:
         )
     _check_layout(path)
     try:
-        with _settled_reads(), ocp.PyTreeCheckpointer() as ckptr:
+        with settled_reads(), ocp.PyTreeCheckpointer() as ckptr:
             metadata = ckptr.metadata(path)
     except Exception as e:  # orbax raises many types for unreadable directories
         raise CheckpointFormatError(f"{path}: cannot read the checkpoint metadata: {e}") from e
@@ -394,7 +397,7 @@ def load_params(
     item = {PARAMS_ITEM: unflatten_params(item_flat)}
     restore_args = {PARAMS_ITEM: unflatten_params(args_flat)}
     try:
-        with _settled_reads(), ocp.PyTreeCheckpointer() as ckptr:
+        with settled_reads(), ocp.PyTreeCheckpointer() as ckptr:
             restored = ckptr.restore(root, args=ocp.args.PyTreeRestore(item=item, restore_args=restore_args))
     except Exception as e:  # tensorstore/orbax report unreadable data with ValueError, OSError, ...
         raise _restore_error(root, e) from e

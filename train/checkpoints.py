@@ -25,6 +25,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from psr_train.run_files import CHECKPOINTS
 
+from openpi_bridge.checkpoint import settled_reads
 from openpi_bridge.errors import ExpectedError
 
 
@@ -68,7 +69,8 @@ class RunCheckpoints:
     def read_config(self, step: int) -> dict[str, Any]:
         path = self.root / str(step)
         try:
-            out = self.manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
+            with settled_reads():
+                out = self.manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
         except Exception as e:  # orbax raises many types for unreadable directories
             raise CheckpointError(f"checkpoint {path} is unreadable (its config): {_short(e)}") from None
         return dict(out["config"])
@@ -79,7 +81,8 @@ class RunCheckpoints:
         try:
             # Read with a handler of its own: a fresh manager (a resumed run's) knows no handler for "state" before
             # its first restore, and would give no metadata, so the shape check below would never run.
-            meta = ocp.StandardCheckpointHandler().metadata(path / "state")
+            with settled_reads():  # a failed read ends only when orbax's other reads have (see settled_reads)
+                meta = ocp.StandardCheckpointHandler().metadata(path / "state")
         except Exception as e:
             raise CheckpointError(f"checkpoint {path} is unreadable: {_short(e)}") from None
         if meta is not None:
@@ -88,8 +91,9 @@ class RunCheckpoints:
                 raise CheckpointError(f"checkpoint {path} does not fit this run: {'; '.join(diff[:6])}"
                                       + (f" (and {len(diff) - 6} more)" if len(diff) > 6 else ""))
         try:
-            out = self.manager.restore(step, args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(abstract_state), loader=ocp.args.JsonRestore()))
+            with settled_reads():
+                out = self.manager.restore(step, args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(abstract_state), loader=ocp.args.JsonRestore()))
         except Exception as e:
             raise CheckpointError(f"checkpoint {path} is corrupt or unreadable: {_short(e)}") from None
         return out["state"], dict(out["loader"])
