@@ -62,7 +62,7 @@ def test_a_fresh_manager_names_every_leaf_that_does_not_fit_and_only_those(saved
 
 
 _FAILED_READS = textwrap.dedent("""
-    import asyncio, gc, json, pathlib, shutil, sys, time
+    import asyncio, gc, json, pathlib, sys, time
     import jax, jax.numpy as jnp, numpy as np
     from psr_train.checkpoints import CheckpointError, RunCheckpoints
 
