@@ -229,7 +229,7 @@ def test_demo_closed_loop_command_and_summary(tmp_path):
 def test_psr_demo_smoke_end_to_end(tmp_path):
     summary = demo.run_demo(demo.demo_preset("smoke"), tmp_path / "demo", log=lambda s: None)
     on_disk = json.loads((tmp_path / "demo" / "summary.json").read_text())
-    assert set(on_disk["stages"]) == {"data", "stage1", "stage2", "closed_loop"}
+    assert set(on_disk["stages"]) == {"data", "stage1", "stage2", "closed_loop", "closed_loop_knockout"}
     assert on_disk["data"]["episodes"] == {"train": 3, "heldout": 1}
     for stage in ("stage1", "stage2"):
         assert all(math.isfinite(x) for x in on_disk[stage]["loss"])
@@ -242,6 +242,10 @@ def test_psr_demo_smoke_end_to_end(tmp_path):
     lo, hi = on_disk["closed_loop"]["psr_vla"]["wilson95"]
     assert 0.0 <= lo <= hi <= 1.0
     assert on_disk["closed_loop"]["episodes"] == 1 and on_disk["closed_loop"]["successes"] in (0, 1)
+    knocked = on_disk["closed_loop"]["knockout_touch"]
+    assert knocked["knockout"] == ["effort", "ft"] == knocked["psr_vla"]["knockout"]
+    assert knocked["episodes"] == 1 and knocked["successes"] in (0, 1)
+    assert [t["seed"] for t in knocked["psr_vla"]["trials"]] == [t["seed"] for t in on_disk["closed_loop"]["psr_vla"]["trials"]]
     assert summary["total_wall_s"] == pytest.approx(on_disk["total_wall_s"])
 
 

@@ -2,6 +2,7 @@
 
     psr serve --policy POLICY_DIR [--host 127.0.0.1] [--port 8000] [--api-key KEY] [--max-batch N]
               [--batching measured|greedy] [--max-message-mb M] [--ensemble-decay M]
+              [--knockout ft|effort|images[,...]]
 
 The protocol is openpi's (`openpi_client.WebsocketClientPolicy` speaks it unchanged):
 
@@ -34,6 +35,12 @@ inference request at step t is then the ensembled chunk: row i is the weighted m
 each reply therefore runs ACT's per-step ensemble. Whole-history requests keep no state between requests,
 so with ensembling on they are refused (a bad request naming the flag); the metadata says
 "temporal_ensemble": {"decay": M} (null when off).
+
+Sensor knockout (`--knockout ft|effort|images[,...]`, `psr_train.knockout`; off by default): a robot whose
+sensor died. Each connection keeps a `Knockout`: the first frame of an episode (after the connection opens or
+a reset; a whole-history request's oldest row) latches the named streams, and every later frame of the
+episode, observed or inferred, reaches the policy with those streams at the latched values (images: the
+first camera frames). The metadata says "knockout": [stream, ...] ([] when off).
 
 Concurrency: the event loop only decodes, checks and answers; observation preprocessing (image resize,
 tokenization) runs in a small thread pool and every model call in the one inference thread of
@@ -74,7 +81,9 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
+from psr_train.knockout import Knockout, add_knockout_flag, parse_knockout
 
+from openpi_bridge.errors import ConfigError
 from psr_jax.cli_types import positive_float, positive_int
 
 log = logging.getLogger("psr.serve")
@@ -86,7 +95,8 @@ class PolicyServer:
     """One loaded policy served on one port (see the module docstring)."""
 
     def __init__(self, policy: Any, *, policy_dir: str, max_batch: int, api_key: str | None,
-                 max_message_bytes: int, batching: str = "measured", ensemble: Any = None):
+                 max_message_bytes: int, batching: str = "measured", ensemble: Any = None,
+                 knockout: Sequence[str] = ()):
         from psr_train.serve_batcher import Batcher
         from psr_train.serve_requests import RequestSpec
 
@@ -96,6 +106,7 @@ class PolicyServer:
             raise ValueError(f"max_message_bytes must be >= 1, got {max_message_bytes}")
         self.policy, self.api_key, self.max_message_bytes = policy, api_key, max_message_bytes
         self.ensemble = ensemble  # a temporal_ensemble.EnsembleConfig or None (off)
+        self.knockout = parse_knockout(knockout)  # the streams stuck at each episode's first values; () off
         self.spec = RequestSpec.for_policy(policy)
         self.batcher = Batcher(policy, max_batch, batching)
         self._prep = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="psr-serve-prep")
@@ -112,6 +123,7 @@ class PolicyServer:
             "max_batch": max_batch, "batch_sizes": list(self.batcher.sizes), "batching": batching,
             "max_message_bytes": max_message_bytes, "api_key_required": api_key is not None,
             "temporal_ensemble": None if ensemble is None else {"decay": ensemble.decay},
+            "knockout": list(self.knockout),
         }
 
     # ------------------------------------------------------------------ start-up
@@ -157,6 +169,7 @@ class PolicyServer:
         log.info("connection from %s opened", peer)
         conn = self.policy.fork()  # this connection's history and noise counter
         ens = None if self.ensemble is None else TemporalEnsembler(self.ensemble)  # and its stored chunks
+        knock = Knockout(self.knockout, self.spec.cameras) if self.knockout else None  # and its latched frame
         await websocket.send(packb(self.metadata))
         prev_total: float | None = None
         while True:
@@ -165,7 +178,7 @@ class PolicyServer:
                 message = await websocket.recv()
             except websockets.ConnectionClosed:
                 break
-            reply = await self._answer(conn, ens, message, peer)
+            reply = await self._answer(conn, ens, message, peer, knock)
             if isinstance(reply, dict):
                 if prev_total is not None:
                     reply["server_timing"]["prev_total_ms"] = prev_total * 1e3
@@ -177,9 +190,10 @@ class PolicyServer:
             prev_total = time.monotonic() - start
         log.info("connection from %s closed", peer)
 
-    async def _answer(self, conn: Any, ens: Any, message: Any, peer: Any) -> dict[str, Any] | str:
+    async def _answer(self, conn: Any, ens: Any, message: Any, peer: Any,
+                      knock: Knockout | None = None) -> dict[str, Any] | str:
         """The reply to one frame: a dict (packed by the caller) or an error string. `ens`: the connection's
-        `TemporalEnsembler` (None: ensembling off)."""
+        `TemporalEnsembler` (None: ensembling off); `knock`: its `Knockout` (None: off)."""
         from psr_train.serve_requests import BadRequest, check_request
         from psr_train.serve_wire import WireError, unpackb
 
@@ -202,18 +216,20 @@ class PolicyServer:
                 conn.reset()  # a new episode (a new task's stats start an empty history)
                 if ens is not None:
                     ens.reset()
+                if knock is not None:
+                    knock.reset()
             if req.task is not None:
                 conn.task = req.task
             if req.kind == "reset":
                 return {"reset": True, "history_frames": 0, "server_timing": {}}
             if req.kind == "observe":
-                conn.observe(req.observation)
+                conn.observe(req.observation if knock is None else knock(req.observation))
                 if ens is not None:
                     ens.observe()
                 return {"history_frames": conn.history_frames, "server_timing": {}}
             t0 = time.monotonic()
             loop = asyncio.get_running_loop()
-            batch, key = await loop.run_in_executor(self._prep, _prepare, conn, req)
+            batch, key = await loop.run_in_executor(self._prep, _prepare, conn, req, knock)
             try:
                 normalized, timing = await asyncio.wrap_future(self.batcher.submit(batch, key))
             except BaseException:
@@ -246,18 +262,22 @@ class PolicyServer:
             await stop.wait()
 
 
-def _prepare(conn: Any, req: Any) -> tuple[Any, Any]:
+def _prepare(conn: Any, req: Any, knock: Knockout | None = None) -> tuple[Any, Any]:
     """A checked inference request -> `conn.prepare` (batch-of-1 input, noise key); whole-history
-    requests first replace the connection's buffer with the history sent."""
+    requests first replace the connection's buffer with the history sent. Every frame goes through the
+    connection's `knock` (if any), oldest first."""
     from psr_train.policy import SENSOR_FIELDS
+
+    def stuck(frame: dict[str, Any]) -> dict[str, Any]:
+        return frame if knock is None else knock(frame)
 
     obs = req.observation
     if req.history == "whole":
         conn.reset()
         for i in range(obs["ft"].shape[0] - 1):
-            conn.observe({f: obs[f][i] for f in SENSOR_FIELDS})
+            conn.observe(stuck({f: obs[f][i] for f in SENSOR_FIELDS}))
         obs = obs | {f: obs[f][-1] for f in SENSOR_FIELDS}
-    return conn.prepare(obs)
+    return conn.prepare(stuck(obs))
 
 
 # -------------------------------------------------------------------------------------------------
@@ -289,6 +309,11 @@ def _run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s", stream=sys.stderr)
     logging.getLogger("websockets").setLevel(logging.WARNING)
     api_key = args.api_key if args.api_key is not None else os.environ.get(API_KEY_ENV) or None
+    try:
+        knockout = parse_knockout(args.knockout)  # a wrong name: one line, before the policy loads
+    except ConfigError as e:
+        print(f"psr serve: {e}", file=sys.stderr)
+        return 2
     print(f"psr serve: loading policy {args.policy}", flush=True)
     try:
         policy = load_policy(args.policy, dtype=args.dtype)  # None: the policy's own dtype
@@ -299,7 +324,7 @@ def _run(args: argparse.Namespace) -> int:
     ensemble = config_from_flag(args.ensemble_decay)
     server = PolicyServer(policy, policy_dir=str(args.policy), max_batch=args.max_batch, api_key=api_key,
                           max_message_bytes=int(args.max_message_mb * 2**20), batching=args.batching,
-                          ensemble=ensemble)
+                          ensemble=ensemble, knockout=knockout)
     server.warm_up(lambda s: print(f"psr serve: {s}", flush=True))
     if not _is_loopback(args.host) and api_key is None:
         print(f"psr serve: warning: listening on {args.host}, beyond this machine, without --api-key", flush=True)
@@ -308,7 +333,8 @@ def _run(args: argparse.Namespace) -> int:
         print(f"psr serve: serving {policy.task} policy on ws://{args.host}:{port} (health check "
               f"http://{args.host}:{port}/healthz); max batch {args.max_batch}"
               f"{', API key required' if api_key else ''}"
-              f"{'' if ensemble is None else f', temporal ensembling m={ensemble.decay:g}'}", flush=True)
+              f"{'' if ensemble is None else f', temporal ensembling m={ensemble.decay:g}'}"
+              f"{'' if not knockout else ', knockout ' + ','.join(knockout)}", flush=True)
 
     try:
         asyncio.run(server.serve(args.host, args.port, ready))
@@ -345,6 +371,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-message-mb", type=positive_float, default=DEFAULT_MAX_MESSAGE_MB,
                    help="largest request frame answered (MiB); frames over twice this close the connection")
     add_ensemble_flag(p, "; per connection, needs one frame per message")
+    add_knockout_flag(p, "; per connection, latched at its first frame after a connect or reset")
     p.set_defaults(func=_run)
 
 

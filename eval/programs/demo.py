@@ -14,11 +14,13 @@
   5 closed loop  psr sim eval --task T --policy DIR/stage2/policy (the saved policy) on --eval-episodes
                  episodes (10; seeds eval_seed + i = 1000 + i, outside the training seeds and `psr reproduce`'s
                  10000 + i), replanning every R steps, with temporal ensembling if --ensemble-decay is given
+  6 no touch     the same closed loop with --knockout ft,effort (`psr_train.knockout.TOUCH`: both F/T streams
+                 and the efforts stuck at their first-step, pre-contact values): what touch is worth to it
 
 Each step is the `psr` command itself (`psr_eval.programs.cli.main` with its argv, in this process), so the
 demo is exactly what a user would type; DIR/summary.json gathers the numbers (stage1.heldout.<target>.mse and
-.persistence_mse, stage2.heldout_actions.{untrained,trained,zero_action}, closed_loop.{successes,episodes})
-and a table is printed.
+.persistence_mse, stage2.heldout_actions.{untrained,trained,zero_action}, closed_loop.{successes,episodes},
+closed_loop.knockout_touch.{successes,episodes}) and a table is printed.
 Every size and rate is a `DemoConfig` field (presets `sim` = default, `sim_tiny`, `smoke`), and `--set1` / `--set2` reach
 every field of the two stages' TrainConfig.
 """
@@ -39,6 +41,7 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from psr_train.config import EMBEDDED_PI05 as DEFAULT_FIXTURE  # the sim_tiny presets' openpi checkpoint
+from psr_train.knockout import TOUCH
 from psr_train.run_files import METRICS, POLICY
 
 from openpi_bridge.errors import lookup
@@ -223,6 +226,7 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike = DEFAULT_OUT, *,
     policy_dir = out / "stage2" / POLICY
     eval_argv = closed_loop_argv(c, policy_dir)
     run("closed_loop", [*eval_argv, "--out", str(out / "closed_loop.json")])
+    run("closed_loop_knockout", [*knockout_argv(eval_argv), "--out", str(out / "closed_loop_knockout.json")])
 
     # ---------------------------------------------------------------- the numbers
     from psr_jax.data.rlds import RLDSDataset
@@ -240,6 +244,7 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike = DEFAULT_OUT, *,
         return {"mse": row[f"{prefix}_mse"], "l1": row[f"{prefix}_l1"], "count": row["eval/count"]}
 
     closed = json.loads((out / "closed_loop.json").read_text())
+    closed_knockout = json.loads((out / "closed_loop_knockout.json").read_text())
     summary: dict[str, Any] = {
         "config": dataclasses.asdict(c),
         "environment": {"python": platform.python_version(), "cpu_count": os.cpu_count(),
@@ -255,7 +260,7 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike = DEFAULT_OUT, *,
                    "heldout_actions": {"untrained": actions(before2), "trained": actions(after2),
                                        "zero_action": actions(after2, "eval/zero_action")}},
         "policy": {"dir": str(policy_dir), "eval_command": shlex.join(["psr", *eval_argv])},
-        "closed_loop": closed_loop_summary(c, closed),
+        "closed_loop": closed_loop_summary(c, closed, closed_knockout),
         "stages": stages,
         "total_wall_s": time.perf_counter() - wall0,
     }
@@ -266,11 +271,27 @@ def run_demo(config: DemoConfig, out_dir: str | os.PathLike = DEFAULT_OUT, *,
     return summary
 
 
-def closed_loop_summary(c: DemoConfig, closed: Mapping[str, Any]) -> dict[str, Any]:
-    """summary.json's `closed_loop`: how it ran, `successes` of `episodes`, and `psr sim eval`'s whole result."""
-    trials = closed["trials"]
-    return {"replan_interval": c.replan_interval, "ensemble_decay": c.ensemble_decay, "eval_seed": c.eval_seed,
-            "successes": sum(bool(t["success"]) for t in trials), "episodes": len(trials), "psr_vla": dict(closed)}
+def knockout_argv(eval_argv: list[str]) -> list[str]:
+    """The closed loop's command line with every touch stream knocked out (`--knockout effort,ft`)."""
+    return [*eval_argv, "--knockout", ",".join(TOUCH)]
+
+
+def _counts(result: Mapping[str, Any]) -> dict[str, int]:
+    trials = result["trials"]
+    return {"successes": sum(bool(t["success"]) for t in trials), "episodes": len(trials)}
+
+
+def closed_loop_summary(c: DemoConfig, closed: Mapping[str, Any],
+                        knockout: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """summary.json's `closed_loop`: how it ran, `successes` of `episodes`, and `psr sim eval`'s whole result;
+    with `knockout` (the same episodes without touch) also `knockout_touch`: its streams, successes, episodes
+    and whole result."""
+    summary = {"replan_interval": c.replan_interval, "ensemble_decay": c.ensemble_decay, "eval_seed": c.eval_seed,
+               **_counts(closed), "psr_vla": dict(closed)}
+    if knockout is not None:
+        summary["knockout_touch"] = {"knockout": list(knockout["knockout"]), **_counts(knockout),
+                                     "psr_vla": dict(knockout)}
+    return summary
 
 
 def format_table(s: Mapping[str, Any]) -> str:
@@ -290,6 +311,11 @@ def format_table(s: Mapping[str, Any]) -> str:
     lines.append(f"  closed loop: {cl['successes']}/{cl['episodes']} episodes succeeded, 95% Wilson "
                  f"[{cl['psr_vla']['wilson95'][0]:.2f}, {cl['psr_vla']['wilson95'][1]:.2f}] (replan every "
                  f"{cl['replan_interval']} steps{ensemble})")
+    if "knockout_touch" in cl:
+        ko = cl["knockout_touch"]
+        lo, hi = ko["psr_vla"]["wilson95"]
+        lines.append(f"  without touch (--knockout {','.join(ko['knockout'])}): {ko['successes']}/{ko['episodes']} "
+                     f"episodes succeeded, 95% Wilson [{lo:.2f}, {hi:.2f}]")
     lines.append(f"  Stage 1 loss {s['stage1']['first_loss']:.3f} -> {s['stage1']['final_loss']:.3f} "
                  f"({s['stage1']['steps']} steps); Stage 2 loss {s['stage2']['first_loss']:.3f} -> "
                  f"{s['stage2']['final_loss']:.3f} ({s['stage2']['steps']} steps)")

@@ -9,9 +9,9 @@
         (`psr_eval.sim.generate`): noisy actions executed, the clean expert's recorded, failures kept.
     psr sim eval --task T --policy scripted|blind|hold|PATH --episodes N [--seed S] [--video DIR] [--out FILE]
                  [--max-steps N] [--action-noise SIGMA] [--action-space joint|tcp_delta] [--image-size P]
-                 [--replan-interval R[,R2,...]] [--ensemble-decay M]
+                 [--replan-interval R[,R2,...]] [--ensemble-decay M] [--knockout ft|effort|images[,...]]
         Success rate with a 95% Wilson interval; `--out` writes
-        {"task", "policy", "success_rate", "wilson95": [lo, hi], "trials": [...]}. PATH is a trained PSR-VLA
+        {"task", "policy", "knockout", "success_rate", "wilson95": [lo, hi], "trials": [...]}. PATH is a trained PSR-VLA
         policy directory (`psr_train.policy.save_policy`, e.g. `psr demo`'s OUT/policy); it must have been
         trained for --task (a multi-task policy: one of its tasks), and is rendered at the camera resolution
         its training data had (policy.json "camera_image_size") unless --image-size says otherwise.
@@ -24,6 +24,8 @@
         intervals evaluates each on the same seeds (success against R; each as its own run would: a fresh
         fork of the policy per R; videos under DIR/R<R>/); `--out` then writes {"task", "policy", "replan_intervals": [R, ...],
         "results": [{"replan_interval": R, <the single-run keys>}, ...]}.
+        `--knockout` (a learned policy only; `psr_train.knockout`): the named inputs reach the policy stuck at
+        their values at the episode's first step; the result's "knockout" lists them ([] without the flag).
     psr sim snapshot --task T --out DIR [--seed S] [--step N] [--image-size P]
         One PNG per camera after N expert steps (the docs' pictures).
 """
@@ -131,8 +133,13 @@ def _eval(args: argparse.Namespace) -> int:
     from psr_eval.sim.env import SimConfig, SimEnv
     from psr_eval.sim.evaluate import evaluate
     from psr_eval.sim.experts import POLICY_KINDS
+    from psr_train.knockout import parse_knockout
     from tqdm import tqdm
 
+    knockout = parse_knockout(args.knockout)  # a wrong name: one line, before anything loads
+    if knockout and args.policy in POLICY_KINDS:
+        raise ConfigError(f"--knockout replaces a learned policy's inputs; --policy {args.policy} is a scripted "
+                          "reference (pass a policy directory)")
     policy, space = None, args.action_space or "joint"
     image_size = args.image_size
     if args.policy not in POLICY_KINDS:  # a policy directory: load (or fail) before building the scene
@@ -174,7 +181,7 @@ def _eval(args: argparse.Namespace) -> int:
             try:
                 result = evaluate(
                     env, base, episodes=args.episodes, seed=args.seed, replan_interval=replan, ensemble=ensemble,
-                    policy_name=name, video_dir=video, progress=progress,
+                    knockout=knockout, policy_name=name, video_dir=video, progress=progress,
                 )
             finally:
                 bar.close()
@@ -191,7 +198,8 @@ def _eval(args: argparse.Namespace) -> int:
         if len(intervals) == 1:
             doc = results[0].to_json()
         else:
-            doc = {"task": args.task, "policy": results[0].policy, "replan_intervals": list(intervals),
+            doc = {"task": args.task, "policy": results[0].policy, "knockout": list(knockout),
+                   "replan_intervals": list(intervals),
                    "results": [{"replan_interval": r, **res.to_json()} for r, res in zip(intervals, results, strict=True)]}
         out.write_text(json.dumps(doc, indent=2) + "\n")
     return 0
@@ -217,6 +225,7 @@ def _intervals(value: str) -> tuple[int, ...]:
 
 
 def register(subparsers: Any) -> None:
+    from psr_train.knockout import add_knockout_flag
     from psr_train.temporal_ensemble import add_ensemble_flag
 
     sim = subparsers.add_parser("sim", help="simulation suite: generate demonstrations, evaluate policies")
@@ -261,6 +270,7 @@ def register(subparsers: Any) -> None:
                     help="the env's action space (default: the policy's; joint for scripted|blind|hold, which run in "
                          "either); a policy of another space is refused")
     add_ensemble_flag(ev)
+    add_knockout_flag(ev, "; a policy directory only")
     ev.set_defaults(func=_eval)
 
     snap = sub.add_parser("snapshot", help="one PNG per camera of a task mid-episode (expert acting)")

@@ -13,7 +13,10 @@ asked again (openpi's "action chunking with a replan interval"; replan_interval 
 loop, replan_interval >= k executes whole chunks). With `ensemble` (a `psr_train.temporal_ensemble.EnsembleConfig`)
 the policy is wrapped in `EnsembledPolicy`: each chunk it returns is the temporal ensemble (ACT) of every
 stored chunk for those steps, so the executed rows are ACT's per-step exponentially weighted mean over the
-overlapping chunks (off, the default: the chunks as the policy returns them).
+overlapping chunks (off, the default: the chunks as the policy returns them). With `knockout` (stream names of
+`psr_train.knockout`: effort, ft, images) the policy is wrapped in `KnockoutPolicy`: in every episode the named
+inputs reach it stuck at their values at the episode's first step (a sensor that died before contact), and
+the result records them (`knockout`, sorted; [] when none).
 
 Episode i of an evaluation uses seed `seed + i`; its task parameters, start pose and sensor noise are
 functions of that seed alone, so two policies evaluated from the same seed see the same trials.
@@ -28,12 +31,13 @@ from __future__ import annotations
 import dataclasses
 import math
 import pathlib
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from psr_eval.sim.env import SimEnv
 from psr_eval.sim.robot import CAMERAS
+from psr_train.knockout import KnockoutPolicy, knockout_name, parse_knockout
 
 if TYPE_CHECKING:
     from psr_train.temporal_ensemble import EnsembleConfig
@@ -88,6 +92,7 @@ class EvalResult:
     task: str
     policy: str
     trials: tuple[Trial, ...]
+    knockout: tuple[str, ...] = ()  # the inputs stuck at their first-step values (psr_train.knockout)
 
     @property
     def successes(self) -> int:
@@ -102,11 +107,12 @@ class EvalResult:
         return wilson_interval(self.successes, len(self.trials))
 
     def to_json(self) -> dict[str, Any]:
-        """Exactly {"task", "policy", "success_rate", "wilson95": [lo, hi], "trials": [...]}."""
+        """Exactly {"task", "policy", "knockout": [stream, ...], "success_rate", "wilson95": [lo, hi], "trials": [...]}."""
         lo, hi = self.wilson95
         return {
             "task": self.task,
             "policy": self.policy,
+            "knockout": list(self.knockout),
             "success_rate": self.success_rate,
             "wilson95": [lo, hi],
             "trials": [t.to_json() for t in self.trials],
@@ -217,15 +223,20 @@ def evaluate(
     seed: int = 0,
     replan_interval: int = 1,
     ensemble: EnsembleConfig | None = None,
+    knockout: str | Iterable[str] = (),
     policy_name: str | None = None,
     video_dir: str | pathlib.Path | None = None,
     progress: Callable[[Trial], None] | None = None,
 ) -> EvalResult:
     """Evaluate `policy` on `episodes` trials (seeds seed, seed + 1, ...); optional video per trial;
-    `ensemble`: temporal ensembling of its overlapping chunks (module docstring)."""
+    `ensemble`: temporal ensembling of its overlapping chunks, `knockout`: inputs stuck at their first-step
+    values (module docstring)."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     name = policy_name or getattr(policy, "name", type(policy).__name__)
+    streams = parse_knockout(knockout)
+    if streams:  # inside the ensemble: the policy's inputs change, its chunks are ensembled as without
+        policy, name = KnockoutPolicy(policy, streams, CAMERAS), knockout_name(name, streams)
     if ensemble is not None:
         from psr_train.temporal_ensemble import EnsembledPolicy, ensembled_name
 
@@ -239,4 +250,4 @@ def evaluate(
         trials.append(trial)
         if progress is not None:
             progress(trial)
-    return EvalResult(env.task.name, name, tuple(trials))
+    return EvalResult(env.task.name, name, tuple(trials), streams)
