@@ -6,7 +6,8 @@ under the user cache (keyed by the client version; reused when present) and the 
 policy: the embedded openpi checkpoint + the tiny PSR preset, h = 4, 2 flow steps) on a free loopback
 port, with an API key, max batch 2 and greedy batching (so that simultaneous requests really share a
 model call). Each chunk is compared with the same saved policy's own `infer` on the same observations
-(each connection's call n uses the policy's noise of call n).
+(each connection's call n uses the policy's noise of call n). A second and a third server run the same policy
+with temporal ensembling and with `--knockout ft,effort`; `psr sim eval --knockout` runs it end to end too.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import pytest
 from psr_eval.programs import cli
 from psr_eval.tiny_policy import build_tiny_policy
 from psr_train import serve_wire
+from psr_train.knockout import TOUCH, KnockoutPolicy
 from psr_train.policy import load_policy
 from psr_train.serve import ServeStartError, start_server
 from psr_train.serve_batcher import batch_sizes, plan
@@ -64,6 +66,12 @@ def served(tmp_path_factory):
 def served_ensembled(served):
     """The same saved policy served by a second `psr serve` with temporal ensembling (max batch 1)."""
     yield from serving(served["root"], served["episode"], ["--max-batch", "1", "--ensemble-decay", str(DECAY)])
+
+
+@pytest.fixture(scope="module")
+def served_knockout(served):
+    """The same saved policy served with every touch stream knocked out (max batch 1)."""
+    yield from serving(served["root"], served["episode"], ["--max-batch", "1", "--knockout", "ft,effort"])
 
 
 def serving(root, episode, extra):
@@ -155,6 +163,47 @@ def test_cli_refuses_a_missing_policy_directory(tmp_path, capsys):
     assert cli.main(["serve", "--policy", str(tmp_path / "nope")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"psr serve: policy directory {tmp_path / 'nope'} does not exist"]
+
+
+def test_cli_refuses_an_unknown_knockout_stream_in_one_line(tmp_path, capsys):
+    assert cli.main(["serve", "--policy", str(tmp_path / "nope"), "--knockout", "ft,vision"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["psr serve: --knockout: unknown input 'vision'; expected a comma list of effort, ft, images"]
+
+
+def test_knockout_policy_history_holds_the_first_frames_touch(served, reference):
+    """At the model's input: with ft and effort knocked out, the history the policy builds is that of
+    observations whose F/T and efforts are frame 0's, and its joint-state history is the real one."""
+    ep = served["episode"]
+    o = [ep.observation_at(t) for t in range(H + 2)]
+    knocked, plain, by_hand = (KnockoutPolicy(reference.fork(), TOUCH, reference.window_config.cameras),
+                               reference.fork(), reference.fork())
+    for t in range(H + 2):
+        knocked.observe(o[t])
+        plain.observe(o[t])
+        by_hand.observe(o[t] | {"ft": o[0]["ft"], "joint_effort": o[0]["joint_effort"]})
+    got, want, real = (p.history_window(o[-1]["prompt"]) for p in (knocked.policy, by_hand, plain))
+    for key in ("ft_history", "joint_effort_history", "joint_state_history", "history_mask", "state"):
+        np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+    np.testing.assert_array_equal(got["joint_state_history"], real["joint_state_history"])
+    for key in ("ft_history", "joint_effort_history"):  # all h rows the first frame's, unlike the real history
+        np.testing.assert_array_equal(got[key], np.broadcast_to(got[key][:1], got[key].shape))
+        assert not np.array_equal(got[key], real[key]), key
+
+
+def test_sim_eval_knockout_of_a_saved_policy_records_it(served, tmp_path, capsys):
+    """`psr sim eval --knockout` on a learned policy, with a list of replan intervals and ensembling: the
+    result JSON says which inputs were knocked out, at the top and in every interval's result."""
+    out = tmp_path / "knockout.json"
+    rc = cli.main(["sim", "eval", "--task", "plug_insertion", "--policy", str(served["root"]), "--episodes", "1",
+                   "--seed", "20000", "--max-steps", "4", "--replan-interval", "1,2", "--ensemble-decay", "0.5",
+                   "--knockout", "ft,effort", "--out", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    assert res["knockout"] == ["effort", "ft"] and [r["knockout"] for r in res["results"]] == [["effort", "ft"]] * 2
+    assert res["policy"] == f"{served['root']}+knockout=effort,ft+ensemble0.5"
+    assert [r["trials"][0]["infer_calls"] for r in res["results"]] == [4, 2]
+    assert f"[{served['root']}+knockout=effort,ft+ensemble0.5] R=2: " in capsys.readouterr().out
 
 
 # ------------------------------------------------------------------------------------------ served
@@ -354,3 +403,33 @@ def test_temporal_ensembling_returns_the_ensembled_chunks(client_python, served_
     assert not np.allclose(actions(r[4]), raw4, atol=1e-4)  # ensembling moved the chunk
     np.testing.assert_array_equal(actions(r[5]), raw5)  # reset: step 0 of a new episode, no stored chunk
     assert "whole-history requests keep no state between requests, but --ensemble-decay" in r[6]["error"]
+
+
+def test_knockout_serves_each_episodes_first_touch_frame(client_python, served_knockout, reference, tmp_path):
+    """With --knockout ft,effort every frame of a connection's episode reaches the policy with the F/T and
+    efforts of the episode's first frame (a reset latches anew; a whole-history request keeps the episode's
+    latch): the replies are the saved policy's own chunks through a `KnockoutPolicy`, and not its chunks
+    without knockout."""
+    ep = served_knockout["episode"]
+    o = [ep.observation_at(t) for t in range(8)]
+    plan_ = [o[0], sensors_only(o[1]) | {"observe_only": True}, o[2],
+             o[3] | {"reset": True}, sensors_only(o[4]) | {"observe_only": True}, o[5], whole_history(ep, 7, 3)]
+    (meta,), (r,) = drive(client_python, served_knockout, tmp_path, [plan_], name="knockout")
+    assert meta["knockout"] == ["effort", "ft"] and meta["temporal_ensemble"] is None
+    own = KnockoutPolicy(reference.fork(), TOUCH, reference.window_config.cameras)
+    own.reset()
+    np.testing.assert_array_equal(actions(r[0]), own.infer(o[0])["actions"])
+    own.observe(o[1])
+    np.testing.assert_array_equal(actions(r[2]), own.infer(o[2])["actions"])
+    own.reset()  # the reset: frame 3 latches
+    np.testing.assert_array_equal(actions(r[3]), own.infer(o[3])["actions"])
+    own.observe(o[4])
+    np.testing.assert_array_equal(actions(r[5]), own.infer(o[5])["actions"])
+    own.policy.reset()  # the whole history replaces the buffer; the episode, and its latch, go on
+    own.observe(o[5])
+    own.observe(o[6])
+    np.testing.assert_array_equal(actions(r[6]), own.infer(o[7])["actions"])
+    plain = reference.fork()  # the same calls without knockout
+    plain.infer(o[0])
+    plain.observe(o[1])
+    assert not np.array_equal(actions(r[2]), plain.infer(o[2])["actions"])
