@@ -4,6 +4,9 @@
     table_ii(ablations)                          Table II: action MSE / L1 per ablation x task
     stage1_table(stage1_by_task)                 Stage-1 MSE per target vs persistence, relative reduction
     separations(success_table)                   which pairs of methods have non-overlapping intervals
+    per_seed_table(per_seed)                     Table I's successes of each training seed
+    knockout_table(knockout)                     each touch-using method with all touch knocked out, its drop
+    seed_table(seed_ranges)                      every seed range and what it was used for
 
 Pure string formatting; no model, no I/O. No einsums.
 """
@@ -66,3 +69,32 @@ def separations(table: Mapping[str, Mapping[str, Any]], column: str = "overall")
         verdict = "overlap (not separated)" if intervals_overlap(ca, cb) else "do not overlap (separated)"
         lines.append(f"{a} vs {b} ({column}): {_cell(ca)} vs {_cell(cb)}: intervals {verdict}")
     return lines
+
+
+def per_seed_table(per_seed: Mapping[str, Mapping[str, Mapping[str, list[int]]]]) -> str:
+    """per_seed[method][task] = {"successes": [s0, s1, ...], "trials": [n0, ...]} -> one row per method,
+    one cell per task: each training seed's successes ("38, 35, 40 of 40")."""
+    tasks = list(next(iter(per_seed.values())))
+    rows = []
+    for m, row in per_seed.items():
+        cells = []
+        for t in tasks:
+            n = sorted(set(row[t]["trials"]))
+            cells.append(", ".join(str(x) for x in row[t]["successes"]) + f" of {'/'.join(map(str, n))}")
+        rows.append([m, *cells])
+    return _table(["method (successes per training seed)", *tasks], rows)
+
+
+def knockout_table(knockout: Mapping[str, Any]) -> str:
+    """knockout = {"full": success_table, "table": success_table, "drop_points": {m: {column: points}}} ->
+    one row per method and column: as trained, knocked out, the drop in percentage points."""
+    rows = []
+    for m, row in knockout["table"].items():
+        for col in row:
+            rows.append([m, col, _cell(knockout["full"][m][col]), _cell(row[col]),
+                         f"{knockout['drop_points'][m][col]:+.1f}"])
+    return _table(["method", "task", "as trained", f"knockout {','.join(knockout['streams'])}", "drop (points)"], rows)
+
+
+def seed_table(ranges: list[Mapping[str, str]]) -> str:
+    return _table(["seeds", "used for"], [[r["seeds"], r["used_for"]] for r in ranges])

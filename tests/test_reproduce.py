@@ -21,7 +21,7 @@ def _train_flags(argv: tuple[str, ...]) -> dict[str, list[str]]:
 
 
 def test_plan_trains_every_method_and_ablation_under_one_stage2_budget(tmp_path):
-    budget = dataclasses.replace(rp.get_budget("cpu"), ablations=True)
+    budget = dataclasses.replace(rp.get_budget("cpu"), ablation_tasks=None)  # ablations on every task
     steps = rp.plan(budget, ["plug_insertion", "press_fit_assembly"], tmp_path, None)
     names = {(s.task, s.name) for s in steps}
     for task in ("plug_insertion", "press_fit_assembly"):
@@ -57,7 +57,8 @@ def test_plan_trains_every_method_and_ablation_under_one_stage2_budget(tmp_path)
     # One seed schedule, fixed before evaluation, the same for every method and reference on a task.
     evals = [s for s in steps if s.argv[:2] == ("sim", "eval")]
     assert budget.action_noise_mrad == (2.0, 5.0, 10.0, 20.0)
-    assert len(evals) == 2 * (4 + 3 + 4)
+    n_refs = len(rp.references())
+    assert len(evals) == 2 * (4 + 3 + n_refs + 4)  # methods, touch knockouts, references, error budget
     for s in evals:
         f = _train_flags(s.argv)
         assert f["--seed"] == [str(budget.eval_seed)] and f["--episodes"] == [str(budget.trials)]
@@ -78,17 +79,21 @@ def test_cpu_budget_is_table_i_on_the_sim_preset_with_dart_data(tmp_path):
     """Issue 17's recipe: the `sim` preset (no checkpoint), >= 100 DART demonstrations per task, Stage 2 in
     the thousands of steps, 40 closed-loop episodes per method and task; only Table I's four methods."""
     budget = rp.get_budget("cpu")
-    assert budget.preset == "sim" and budget.episodes >= 100 and budget.trials == 40 and not budget.ablations
-    assert budget.steps_stage2 >= 1000 and budget.inject_noise == 0.005
+    assert budget.preset == "sim" and budget.episodes >= 100 and budget.trials == 40
+    assert budget.ablations and budget.ablation_tasks == ("plug_insertion",)  # Table II on one insertion task
+    assert budget.steps_stage2 == 750 and budget.inject_noise == 0.005
     steps = rp.plan(budget, ["plug_insertion", "press_fit_assembly"], tmp_path, None)
     trains = [s for s in steps if s.name.endswith("/train")]
-    assert sorted({s.name for s in trains}) == ["forcevla/train", "forcevla2/train", "pi05/train", "psr_vla/train"]
-    assert len(trains) == 8 and all("--pi05" not in s.argv for s in steps)
+    assert sorted({s.name for s in trains if s.task == "press_fit_assembly"}) == [
+        "forcevla/train", "forcevla2/train", "pi05/train", "psr_vla/train"]
+    assert sorted({s.name for s in trains if s.task == "plug_insertion"}) == sorted(f"{r.name}/train" for r in rp.RUNS)
+    assert len(trains) == 8 + 4 and all("--pi05" not in s.argv for s in steps)
     data = [_train_flags(s.argv) for s in steps if s.name == "data"]
     assert [f["--inject-noise"] for f in data] == [["0.005"], ["0.005"]]
     assert all(_train_flags(s.argv)["--preset"] == ["sim"] for s in steps if s.argv[0] == "train")
     evals = [s for s in steps if s.argv[:2] == ("sim", "eval")]
-    assert len(evals) == 2 * (4 + 3 + 4) and all(_train_flags(s.argv)["--episodes"] == ["40"] for s in evals)
+    assert len(evals) == 2 * (4 + 3 + len(rp.references()) + 4)
+    assert all(_train_flags(s.argv)["--episodes"] == ["40"] for s in evals)
 
 
 def test_paper_budget_plans_the_papers_schedule_and_stage2_steps_by_difficulty(tmp_path):
@@ -257,8 +262,10 @@ def test_smoke_reproduction_writes_every_table_and_resumes(tmp_path):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def _fake_outputs(out: pathlib.Path, budget, task: str, wins: dict[str, int]) -> None:
-    """The files every finished step of `task` leaves (what collect reads), with chosen numbers."""
+def _fake_outputs(out: pathlib.Path, budget, task: str, wins: dict[str, int | list[int]], *, train_seeds: int = 1,
+                  knocked: dict[str, list[int]] | None = None) -> None:
+    """The files every finished step of `task` leaves (what collect reads), with chosen numbers: `wins[run]`
+    successes (one per training seed, or one for all), `knocked[run]` those of its touch knockout."""
     def write(path: pathlib.Path, obj) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(obj))
@@ -268,28 +275,37 @@ def _fake_outputs(out: pathlib.Path, budget, task: str, wins: dict[str, int]) ->
                 "trials": [{"seed": s, "success": i < n_win, "failure": None if i < n_win else failure}
                            for i, s in enumerate(budget.seeds())]}
 
+    def per_seed(value, seed: int) -> int:
+        return value[seed] if isinstance(value, list) else value
+
     root = out / task
-    write(root / "stage1_eval" / "stage1.json", {"targets": {t: {"mse": 1.0, "persistence_mse": 2.0,
-                                                                 "relative_reduction": 0.5} for t in
-                                                             ("ft", "effort", "displacement")}})
-    for i, r in enumerate(budget.runs()):
-        run = root / r.name
-        write(run / "result.json", {"num_params": {"total": 10 + i}, "steps": budget.steps_stage2})
-        # Arm channels 0-5 and 7-12 at 0.03 rad, grippers at 0.5 (they must not count): arm RMSE 30 mrad.
-        rmse = [0.5 if c in (6, 13) else 0.03 for c in range(14)]
-        write(run / "actions.json", {"mse": 0.2 + i / 100, "l1": 0.3, "count": 100, "episodes": 2, "windows": 5,
-                                     "stride": 20, "seed": 0, "zero_action": {"mse": 0.45, "l1": 0.6, "count": 100},
-                                     "raw": {"rmse": rmse, "count": 50}})
-        if r.closed_loop:
-            write(run / "closed_loop.json", trials(wins.get(r.name, 0)))
-    for ref, n in (("scripted", budget.trials), ("blind", budget.trials // 2), ("hold", 0)):
+    for seed in range(train_seeds):
+        pre = root / rp.train_seed_prefix(seed)
+        write(pre / "stage1_eval" / "stage1.json", {"targets": {t: {"mse": 1.0 + seed, "persistence_mse": 2.0,
+                                                                    "relative_reduction": 0.5} for t in
+                                                                ("ft", "effort", "displacement")}})
+        for i, r in enumerate(budget.runs(task, seed)):
+            run = pre / r.name
+            write(run / "result.json", {"num_params": {"total": 10 + i}, "steps": budget.steps_stage2})
+            # Arm channels 0-5 and 7-12 at 0.03 rad, grippers at 0.5 (they must not count): arm RMSE 30 mrad.
+            rmse = [0.5 if c in (6, 13) else 0.03 for c in range(14)]
+            write(run / "actions.json", {"mse": 0.2 + i / 100, "l1": 0.3, "count": 100, "episodes": 2, "windows": 5,
+                                         "stride": 20, "seed": 0, "zero_action": {"mse": 0.45, "l1": 0.6, "count": 100},
+                                         "raw": {"rmse": rmse, "count": 50}})
+            if r.closed_loop:
+                write(run / "closed_loop.json", trials(per_seed(wins.get(r.name, 0), seed)))
+            if r.name in rp.TOUCH_METHODS:
+                write(run / f"{rp.KNOCKOUT}.json", {**trials(per_seed((knocked or {}).get(r.name, 0), seed)),
+                                                    "knockout": ["effort", "ft"]})
+    for ref in rp.references():
+        n = {"scripted": budget.trials, "blind": budget.trials // 2}.get(ref, 0)
         write(root / "reference" / f"{ref}.json", trials(n, "timeout"))
     for sigma, n in zip(budget.action_noise_mrad, (20, 18, 3, 0), strict=True):
         write(root / "reference" / f"{rp.noise_reference(sigma)}.json", trials(n))
 
 
 def test_collect_and_report_carry_the_error_budget_and_arm_rmse(tmp_path):
-    budget = dataclasses.replace(rp.get_budget("cpu"), trials=20, ablations=True)
+    budget = dataclasses.replace(rp.get_budget("cpu"), trials=20, ablation_tasks=None)
     tasks = ["plug_insertion", "press_fit_assembly"]
     for task in tasks:
         _fake_outputs(tmp_path, budget, task, {"psr_vla": 2})
@@ -314,8 +330,9 @@ def test_collect_and_report_carry_the_error_budget_and_arm_rmse(tmp_path):
 
 
 def test_collect_and_report_without_ablations_say_table_ii_was_not_run(tmp_path):
-    """The cpu budget trains Table I's methods only: results and report hold no ablation rows and say why."""
-    budget = rp.get_budget("cpu")
+    """A budget without ablations trains Table I's methods only: results and report hold no ablation rows and
+    say why."""
+    budget = dataclasses.replace(rp.get_budget("cpu"), ablations=False)
     _fake_outputs(tmp_path, budget, "plug_insertion", {"psr_vla": 30, "pi05": 12})
     steps = rp.plan(budget, ["plug_insertion"], tmp_path, None)
     results = rp.collect(budget, ["plug_insertion"], tmp_path, steps)
