@@ -351,3 +351,196 @@ def test_failure_counts_name_both_force_limits():
               {"success": False, "failure": "peak force 31.0 N > limit 30 N"},
               {"success": False, "failure": "timeout"}, {"success": True, "failure": None}]
     assert rp._failure_counts(trials) == {"sustained force limit": 1, "force limit": 1, "timeout": 1}
+
+
+def test_train_seeds_plan_gives_every_seed_its_own_runs_on_one_evaluation_schedule(tmp_path):
+    """--train-seeds 3 on the cpu budget: seed 0 keeps the single-seed layout and commands; seeds 1, 2 train
+    their own Stage 1 and Stage-2 runs under seed<k>/ with their own init, data order and pi0.5; every method,
+    seed and reference is evaluated on seeds 50000 + i; the touch-using methods also with all touch knocked
+    out; ablations on plug_insertion for seed 0 only; every step needs only earlier steps."""
+    budget = rp.get_budget("cpu")
+    tasks = ["plug_insertion", "board_wiping", "press_fit_assembly"]
+    steps = rp.plan(budget, tasks, tmp_path, None, train_seeds=3)
+    one = rp.plan(budget, tasks, tmp_path, None)
+    by_name = {(s.task, s.name): s for s in steps}
+    assert all(by_name[(s.task, s.name)] == s for s in one)  # seed 0: the single-seed plan, unchanged
+    assert budget.eval_seed == 50_000 and budget.seeds()[:2] == [50_000, 50_001]
+    n_refs = len(rp.references())
+    # per task: data, 3 x (Stage 1 + its eval), 3 x 4 methods x (train, actions, closed loop), 3 x 3
+    # knockouts, the references and the error budget; plug_insertion adds 4 ablations x (train, actions).
+    assert len(steps) == 3 * (1 + 3 * 2 + 3 * 4 * 3 + 3 * 3 + n_refs + 4) + 4 * 2
+    for task in tasks:
+        for seed in (1, 2):
+            s1 = by_name[(task, f"seed{seed}/stage1")]
+            f = _train_flags(s1.argv)
+            assert f["--out"] == [str(tmp_path / task / f"seed{seed}" / "stage1")]
+            assert {f"seed={seed}", f"data.seed={seed}", f"pi05_seed={seed}"} <= set(f["--set"])
+            for m in ("pi05", "forcevla", "forcevla2", "psr_vla"):
+                f = _train_flags(by_name[(task, f"seed{seed}/{m}/train")].argv)
+                assert f["--out"] == [str(tmp_path / task / f"seed{seed}" / m)]
+                assert {f"seed={seed}", f"data.seed={seed}", f"pi05_seed={seed}"} <= set(f["--set"])
+                assert f["--init"] == ([str(tmp_path / task / f"seed{seed}" / "stage1")] if m == "psr_vla" else ["none"])
+                assert (task, f"seed{seed}/{m}/closed_loop") in by_name
+            assert (task, f"seed{seed}/no_stage1/train") not in by_name
+        assert not any(x.startswith(("seed=", "data.seed=", "pi05_seed=")) for x in _train_flags(
+            by_name[(task, "psr_vla/train")].argv)["--set"])
+    assert {s.task for s in steps if s.name == "no_stage1/train"} == {"plug_insertion"}
+    knock = [s for s in steps if s.name.endswith("/knockout_touch")]
+    assert len(knock) == 3 * 3 * 3 and {s.name.rsplit("/", 2)[-2] for s in knock} == {"forcevla", "forcevla2", "psr_vla"}
+    for s in knock:
+        f = _train_flags(s.argv)
+        assert f["--knockout"] == ["effort,ft"] and f["--seed"] == ["50000"] and f["--episodes"] == ["40"]
+        assert f["--policy"] == [f["--out"][0].replace("knockout_touch.json", "policy")]
+    for s in steps:
+        if s.argv[:2] == ("sim", "eval"):
+            assert _train_flags(s.argv)["--seed"] == ["50000"]
+    seen: set[tuple[str, str]] = set()
+    for s in steps:
+        assert all((s.task, n) in seen for n in s.needs), s.name
+        seen.add((s.task, s.name))
+    assert by_name[("plug_insertion", "seed2/psr_vla/train")].needs == ("data", "seed2/stage1")
+    # With a checkpoint the pi0.5 is read, not drawn: no pi05_seed.
+    paper = rp.plan(rp.get_budget("paper"), ["plug_insertion"], tmp_path, "/ckpt", train_seeds=2)
+    f = _train_flags(next(s for s in paper if s.name == "seed1/pi05/train").argv)
+    assert {"seed=1", "data.seed=1"} <= set(f["--set"]) and not any(x.startswith("pi05_seed=") for x in f["--set"])
+    with pytest.raises(rp.ConfigError, match="--train-seeds must be >= 1"):
+        rp.plan(budget, tasks, tmp_path, None, train_seeds=0)
+
+
+def test_references_follow_the_scripted_policy_kinds():
+    from psr_eval.sim.experts import POLICY_KINDS
+
+    assert rp.references() == tuple(POLICY_KINDS)
+    assert {"scripted", "blind", "hold"} <= set(rp.references())
+
+
+def test_smoke_budget_never_touches_the_evaluation_schedule():
+    """The smoke budget (tests, CI) runs its episodes on design seeds; cpu and paper on 50000 + i."""
+    assert rp.get_budget("smoke").eval_seed == rp.DESIGN_SEED == 20_000
+    assert rp.get_budget("cpu").eval_seed == rp.get_budget("paper").eval_seed == 50_000
+
+
+def test_collect_pools_training_seeds_and_reports_knockout_comparisons_and_seed_ranges(tmp_path):
+    budget = rp.get_budget("cpu")
+    tasks = ["plug_insertion", "press_fit_assembly"]
+    wins = {"pi05": [10, 12, 14], "forcevla": [20, 20, 20], "forcevla2": [30, 31, 29], "psr_vla": [38, 36, 40]}
+    knocked = {"forcevla": [20, 18, 19], "forcevla2": [10, 11, 9], "psr_vla": [8, 6, 10]}
+    for task in tasks:
+        _fake_outputs(tmp_path, budget, task, wins, train_seeds=3, knocked=knocked)
+    steps = rp.plan(budget, tasks, tmp_path, None, train_seeds=3)
+    results = rp.collect(budget, tasks, tmp_path, steps, train_seeds=3)
+    assert results["train_seeds"] == [0, 1, 2]
+    t1 = results["table_i"]
+    assert t1["psr_vla"]["plug_insertion"]["successes"] == 114 and t1["psr_vla"]["plug_insertion"]["trials"] == 120
+    assert t1["pi05"]["overall"]["successes"] == 72 and t1["pi05"]["overall"]["trials"] == 240
+    assert results["table_i_per_seed"]["forcevla2"]["press_fit_assembly"] == {"successes": [30, 31, 29],
+                                                                               "trials": [40, 40, 40]}
+    assert set(results["runs"]["plug_insertion"]) == {
+        *(f"{p}{m}" for p in ("", "seed1/", "seed2/") for m in ("pi05", "forcevla", "forcevla2", "psr_vla")),
+        "no_stage1", "shared_z6", "reversed", "output_level"}
+    assert results["runs"]["plug_insertion"]["seed2/psr_vla"]["train_seed"] == 2
+    assert set(results["runs"]["press_fit_assembly"]) == {
+        f"{p}{m}" for p in ("", "seed1/", "seed2/") for m in ("pi05", "forcevla", "forcevla2", "psr_vla")}
+    # Knockout: pooled over seeds, drop in points (psr_vla 114/120 -> 24/120: 75 points).
+    ko = results["knockout_touch"]
+    assert ko["streams"] == ["effort", "ft"] and set(ko["table"]) == {"forcevla", "forcevla2", "psr_vla"}
+    assert ko["table"]["psr_vla"]["plug_insertion"]["successes"] == 24
+    assert ko["drop_points"]["psr_vla"]["plug_insertion"] == pytest.approx(75.0)
+    assert ko["drop_points"]["forcevla"]["overall"] == pytest.approx(100 * (120 - 114) / 240)
+    assert results["runs"]["plug_insertion"]["forcevla"]["knockout_touch"]["knockout"] == ["effort", "ft"]
+    # Comparisons: 114/120 vs 36/120 separate; forcevla2 90/120 vs forcevla 60/120 too; psr_vla ahead of pi05.
+    comp = results["comparisons"]
+    sep = {(p["a"], p["b"]): p["separated"] for p in comp["pairs"]["plug_insertion"]}
+    assert sep[("pi05", "psr_vla")] and sep[("forcevla", "forcevla2")] and sep[("forcevla2", "psr_vla")]
+    assert comp["psr_vla_vs_pi05"]["overall"] == {"psr_vla": 228 / 240, "pi05": 72 / 240, "ahead": True,
+                                                  "separated": True}
+    assert results["table_ii"] and set(results["table_ii"]["psr_vla"]) == {"plug_insertion"}
+    assert results["ablation_tasks"] == ["plug_insertion"]
+    assert results["stage1_by_seed"]["press_fit_assembly"]["2"]["ft"]["mse"] == 3.0
+    assert results["stage1"]["press_fit_assembly"]["ft"]["mse"] == 1.0
+    ranges = {r["seeds"]: r["used_for"] for r in results["seed_ranges"]}
+    assert {"50000..50039", "20000+i", "10000+i", "30000+i", "1000+i", "0+attempt", "0..2", "held-out split"} == set(ranges)
+    assert "evaluation" in ranges["50000..50039"] and "design" in ranges["20000+i"]
+
+    results["this_invocation"] = {"ran": 0, "skipped": len(steps), "wall_s": 0.0}
+    rp.write_report(results, tmp_path)
+    report = (tmp_path / "report.md").read_text()
+    assert "| psr_vla | 38, 36, 40 of 40 | 38, 36, 40 of 40 |" in report
+    assert "## Knockout" in report and "| psr_vla | plug_insertion | 114/120 (95.0%" in report and "| +75.0 |" in report
+    assert "PSR-VLA vs pi05, overall: PSR-VLA 95.0% vs 30.0%: ahead of pi05 (intervals separate)" in report
+    assert "| 50000..50039 |" in report and "| 20000+i |" in report
+    assert "press_fit_assembly (seed 2)" in report and "Training seeds 0..2" in report
+    assert "for training seed 0 only" in report
+
+
+def test_two_processes_share_one_plan_each_step_once_after_its_needs(tmp_path):
+    """Two run_steps on one DIR at once (threads here, processes in use): every step runs exactly once, never
+    before the steps it needs have their records, and both return when the whole plan is finished."""
+    import threading
+    import time as _time
+
+    def step(name: str, needs: tuple[str, ...] = ()) -> rp.Step:
+        return rp.Step("t", name, ("fake", name), needs)
+
+    steps = [step("data"), step("stage1", ("data",)), step("a/train", ("data",)), step("b/train", ("data",)),
+             step("c/train", ("data", "stage1")), step("a/eval", ("a/train",)), step("reference/x")]
+    ran: list[tuple[str, str]] = []
+    violations: list[str] = []
+    lock = threading.Lock()
+
+    def fake(argv: list[str]) -> int:
+        me = next(s for s in steps if s.argv[1] == argv[1])
+        for n in me.needs:
+            if not rp._record_path(tmp_path, next(s for s in steps if s.name == n)).exists():
+                violations.append(f"{me.name} before {n}")
+        with lock:
+            ran.append((threading.current_thread().name, me.name))
+        _time.sleep(0.05)
+        return 0
+
+    counts: dict[str, dict[str, int]] = {}
+
+    def worker(name: str) -> None:
+        counts[name] = rp.run_steps(steps, tmp_path, psr=fake, log=lambda s: None, poll_s=0.01)
+
+    threads = [threading.Thread(target=worker, args=(n,), name=n) for n in ("p1", "p2")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=30)
+    assert not violations
+    assert sorted(n for _, n in ran) == sorted(s.name for s in steps)  # each exactly once
+    assert {who for who, _ in ran} == {"p1", "p2"}  # the work was shared
+    assert counts["p1"]["ran"] + counts["p2"]["ran"] == len(steps)
+    assert all(c["ran"] + c["skipped"] == len(steps) for c in counts.values())
+    assert not list((tmp_path / "t" / "steps").glob("*.lock"))
+
+
+def test_a_killed_process_lock_is_taken_over(tmp_path):
+    import subprocess
+    import sys
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    s = rp.Step("t", "x/train", ("fake",))
+    lock = rp._record_path(tmp_path, s).with_suffix(".lock")
+    lock.parent.mkdir(parents=True)
+    import socket
+
+    lock.write_text(json.dumps({"pid": dead.pid, "host": socket.gethostname()}))
+    assert rp.run_steps([s], tmp_path, psr=lambda argv: 0, log=lambda m: None) == {"ran": 1, "skipped": 0}
+    assert not lock.exists() and rp._finished(tmp_path, s) is not None
+
+
+def test_cpu_budget_over_three_tasks_and_three_training_seeds_fits_six_hours_on_two_processes(tmp_path):
+    """The estimate from the last cpu reproduction's measured step times (docs/reproduce_cpu_sim: the same
+    preset, data and closed loop; two processes on the 2 cores): each planned step at the mean measured wall
+    of its kind, training scaled by its steps; shared by two processes on one DIR."""
+    measured = json.loads((pathlib.Path(__file__).parents[1] / "docs" / "reproduce_cpu_sim" / "results.json").read_text())
+    budget = rp.get_budget("cpu")
+    steps = rp.plan(budget, ["plug_insertion", "board_wiping", "press_fit_assembly"], tmp_path, None, train_seeds=3)
+    est = rp.estimate_wall(steps, budget, measured, processes=2)
+    assert est["steps"] == len(steps)
+    # 40 Stage-2 runs of 750 steps at the measured mean: 8 runs of 1000 steps took 6259.0 s (0.78 s a step).
+    assert est["by_kind_s"]["train"] == pytest.approx(40 * 750 * 6258.95 / 8000, rel=1e-5)
+    assert est["wall_s"] <= 6 * 3600
