@@ -161,12 +161,12 @@ def test_budget_pin_refuses_another_budget_and_foreign_directories(tmp_path):
     with pytest.raises(rp.ReproduceError, match="not a reproduction directory"):
         rp._pin(foreign, rp.get_budget("smoke"), None)
     assert (foreign / "notes.txt").read_text() == "mine"
-    # A directory pinned before steps_stage2_easy / decay_steps / inject_noise / ablations existed resumes
-    # when its budget used their defaults.
+    # A directory pinned before steps_stage2_easy / decay_steps / inject_noise / ablations / ablation_tasks
+    # existed resumes when its budget used their defaults.
     old = tmp_path / "old"
     rp._pin(old, rp.get_budget("smoke"), None)
     pinned = json.loads((old / rp.PINNED).read_text())
-    for key in ("steps_stage2_easy", "decay_steps", "inject_noise", "ablations"):
+    for key in ("steps_stage2_easy", "decay_steps", "inject_noise", "ablations", "ablation_tasks"):
         del pinned["budget"][key]
     (old / rp.PINNED).write_text(json.dumps(pinned))
     rp._pin(old, rp.get_budget("smoke"), None)

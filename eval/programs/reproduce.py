@@ -1,31 +1,46 @@
 """`psr reproduce`: the paper's comparisons on the sim suite, from data to tables, with one command.
 
-    psr reproduce --budget smoke|cpu|paper --tasks T1,T2,... --out DIR [--pi05 PARAMS_DIR] [--tokenizer MODEL]
+    psr reproduce --budget smoke|cpu|paper --tasks T1,T2,... --out DIR [--train-seeds N] [--pi05 PARAMS_DIR]
+                  [--tokenizer MODEL]
 
 For every task, in this order (each step is the `psr` command itself, run in this process):
 
   data            psr sim generate                      train / held-out split by whole episodes
-  stage1          psr train stage1                      one Stage 1 per task (PSR-VLA and its ablations)
+  then for every training seed k = 0..N-1 (`--train-seeds`; seed k > 0 under DIR/<task>/seed<k>/):
+  stage1          psr train stage1                      the seed's own Stage 1 (PSR-VLA and its ablations)
   stage1_eval     psr eval stage1                       Stage-1 MSE vs persistence (the Stage-1 table)
   <run>           psr train stage2 --method M           the same Stage-2 budget for every run (RUNS below)
   <run>/actions   psr eval actions                      action MSE / L1 over complete held-out episodes
-  <run>/closed    psr sim eval --policy <run>/policy    `trials` episodes per method on one fixed seed schedule
-  reference/*     psr sim eval --policy scripted|blind|hold  what the task allows (privileged expert), the
-                                                        expert without touch, and a policy that never moves
+  <run>/closed_loop  psr sim eval --policy <run>/policy `trials` episodes per method on one fixed seed schedule
+  <run>/knockout_touch  ... --knockout effort,ft        the touch-using methods on the same episodes, all touch
+                                                        stuck at its first-step value (TOUCH_METHODS)
+  and once per task:
+  reference/*     psr sim eval --policy <kind>          every scripted kind (`references()`): the privileged
+                                                        expert, the best policy without touch, the open-loop
+                                                        expert, a policy that never moves
   reference/scripted_noise_<s>mrad                      the expert with known arm-joint target errors
                   psr sim eval --action-noise           (the error budget, Budget.action_noise_mrad)
 
-then DIR/results.json, DIR/report.md (Table I: closed-loop successes with 95% Wilson intervals; Table II: the
-ablations' action MSE / L1; the Stage-1 table; the error budget next to every learned run's held-out
-arm-joint RMSE in radians) and PNG bar charts.
+Seed k > 0 trains with `--set seed=k data.seed=k` (its own initialisation, per-step keys and data order) and,
+where the preset draws pi0.5 from a seed (`sim`), `pi05_seed=k`; seed 0 is the presets' own seeds, so a
+single-seed directory keeps its layout. Table II's ablations are trained for seed 0 on `Budget.ablation_tasks`.
+
+then DIR/results.json, DIR/report.md (Table I: closed-loop successes pooled over the training seeds with
+95% Wilson intervals, each seed's successes, which pairs separate and where PSR-VLA stands against pi05;
+the knockout table; the references; Table II: the ablations' action MSE / L1; the Stage-1 table of every
+seed; the error budget next to every learned run's held-out arm-joint RMSE in radians; every seed range and
+what it was used for) and PNG bar charts.
 
 Resume. Each finished step leaves DIR/<task>/steps/<step>.json (its command, wall time, load); a rerun
 skips every step whose record holds the same command, so an interrupted reproduction continues where it
 stopped (a half-trained run resumes from its own checkpoints: `psr train` without `--fresh`). DIR/reproduce.json
-pins the budget: a rerun with another budget is an error, more tasks are fine.
+pins the budget: a rerun with another budget is an error, more tasks or training seeds are fine. Several
+processes may run the same command on one DIR at once and share its steps (a lock per step, each step after
+the steps it needs; `run_steps`): the cpu budget is sized for two.
 
 The closed-loop seed schedule is fixed before any evaluation: episode i of every method on a task uses
-seed `eval_seed + i` (far from the demonstrations' seeds), and every trial counts.
+seed `eval_seed + i` (50000 + i; `seed_ranges` lists what every other range was used for), and
+every trial counts.
 
 No einsums here.
 """
@@ -399,7 +414,7 @@ def _pin(out: pathlib.Path, budget: Budget, pi05: str | None) -> None:
 
 def _added_budget_fields() -> dict[str, Any]:
     """Budget fields that a reproduce.json written before they existed lacks, at their defaults."""
-    added = ("steps_stage2_easy", "decay_steps", "inject_noise", "ablations")
+    added = ("steps_stage2_easy", "decay_steps", "inject_noise", "ablations", "ablation_tasks")
     return {f.name: f.default for f in dataclasses.fields(Budget) if f.name in added}
 
 
