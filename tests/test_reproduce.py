@@ -223,12 +223,13 @@ def test_spread_says_when_every_method_fails():
 
 @pytest.mark.slow
 def test_smoke_reproduction_writes_every_table_and_resumes(tmp_path):
-    """`psr reproduce --budget smoke --tasks plug_insertion`: interrupted after the Stage-2 run of psr_vla
-    (a KeyboardInterrupt in the middle), then the same command finishes without redoing a finished step."""
+    """`psr reproduce --budget smoke --tasks plug_insertion --train-seeds 2`: interrupted after seed 1's pi05
+    run (a KeyboardInterrupt in the middle), then the same command finishes without redoing a finished step;
+    seed 1's runs were trained with their own seeds, and the touch knockouts ran."""
     out = tmp_path / "repro"
     budget = rp.get_budget("smoke")
-    steps = rp.plan(budget, ["plug_insertion"], out.resolve(), None)
-    stop_at = next(i for i, s in enumerate(steps) if s.name == "psr_vla/train") + 1
+    steps = rp.plan(budget, ["plug_insertion"], out.resolve(), None, train_seeds=2)
+    stop_at = next(i for i, s in enumerate(steps) if s.name == "seed1/pi05/train") + 1
     seen: list[str] = []
 
     def interrupting(argv: list[str]) -> int:
@@ -238,26 +239,42 @@ def test_smoke_reproduction_writes_every_table_and_resumes(tmp_path):
         return psr(argv)
 
     with pytest.raises(KeyboardInterrupt):
-        rp.reproduce(budget, ["plug_insertion"], out, psr=interrupting, log=lambda s: None)
+        rp.reproduce(budget, ["plug_insertion"], out, train_seeds=2, psr=interrupting, log=lambda s: None)
     assert len(seen) == stop_at
+    assert not list(out.glob("*/steps/*.lock"))  # the interrupted step's lock is released
 
-    assert psr(["reproduce", "--budget", "smoke", "--tasks", "plug_insertion", "--out", str(out)]) == 0
+    assert psr(["reproduce", "--budget", "smoke", "--tasks", "plug_insertion", "--out", str(out),
+                "--train-seeds", "2"]) == 0
     results = json.loads((out / "results.json").read_text())
     assert results["this_invocation"]["skipped"] == stop_at
     assert results["this_invocation"]["ran"] == len(steps) - stop_at
-    assert set(results["runs"]["plug_insertion"]) == {r.name for r in rp.RUNS}
+    methods = ("pi05", "forcevla", "forcevla2", "psr_vla")
+    assert set(results["runs"]["plug_insertion"]) == {r.name for r in rp.RUNS} | {f"seed1/{m}" for m in methods}
     for name, run in results["runs"]["plug_insertion"].items():
-        spec = next(r for r in rp.RUNS if r.name == name)
+        spec = next(r for r in rp.RUNS if r.name == run["run"])
         assert run["method"] == spec.method and run["ablation"] == spec.ablation
+        assert run["train_seed"] == (1 if name.startswith("seed1/") else 0)
         assert run["actions"]["count"] > 0 and run["num_params"]["total"] > 0
-    assert set(results["table_i"]) == {"pi05", "forcevla", "forcevla2", "psr_vla"}
+        if run["run"] in rp.TOUCH_METHODS:
+            assert run["knockout_touch"]["knockout"] == ["effort", "ft"]
+            assert run["knockout_touch"]["seeds"] == budget.seeds()
+    for m in methods:  # each seed's runs drew their own initialisation and data order
+        cfg0 = json.loads((out / "plug_insertion" / m / "config.json").read_text())
+        cfg1 = json.loads((out / "plug_insertion" / "seed1" / m / "config.json").read_text())
+        assert (cfg0["seed"], cfg0["data"]["seed"], cfg1["seed"], cfg1["data"]["seed"]) == (0, 0, 1, 1)
+    assert set(results["table_i"]) == set(methods)
     cell = results["table_i"]["psr_vla"]["plug_insertion"]
-    assert cell["trials"] == budget.trials and len(cell["wilson95"]) == 2
+    assert cell["trials"] == 2 * budget.trials and len(cell["wilson95"]) == 2
+    assert results["table_i_per_seed"]["psr_vla"]["plug_insertion"]["trials"] == [budget.trials] * 2
+    assert set(results["knockout_touch"]["table"]) == {"forcevla", "forcevla2", "psr_vla"}
     assert set(results["table_ii"]) == {"psr_vla", "no_stage1", "shared_z6", "reversed", "output_level"}
     assert set(results["stage1"]["plug_insertion"]) == {"ft", "effort", "displacement"}
-    assert results["seed_schedule"]["plug_insertion"] == budget.seeds()
+    assert set(results["stage1_by_seed"]["plug_insertion"]) == {"0", "1"}
+    assert results["seed_schedule"]["plug_insertion"] == budget.seeds() == [20_000, 20_001]
     report = (out / "report.md").read_text()
-    assert "Table I" in report and "Table II" in report and "Stage 1" in report
+    for section in ("Table I", "Per training seed", "## Knockout", "## References", "Table II", "Stage 1",
+                    "plug_insertion (seed 1)", "## Seeds"):
+        assert section in report, section
     for png in ("success_rates.png", "ablations.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

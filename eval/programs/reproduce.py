@@ -923,7 +923,8 @@ def _error_budget_text(results: Mapping[str, Any]) -> list[str]:
     eb = results.get("error_budget") or {}
     if not eb.get("table"):
         return []
-    rmse = {f"{t} {m}": results["runs"][t][m].get("arm_rmse_rad") for t in results["tasks"] for m in results["methods"]}
+    rmse = {f"{t} {name}": run.get("arm_rmse_rad") for t in results["tasks"] for name, run in results["runs"][t].items()
+            if run.get("run", name) in results["methods"]}  # every training seed's Table I runs
     known = [f"{k} {v * 1e3:.0f} mrad" for k, v in rmse.items() if v is not None]
     return ["## Error budget: how much action error the tasks tolerate", "",
             "The scripted expert on the same seeds with an N(0, sigma^2) offset on every arm-joint target, one draw "
