@@ -13,7 +13,7 @@
                  next to the untrained model (= pi0.5 alone: the injections start at zero) and the zero action
   5 closed loop  psr sim eval --task T --policy DIR/stage2/policy (the saved policy) on --eval-episodes
                  episodes (10; seeds eval_seed + i = 1000 + i, outside the training seeds and `psr reproduce`'s
-                 10000 + i), replanning every R steps, with temporal ensembling if --ensemble-decay is given
+                 50000 + i), replanning every R steps, with temporal ensembling if --ensemble-decay is given
   6 no touch     the same closed loop with --knockout ft,effort (`psr_train.knockout.TOUCH`: both F/T streams
                  and the efforts stuck at their first-step, pre-contact values): what touch is worth to it
 
