@@ -547,6 +547,16 @@ def test_a_killed_process_lock_is_taken_over(tmp_path):
     lock.write_text(json.dumps({"pid": dead.pid, "host": socket.gethostname()}))
     assert rp.run_steps([s], tmp_path, psr=lambda argv: 0, log=lambda m: None) == {"ran": 1, "skipped": 0}
     assert not lock.exists() and rp._finished(tmp_path, s) is not None
+    # An empty lock (a process killed between creating and writing it) is stale once it is a minute old.
+    import os
+
+    s2 = rp.Step("t", "y/train", ("fake2",))
+    lock2 = rp._record_path(tmp_path, s2).with_suffix(".lock")
+    lock2.write_text("")
+    assert rp._try_lock(lock2) == {"pid": None, "host": None}  # fresh: someone is writing it
+    os.utime(lock2, (lock2.stat().st_atime - 120, lock2.stat().st_mtime - 120))
+    assert rp.run_steps([s2], tmp_path, psr=lambda argv: 0, log=lambda m: None) == {"ran": 1, "skipped": 0}
+    assert not lock2.exists()
 
 
 def test_cpu_budget_over_three_tasks_and_three_training_seeds_fits_six_hours_on_two_processes(tmp_path):

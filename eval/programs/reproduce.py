@@ -438,6 +438,9 @@ def _alive(pid: int) -> bool:
     return True
 
 
+_EMPTY_LOCK_S = 60.0  # a lock file still without its holder after this long was left by a killed process
+
+
 def _try_lock(path: pathlib.Path) -> dict[str, Any] | None:
     """Takes the lock file `path` (None: taken); else returns its holder. A lock left by a process of this
     host that no longer runs (killed, machine restarted) is taken over."""
@@ -450,8 +453,13 @@ def _try_lock(path: pathlib.Path) -> dict[str, Any] | None:
             try:
                 holder = json.loads(path.read_text())
             except (OSError, json.JSONDecodeError):
-                holder = {}  # being written this instant, or garbage: wait for it
-            if (holder.get("host") == me["host"] and isinstance(holder.get("pid"), int)
+                holder = {}  # being written this instant (or left empty by a process killed right then)
+            try:
+                unreadable_for = time.time() - path.stat().st_mtime if not holder else 0.0
+            except OSError:
+                unreadable_for = 0.0
+            if unreadable_for > _EMPTY_LOCK_S or (
+                    holder.get("host") == me["host"] and isinstance(holder.get("pid"), int)
                     and holder["pid"] != me["pid"] and not _alive(holder["pid"])):
                 path.unlink(missing_ok=True)  # stale: its process is gone
                 continue
