@@ -7,13 +7,19 @@
 `stage1`: per target (F/T, effort, displacement) the masked MSE of the prediction decoder in the
 normalized space with the training masks (displacement over the action mask only), the persistence
 baseline's MSE on the same windows and the relative reduction 1 - MSE / MSE_persistence
-(`offline.evaluate_stage1`). The model is rebuilt from RUN_DIR/config.json with RUN_DIR/psr_params/, the
+(`offline.evaluate_stage1`), and a linear reference on the same windows and masks: ridge regression from
+the same normalized history window to the same targets, one map per task fitted on the train split (its
+strength chosen on a validation slice of the train split, never on the evaluated one; `psr_eval.ridge`),
+so the table says how much of the future a linear model already predicts. The model is rebuilt from RUN_DIR/config.json with RUN_DIR/psr_params/, the
 pi0.5 checkpoint the run names (RUN_DIR/result.json, or --pi05), the run's tokenizer and norm stats.
 Windows: every step of every episode of the split, in episode order (--batches N: the first N batches).
 Writes DIR/stage1.json
 
-    {"run", "data", "split", "windows", "targets": {"ft": T, "effort": T, "displacement": T}, "plots": [...]}
-    T = {"mse", "persistence_mse", "relative_reduction", "count"}
+    {"run", "data", "split", "windows", "targets": {"ft": T, "effort": T, "displacement": T},
+     "ridge": {"tasks": {task: {"lambda": {target: l}, "chosen_by", "features", "fit_windows",
+                                "validation_windows", "validation_episodes"}}, "lambdas": [grid]}, "plots": [...]}
+    T = {"mse", "persistence_mse", "relative_reduction", "count", "ridge_mse", "ridge_relative_reduction"}
+    (ridge_relative_reduction = 1 - ridge_mse / persistence_mse, the same convention)
 
 and PNGs of predicted vs measured future F/T and joint effort in physical units for a few windows spread
 over the split (`plots.plot_stage1_windows`), listed under "plots" (paths relative to DIR).
@@ -89,12 +95,13 @@ def _check_tasks(ds: Any, split: str, tasks: Sequence[str], what: str, limit: in
         raise EvalError(f"--data: {split} episodes of tasks {foreign}, but {what} has norm stats for {sorted(tasks)} only")
 
 
-def _loader(ds: Any, window_config: Any, split: str, normalizer: Any, tokenizer: Callable,
-            input_masks: Any = None) -> Any:
+def _loader(ds: Any, window_config: Any, split: str, normalizer: Any, tokenizer: Callable | None,
+            input_masks: Any = None, with_images: bool = True) -> Any:
     from psr_jax.data.loader import LoaderConfig, WindowLoader
 
     try:
-        return WindowLoader(ds, window_config, LoaderConfig(batch_size=1, split=split, shuffle=False, prefetch=0),
+        return WindowLoader(ds, window_config, LoaderConfig(batch_size=1, split=split, shuffle=False, prefetch=0,
+                                                            with_images=with_images),
                             normalizer=normalizer, tokenizer=tokenizer, input_masks=input_masks)
     except ExpectedError:
         raise
@@ -189,11 +196,56 @@ def _spread(n: int, first: int) -> list[int]:
     return picks + rest
 
 
+def _episode_rows(loader: Any) -> list[list[int]]:
+    """Window-index rows of each episode of a loader's split (its index lists them episode by episode)."""
+    episodes = np.asarray(loader.index)[:, 0]
+    return [np.flatnonzero(episodes == e).tolist() for e in range(len(loader.dataset.entries(loader.config.split)))]
+
+
+def ridge_reference(ds: Any, window_config: Any, normalizer: Any, masks: Any, split: str, rows: Sequence[int],
+                    batch_size: int, log: Callable[[str], None] = _say) -> tuple[dict[str, tuple[float, float]], dict]:
+    """The ridge reference (`psr_eval.ridge`) of `psr eval stage1`: one map per task fitted on the TRAIN
+    split's windows (lambda chosen on a validation slice of it), then scored on `rows` of `split` (the very
+    windows and masks the model is scored on; sensor streams only, no images). ({target: (SSE, count)},
+    {task: the map's JSON}); an `EvalError` if a task of `rows` has no training episode."""
+    from psr_eval import offline, ridge
+
+    from psr_jax.data.rlds import TRAIN
+
+    unmask = ("future_mask", "displacement_mask")
+    scored = _loader(ds, window_config, split, normalizer, None, masks, with_images=False)
+    train = _loader(ds, window_config, TRAIN, normalizer, None, masks, with_images=False)
+    try:
+        task_of = [e["task"] for e in ds.entries(split)]
+        train_tasks = [e["task"] for e in ds.entries(TRAIN)]
+        by_task: dict[str, list[int]] = {}
+        for r in rows:
+            by_task.setdefault(task_of[int(scored.index[int(r)][0])], []).append(int(r))
+        episode_rows = _episode_rows(train)
+        maps, sums = {}, None
+        for task, task_rows in by_task.items():
+            episodes = [e for e, t in enumerate(train_tasks) if t == task]
+            if not episodes:
+                raise EvalError(f"--data {ds.path}: no {TRAIN} episode of task {task!r} to fit the ridge reference on")
+            log(f"psr eval stage1: fitting the ridge reference of {task} on {len(episodes)} {TRAIN} episodes ...")
+            try:
+                maps[task] = ridge.fit(fixed_batches(train, episode_rows[e], batch_size, unmask) for e in episodes)
+            except ValueError as e:
+                raise EvalError(f"--data {ds.path}: ridge reference of task {task!r}: {e}") from None
+            s = offline.reference_stage1_sums(maps[task].predict, fixed_batches(scored, task_rows, batch_size, unmask))
+            sums = s if sums is None else {t: (sums[t][0] + s[t][0], sums[t][1] + s[t][1]) for t in s}
+    finally:
+        scored.close()
+        train.close()
+    return sums, {task: m.to_json() for task, m in maps.items()}
+
+
 def eval_stage1(run: str, data: str, out: str, *, split: str = "heldout", batches: int | None = None,
                 pi05: str | None = None, fps: float = 30.0, log: Callable[[str], None] = _say) -> dict[str, Any]:
     import jax
     import jax.numpy as jnp
     from psr_eval import offline, plots
+    from psr_eval.ridge import RidgeConfig
     from psr_train.run_files import PSR_PARAMS, TOKENIZER
 
     from openpi_bridge.checkpoint import CheckpointFormatError, CheckpointMismatchError, load_params
@@ -241,6 +293,8 @@ def eval_stage1(run: str, data: str, out: str, *, split: str = "heldout", batche
         task = ds.entries(split)[int(loader.index[rows[0]][0])]["task"]
     finally:
         loader.close()
+    ridge_sums, ridge_maps = ridge_reference(ds, window_config, normalizer, masks, split, rows, b, log)
+    table = offline.with_reference(table, "ridge", ridge_sums)
 
     out_dir.mkdir(parents=True, exist_ok=True)
     first_task_rows = [i for i, r in enumerate(rows[:min(PLOT_WINDOWS, n, b)])
@@ -251,11 +305,15 @@ def eval_stage1(run: str, data: str, out: str, *, split: str = "heldout", batche
     pngs = plots.plot_stage1_windows(out_dir, examples, {"ft": stats["ft"], "joint_effort": stats["joint_effort"]},
                                      fps=fps, max_windows=len(first_task_rows))
     report = {"run": str(root.resolve()), "data": str(pathlib.Path(data).expanduser().resolve()), "split": split,
-              "windows": n, "targets": table, "plots": [str(p.relative_to(out_dir)) for p in pngs]}
+              "windows": n, "targets": table, "ridge": {"tasks": ridge_maps, "lambdas": list(RidgeConfig().lambdas)},
+              "plots": [str(p.relative_to(out_dir)) for p in pngs]}
     (out_dir / STAGE1_FILE).write_text(json.dumps(report, indent=1) + "\n")
     for t, row in table.items():
         log(f"  {t:<13} MSE {row['mse']:.4f}  persistence {row['persistence_mse']:.4f}  "
-            f"reduction {row['relative_reduction']:+.3f}  ({row['count']:.0f} elements)")
+            f"reduction {row['relative_reduction']:+.3f}  ridge {row['ridge_mse']:.4f} "
+            f"(reduction {row['ridge_relative_reduction']:+.3f})  ({row['count']:.0f} elements)")
+    log("  (ridge: a linear map from the same history window, fitted on the train split: how much of the "
+        "future a linear model already predicts)")
     log(f"psr eval stage1: wrote {out_dir / STAGE1_FILE} and {len(pngs)} plots")
     return report
 

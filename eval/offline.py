@@ -10,6 +10,9 @@ the same windows and key); this module runs them over every window of a dataset,
   and optionally the errors in the robot's units (`to_raw`).
 - `evaluate_stage1`: per target (F/T, effort, displacement) the masked MSE next to the persistence
   baseline, relative_reduction = 1 - MSE_model / MSE_persistence (> 0: better than persistence).
+- `reference_stage1_sums` / `with_reference`: a reference forecaster (`psr_eval.ridge`'s linear map) scored
+  by the same masked sums on the same windows, added to that table as `<name>_mse` and
+  `<name>_relative_reduction` (same convention: 1 - MSE_<name> / MSE_persistence).
 
 Success rates: 95% Wilson score intervals (`psr_eval.sim.evaluate.wilson_interval`).
 """
@@ -17,6 +20,7 @@ Success rates: 95% Wilson score intervals (`psr_eval.sim.evaluate.wilson_interva
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
@@ -24,7 +28,9 @@ import numpy as np
 from psr_eval.sim.evaluate import wilson_interval
 
 from psr_jax import heldout
-from psr_jax.model_inputs import model_inputs
+from psr_jax.decoder import Predictions
+from psr_jax.losses import TARGETS, prediction_sse
+from psr_jax.model_inputs import model_inputs, training_targets
 
 
 # The jitted programs, memoized per (model, ...): the models are frozen dataclasses, equal when their configs
@@ -119,6 +125,34 @@ def evaluate_stage1(
         if len(kept) < keep:
             kept.append((batch, pred))
     return total.table(), kept
+
+
+def reference_stage1_sums(predict: Callable[[Mapping[str, Any]], tuple[Any, Any, Any]],
+                          batches: Iterable[Mapping[str, Any]]) -> dict[str, tuple[float, float]]:
+    """{target: (SSE, count)} of a reference forecaster over `batches` (`predict(batch)` -> (future_ft
+    [B, p, C_ft], future_effort [B, p, C_eff], displacement [B, A]) in the normalized space), with the
+    training masks of `heldout.stage1_batch` (`psr_jax.losses.prediction_sse` of `training_targets`)."""
+    out = {t: (0.0, 0.0) for t in TARGETS}
+    for batch in batches:
+        sums = heldout.fetch(prediction_sse(Predictions(*predict(batch)), training_targets(batch)))
+        out = {t: (out[t][0] + sums[t][0], out[t][1] + sums[t][1]) for t in TARGETS}
+    return out
+
+
+def with_reference(table: Mapping[str, Mapping[str, float]], name: str,
+                   sums: Mapping[str, tuple[float, float]]) -> dict[str, dict[str, float]]:
+    """`table` (`evaluate_stage1`'s) with `<name>_mse` and `<name>_relative_reduction` per target. The
+    reference must have been scored on the same elements (its counts equal the table's), or it is an error."""
+    out = {}
+    for t, row in table.items():
+        sse, n = sums[t]
+        if n != row["count"]:
+            raise ValueError(f"reference {name!r}, target {t}: scored {n:.0f} elements, the table {row['count']:.0f}")
+        mse = sse / n if n > 0 else math.nan
+        base = row["persistence_mse"]
+        reduction = 1.0 - mse / base if n > 0 and base > 0 else math.nan
+        out[t] = {**row, f"{name}_mse": mse, f"{name}_relative_reduction": reduction}
+    return out
 
 
 # -------------------------------------------------------------------------------------------------

@@ -132,13 +132,23 @@ def test_eval_stage1_writes_the_three_targets_and_plots(env, runs, tmp_path):
     assert cli.main(["eval", "stage1", "--run", str(runs["stage1"]), "--data", str(env["data"]), "--batches", "2",
                      "--out", str(out)]) == 0
     report = json.loads((out / "stage1.json").read_text())
-    assert set(report) == {"run", "data", "split", "windows", "targets", "plots"}
+    assert set(report) == {"run", "data", "split", "windows", "targets", "ridge", "plots"}
     assert report["split"] == "heldout" and report["windows"] == 16  # 2 batches of the preset's 8
     assert set(report["targets"]) == {"ft", "effort", "displacement"}
     for row in report["targets"].values():
-        assert set(row) == {"mse", "persistence_mse", "relative_reduction", "count"}
-        assert row["count"] > 0 and row["mse"] >= 0 and row["persistence_mse"] >= 0
+        assert set(row) == {"mse", "persistence_mse", "relative_reduction", "count", "ridge_mse",
+                            "ridge_relative_reduction"}
+        assert row["count"] > 0 and row["mse"] >= 0 and row["persistence_mse"] >= 0 and row["ridge_mse"] >= 0
         assert row["relative_reduction"] == pytest.approx(1 - row["mse"] / row["persistence_mse"])
+        assert row["ridge_relative_reduction"] == pytest.approx(1 - row["ridge_mse"] / row["persistence_mse"])
+    # The ridge reference: fitted on the 3 training episodes (the last one chooses lambda), never the held-out one.
+    fit = report["ridge"]["tasks"]["plug_insertion"]
+    assert fit["chosen_by"] == "validation" and fit["validation_episodes"] == 1
+    assert set(fit["lambda"]) == {"ft", "effort", "displacement"}
+    assert all(lam in report["ridge"]["lambdas"] for lam in fit["lambda"].values())
+    p = json.loads((runs["stage1"] / "config.json").read_text())["psr"]["horizon"]
+    complete = [e["num_steps"] - p for e in env["ds"].entries("train")]  # windows with t + p <= T - 1
+    assert fit["fit_windows"] == sum(complete) and fit["validation_windows"] == complete[-1]
     assert report["plots"] and all((out / p).is_file() and (out / p).read_bytes()[:4] == b"\x89PNG"
                                    for p in report["plots"])
     assert {p.split("_")[-1] for p in report["plots"]} == {"ft.png", "effort.png"}
