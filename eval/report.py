@@ -2,7 +2,7 @@
 
     table_i(success_table)                       Table I: successes per method x task, overall, Wilson 95%
     table_ii(ablations)                          Table II: action MSE / L1 per ablation x task
-    stage1_table(stage1_by_task)                 Stage-1 MSE per target vs persistence, relative reduction
+    stage1_table(stage1_by_task)                 Stage-1 MSE per target vs persistence and the ridge reference
     separations(success_table)                   which pairs of methods have non-overlapping intervals
 
 Pure string formatting; no model, no I/O. No einsums.
@@ -49,13 +49,18 @@ def table_ii(ablations: Mapping[str, Mapping[str, Mapping[str, float]]]) -> str:
 
 
 def stage1_table(by_task: Mapping[str, Mapping[str, Mapping[str, float]]]) -> str:
-    """by_task[task][target] = {"mse", "persistence_mse", "relative_reduction"} -> one row per task x target."""
+    """by_task[task][target] = {"mse", "persistence_mse", "relative_reduction", "ridge_mse",
+    "ridge_relative_reduction"} -> one row per task x target; reductions are over persistence, the ridge
+    columns (the linear reference of `psr eval stage1`) read "—" for a table written without them."""
     rows = []
     for task, table in by_task.items():
         for t in TARGETS:
             r = table[t]
-            rows.append([task, t, f"{r['mse']:.4f}", f"{r['persistence_mse']:.4f}", f"{100 * r['relative_reduction']:+.1f}%"])
-    return _table(["task", "target", "PSR MSE", "persistence MSE", "reduction"], rows)
+            ridge = ([f"{r['ridge_mse']:.4f}", f"{100 * r['ridge_relative_reduction']:+.1f}%"] if "ridge_mse" in r
+                     else ["—", "—"])
+            rows.append([task, t, f"{r['mse']:.4f}", f"{r['persistence_mse']:.4f}", f"{100 * r['relative_reduction']:+.1f}%",
+                         *ridge])
+    return _table(["task", "target", "PSR MSE", "persistence MSE", "PSR reduction", "ridge MSE", "ridge reduction"], rows)
 
 
 def separations(table: Mapping[str, Mapping[str, Any]], column: str = "overall") -> list[str]:

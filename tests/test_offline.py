@@ -235,4 +235,6 @@ def test_report_tables():
     md2 = report.table_ii({"psr_vla": {"t": {"mse": 0.1, "l1": 0.25}}, "no_stage1": {"t": {"mse": 0.2, "l1": 0.3}}})
     assert md2.splitlines()[0] == "| ablation | t MSE | t L1 |" and "| no_stage1 | 0.2000 | 0.3000 |" in md2
     s1 = {t: {"mse": 0.25, "persistence_mse": 1.0, "relative_reduction": 0.75} for t in heldout.TARGETS}
-    assert "| t | ft | 0.2500 | 1.0000 | +75.0% |" in report.stage1_table({"t": s1})
+    assert "| t | ft | 0.2500 | 1.0000 | +75.0% | — | — |" in report.stage1_table({"t": s1})
+    s1 = {t: {**row, "ridge_mse": 0.5, "ridge_relative_reduction": 0.5} for t, row in s1.items()}
+    assert "| t | ft | 0.2500 | 1.0000 | +75.0% | 0.5000 | +50.0% |" in report.stage1_table({"t": s1})
