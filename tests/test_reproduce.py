@@ -87,6 +87,9 @@ def test_cpu_budget_is_table_i_on_the_sim_preset_with_dart_data(tmp_path):
     data = [_train_flags(s.argv) for s in steps if s.name == "data"]
     assert [f["--inject-noise"] for f in data] == [["0.005"], ["0.005"]]
     assert all(_train_flags(s.argv)["--preset"] == ["sim"] for s in steps if s.argv[0] == "train")
+    # The paper's horizons p = k = 30 (1.0 s), in every training command (Stage 1 and every Stage 2).
+    assert all({"psr.horizon=30", "pi05.action_horizon=30"} <= set(_train_flags(s.argv)["--set"])
+               for s in steps if s.argv[0] == "train")
     evals = [s for s in steps if s.argv[:2] == ("sim", "eval")]
     assert len(evals) == 2 * (4 + 3 + 4) and all(_train_flags(s.argv)["--episodes"] == ["40"] for s in evals)
 

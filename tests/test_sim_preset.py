@@ -28,8 +28,10 @@ from psr_jax.psr_vla import PSRVLA, vla_preset
 def test_sim_preset_sizes():
     for stage in ("stage1", "stage2"):
         c = cfg_lib.preset("sim", stage)
-        assert c.pi05 == pi05_preset("pi05_sim") and c.pi05_seed == 0 and c.data.batch_size == 32
+        assert c.pi05 == pi05_preset("pi05_sim").replace(action_horizon=30) and c.pi05_seed == 0
+        assert c.data.batch_size == 32
         assert (c.psr.ft_channels, c.psr.effort_channels) == (12, 14)  # the simulator's channels
+        assert c.psr.horizon == c.pi05.action_horizon == 30  # the paper's p = k = 30 (1.0 s at 30 Hz)
     p = pi05_preset("pi05_sim")
     assert p.image_resolution == (64, 64) and p.siglip.patch_size == (16, 16)
     assert p.num_image_tokens == 16 and p.prefix_len == 3 * 16 + 40

@@ -294,20 +294,30 @@ def _sim_tiny(stage: Stage) -> TrainConfig:
     )
 
 
+SIM_HORIZON = 30  # p = k of the `sim` preset: the paper's 30 steps (1.0 s at 30 Hz)
+
+
 def _sim(stage: Stage) -> TrainConfig:
     """pi0.5 at the simulator's native 64 px (`pi05_sim`: 16 tokens per camera, no resize to 224, head-camera
     crop/rotation off) drawn from `pi05_seed` (no checkpoint) + the PSR encoder in proportion (`sim`), fitted
     to the simulator's channels (12 F/T, 14 joint efforts); global batch 32, sized for 2 CPU cores.
 
+    Horizons: the paper's p = k = SIM_HORIZON = 30 (1.0 s at 30 Hz; `pi05_sim` and the PSR `sim` encoder are
+    sized at 10): Stage 1 forecasts, and Stage 2 predicts chunks, over the paper's second, where
+    persistence is no longer nearly the answer. Measured on 2 CPU cores at load average 5.6-8.7 (docs/stage1.md):
+    a Stage-1 step 0.25 s at 10 -> 0.37 s at 30, a Stage-2 step 1.28 s -> 1.15 s (the same within the load's
+    spread: 20 more action tokens beside a 88-token prefix); compiles 66 -> 98 s and 111 -> 138 s.
+
     Steps and learning rates are a starting point (those of `sim_tiny`, more steps); every one is a field."""
     base = vla_preset("sim")
-    psr = base.psr.replace(ft_channels=12, effort_channels=14)
+    pi05 = base.pi05.replace(action_horizon=SIM_HORIZON)
+    psr = base.psr.replace(ft_channels=12, effort_channels=14, horizon=SIM_HORIZON)
     stage1 = stage == "stage1"
     steps = 2000 if stage1 else 3000
     optimizer = OptimizerConfig(peak_lr=1e-3 if stage1 else 3e-4, decay_lr=1e-4 if stage1 else 3e-5,
                                 warmup_steps=100, decay_steps=steps)
     return TrainConfig(
-        stage=stage, steps=steps, pi05=base.pi05, psr=psr, injection=base.injection, optimizer=optimizer,
+        stage=stage, steps=steps, pi05=pi05, psr=psr, injection=base.injection, optimizer=optimizer,
         data=DataConfig(batch_size=32, eval_batches=4, num_workers=2, prefetch=2),
         sharding=ShardingConfig(mesh="", min_size=2**20), remat=False, save_every=1000, keep=2, log_every=10,
         eval_every=1000, eval_flow_steps=10, pi05_seed=0,

@@ -129,6 +129,15 @@ class Budget:
 _NO_TRAIN_EVAL = ("data.eval_batches=0",)
 
 
+def _paper_horizons() -> tuple[str, ...]:
+    """The paper's p = k = 30 (1.0 s at 30 Hz, the `sim` preset's `SIM_HORIZON`) as --set items, written into
+    the cpu budget's commands although the preset has them too: a reproduction made at the preset's earlier
+    10 then reads as another budget (an error naming the difference), not as one to resume at 30."""
+    from psr_train.config import SIM_HORIZON
+
+    return (f"psr.horizon={SIM_HORIZON}", f"pi05.action_horizon={SIM_HORIZON}")
+
+
 def _cpu() -> Budget:
     """Table I on two tasks within 3 hours on 2 CPU cores, one `psr reproduce` process per task: the `sim`
     preset (a CPU-sized pi0.5 at the cameras' native 64 px, 16 tokens each; all runs of a task start from
@@ -136,7 +145,7 @@ def _cpu() -> Budget:
     Stage 1 1000 steps, every method's Stage 2 1000 steps at batch 32 with the preset's rates (3e-4 peak,
     cosine to 3e-5; README "The sim recipe" has the sweep they were chosen on: held-out action error stops
     improving after ~500 steps of 32 windows on 96 demonstrations), 40 closed-loop episodes per method and
-    task, replanning every 5 actions. The
+    task, replanning every 5 actions, at the paper's horizons p = k = 30 (1.0 s; `_paper_horizons`). The
     PSR-VLA ablations (Table II) are not run at this budget (4 more Stage-2 runs per task).
     Written out, not read from `psr demo`'s defaults, so that a finished reproduction stays valid when the
     demo is retuned.
@@ -146,7 +155,8 @@ def _cpu() -> Budget:
     learned run's held-out action MSE was worse than the zero action's and every learned closed-loop episode
     failed."""
     return Budget(name="cpu", preset="sim", episodes=120, heldout_fraction=0.2, image_size=64, steps_stage1=1000,
-                  steps_stage2=1000, set_stage1=_NO_TRAIN_EVAL, set_stage2=_NO_TRAIN_EVAL, trials=40,
+                  steps_stage2=1000, set_stage1=(*_NO_TRAIN_EVAL, *_paper_horizons()),
+                  set_stage2=(*_NO_TRAIN_EVAL, *_paper_horizons()), trials=40,
                   replan_interval=5, eval_stride=20, action_noise_mrad=(2.0, 5.0, 10.0, 20.0), inject_noise=0.005,
                   ablations=False)
 
