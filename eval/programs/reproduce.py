@@ -158,6 +158,15 @@ class Budget:
 _NO_TRAIN_EVAL = ("data.eval_batches=0",)
 
 
+def _paper_horizons() -> tuple[str, ...]:
+    """The paper's p = k = 30 (1.0 s at 30 Hz, the `sim` preset's `SIM_HORIZON`) as --set items, written into
+    the cpu budget's commands although the preset has them too: a reproduction made at the preset's earlier
+    10 then reads as another budget (an error naming the difference), not as one to resume at 30."""
+    from psr_train.config import SIM_HORIZON
+
+    return (f"psr.horizon={SIM_HORIZON}", f"pi05.action_horizon={SIM_HORIZON}")
+
+
 def _cpu() -> Budget:
     """Table I on the three sim tasks over `--train-seeds 3` within 6 hours on 2 CPU cores (two `psr
     reproduce` processes sharing one --out; docs/reproduce.md has the estimate): the `sim` preset (a
@@ -165,9 +174,10 @@ def _cpu() -> Budget:
     from the same pi0.5 drawn from that seed), 120 DART demonstrations per task (5 mrad, 96 train / 24 held
     out), Stage 1 1000 steps, every method's Stage 2 750 steps at batch 32 with the preset's rates (3e-4 peak,
     cosine to 3e-5; README "The sim recipe" has the sweep they were chosen on: held-out action error is flat
-    from ~500 to 1000 steps of 32 windows on 96 demonstrations, 0.203 / 0.205 / 0.208 at 500 / 750 / 1000),
-    40 closed-loop episodes per method, task and training seed, replanning every 5 actions. The PSR-VLA
-    ablations (Table II) on plug_insertion only, for the first training seed.
+    from ~500 to 1000 steps of 32 windows on 96 demonstrations, 0.203 / 0.205 / 0.208 at 500 / 750 / 1000,
+    measured at p = k = 10), 40 closed-loop episodes per method, task and training seed, replanning every 5
+    actions, at the paper's horizons p = k = 30 (1.0 s; `_paper_horizons`). The PSR-VLA ablations (Table II)
+    on plug_insertion only, for the first training seed.
     Written out, not read from `psr demo`'s defaults, so that a finished reproduction stays valid when the
     demo is retuned.
 
@@ -176,7 +186,8 @@ def _cpu() -> Budget:
     learned run's held-out action MSE was worse than the zero action's and every learned closed-loop episode
     failed."""
     return Budget(name="cpu", preset="sim", episodes=120, heldout_fraction=0.2, image_size=64, steps_stage1=1000,
-                  steps_stage2=750, set_stage1=_NO_TRAIN_EVAL, set_stage2=_NO_TRAIN_EVAL, trials=40,
+                  steps_stage2=750, set_stage1=(*_NO_TRAIN_EVAL, *_paper_horizons()),
+                  set_stage2=(*_NO_TRAIN_EVAL, *_paper_horizons()), trials=40,
                   replan_interval=5, eval_stride=20, action_noise_mrad=(2.0, 5.0, 10.0, 20.0), inject_noise=0.005,
                   ablation_tasks=("plug_insertion",))
 
