@@ -115,7 +115,7 @@ def test_cli_eval_writes_the_result_file(tmp_path, capsys):
                    "--seed", "4", "--out", str(out)])
     assert rc == 0
     res = json.loads(out.read_text())
-    assert list(res) == ["task", "policy", "success_rate", "wilson95", "trials"]
+    assert list(res) == ["task", "policy", "success_rate", "wilson95", "trials", "task_version"]
     assert res["policy"] == "scripted" and res["success_rate"] == 1.0 and len(res["trials"]) == 2
     assert res["wilson95"] == pytest.approx([0.342380, 1.0], abs=1e-6)  # 2/2: 1 / (1 + 3.841459 / 2)
     assert "2/2 = 1.000" in capsys.readouterr().out
@@ -216,11 +216,11 @@ def test_cli_eval_ensemble_decay_and_a_list_of_replan_intervals(tmp_path, capsys
     assert rc == 0
     via_cli, DriftPolicy.seen = DriftPolicy.seen, []
     res = json.loads(out.read_text())
-    assert list(res) == ["task", "policy", "replan_intervals", "results"]
+    assert list(res) == ["task", "policy", "replan_intervals", "results", "task_version"]
     assert res["policy"] == "scripted+ensemble0.5" and res["replan_intervals"] == [2, 3]
     assert [r["replan_interval"] for r in res["results"]] == [2, 3]
     assert [r["trials"][0]["infer_calls"] for r in res["results"]] == [6, 4]
-    assert list(res["results"][0])[1:] == ["task", "policy", "success_rate", "wilson95", "trials"]
+    assert list(res["results"][0])[1:] == ["task", "policy", "success_rate", "wilson95", "trials", "task_version"]
     printed = capsys.readouterr().out
     assert "plug_insertion [scripted+ensemble0.5] R=2: 0/1" in printed and " R=3: " in printed
     # The CLI ran the ensembled policy: the states it was queried at are the direct evaluation's, and not

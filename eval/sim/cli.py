@@ -7,11 +7,11 @@
         (atomic: an interrupted run leaves nothing at DIR). The actions are in --action-space
         (`psr_eval.sim.cartesian`; recorded as the manifest's "action_space"). `--inject-noise SIGMA` is DART
         (`psr_eval.sim.generate`): noisy actions executed, the clean expert's recorded, failures kept.
-    psr sim eval --task T --policy scripted|blind|hold|PATH --episodes N [--seed S] [--video DIR] [--out FILE]
+    psr sim eval --task T --policy scripted|blind|proprio|hold|PATH --episodes N [--seed S] [--video DIR] [--out FILE]
                  [--max-steps N] [--action-noise SIGMA] [--action-space joint|tcp_delta] [--image-size P]
                  [--replan-interval R[,R2,...]] [--ensemble-decay M]
         Success rate with a 95% Wilson interval; `--out` writes
-        {"task", "policy", "success_rate", "wilson95": [lo, hi], "trials": [...]}. PATH is a trained PSR-VLA
+        {"task", "policy", "success_rate", "wilson95": [lo, hi], "trials": [...], "task_version"}. PATH is a trained PSR-VLA
         policy directory (`psr_train.policy.save_policy`, e.g. `psr demo`'s OUT/policy); it must have been
         trained for --task (a multi-task policy: one of its tasks), and is rendered at the camera resolution
         its training data had (policy.json "camera_image_size") unless --image-size says otherwise.
@@ -23,9 +23,11 @@
         (ACT's weights exp(-M i), i = 0 the oldest; `psr_train.temporal_ensemble`). A comma list of replan
         intervals evaluates each on the same seeds (success against R; each as its own run would: a fresh
         fork of the policy per R; videos under DIR/R<R>/); `--out` then writes {"task", "policy", "replan_intervals": [R, ...],
-        "results": [{"replan_interval": R, <the single-run keys>}, ...]}.
+        "results": [{"replan_interval": R, <the single-run keys>}, ...], "task_version"}.
     psr sim snapshot --task T --out DIR [--seed S] [--step N] [--image-size P]
         One PNG per camera after N expert steps (the docs' pictures).
+    Every command takes --task-version 2|3 (default 2): the task design (`SimConfig.task_version`, docs/sim_tasks.md);
+    generate records it in the dataset manifest ("task_version"), eval in its result JSON.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ import time
 from typing import Any
 
 from psr_eval.sim.cartesian import ACTION_SPACES, require_same_space
-from psr_eval.sim.tasks import TASK_NAMES
+from psr_eval.sim.tasks import TASK_NAMES, TASK_VERSIONS
 
 from openpi_bridge.errors import ConfigError
 from psr_jax.cli_types import nonnegative_float, positive_int
@@ -69,12 +71,13 @@ def _generate(args: argparse.Namespace) -> int:
     episodes = expert_episodes(
         args.task, episodes=args.episodes, seed=args.seed, image_size=args.image_size,
         keep_failures=keep_failures, on_episode=on_episode, action_space=args.action_space,
-        inject_noise=args.inject_noise, noise_period=args.noise_period,
+        inject_noise=args.inject_noise, noise_period=args.noise_period, task_version=args.task_version,
     )
     try:
         out = write_dataset(
             args.out, episodes, name=f"psr_sim_{args.task}", heldout_fraction=args.heldout_fraction,
             overwrite=args.overwrite, **dataset_fields(args.task, args.action_space),
+            manifest_extra=lambda: {"task_version": args.task_version},
         )
     finally:
         bar.close()
@@ -116,12 +119,12 @@ def policy_image_size(path: str) -> int | None:
 
 
 def load_policy(spec: str, env: Any) -> Any:
-    """`scripted` / `blind` -> the task's scripted policy (in the env's action space); anything else is a
+    """`scripted` / `blind` / `proprio` / `hold` -> the task's scripted policy (in the env's action space); anything else is a
     policy directory, which must act in the env's action space (ConfigError otherwise)."""
     from psr_eval.sim.experts import POLICY_KINDS, make_scripted_policy
 
     if spec in POLICY_KINDS:
-        return make_scripted_policy(env.task.name, spec, env.kinematics, env.action_space)
+        return make_scripted_policy(env.task.name, spec, env.kinematics, env.action_space, env.task.version)
     policy = load_checkpoint_policy(spec, env.task.name)
     require_same_space(policy, env.action_space, spec)
     return policy
@@ -144,7 +147,7 @@ def _eval(args: argparse.Namespace) -> int:
     image_size = DEFAULT_IMAGE_SIZE if image_size is None else image_size
     # Scripted policies do not look at images: render only for videos and for learned policies.
     config = SimConfig(image_size=image_size, render=args.video is not None or policy is not None,
-                       max_steps=args.max_steps, action_space=space)
+                       max_steps=args.max_steps, action_space=space, task_version=args.task_version)
     from psr_train.temporal_ensemble import config_from_flag
 
     ensemble = config_from_flag(args.ensemble_decay)
@@ -189,10 +192,12 @@ def _eval(args: argparse.Namespace) -> int:
         out = pathlib.Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
         if len(intervals) == 1:
-            doc = results[0].to_json()
+            doc = results[0].to_json() | {"task_version": args.task_version}
         else:
             doc = {"task": args.task, "policy": results[0].policy, "replan_intervals": list(intervals),
-                   "results": [{"replan_interval": r, **res.to_json()} for r, res in zip(intervals, results, strict=True)]}
+                   "results": [{"replan_interval": r, **res.to_json(), "task_version": args.task_version}
+                               for r, res in zip(intervals, results, strict=True)],
+                   "task_version": args.task_version}
         out.write_text(json.dumps(doc, indent=2) + "\n")
     return 0
 
@@ -200,7 +205,8 @@ def _eval(args: argparse.Namespace) -> int:
 def _snapshot(args: argparse.Namespace) -> int:
     from psr_eval.sim.snapshot import write_snapshot
 
-    for path in write_snapshot(args.task, args.out, seed=args.seed, step=args.step, image_size=args.image_size):
+    for path in write_snapshot(args.task, args.out, seed=args.seed, step=args.step, image_size=args.image_size,
+                               task_version=args.task_version):
         sys.stdout.write(f"{path}\n")
     return 0
 
@@ -214,6 +220,11 @@ def _intervals(value: str) -> tuple[int, ...]:
     if any(n < 1 for n in out) or len(set(out)) != len(out):
         raise argparse.ArgumentTypeError(f"expected distinct positive integers, got {value!r}")
     return out
+
+
+def _task_version_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--task-version", type=int, choices=TASK_VERSIONS, default=2,
+                        help="the task design: 2 (default) or 3, where touch decides (docs/sim_tasks.md)")
 
 
 def register(subparsers: Any) -> None:
@@ -240,11 +251,13 @@ def register(subparsers: Any) -> None:
                           "failed attempts are kept")
     gen.add_argument("--noise-period", type=positive_int, default=10,
                      help="control steps per --inject-noise draw (default 10, a chunk executed open loop)")
+    _task_version_flag(gen)
     gen.set_defaults(func=_generate)
 
     ev = sub.add_parser("eval", help="closed-loop success rate with a 95%% Wilson interval")
     ev.add_argument("--task", required=True, choices=TASK_NAMES)
-    ev.add_argument("--policy", required=True, help="scripted | blind | hold (stay at the start pose) | PATH (a trained policy directory)")
+    ev.add_argument("--policy", required=True, help="scripted | blind | proprio (no touch: constant offsets below the measured tip) | hold (stay at "
+                         "the start pose) | PATH (a trained policy directory)")
     ev.add_argument("--episodes", required=True, type=positive_int)
     ev.add_argument("--seed", type=int, default=0, help="first seed (episode i uses seed + i)")
     ev.add_argument("--replan-interval", type=_intervals, default=(1,), metavar="R[,R2,...]",
@@ -261,6 +274,7 @@ def register(subparsers: Any) -> None:
                     help="the env's action space (default: the policy's; joint for scripted|blind|hold, which run in "
                          "either); a policy of another space is refused")
     add_ensemble_flag(ev)
+    _task_version_flag(ev)
     ev.set_defaults(func=_eval)
 
     snap = sub.add_parser("snapshot", help="one PNG per camera of a task mid-episode (expert acting)")
@@ -269,4 +283,5 @@ def register(subparsers: Any) -> None:
     snap.add_argument("--seed", type=int, default=0)
     snap.add_argument("--step", type=int, default=45, help="expert control steps before the snapshot")
     snap.add_argument("--image-size", type=positive_int, default=DEFAULT_IMAGE_SIZE)
+    _task_version_flag(snap)
     snap.set_defaults(func=_snapshot)

@@ -34,7 +34,7 @@ from psr_eval.sim.kinematics import ArmKinematics
 from psr_eval.sim.robot import ARM_DOF, ARM_JOINTS, CAMERAS, NUM_JOINTS, SIDES, RobotConfig, joint_names
 from psr_eval.sim.scene import SUBSTEPS, build_model
 from psr_eval.sim.sensors import NoisySensors, SensorNoise
-from psr_eval.sim.tasks import Task, get_task
+from psr_eval.sim.tasks import Task, check_task_version, get_task
 from psr_eval.sim.tasks.base import TOOL_DOWN
 
 from openpi_bridge.errors import ConfigError
@@ -57,11 +57,13 @@ class SimConfig:
     max_steps: int | None = None  # None: the task's own limit
     initial_joint_noise: float = 0.01  # rad, uniform, on top of the task's randomized start pose
     action_space: str = "joint"  # "joint" | "tcp_delta" (see the module docstring)
+    task_version: int = 2  # the task designs (`psr_eval.sim.tasks.TASK_VERSIONS`; docs/sim_tasks.md)
 
     def __post_init__(self):
         if not 16 <= self.image_size <= 1024:
             raise ConfigError(f"SimConfig.image_size: expected 16..1024 pixels, got {self.image_size}")
         check_action_space(self.action_space, "SimConfig.action_space")
+        check_task_version(self.task_version, "SimConfig.task_version")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,7 +89,10 @@ class SimEnv:
     """One task's scene with its own `MjModel`, `MjData` and (optionally) an offscreen renderer."""
 
     def __init__(self, task: str | Task, config: SimConfig = SimConfig()):
-        self.task = get_task(task) if isinstance(task, str) else task
+        self.task = get_task(task, config.task_version) if isinstance(task, str) else task
+        if self.task.version != config.task_version:
+            raise ConfigError(f"task {self.task.name!r} is of version {self.task.version}, the config says "
+                              f"task_version={config.task_version}")
         self.config = config
         self.model = build_model(config.robot, self.task.scene(), offscreen_size=max(640, config.image_size))
         self.data = mujoco.MjData(self.model)

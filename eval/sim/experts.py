@@ -1,4 +1,4 @@
-"""Scripted policies for every task: a force-aware expert and a `blind` counterpart.
+"""Scripted policies for every task: a force-aware expert, its `blind` counterpart, `proprio` and `hold`.
 
 Both are openpi-style policies, `infer(observation) -> {"actions": float32[1, J]}` (one-step chunks:
 they close the loop every control step), with `reset(episode)` taking the episode's camera-level
@@ -13,11 +13,21 @@ backing off an excess fast) and lets lateral contact forces steer the tool; the 
 same phases at the nominal geometry. Every decision the expert takes from touch (contact, the floor, the
 seat, enough in-band rubbing) is a force or a measured tool-tip motion, so it also holds when the
 commanded pose is off by a chunked policy's error (`psr_eval.sim.action_noise`).
+
+`proprio` (`ProprioScript`) is the strongest reference without touch: it reads the joint state (so the
+measured tool tip, by forward kinematics) and the same coarse perception, never `ft` or `joint_effort`
+(removed from its observations, as for `blind`). After the expert's approach it commands a constant offset
+below the *measured* tip (a delta command relative to the measured TCP): on the compliant arm that is a
+constant spring force, ~1.4 kN/m x offset, whatever the hidden height below (the arm's own deflection
+carries it), which is what a delta-action learner can do without touch. Contact is a stall of the measured
+tip; from then on the task's contact offset applies. Its offsets are the best
+constant offsets of a sweep on design seeds (`python bench/offset_sweep.py`; docs/sim_tasks.md).
 """
 
 from __future__ import annotations
 
 import abc
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -83,6 +93,42 @@ class ScriptedPolicy(abc.ABC):
         self.cmd.pos[side][2] -= dz
 
 
+class BreakawayPress:
+    """Push a part that holds until a hidden force: ramp the push until the part moves, keep it just above
+    the force it moves at (`margin`), and report the seat once the tip has moved and then stalls: against a
+    clearly larger resistance (`seat_excess`; the press fit's stage 2), or, with `seat_travel` (a part of
+    known travel: tasks v3's latch, docs/sim_tasks.md), once the tip has gone that far. With `hold_when_moving`
+    the push stops growing once the part has moved (a short travel ends before the ramp would matter)."""
+
+    def __init__(self, start_force: float, tip_z: float, *, ramp_rate: float, margin: float, seat_excess: float,
+                 max_press: float, travel: float = 0.002, seat_travel: float | None = None,
+                 hold_when_moving: bool = False):
+        self.start_force, self.start_z = start_force, tip_z
+        self.ramp_rate, self.margin, self.seat_excess = ramp_rate, margin, seat_excess
+        self.max_press, self.travel, self.seat_travel = max_press, travel, seat_travel
+        self.hold_when_moving = hold_when_moving
+        self.push = start_force
+        self.moving_force = 0.0  # the largest push the part has moved under
+
+    def step(self, script: ScriptedPolicy, side: str, force_z: float, tip_history: list[float]) -> bool:
+        """Regulate the push one step; True at the seat."""
+        recent = tip_history[-5:]
+        stalled = len(recent) == 5 and max(recent) - min(recent) < 2e-4
+        # Moving: the tip descends under a real push (not the tool settling back after a lift).
+        moving = len(recent) == 5 and recent[0] - recent[-1] > 1e-3 and force_z > self.start_force + self.margin
+        if moving:
+            self.moving_force = max(self.moving_force, force_z)
+            self.push = min(self.push, force_z + self.margin)
+        elif not (self.hold_when_moving and self.moving_force > 0):
+            self.push = min(self.push + self.ramp_rate * DT, self.max_press)
+        script.regulate_normal_force(side, force_z, self.push)
+        travelled = self.start_z - tip_history[-1]
+        if self.seat_travel is not None:
+            return travelled > self.seat_travel and stalled
+        # The seat: a stall under clearly more than any push the part moved under.
+        return travelled > self.travel and stalled and force_z > min(self.moving_force + self.seat_excess, self.max_press - 1)
+
+
 class PlugInsertionScript(ScriptedPolicy):
     """From the start hover, centre over the estimated socket, descend until touch, insert under a
     regulated push while the lead-in's and the rim's lateral forces steer the plug into the hole, and
@@ -94,12 +140,16 @@ class PlugInsertionScript(ScriptedPolicy):
     seat_force: float = 2.5  # N: hold once seated
     lateral_gain: float = 4e-5  # m per N per step: follow the rim's lateral push into the hole
     blind_push: float = 0.003  # m: the blind target below the nominal floor
+    latch_ramp: float = 15.0  # N/s, v3: looking for the latch's force
+    latch_margin: float = 2.0  # N above the force the latch moves at
+    latch_max: float = 50.0  # N
 
     def begin(self, observation):
         self.phase = "approach"
         self.settle = 0
         self.hover_z = float(self.cmd.pos["right"][2])
         self.tip_history: list[float] = []
+        self.press: BreakawayPress | None = None
 
     def control(self, obs):
         p, c, side = self.perception, self.cmd, "right"
@@ -113,7 +163,7 @@ class PlugInsertionScript(ScriptedPolicy):
                     self.phase = "descend"
         elif self.phase == "descend":
             if not self.force_feedback:
-                floor = np.array([*p.socket_xy, p.socket_top - p.hole_depth - self.blind_push])
+                floor = np.array([*p.socket_xy, p.socket_top - p.hole_depth - (p.latch_travel or 0.0) - self.blind_push])
                 c.move_towards(side, floor, self.descend_speed, DT)
                 return
             f = c.contact_force(side, obs)
@@ -131,6 +181,18 @@ class PlugInsertionScript(ScriptedPolicy):
             recent = self.tip_history[-6:]
             stalled = len(recent) == 6 and max(recent) - min(recent) < 2e-4
             if self.phase == "insert" and stalled and f[2] > 0.6 * self.insert_force:
+                self.phase = "seated"
+                if p.latch_travel is not None:  # v3: on the latch; push it home
+                    self.phase = "latch"
+                    self.press = BreakawayPress(self.insert_force, float(tip[2]), ramp_rate=self.latch_ramp,
+                                                margin=self.latch_margin, seat_excess=0.0, max_press=self.latch_max,
+                                                seat_travel=0.75 * p.latch_travel, hold_when_moving=True)
+        elif self.phase == "latch":
+            f = c.contact_force(side, obs)
+            tip = c.measured_tcp(side, obs)[0]
+            self.tip_history.append(float(tip[2]))
+            c.pos[side][:2] += np.clip(self.lateral_gain * f[:2], -3e-4, 3e-4)
+            if self.press.step(self, side, float(f[2]), self.tip_history):
                 self.phase = "seated"
 
 
@@ -150,6 +212,9 @@ class BoardWipingScript(ScriptedPolicy):
     max_scrub_time: float = 10.0  # s
     blind_scrub_time: float = 4.0  # s
     blind_push: float = 0.003  # m below the nominal surface
+    probe_rate: float = 10.0  # N/s, v3: the push grows until the panel's clip gives way ...
+    slip_drop: float = 1e-3  # m ... seen as the tip dropping this much in 5 steps under a steady push
+    probe_max: float = 35.0  # N
 
     def begin(self, observation):
         self.phase = "wiping"
@@ -159,6 +224,10 @@ class BoardWipingScript(ScriptedPolicy):
         self.rubbed = {"left": 0.0, "right": 0.0}
         self.prev_tip: dict[str, np.ndarray | None] = {"left": None, "right": None}
         self.hover_z = {side: float(self.cmd.pos[side][2]) for side in ("left", "right")}
+        self.band = {side: tuple(self.perception.force_band) for side in ("left", "right")}  # v3: found by probing
+        self.probe_push = {"left": 0.0, "right": 0.0}
+        self.probe_z: dict[str, list[float]] = {"left": [], "right": []}
+        self.probe_f: dict[str, list[float]] = {"left": [], "right": []}
 
     def control(self, obs):
         for i, side in enumerate(("left", "right")):
@@ -168,7 +237,7 @@ class BoardWipingScript(ScriptedPolicy):
 
     def _arm(self, obs, side, mark_xy):
         p, c, phase = self.perception, self.cmd, self.arm_phase[side]
-        lo, hi = p.force_band
+        lo, hi = self.band[side]
         hover = np.array([*mark_xy, self.hover_z[side]])
         if phase == "approach":
             if c.move_towards(side, hover, 0.05, DT) == 0.0:
@@ -183,9 +252,23 @@ class BoardWipingScript(ScriptedPolicy):
                 if c.move_towards(side, surface, self.descend_speed, DT) == 0.0:
                     self.arm_phase[side] = "scrub"
             elif c.contact_force(side, obs)[2] > self.touch_force:
-                self.arm_phase[side] = "scrub"
+                # v3: find the panel's clip force first (the band lies just below it)
+                self.arm_phase[side] = "scrub" if p.band_width is None else "probe"
+                self.probe_push[side] = self.touch_force
             else:
                 c.pos[side][2] -= self.descend_speed * DT
+        elif phase == "probe":
+            f = c.contact_force(side, obs)[2]
+            self.probe_z[side].append(float(c.measured_tcp(side, obs)[0][2]))
+            self.probe_f[side].append(float(f))
+            self.probe_push[side] = min(self.probe_push[side] + self.probe_rate * DT, self.probe_max)
+            self.regulate_normal_force(side, f, self.probe_push[side], max_step=1e-3)
+            z, fs = self.probe_z[side][-5:], self.probe_f[side][-5:]
+            slipped = len(z) == 5 and z[0] - z[-1] > self.slip_drop and min(fs) > self.touch_force + 1.0
+            if slipped or self.probe_push[side] >= self.probe_max:
+                hold = max(fs)
+                self.band[side] = (hold - p.band_width, hold)
+                self.arm_phase[side] = "scrub"
         elif phase == "scrub":
             k = self.scrub_t[side]
             self.scrub_t[side] += 1
@@ -234,10 +317,10 @@ class PressFitScript(ScriptedPolicy):
         self.settle = 0
         self.hover_z = float(self.cmd.pos["right"][2])
         self.tip_history: list[float] = []
-        self.push = self.align_force
         self.xy_history: list[np.ndarray] = []
-        self.press_start = np.nan
-        self.moving_force = 0.0  # the largest push the bushing has moved under
+        self.press: BreakawayPress | None = None
+        if self.perception.max_press is not None:
+            self.max_press = self.perception.max_press  # v3: the fixture, not the housing's limit, bounds the push
 
     def control(self, obs):
         p, c, side = self.perception, self.cmd, "right"
@@ -274,23 +357,116 @@ class PressFitScript(ScriptedPolicy):
             window = np.array(self.xy_history[-self.dwell :])
             still = len(window) == self.dwell and np.ptp(window, axis=0).max() < 1.2e-3
             if stalled and still and abs(f[2] - self.align_force) < 1.5:
-                self.phase, self.press_start = "press", tip_z
+                self.phase = "press"
+                v3 = p.max_press is not None  # tasks v3: the fixture gives way a little above the press fit
+                self.press = BreakawayPress(self.align_force, tip_z, ramp_rate=self.ramp_rate, margin=self.press_margin,
+                                            seat_excess=self.seat_excess, max_press=self.max_press,
+                                            seat_travel=0.8 * p.protrusion if v3 else None, hold_when_moving=v3)
         elif self.phase == "press":
-            # Moving: the tip descends under a real push (not the shoulder settling back after a lift).
-            moving = len(recent) == 5 and recent[0] - recent[-1] > 1e-3 and f[2] > self.align_force + self.press_margin
-            travelled = self.press_start - tip_z
-            if moving:
-                self.moving_force = max(self.moving_force, float(f[2]))
-                self.push = min(self.push, f[2] + self.press_margin)
-            else:
-                self.push = min(self.push + self.ramp_rate * DT, self.max_press)
-            self.regulate_normal_force(side, f[2], self.push)
-            # The seat: a stall under clearly more than any push the bushing moved under.
-            at_seat = travelled > 0.002 and stalled and f[2] > min(self.moving_force + self.seat_excess, self.max_press - 1)
-            if at_seat:
+            if self.press.step(self, side, float(f[2]), self.tip_history):
                 self.phase = "seated"
         elif self.phase == "seated":
             self.regulate_normal_force(side, f[2], self.hold_force)
+
+
+@dataclasses.dataclass(frozen=True)
+class ProprioPlan:
+    """A task's constant-offset plan for `ProprioScript` (metres below the measured tool tip)."""
+
+    descend_offset: float  # from the hover until the measured tip stalls (contact)
+    contact_offset: float  # after contact
+    ramp_rate: float = 0.0  # m/s: the offset grows from descend_offset to the contact offset at this rate (0: a step)
+    stroke: float = 0.0  # m, half-amplitude of a scrub along x after contact (0: none)
+    period: float = 1.0  # s per back-and-forth of the scrub
+    # A seat seen by position: once the measured tip has gone this far below where contact stalled it and
+    # stalls again, the offset drops back to descend_offset (a light hold). None: no seat phase.
+    seat_travel: float | None = None
+
+
+PROPRIO_PLANS: dict[tuple[str, int], ProprioPlan] = {
+    # (task, task version) -> plan; the contact offsets are the best of the offset sweep on design seeds
+    # 20000-20039 (docs/sim_tasks.md, "proprio"); the press and the latch ramp to theirs and back off at a seat
+    # the tip's travel shows.
+    ("plug_insertion", 2): ProprioPlan(descend_offset=0.003, contact_offset=0.003),
+    ("board_wiping", 2): ProprioPlan(descend_offset=0.003, contact_offset=0.0055, stroke=0.02),
+    ("press_fit_assembly", 2): ProprioPlan(descend_offset=0.003, contact_offset=0.016, ramp_rate=0.01, seat_travel=0.008),
+    ("plug_insertion", 3): ProprioPlan(descend_offset=0.003, contact_offset=0.016, ramp_rate=0.01, seat_travel=0.003),
+    ("board_wiping", 3): ProprioPlan(descend_offset=0.003, contact_offset=0.009, stroke=0.02),
+    ("press_fit_assembly", 3): ProprioPlan(descend_offset=0.003, contact_offset=0.018, ramp_rate=0.01, seat_travel=0.008),
+}
+
+
+def proprio_targets(task: str, perception: Any) -> dict[str, np.ndarray]:
+    """side -> the x/y the task's perception puts the tool's target at (the active arms only)."""
+    if task == "board_wiping":
+        return {"left": np.asarray(perception.marks_xy[0]), "right": np.asarray(perception.marks_xy[1])}
+    xy = perception.socket_xy if task == "plug_insertion" else perception.housing_xy
+    return {"right": np.asarray(xy)}
+
+
+class ProprioScript(ScriptedPolicy):
+    """Approach as the expert does, then per active arm: x/y at the perceived target (plus the scrub), z
+    a constant offset below the measured tip; `plan.descend_offset` until the tip stalls, then the contact
+    offset. Never reads F/T or efforts (see the module docstring)."""
+
+    stall_steps: int = 6
+    stall_range: float = 2e-4  # m of measured-tip travel over stall_steps: a stall
+
+    def __init__(self, kinematics: ArmKinematics, task: str, plan: ProprioPlan | None = None,
+                 action_space: str = "joint", task_version: int = 2):
+        super().__init__(kinematics, force_feedback=False, action_space=action_space)
+        self.task = task
+        self.plan = PROPRIO_PLANS[task, task_version] if plan is None else plan
+
+    @property
+    def name(self) -> str:
+        return "proprio"
+
+    def begin(self, observation):
+        self.phase = "working"
+        self.targets = proprio_targets(self.task, self.perception)
+        self.arm_phase = {side: "approach" for side in self.targets}
+        self.settle = {side: 0 for side in self.targets}
+        self.tip_z: dict[str, list[float]] = {side: [] for side in self.targets}
+        self.scrub_t = {side: 0 for side in self.targets}
+        self.contact_t = {side: 0 for side in self.targets}
+        self.contact_z = {side: np.nan for side in self.targets}
+        self.hover_z = {side: float(self.cmd.pos[side][2]) for side in self.targets}
+
+    def control(self, obs):
+        c = self.cmd
+        for side, xy in self.targets.items():
+            phase = self.arm_phase[side]
+            if phase == "approach":
+                if c.move_towards(side, np.array([*xy, self.hover_z[side]]), 0.05, DT) == 0.0:
+                    self.settle[side] += 1
+                    if self.settle[side] >= 8:
+                        self.arm_phase[side] = "descend"
+                continue
+            tip = c.measured_tcp(side, obs)[0]
+            history = self.tip_z[side]
+            history.append(float(tip[2]))
+            recent = history[-self.stall_steps :]
+            stalled = len(recent) == self.stall_steps and max(recent) - min(recent) < self.stall_range
+            if phase == "descend" and stalled:
+                phase = self.arm_phase[side] = "contact"
+                self.contact_z[side] = float(tip[2])
+            elif phase == "contact" and self.plan.seat_travel is not None and stalled \
+                    and self.contact_z[side] - float(tip[2]) > self.plan.seat_travel:
+                self.arm_phase[side] = phase = "seated"
+            target_xy = np.asarray(xy, np.float64)
+            offset = self.plan.descend_offset
+            if phase == "contact":
+                k = self.contact_t[side]
+                self.contact_t[side] += 1
+                offset = self.plan.contact_offset
+                if self.plan.ramp_rate > 0:  # a ramp, not a jump, from the touch to the contact offset
+                    offset = min(offset, self.plan.descend_offset + self.plan.ramp_rate * k * DT)
+                if self.plan.stroke:
+                    k = self.scrub_t[side]
+                    self.scrub_t[side] += 1
+                    target_xy = target_xy + np.array([self.plan.stroke * np.sin(2 * np.pi * k * DT / self.plan.period), 0.0])
+            c.pos[side] = np.array([*target_xy, tip[2] - offset])
 
 
 class HoldScript(ScriptedPolicy):
@@ -314,16 +490,20 @@ _SCRIPTS: dict[str, type[ScriptedPolicy]] = {
     "board_wiping": BoardWipingScript,
     "press_fit_assembly": PressFitScript,
 }
-POLICY_KINDS: tuple[str, ...] = ("scripted", "blind", "hold")
+POLICY_KINDS: tuple[str, ...] = ("scripted", "blind", "proprio", "hold")
 
 
-def make_scripted_policy(task: str, kind: str, kinematics: ArmKinematics, action_space: str = "joint") -> ScriptedPolicy:
-    """The force-aware expert (`kind="scripted"`), its `blind` twin, or `hold` (stay at the start pose)
-    for `task`, acting in `action_space`."""
+def make_scripted_policy(task: str, kind: str, kinematics: ArmKinematics, action_space: str = "joint",
+                         task_version: int = 2) -> ScriptedPolicy:
+    """The force-aware expert (`kind="scripted"`), its `blind` twin, `proprio` (constant offsets below the
+    measured tip, no touch) or `hold` (stay at the start pose) for `task` (of design `task_version`; only
+    `proprio`'s offsets depend on it, the others read what differs from their perception), in `action_space`."""
     if task not in _SCRIPTS:
         raise ValueError(f"no scripted policy for task {task!r}; expected one of {sorted(_SCRIPTS)}")
     if kind not in POLICY_KINDS:
         raise ValueError(f"scripted policy kind {kind!r}: expected one of {POLICY_KINDS}")
     if kind == "hold":
         return HoldScript(kinematics, force_feedback=False, action_space=action_space)
+    if kind == "proprio":
+        return ProprioScript(kinematics, task, action_space=action_space, task_version=task_version)
     return _SCRIPTS[task](kinematics, force_feedback=kind == "scripted", action_space=action_space)

@@ -115,18 +115,19 @@ def expert_episodes(
     action_space: str = "joint",
     inject_noise: float | None = None,
     noise_period: int = 10,
+    task_version: int = 2,
 ) -> Iterator[dict[str, Any]]:
     """Yield `episodes` expert demonstrations of `task` (generated lazily, one at a time) in `action_space`.
 
     `inject_noise` (radians or metres, see the module docstring) executes noisy actions and records the
-    clean ones; it keeps failed attempts. `on_episode(trial, attempts_so_far)` is called after every attempt
+    clean ones; it keeps failed attempts. `task_version` selects the task design (`SimConfig.task_version`). `on_episode(trial, attempts_so_far)` is called after every attempt
     (a progress bar hook). Raises RuntimeError if `max_attempts` (default 2 * episodes + 10) attempts yield
     too few successes.
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     limit = max_attempts if max_attempts is not None else 2 * episodes + 10
-    env = SimEnv(task, SimConfig(image_size=image_size, render=True, action_space=action_space))
+    env = SimEnv(task, SimConfig(image_size=image_size, render=True, action_space=action_space, task_version=task_version))
     try:
         policy = expert = make_scripted_policy(env.task.name, "scripted", env.kinematics, action_space)
         if inject_noise is not None:

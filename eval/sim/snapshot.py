@@ -15,9 +15,10 @@ from psr_eval.sim.experts import make_scripted_policy
 from psr_eval.sim.robot import CAMERAS
 
 
-def snapshot(task: str, *, seed: int = 0, step: int = 45, image_size: int = 128) -> dict[str, np.ndarray]:
-    """camera -> uint8[P, P, 3] after `step` expert control steps of episode `seed` (or at its end)."""
-    with SimEnv(task, SimConfig(image_size=image_size)) as env:
+def snapshot(task: str, *, seed: int = 0, step: int = 45, image_size: int = 128, task_version: int = 2) -> dict[str, np.ndarray]:
+    """camera -> uint8[P, P, 3] after `step` expert control steps of episode `seed` (or at its end), in the
+    task design `task_version`."""
+    with SimEnv(task, SimConfig(image_size=image_size, task_version=task_version)) as env:
         policy = make_scripted_policy(env.task.name, "scripted", env.kinematics)
         obs = env.reset(seed)
         policy.reset(env.episode)

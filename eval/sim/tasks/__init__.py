@@ -20,11 +20,25 @@ from psr_eval.sim.tasks.board_wiping import BoardWiping
 from psr_eval.sim.tasks.plug_insertion import PlugInsertion
 from psr_eval.sim.tasks.press_fit_assembly import PressFitAssembly
 
-__all__ = ["TASK_NAMES", "Monitor", "Status", "Task", "get_task"]
+from openpi_bridge.errors import ConfigError
+
+__all__ = ["TASK_NAMES", "TASK_VERSIONS", "Monitor", "Status", "Task", "check_task_version", "get_task"]
+
+TASK_VERSIONS: tuple[int, ...] = (2, 3)
+"""The task designs `SimConfig.task_version` selects (docs/sim_tasks.md); 2 is the default."""
 
 
-def _presets() -> dict[str, Task]:
-    tasks: list[Task] = [PlugInsertion(), BoardWiping(), PressFitAssembly()]
+def check_task_version(version: int, what: str = "task version") -> int:
+    """`version` if it is one of `TASK_VERSIONS`, else ConfigError (one line)."""
+    if version not in TASK_VERSIONS:
+        raise ConfigError(f"{what}: expected one of {'|'.join(map(str, TASK_VERSIONS))}, got {version!r}")
+    return version
+
+
+def _presets(version: int = 2) -> dict[str, Task]:
+    check_task_version(version)
+    classes = (PlugInsertion, BoardWiping, PressFitAssembly)
+    tasks: list[Task] = [cls() if version == 2 else cls.version3() for cls in classes]
     by_name = {t.name: t for t in tasks}
     assert len(by_name) == len(tasks), "duplicate task names"
     return by_name
@@ -33,9 +47,9 @@ def _presets() -> dict[str, Task]:
 TASK_NAMES: tuple[str, ...] = tuple(_presets())
 
 
-def get_task(name: str) -> Task:
-    """The task preset called `name` (a miss suggests the closest names)."""
-    presets = _presets()
+def get_task(name: str, version: int = 2) -> Task:
+    """The task preset called `name` in design `version` (a miss suggests the closest names)."""
+    presets = _presets(version)
     if name not in presets:
         close = difflib.get_close_matches(name, presets, n=2)
         hint = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""

@@ -58,6 +58,7 @@ class Task(abc.ABC):
 
     name: str
     max_steps: int
+    version: int  # the task design (`psr_eval.sim.tasks.TASK_VERSIONS`); `version3()` builds a task's v3 preset
     # The arms the task works with; the others only hold their pose, so their channels (joint state,
     # effort, F/T) only fingerprint an episode and are masked as inputs (`psr_eval.sim.generate`).
     active_sides: ClassVar[tuple[str, ...]] = ("left", "right")
@@ -192,3 +193,83 @@ class ForceGauge:
 def clipped_normal(rng: np.random.Generator, std: float, clip: float, size: int) -> np.ndarray:
     """Gaussian noise clipped to +/-clip (a perception error that is never wildly off)."""
     return np.clip(rng.normal(0.0, std, size=size), -clip, clip)
+
+
+# -- tasks v3 (docs/sim_tasks.md): what the three tasks share ---------------------------------------------
+
+
+def breakaway_joint_xml(name: str, *, low: float, high: float, damping: float, axis: str = "0 0 1") -> str:
+    """A slide joint that holds until the push along it exceeds a Coulomb force (`set_breakaway`), then
+    moves against `damping` (N s/m) until a limit: a press fit, a latch, a part clipped into its fixture.
+
+    `frictionloss` is the force (set per episode); `solimpfriction` at 0.9999 makes it Coulomb-like (below the
+    force the part creeps < 0.1 mm/s; MuJoCo's default soft friction lets it flow like a damper)."""
+    return (
+        f'<joint name="{name}" type="slide" axis="{axis}" range="{low:g} {high:g}" frictionloss="10" '
+        f'damping="{damping:g}" armature="0.02" solreffriction="0.004 1" solimpfriction="0.9999 0.9999 0.001" '
+        f'solreflimit="0.004 1"/>'
+    )
+
+
+def set_breakaway(model: mujoco.MjModel, joint: str, force: float) -> None:
+    """The force (N) a `breakaway_joint_xml` joint holds before it moves."""
+    model.dof_frictionloss[model.joint(joint).dofadr[0]] = force
+
+
+@dataclasses.dataclass(frozen=True)
+class BreakawayWindow:
+    """A hidden working force and the hidden force a little above it at which the part's mount gives way.
+
+    Tasks v3 make touch decide with it: the work (a latch, a press fit, ink) needs a push above `work`, the
+    mount (a panel clip, a fixture) slips above `work + gap`, both hidden per episode and spread wider than
+    the gap, so no single push (a constant offset below the measured tip: a constant spring force) fits every
+    episode; a force-regulated touch finds `work` as the push the part moves at, and stays under it + gap."""
+
+    work: tuple[float, float]  # N, the range of the working force (uniform)
+    gap: tuple[float, float]  # N, the range of the mount's margin above it (uniform)
+
+    def sample(self, rng: np.random.Generator) -> tuple[float, float]:
+        """(work, hold) forces of one episode."""
+        work = float(rng.uniform(*self.work))
+        return work, work + float(rng.uniform(*self.gap))
+
+
+class MountWatch:
+    """Fails a trial when a breakaway mount has been pushed more than `tolerance` (m) from where it started."""
+
+    def __init__(self, model: mujoco.MjModel, joint: str, tolerance: float, what: str):
+        self.adr = model.jnt_qposadr[model.joint(joint).id]
+        self.tolerance, self.what = tolerance, what
+        self.start: float | None = None
+        self.displacement = 0.0
+
+    def failure(self, data: mujoco.MjData) -> str | None:
+        q = float(data.qpos[self.adr])
+        self.start = q if self.start is None else self.start
+        self.displacement = max(self.displacement, abs(q - self.start))
+        if self.displacement > self.tolerance:
+            return f"{self.what} pushed {self.displacement * 1e3:.1f} mm out of its mount (> {self.tolerance * 1e3:g} mm)"
+        return None
+
+
+def spread_start(rng: np.random.Generator, xy: np.ndarray, radius: tuple[float, float]) -> np.ndarray:
+    """float64[2]: a start x/y at a uniform distance in `radius` (m) from `xy`, in a uniform direction. Tasks
+    v3 start the tool beyond the capture radius of the lead-ins, so only a camera finds the target."""
+    r, ang = rng.uniform(*radius), rng.uniform(0.0, 2 * np.pi)
+    return np.asarray(xy, np.float64) + r * np.array([np.cos(ang), np.sin(ang)])
+
+
+def cover_plate_xml(name: str, *, half_size: float, hole_radius: float, rgba: str) -> str:
+    """A drawn plate with a dark hole (visual only, a mocap body placed by `place_cover`): tasks v3 draw the
+    target at a fixed height, so the cameras show where it is but not its hidden height below the plate."""
+    return f"""
+    <body name="{name}" mocap="true" pos="0 0 0.1">
+      <geom class="visual" type="box" pos="0 0 -0.002" size="{half_size:g} {half_size:g} 0.002" rgba="{rgba}"/>
+      <geom class="visual" type="cylinder" pos="0 0 0.0003" size="{hole_radius:g} 0.0003" rgba="0.04 0.04 0.05 1"/>
+    </body>"""
+
+
+def place_cover(model: mujoco.MjModel, data: mujoco.MjData, name: str, xy: tuple[float, float], z: float) -> None:
+    mocap = model.body(name).mocapid[0]
+    data.mocap_pos[mocap] = (*xy, z)
+    data.mocap_quat[mocap] = (1.0, 0.0, 0.0, 0.0)

@@ -22,6 +22,14 @@ not at all (it reports the nominal flat board). The force a press makes is the a
 offset from a surface it cannot see, so only a force-regulated touch keeps the force inside the band.
 
 Success: every mark cleared before the step limit (an over-limit press, `force_limit`, fails at once).
+
+Tasks v3 (`version=3`, docs/sim_tasks.md): each half of the board is a panel clipped into the frame (a
+breakaway mount along the board's normal, `panel_slip` of travel to a stop), and a mark clears only under a
+normal force in the band just below its panel's clip force: [hold - width, hold], the band's lower edge hidden
+per panel over 3-15 N and its width over 6-7 N (`BreakawayWindow`); the ink's colour no longer sets it. So no
+single push fits both panels of most episodes; a force-regulated touch finds the clip force as the push at
+which its panel gives way (once, `panel_slip` deep) and rubs just below it. The start hovers 15-30 mm from each
+mark (beyond where a pad would find it unseen).
 """
 
 from __future__ import annotations
@@ -33,7 +41,17 @@ import numpy as np
 from psr_eval.sim.mjcf import mat_to_quat, rot_xyz
 from psr_eval.sim.robot import SIDES, ToolSpec
 from psr_eval.sim.scene import TaskScene
-from psr_eval.sim.tasks.base import Monitor, Status, Task, clipped_normal, sensor_slice
+from psr_eval.sim.tasks.base import (
+    BreakawayWindow,
+    Monitor,
+    Status,
+    Task,
+    breakaway_joint_xml,
+    clipped_normal,
+    sensor_slice,
+    set_breakaway,
+    spread_start,
+)
 
 COLORS: dict[str, tuple[float, float, float]] = {
     "blue": (0.1, 0.25, 0.85),
@@ -53,10 +71,15 @@ class WipeParams:
     tilt: tuple[float, float]  # roll, pitch (radians)
     marks_uv: tuple[tuple[float, float], ...]  # mark centres in the board frame, one per side (left, right)
     color: str
+    panel_bands: tuple[tuple[float, float], ...] | None = None  # v3: per side (left, right), N; hi = clip force
 
     @property
     def force_band(self) -> tuple[float, float]:
         return FORCE_BANDS[self.color]
+
+    def band(self, side: int) -> tuple[float, float]:
+        """The normal force (N) that clears the mark of side `side` (0 left, 1 right)."""
+        return self.force_band if self.panel_bands is None else self.panel_bands[side]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,8 +88,10 @@ class WipePerception:
     board_top: float  # nominal (the true height and tilt are hidden)
     height_range: float  # the true height lies within board_top +/- this
     force_band: tuple[float, float]
+    color: str  # the ink (the instruction names it; it sets the band)
     footprint: float
     scrub_length: float
+    band_width: float | None = None  # N, v3: the narrowest band below a panel's clip force (the force is hidden)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,6 +116,16 @@ class BoardWiping(Task):
     start_std: float = 0.002  # each pad starts hovering above its mark with this x/y error ...
     start_clip: float = 0.005
     start_clearance: float = 0.015  # ... this high above the highest possible board
+    version: int = 2  # the task design (tasks v3 below; docs/sim_tasks.md)
+    panel_window: BreakawayWindow = BreakawayWindow(work=(3.0, 15.0), gap=(6.0, 7.0))  # v3: band lo, width
+    panel_slip: float = 0.002  # m, v3: a panel's travel to its stop once its clip gives way
+    panel_damping: float = 100.0  # N s/m, v3
+    pad_friction: float = 0.4  # the felt on the board (v3: 0.2, so that the pad slides under the firmer bands)
+    start_radius: tuple[float, float] = (0.015, 0.03)  # v3: each pad starts this far from its mark
+
+    @classmethod
+    def version3(cls) -> BoardWiping:
+        return cls(version=3, pad_friction=0.15)
 
     def scene(self) -> TaskScene:
         # The pad's working face is the cap of a 4 cm sphere (invisible; analytic sphere-box contact),
@@ -103,7 +138,7 @@ class BoardWiping(Task):
                 '<geom class="visual" type="box" pos="0.108 0 0" size="0.006 0.032 0.032" rgba="0.15 0.2 0.45 1"/>'
                 '<geom class="visual" type="ellipsoid" pos="0.12 0 0" size="0.01 0.03 0.03" rgba="0.9 0.9 0.8 1"/>'
                 '<geom name="{side}_pad" class="tool" type="sphere" pos="0.09 0 0" size="0.04" mass="0.03" group="3" '
-                'rgba="0.9 0.9 0.8 0" friction="0.4 0.005 0.0001" solref="0.05 1" priority="1"/>'
+                f'rgba="0.9 0.9 0.8 0" friction="{self.pad_friction:g} 0.005 0.0001" solref="0.05 1" priority="1"/>'
             ),
             tcp=0.130,
         )
@@ -113,16 +148,27 @@ class BoardWiping(Task):
             f'rgba="0 0 0 1"/>'
             for i in range(len(SIDES))
         )
+        rgba = f'rgba="{BOARD_RGB[0]:g} {BOARD_RGB[1]:g} {BOARD_RGB[2]:g} 1" friction="0.4 0.005 0.0001"'
+        surface = f'<geom name="board_surface" class="scene" type="box" pos="0 0 -0.006" size="{bx:g} {by:g} 0.006" {rgba}/>'
+        if self.version == 3:  # two panels (left: +y), each clipped in by a breakaway mount along the normal
+            joint = {s: breakaway_joint_xml(f"panel_{s}", low=-self.panel_slip, high=0.0, damping=self.panel_damping)
+                     for s in SIDES}
+            surface = "\n".join(
+                f'<body name="panel_{s}" pos="0 {sy * by / 2:g} 0" gravcomp="1">{joint[s]}'
+                f'<geom name="panel_{s}_surface" class="moving" type="box" pos="0 0 -0.006" size="{bx:g} {by / 2:g} 0.006" '
+                f'{rgba} mass="0.3"/></body>'
+                for s, sy in zip(SIDES, (1, -1), strict=True)
+            )
         worldbody = f"""
     <body name="board" mocap="true" pos="{self.nominal_center[0]:g} {self.nominal_center[1]:g} {self.nominal_top:g}">
-      <geom name="board_surface" class="scene" type="box" pos="0 0 -0.006" size="{bx:g} {by:g} 0.006"
-            rgba="{BOARD_RGB[0]:g} {BOARD_RGB[1]:g} {BOARD_RGB[2]:g} 1" friction="0.4 0.005 0.0001"/>
+      {surface}
       <geom class="visual" type="box" pos="0 0 -0.008" size="{bx + 0.012:g} {by + 0.012:g} 0.006" rgba="0.55 0.55 0.58 1"/>
       <geom class="visual" type="box" pos="0 0 -0.09" size="{bx - 0.03:g} {by - 0.05:g} 0.075" rgba="0.4 0.42 0.45 1"/>
       {marks}
     </body>"""
         sensors = "\n    ".join(
-            f'<contact name="{s}_wipe" body1="board" subtree2="{s}_hand" data="found force pos" reduce="netforce"/>' for s in SIDES
+            f'<contact name="{s}_wipe" body1="{"panel_" + s if self.version == 3 else "board"}" subtree2="{s}_hand" '
+            f'data="found force pos" reduce="netforce"/>' for s in SIDES
         )
         return TaskScene(tools={s: eraser for s in SIDES}, worldbody=worldbody, sensors=sensors)
 
@@ -140,13 +186,17 @@ class BoardWiping(Task):
             u = rng.uniform(*self.mark_u_range, 2)
             v = rng.uniform(*self.mark_v_range, 2)
             uv = ((float(u[0]), float(v[0])), (float(u[1]), -float(v[1])))
-        return WipeParams(
+        params = WipeParams(
             board_center=(float(center[0]), float(center[1])),
             board_top=float(top),
             tilt=(float(tilt[0]), float(tilt[1])),
             marks_uv=uv,
             color=color,
         )
+        if self.version == 3:  # its own stream: v2's draws stay as they were
+            band_rng = np.random.default_rng([seed, 0, 3])
+            params = dataclasses.replace(params, panel_bands=tuple(self.panel_window.sample(band_rng) for _ in SIDES))
+        return params
 
     def instruction(self, params: WipeParams) -> str:
         return f"wipe the {params.color} marks off the board"
@@ -167,8 +217,10 @@ class BoardWiping(Task):
             board_top=self.nominal_top,
             height_range=self.height_range,
             force_band=params.force_band,
+            color=params.color,
             footprint=self.footprint,
             scrub_length=self.scrub_length,
+            band_width=self.panel_window.gap[0] if self.version == 3 else None,
         )
 
     def apply(self, model: mujoco.MjModel, data: mujoco.MjData, params: WipeParams) -> None:
@@ -179,9 +231,14 @@ class BoardWiping(Task):
             gid = model.geom(f"mark_{i}").id
             model.geom_pos[gid] = (u, v, 0.0006)
             model.geom_rgba[gid] = (*COLORS[params.color], 1.0)
+        if self.version == 3:
+            for side, (_, hold) in zip(SIDES, params.panel_bands, strict=True):
+                set_breakaway(model, f"panel_{side}", hold)
 
     def initial_tcp(self, params: WipeParams, rng: np.random.Generator) -> dict[str, np.ndarray]:
         xy = self.mark_world(params)[:, :2] + clipped_normal(rng, self.start_std, self.start_clip, 4).reshape(2, 2)
+        if self.version == 3:
+            xy = np.stack([spread_start(rng, m, self.start_radius) for m in self.mark_world(params)[:, :2]])
         z = self.nominal_top + self.height_range + self.start_clearance + rng.uniform(0.0, 0.01, 2)
         return {side: np.array([*xy[i], z[i]]) for i, side in enumerate(SIDES)}
 
@@ -198,7 +255,7 @@ class _WipeMonitor(Monitor):
         self.rot = task.board_rotation(params)
         self.normal = self.rot[:, 2]
         self.marks = task.mark_world(params)
-        self.band = params.force_band
+        self.bands = [params.band(side) for side in range(len(SIDES))]
         self.progress = np.zeros(len(SIDES))
         self.prev_point: list[np.ndarray | None] = [None] * len(SIDES)
         self.peak = 0.0
@@ -225,7 +282,7 @@ class _WipeMonitor(Monitor):
             tip = data.site_xpos[self.tcp[side]]
             point = tip - ((tip - self.marks[0]) @ self.normal) * self.normal
             prev, self.prev_point[side] = self.prev_point[side], point.copy()
-            if prev is None or not self.band[0] <= mean_force[side] <= self.band[1]:
+            if prev is None or not self.bands[side][0] <= mean_force[side] <= self.bands[side][1]:
                 continue
             self.in_band_steps[side] += 1
             slide = float(np.linalg.norm(point - prev))

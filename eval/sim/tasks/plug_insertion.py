@@ -24,6 +24,13 @@ it) never exceeded `force_limit` and its mean over any `sustain_steps` window ne
 `sustained_limit` (either violation ends the episode as a failure). The two limits are what a socket
 tolerates: a brief impact (e.g. a correction after a jump in the commanded pose) more than a steady load
 (ramming a plug at a floor it did not expect).
+
+Tasks v3 (`version=3`, docs/sim_tasks.md): the socket is clipped into a panel (a breakaway mount, no spring)
+and the plug seats only when it pushes the socket's latch home (a breakaway floor, `latch_travel` deep). The
+latch force (8-32 N) and the clip's margin above it (7-10 N) are hidden per episode (`BreakawayWindow`): a
+push under the latch force never seats, one over the clip's force pushes the socket out of its panel
+(`mount_tolerance`, a failure). The start hovers 15-30 mm from the socket (beyond the lead-in's capture), and
+the cameras see a panel at a fixed height with the socket's opening, not the socket's hidden height.
 """
 
 from __future__ import annotations
@@ -36,14 +43,21 @@ import numpy as np
 from psr_eval.sim.robot import ToolSpec
 from psr_eval.sim.scene import CONTROL_HZ, TaskScene
 from psr_eval.sim.tasks.base import (
+    BreakawayWindow,
     ForceGauge,
     Monitor,
+    MountWatch,
     Status,
     Task,
+    breakaway_joint_xml,
     chamfer_ring_xml,
     clipped_normal,
+    cover_plate_xml,
+    place_cover,
     polygon_ring_xml,
     sensor_slice,
+    set_breakaway,
+    spread_start,
 )
 
 
@@ -53,7 +67,9 @@ class PlugParams:
 
     socket_xy: tuple[float, float]  # socket axis, world metres
     socket_top: float  # height of the socket's top face above the table (mount at rest), metres
-    mount_stiffness: float = 2000.0  # N/m, the socket insert's spring
+    mount_stiffness: float = 2000.0  # N/m, the socket insert's spring (v2)
+    latch_force: float | None = None  # N, v3: the push that moves the latch home
+    clip_force: float | None = None  # N, v3: the push that moves the socket out of its panel clip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,6 +84,7 @@ class PlugPerception:
     plug_radius: float
     force_limit: float
     sustained_limit: float
+    latch_travel: float | None = None  # v3: the socket's latch (known geometry; its force is hidden)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,6 +116,18 @@ class PlugInsertion(Task):
     sustain_steps: int = 15  # 0.5 s
     seat_tolerance: float = 0.001
     hold_steps: int = 30  # 1 s: a stable fit, not a transient touch of the floor
+    version: int = 2  # the task design (tasks v3 below; docs/sim_tasks.md)
+    latch_window: BreakawayWindow = BreakawayWindow(work=(8.0, 32.0), gap=(7.0, 10.0))  # v3
+    latch_travel: float = 0.004  # v3: the latch is home this far below its rest
+    latch_damping: float = 30.0  # N s/m, v3
+    mount_damping: float = 300.0  # N s/m, v3: the panel clip, once it slips
+    mount_tolerance: float = 0.0015  # v3: the socket pushed this far out of its clip fails the trial
+    start_radius: tuple[float, float] = (0.015, 0.03)  # v3: the start hovers this far from the socket
+
+    @classmethod
+    def version3(cls) -> PlugInsertion:
+        """Tasks v3: the latch and the panel clip decide; the socket's absolute limits only catch a ram."""
+        return cls(version=3, force_limit=70.0, sustained_limit=60.0)
 
     @property
     def hole_radius(self) -> float:
@@ -134,6 +163,7 @@ class PlugInsertion(Task):
                 for sy in (-1, 1)
             ]
         )
+        v3 = self.version == 3
         insert = "\n".join(
             [
                 polygon_ring_xml(name="socket_wall", cls="moving", inner_radius=hr, thickness=outer - hr,
@@ -144,22 +174,33 @@ class PlugInsertion(Task):
                                  thickness=outer - hr - lead - 0.001, depth=lead, sides=16),
             ]
         )
+        floor = (f'<geom name="socket_floor" class="moving" type="box" pos="0 0 {-depth - 0.005:g}" '
+                 f'size="{outer:g} {outer:g} 0.005" group="3"/>')
+        if v3:  # a panel clip (breakaway, no spring) and a latch floor (breakaway, latch_travel deep)
+            mount = breakaway_joint_xml("socket_mount", low=-self.mount_travel, high=0.0005, damping=self.mount_damping)
+            floor = (f'<body name="socket_latch" gravcomp="1">{breakaway_joint_xml("socket_latch", low=-self.latch_travel, high=0.0, damping=self.latch_damping)}'
+                     f'<inertial pos="0 0 {-depth - 0.005:g}" mass="0.01" diaginertia="1e-6 1e-6 1e-6"/>{floor}</body>')
+            drawn = ""  # the cameras see the cover plate (below), not the socket's hidden height
+        else:
+            mount = (f'<joint name="socket_mount" type="slide" axis="0 0 1" range="{-self.mount_travel:g} 0.002" '
+                     f'stiffness="2000" damping="8" solreflimit="0.004 1"/>')
+            drawn = f"""<geom class="visual" type="cylinder" pos="0 0 0.0004" size="{outer:g} 0.0004" rgba="0.55 0.58 0.62 1"/>
+        <geom class="visual" type="cylinder" pos="0 0 0.0006" size="{hr + lead:g} 0.0004" rgba="0.05 0.05 0.07 1"/>"""
+        body = "" if v3 else (f'<geom class="visual" type="box" pos="0 0 {-(frame_h + 0.14) / 2:g}" '
+                              f'size="{f_out:g} {f_out:g} {(frame_h + 0.14) / 2:g}" rgba="0.25 0.3 0.38 1"/>')
+        cover = cover_plate_xml("socket_cover", half_size=f_out, hole_radius=hr + lead, rgba="0.25 0.3 0.38 1") if v3 else ""
         worldbody = f"""
     <body name="socket" mocap="true" pos="0.08 -0.2 {self.nominal_top:g}">
       {frame}
-      <geom class="visual" type="box" pos="0 0 {-(frame_h + 0.14) / 2:g}" size="{f_out:g} {f_out:g} {(frame_h + 0.14) / 2:g}"
-            rgba="0.25 0.3 0.38 1"/>
+      {body}
       <body name="socket_insert" gravcomp="1">
-        <joint name="socket_mount" type="slide" axis="0 0 1" range="{-self.mount_travel:g} 0.002" stiffness="2000"
-               damping="8" solreflimit="0.004 1"/>
+        {mount}
         <inertial pos="0 0 {-depth / 2:g}" mass="0.08" diaginertia="2e-5 2e-5 2e-5"/>
         {insert}
-        <geom name="socket_floor" class="moving" type="box" pos="0 0 {-depth - 0.005:g}" size="{outer:g} {outer:g} 0.005"
-              group="3"/>
-        <geom class="visual" type="cylinder" pos="0 0 0.0004" size="{outer:g} 0.0004" rgba="0.55 0.58 0.62 1"/>
-        <geom class="visual" type="cylinder" pos="0 0 0.0006" size="{hr + lead:g} 0.0004" rgba="0.05 0.05 0.07 1"/>
+        {floor}
+        {drawn}
       </body>
-    </body>"""
+    </body>{cover}"""
         sensors = '<contact name="plug_contact" subtree1="socket" subtree2="right_hand" data="force" reduce="netforce"/>'
         return TaskScene(tools={"left": None, "right": plug}, worldbody=worldbody, sensors=sensors)
 
@@ -168,7 +209,11 @@ class PlugInsertion(Task):
         xy = (float(rng.uniform(*self.x_range)), float(rng.uniform(*self.y_range)))
         top = float(self.nominal_top + rng.uniform(-self.height_range, self.height_range))
         lo, hi = np.log(self.mount_stiffness_range)
-        return PlugParams(socket_xy=xy, socket_top=top, mount_stiffness=float(np.exp(rng.uniform(lo, hi))))
+        params = PlugParams(socket_xy=xy, socket_top=top, mount_stiffness=float(np.exp(rng.uniform(lo, hi))))
+        if self.version == 3:  # its own stream: v2's draws stay as they were
+            latch, clip = self.latch_window.sample(np.random.default_rng([seed, 0, 3]))
+            params = dataclasses.replace(params, latch_force=latch, clip_force=clip)
+        return params
 
     def instruction(self, params: PlugParams) -> str:
         del params
@@ -185,16 +230,24 @@ class PlugInsertion(Task):
             plug_radius=self.plug_radius,
             force_limit=self.force_limit,
             sustained_limit=self.sustained_limit,
+            latch_travel=self.latch_travel if self.version == 3 else None,
         )
 
     def apply(self, model: mujoco.MjModel, data: mujoco.MjData, params: PlugParams) -> None:
         mocap = model.body("socket").mocapid[0]
         data.mocap_pos[mocap] = (*params.socket_xy, params.socket_top)
         data.mocap_quat[mocap] = (1.0, 0.0, 0.0, 0.0)
-        model.jnt_stiffness[model.joint("socket_mount").id] = params.mount_stiffness
+        if self.version == 3:
+            set_breakaway(model, "socket_mount", params.clip_force)
+            set_breakaway(model, "socket_latch", params.latch_force)
+            place_cover(model, data, "socket_cover", params.socket_xy, self.nominal_top + self.height_range + 0.002)
+        else:
+            model.jnt_stiffness[model.joint("socket_mount").id] = params.mount_stiffness
 
     def initial_tcp(self, params: PlugParams, rng: np.random.Generator) -> dict[str, np.ndarray]:
         xy = np.asarray(params.socket_xy) + clipped_normal(rng, self.start_std, self.start_clip, 2)
+        if self.version == 3:
+            xy = spread_start(rng, params.socket_xy, self.start_radius)
         z = self.nominal_top + self.height_range + self.start_clearance + rng.uniform(0.0, 0.01)
         left = np.array([-0.02, 0.22, 0.15]) + rng.uniform(-1, 1, 3) * 0.01
         return {"left": left, "right": np.array([*xy, z])}
@@ -214,6 +267,9 @@ class _PlugMonitor(Monitor):
         self.gauge = ForceGauge(task.sustain_steps)
         self.seated_steps = 0
         self.max_depth = 0.0
+        v3 = task.version == 3
+        self.mount_watch = MountWatch(model, "socket_mount", task.mount_tolerance, "the socket") if v3 else None
+        self.latch = model.jnt_qposadr[model.joint("socket_latch").id] if v3 else None
 
     def update(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         self.gauge.add(float(np.linalg.norm(data.sensordata[self.force])))
@@ -226,9 +282,17 @@ class _PlugMonitor(Monitor):
         radial = float(np.linalg.norm(tip[:2] - np.asarray(self.params.socket_xy)))
         self.max_depth = max(self.max_depth, depth)
         seated = depth >= t.hole_depth - t.seat_tolerance and radial < t.hole_radius
+        metrics = {}
+        if self.latch is not None:  # v3: seated means the latch is home
+            latched = -float(data.qpos[self.latch])
+            seated = seated and latched >= t.latch_travel - 0.0005
+            metrics["latch_travel"] = latched
         self.seated_steps = self.seated_steps + 1 if seated else 0
         failure = self.gauge.failure(t.force_limit, t.sustained_limit, 1.0 / CONTROL_HZ)
-        metrics = {
+        if self.mount_watch is not None:
+            failure = failure or self.mount_watch.failure(data)
+            metrics["mount_displacement"] = self.mount_watch.displacement
+        metrics |= {
             "peak_force": self.gauge.peak,
             "sustained_force": self.gauge.sustained,
             "depth": depth,

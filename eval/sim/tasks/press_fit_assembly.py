@@ -25,6 +25,12 @@ above a noisy estimate of the housing (~2 mm, clipped at 5 mm: the lead-in chamf
 the highest place the bushing can be; the camera-level estimate knows x/y to ~2 mm, the height only as its
 range and the press-fit force not at all. A position-only stroke either stalls before the seat (too
 little overdrive for this press-fit, or a housing lower than nominal) or rams the seated bushing.
+
+Tasks v3 (`version=3`, docs/sim_tasks.md): the housing is clamped in a fixture (a breakaway mount) that gives
+way a hidden 8-11 N above the bushing's press fit, itself hidden over 8-34 N (`BreakawayWindow`): a push under
+the press fit stalls, one over the fixture's force pushes the housing out of it (`mount_tolerance`, a
+failure). The start hovers 15-30 mm from the housing, and the cameras see a plate at a fixed height with the
+bore's opening, not the housing's hidden height or the bushing.
 """
 
 from __future__ import annotations
@@ -37,14 +43,21 @@ import numpy as np
 from psr_eval.sim.robot import ToolSpec
 from psr_eval.sim.scene import CONTROL_HZ, TaskScene
 from psr_eval.sim.tasks.base import (
+    BreakawayWindow,
     ForceGauge,
     Monitor,
+    MountWatch,
     Status,
     Task,
+    breakaway_joint_xml,
     chamfer_ring_xml,
     clipped_normal,
+    cover_plate_xml,
+    place_cover,
     polygon_ring_xml,
     sensor_slice,
+    set_breakaway,
+    spread_start,
 )
 
 
@@ -53,6 +66,7 @@ class PressFitParams:
     housing_xy: tuple[float, float]
     housing_top: float  # height of the housing's top face (the bushing's top when seated)
     press_force: float  # N, the bushing's press-fit (slide friction)
+    fixture_force: float | None = None  # N, v3: the push that moves the housing out of its fixture
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,6 +79,7 @@ class PressFitPerception:
     bore_radius: float
     force_limit: float
     sustained_limit: float
+    max_press: float | None = None  # N, v3: the most a press needs (the hidden windows' top)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,6 +114,16 @@ class PressFitAssembly(Task):
     insert_depth: float = 0.015  # stage 1: shaft this deep in the bore
     seat_tolerance: float = 0.0005
     hold_steps: int = 30  # 1 s: a stable fit, not a bushing passing through its seat
+    version: int = 2  # the task design (tasks v3 below; docs/sim_tasks.md)
+    press_window: BreakawayWindow = BreakawayWindow(work=(8.0, 34.0), gap=(8.0, 11.0))  # v3
+    mount_damping: float = 300.0  # N s/m, v3: the fixture, once it slips
+    mount_tolerance: float = 0.0015  # v3: the housing pushed this far out of its fixture fails the trial
+    start_radius: tuple[float, float] = (0.015, 0.03)  # v3: the start hovers this far from the housing
+
+    @classmethod
+    def version3(cls) -> PressFitAssembly:
+        """Tasks v3: the press fit and the fixture decide; the absolute limits only catch a ram."""
+        return cls(version=3, force_limit=70.0, sustained_limit=60.0)
 
     @property
     def bore_radius(self) -> float:
@@ -132,29 +157,42 @@ class PressFitAssembly(Task):
                 ),
             ]
         )
+        v3 = self.version == 3
         housing_ring = polygon_ring_xml(
-            name="housing_wall", cls="scene", inner_radius=self.bore_radius + wall + 0.002, thickness=0.02,
-            depth=0.04, sides=16,
+            name="housing_wall", cls="moving" if v3 else "scene", inner_radius=self.bore_radius + wall + 0.002,
+            thickness=0.02, depth=0.04, sides=16,
         )
         outer = self.bore_radius + wall  # the bushing's outer radius
-        worldbody = f"""
-    <body name="housing" mocap="true" pos="{self.nominal_xy[0]:g} {self.nominal_xy[1]:g} {self.nominal_top:g}">
-      {housing_ring}
-      <geom class="visual" type="box" pos="0 0 -0.08" size="0.034 0.034 0.08" rgba="0.3 0.34 0.42 1"/>
-      <geom class="visual" type="cylinder" pos="0 0 0.0003" size="{outer + 0.002:g} 0.0003" rgba="0.08 0.08 0.1 1"/>
-      <body name="bushing" pos="0 0 {self.travel:g}">
+        # v3 hides what would show the hidden height (the cameras see the cover plate instead)
+        hide = ' group="3"' if v3 else ""
+        bushing_body = f"""<body name="bushing" pos="0 0 {self.travel:g}">
         <joint name="bushing_slide" type="slide" axis="0 0 1" range="{-self.travel:g} 0" frictionloss="20"
                damping="5" armature="0.02" solreffriction="0.004 1" solimpfriction="0.9999 0.9999 0.001"
                solreflimit="0.004 1"/>
         {bushing}
         <geom class="visual" type="cylinder" pos="0 0 {-self.bushing_height / 2:g}" size="{outer:g} {self.bushing_height / 2:g}"
-              mass="0.05" rgba="0.85 0.55 0.15 1"/>
-        <geom class="visual" type="cylinder" pos="0 0 0.0003" size="{self.bore_radius + lead:g} 0.0003" rgba="0.25 0.15 0.05 1"/>
-      </body>
-    </body>"""
+              mass="0.05" rgba="0.85 0.55 0.15 1"{hide}/>
+        <geom class="visual" type="cylinder" pos="0 0 0.0003" size="{self.bore_radius + lead:g} 0.0003" rgba="0.25 0.15 0.05 1"{hide}/>
+      </body>"""
+        drawn = "" if v3 else f"""<geom class="visual" type="box" pos="0 0 -0.08" size="0.034 0.034 0.08" rgba="0.3 0.34 0.42 1"/>
+      <geom class="visual" type="cylinder" pos="0 0 0.0003" size="{outer + 0.002:g} 0.0003" rgba="0.08 0.08 0.1 1"/>"""
+        inner = f"{housing_ring}\n      {drawn}\n      {bushing_body}"
+        if v3:  # the housing in a fixture: a breakaway mount between the placed frame and the housing
+            joint = breakaway_joint_xml("housing_mount", low=-0.01, high=0.0005, damping=self.mount_damping)
+            inner = f"""<body name="housing_part" gravcomp="1">{joint}
+        <inertial pos="0 0 -0.02" mass="0.1" diaginertia="2e-5 2e-5 2e-5"/>
+        {inner}
+      </body>"""
+        cover = cover_plate_xml("housing_cover", half_size=0.034, hole_radius=self.bore_radius + lead,
+                                rgba="0.3 0.34 0.42 1") if v3 else ""
+        worldbody = f"""
+    <body name="housing" mocap="true" pos="{self.nominal_xy[0]:g} {self.nominal_xy[1]:g} {self.nominal_top:g}">
+      {inner}
+    </body>{cover}"""
+        housing_body = "housing_part" if v3 else "housing"
         sensors = (
             '<contact name="pin_bushing" body1="bushing" subtree2="right_hand" data="force" reduce="netforce"/>\n    '
-            '<contact name="pin_housing" body1="housing" subtree2="right_hand" data="force" reduce="netforce"/>'
+            f'<contact name="pin_housing" body1="{housing_body}" subtree2="right_hand" data="force" reduce="netforce"/>'
         )
         return TaskScene(tools={"left": None, "right": pin}, worldbody=worldbody, sensors=sensors)
 
@@ -163,11 +201,15 @@ class PressFitAssembly(Task):
         x, y = float(rng.uniform(*self.x_range)), float(rng.uniform(*self.y_range))
         if seed % 20 < 10:  # the first half of each block of 20 keeps the housing's place fixed
             x, y = self.nominal_xy
-        return PressFitParams(
+        params = PressFitParams(
             housing_xy=(x, y),
             housing_top=float(self.nominal_top + rng.uniform(-self.height_range, self.height_range)),
             press_force=float(rng.uniform(*self.press_force_range)),
         )
+        if self.version == 3:  # its own stream: v2's draws stay as they were
+            press, fixture = self.press_window.sample(np.random.default_rng([seed, 0, 3]))
+            params = dataclasses.replace(params, press_force=press, fixture_force=fixture)
+        return params
 
     def instruction(self, params: PressFitParams) -> str:
         del params
@@ -184,16 +226,23 @@ class PressFitAssembly(Task):
             bore_radius=self.bore_radius,
             force_limit=self.force_limit,
             sustained_limit=self.sustained_limit,
+            max_press=self.press_window.work[1] + 6.0 if self.version == 3 else None,
         )
 
     def apply(self, model: mujoco.MjModel, data: mujoco.MjData, params: PressFitParams) -> None:
         mocap = model.body("housing").mocapid[0]
         data.mocap_pos[mocap] = (*params.housing_xy, params.housing_top)
         data.mocap_quat[mocap] = (1.0, 0.0, 0.0, 0.0)
-        model.dof_frictionloss[model.joint("bushing_slide").dofadr[0]] = params.press_force
+        set_breakaway(model, "bushing_slide", params.press_force)
+        if self.version == 3:
+            set_breakaway(model, "housing_mount", params.fixture_force)
+            top = self.nominal_top + self.height_range + self.travel + 0.002
+            place_cover(model, data, "housing_cover", params.housing_xy, top)
 
     def initial_tcp(self, params: PressFitParams, rng: np.random.Generator) -> dict[str, np.ndarray]:
         xy = np.asarray(params.housing_xy) + clipped_normal(rng, self.start_std, self.start_clip, 2)
+        if self.version == 3:
+            xy = spread_start(rng, params.housing_xy, self.start_radius)
         z = self.nominal_top + self.height_range + self.travel + self.start_clearance + rng.uniform(0.0, 0.01)
         right = np.array([*xy, z])
         left = np.array([-0.02, 0.22, 0.15]) + rng.uniform(-1, 1, 3) * 0.01
@@ -213,6 +262,8 @@ class _PressFitMonitor(Monitor):
         self.gauge = ForceGauge(task.sustain_steps)
         self.held = 0
         self.stage1_ever = False
+        v3 = task.version == 3
+        self.mount_watch = MountWatch(model, "housing_mount", task.mount_tolerance, "the housing") if v3 else None
 
     def update(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         self.gauge.add(float(np.linalg.norm(sum(data.sensordata[s] for s in self.forces))))
@@ -230,7 +281,11 @@ class _PressFitMonitor(Monitor):
         seated = press >= t.travel - t.seat_tolerance
         self.held = self.held + 1 if aligned and seated else 0
         failure = self.gauge.failure(t.force_limit, t.sustained_limit, 1.0 / CONTROL_HZ)
-        metrics = {
+        metrics = {}
+        if self.mount_watch is not None:
+            failure = failure or self.mount_watch.failure(data)
+            metrics["mount_displacement"] = self.mount_watch.displacement
+        metrics |= {
             "peak_force": self.gauge.peak,
             "sustained_force": self.gauge.sustained,
             "stage_align": float(aligned),
