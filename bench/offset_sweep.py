@@ -8,7 +8,7 @@ For every task and offset d (millimetres): `ProprioScript` with its contact offs
 `plug_insertion`, one offset from the hover on: the descent's too) and the rest of the task's plan as in
 `psr_eval.sim.experts.PROPRIO_PLANS`, over seeds seed..seed+N-1, render-free; successes of N, and on
 `board_wiping` also per ink (the prompt names it, so the best constant offset may depend on it). The design
-seeds are 20000+i (the default); the evaluation schedules are refused (10000+i informed the design, 50000+i is
+seeds are 20000+i (the default); `--constant` drops the plan's ramp and seat back-off (one offset after contact); the evaluation schedules are refused (10000+i informed the design, 50000+i is
 run once, at the end).
 """
 
@@ -29,7 +29,8 @@ from psr_eval.sim.tasks import TASK_NAMES, TASK_VERSIONS
 EVALUATION_SEEDS = ((10000, 20000), (50000, 60000))  # [lo, hi): never tuned on
 
 
-def sweep_task(task: str, offsets_mm: list[float], episodes: int, seed: int, task_version: int) -> list[dict]:
+def sweep_task(task: str, offsets_mm: list[float], episodes: int, seed: int, task_version: int,
+               constant: bool = False) -> list[dict]:
     rows = []
     with SimEnv(task, SimConfig(render=False, task_version=task_version)) as env:
         for mm in offsets_mm:
@@ -37,6 +38,8 @@ def sweep_task(task: str, offsets_mm: list[float], episodes: int, seed: int, tas
             plan = dataclasses.replace(PROPRIO_PLANS[task, task_version], contact_offset=d)
             if (task, task_version) == ("plug_insertion", 2):
                 plan = dataclasses.replace(plan, descend_offset=d)
+            if constant:  # no ramp, no back-off at a seat: one offset after contact, all episode
+                plan = dataclasses.replace(plan, ramp_rate=0.0, seat_travel=None)
             policy = ProprioScript(env.kinematics, task, plan)
             by_color: dict[str, list[int]] = {}
             failures: dict[str, int] = {}
@@ -71,6 +74,8 @@ def main() -> int:
     ap.add_argument("--episodes", type=int, default=20)
     ap.add_argument("--seed", type=int, default=20000, help="first seed (design seeds: 20000+i)")
     ap.add_argument("--task-version", type=int, default=2, choices=TASK_VERSIONS)
+    ap.add_argument("--constant", action="store_true",
+                    help="the pure constant offset: no ramp to it and no back-off at a seat the tip's travel shows")
     ap.add_argument("--out", default=None, help="also write the table as JSON")
     args = ap.parse_args()
     for lo, hi in EVALUATION_SEEDS:
@@ -83,13 +88,14 @@ def main() -> int:
         "board_wiping": [2, 3, 4, 5, 6, 7, 8, 10],
         "press_fit_assembly": [12, 14, 16, 18, 19, 20, 21, 22, 24],
     }
-    report = {"seeds": [args.seed, args.seed + args.episodes - 1], "task_version": args.task_version, "tasks": {}}
+    report = {"seeds": [args.seed, args.seed + args.episodes - 1], "task_version": args.task_version,
+              "constant": args.constant, "tasks": {}}
     for task in args.tasks.split(","):
         if task not in TASK_NAMES:
             sys.stderr.write(f"unknown task {task!r}; expected one of {list(TASK_NAMES)}\n")
             return 2
         offsets = [float(v) for v in args.offsets.split(",")] if args.offsets else defaults[task]
-        report["tasks"][task] = sweep_task(task, offsets, args.episodes, args.seed, args.task_version)
+        report["tasks"][task] = sweep_task(task, offsets, args.episodes, args.seed, args.task_version, args.constant)
     if args.out:
         pathlib.Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
     return 0

@@ -96,12 +96,14 @@ class ScriptedPolicy(abc.ABC):
 class BreakawayPress:
     """Push a part that holds until a hidden force: ramp the push until the part moves, keep it just above
     the force it moves at (`margin`), and report the seat once the tip has moved and then stalls: against a
-    clearly larger resistance (`seat_excess`; the press fit's stage 2), or, with `seat_travel` (a part of
-    known travel: tasks v3's latch, docs/sim_tasks.md), once the tip has gone that far. With `hold_when_moving`
-    the push stops growing once the part has moved (a short travel ends before the ramp would matter)."""
+    clearly larger resistance (`seat_excess`; the press fit's stage 2), or, with `seat_travel` (lo, hi: a part
+    of known travel, tasks v3's, docs/sim_tasks.md), once the tip has gone more than lo since the part moved
+    (more than hi is the tool sliding, not the part: the press starts again). With `hold_when_moving`
+    the push grows only while the tip is still (tasks v3: the fixture gives way a little above the part's
+    force, so the push must not run ahead of the part)."""
 
     def __init__(self, start_force: float, tip_z: float, *, ramp_rate: float, margin: float, seat_excess: float,
-                 max_press: float, travel: float = 0.002, seat_travel: float | None = None,
+                 max_press: float, travel: float = 0.002, seat_travel: tuple[float, float] | None = None,
                  hold_when_moving: bool = False):
         self.start_force, self.start_z = start_force, tip_z
         self.ramp_rate, self.margin, self.seat_excess = ramp_rate, margin, seat_excess
@@ -109,6 +111,7 @@ class BreakawayPress:
         self.hold_when_moving = hold_when_moving
         self.push = start_force
         self.moving_force = 0.0  # the largest push the part has moved under
+        self.move_z: float | None = None  # the tip's height when the part first moved
 
     def step(self, script: ScriptedPolicy, side: str, force_z: float, tip_history: list[float]) -> bool:
         """Regulate the push one step; True at the seat."""
@@ -117,14 +120,26 @@ class BreakawayPress:
         # Moving: the tip descends under a real push (not the tool settling back after a lift).
         moving = len(recent) == 5 and recent[0] - recent[-1] > 1e-3 and force_z > self.start_force + self.margin
         if moving:
+            self.move_z = recent[0] if self.move_z is None else self.move_z
             self.moving_force = max(self.moving_force, force_z)
             self.push = min(self.push, force_z + self.margin)
-        elif not (self.hold_when_moving and self.moving_force > 0):
+        elif not self.hold_when_moving:
+            self.push = min(self.push + self.ramp_rate * DT, self.max_press)
+        elif len(recent) == 5 and max(recent) - min(recent) < 5e-4:
+            # the ramp grows only while nothing moves: a tool still sliding in is not yet on the part, and a
+            # part that stopped short of its travel (a push set low during a disturbance) needs more
             self.push = min(self.push + self.ramp_rate * DT, self.max_press)
         script.regulate_normal_force(side, force_z, self.push)
         travelled = self.start_z - tip_history[-1]
-        if self.seat_travel is not None:
-            return travelled > self.seat_travel and stalled
+        if self.seat_travel is not None:  # home: the part moved under a push, about its travel, and stopped
+            if self.move_z is None or not stalled:
+                return False
+            lo, hi = self.seat_travel
+            moved = self.move_z - tip_history[-1]
+            if moved > hi:  # far more than the part's travel: the tool slid (e.g. a jam let go); start again
+                self.move_z, self.moving_force, self.push = None, 0.0, self.start_force
+                return False
+            return moved > lo
         # The seat: a stall under clearly more than any push the part moved under.
         return travelled > self.travel and stalled and force_z > min(self.moving_force + self.seat_excess, self.max_press - 1)
 
@@ -186,7 +201,8 @@ class PlugInsertionScript(ScriptedPolicy):
                     self.phase = "latch"
                     self.press = BreakawayPress(self.insert_force, float(tip[2]), ramp_rate=self.latch_ramp,
                                                 margin=self.latch_margin, seat_excess=0.0, max_press=self.latch_max,
-                                                seat_travel=0.75 * p.latch_travel, hold_when_moving=True)
+                                                seat_travel=(0.75 * p.latch_travel, 1.5 * p.latch_travel + 0.002),
+                                                hold_when_moving=True)
         elif self.phase == "latch":
             f = c.contact_force(side, obs)
             tip = c.measured_tcp(side, obs)[0]
@@ -210,6 +226,7 @@ class BoardWipingScript(ScriptedPolicy):
     band_margin: float = 1.0  # N inside each end of the band before a step counts
     progress_margin: float = 1.3  # scrub until the counted rubbing is this many scrub lengths
     max_scrub_time: float = 10.0  # s
+    max_scrub_time_v3: float = 16.0  # s
     blind_scrub_time: float = 4.0  # s
     blind_push: float = 0.003  # m below the nominal surface
     probe_rate: float = 10.0  # N/s, v3: the push grows until the panel's clip gives way ...
@@ -264,6 +281,7 @@ class BoardWipingScript(ScriptedPolicy):
             self.probe_push[side] = min(self.probe_push[side] + self.probe_rate * DT, self.probe_max)
             self.regulate_normal_force(side, f, self.probe_push[side], max_step=1e-3)
             z, fs = self.probe_z[side][-5:], self.probe_f[side][-5:]
+            # The clip gave way: the tip dropped (further than a push into a held panel moves it) under a push.
             slipped = len(z) == 5 and z[0] - z[-1] > self.slip_drop and min(fs) > self.touch_force + 1.0
             if slipped or self.probe_push[side] >= self.probe_max:
                 hold = max(fs)
@@ -282,7 +300,8 @@ class BoardWipingScript(ScriptedPolicy):
                 over = np.linalg.norm(tip - mark_xy) < p.footprint - 0.005
                 if prev is not None and over and lo + self.band_margin <= f <= hi - self.band_margin:
                     self.rubbed[side] += float(np.linalg.norm(tip - prev))
-                done = self.rubbed[side] >= self.progress_margin * p.scrub_length or k * DT >= self.max_scrub_time
+                max_time = self.max_scrub_time if p.band_width is None else self.max_scrub_time_v3
+                done = self.rubbed[side] >= self.progress_margin * p.scrub_length or k * DT >= max_time
             else:
                 done = k * DT >= self.blind_scrub_time
             if done:
@@ -361,7 +380,8 @@ class PressFitScript(ScriptedPolicy):
                 v3 = p.max_press is not None  # tasks v3: the fixture gives way a little above the press fit
                 self.press = BreakawayPress(self.align_force, tip_z, ramp_rate=self.ramp_rate, margin=self.press_margin,
                                             seat_excess=self.seat_excess, max_press=self.max_press,
-                                            seat_travel=0.8 * p.protrusion if v3 else None, hold_when_moving=v3)
+                                            seat_travel=(0.8 * p.protrusion, 1.5 * p.protrusion) if v3 else None,
+                                            hold_when_moving=v3)
         elif self.phase == "press":
             if self.press.step(self, side, float(f[2]), self.tip_history):
                 self.phase = "seated"
@@ -390,9 +410,9 @@ PROPRIO_PLANS: dict[tuple[str, int], ProprioPlan] = {
     ("plug_insertion", 2): ProprioPlan(descend_offset=0.003, contact_offset=0.003),
     ("board_wiping", 2): ProprioPlan(descend_offset=0.003, contact_offset=0.0055, stroke=0.02),
     ("press_fit_assembly", 2): ProprioPlan(descend_offset=0.003, contact_offset=0.016, ramp_rate=0.01, seat_travel=0.008),
-    ("plug_insertion", 3): ProprioPlan(descend_offset=0.003, contact_offset=0.016, ramp_rate=0.01, seat_travel=0.003),
+    ("plug_insertion", 3): ProprioPlan(descend_offset=0.003, contact_offset=0.018, ramp_rate=0.01, seat_travel=0.003),
     ("board_wiping", 3): ProprioPlan(descend_offset=0.003, contact_offset=0.009, stroke=0.02),
-    ("press_fit_assembly", 3): ProprioPlan(descend_offset=0.003, contact_offset=0.018, ramp_rate=0.01, seat_travel=0.008),
+    ("press_fit_assembly", 3): ProprioPlan(descend_offset=0.003, contact_offset=0.012, ramp_rate=0.01, seat_travel=0.008),
 }
 
 

@@ -120,12 +120,13 @@ class BoardWiping(Task):
     panel_window: BreakawayWindow = BreakawayWindow(work=(3.0, 15.0), gap=(6.0, 7.0))  # v3: band lo, width
     panel_slip: float = 0.002  # m, v3: a panel's travel to its stop once its clip gives way
     panel_damping: float = 100.0  # N s/m, v3
-    pad_friction: float = 0.4  # the felt on the board (v3: 0.2, so that the pad slides under the firmer bands)
+    pad_friction: float = 0.4  # the felt on the board (v3: 0.15, so that the pad slides under the firmer bands)
     start_radius: tuple[float, float] = (0.015, 0.03)  # v3: each pad starts this far from its mark
 
     @classmethod
     def version3(cls) -> BoardWiping:
-        return cls(version=3, pad_friction=0.15)
+        """Tasks v3; 20 s: each arm first finds its panel's clip force, then rubs inside a narrower band."""
+        return cls(version=3, pad_friction=0.15, force_limit=60.0, max_steps=600)
 
     def scene(self) -> TaskScene:
         # The pad's working face is the cap of a 4 cm sphere (invisible; analytic sphere-box contact),

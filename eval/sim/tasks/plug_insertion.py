@@ -27,7 +27,7 @@ tolerates: a brief impact (e.g. a correction after a jump in the commanded pose)
 
 Tasks v3 (`version=3`, docs/sim_tasks.md): the socket is clipped into a panel (a breakaway mount, no spring)
 and the plug seats only when it pushes the socket's latch home (a breakaway floor, `latch_travel` deep). The
-latch force (8-32 N) and the clip's margin above it (7-10 N) are hidden per episode (`BreakawayWindow`): a
+latch force (10-34 N) and the clip's margin above it (7-10 N) are hidden per episode (`BreakawayWindow`): a
 push under the latch force never seats, one over the clip's force pushes the socket out of its panel
 (`mount_tolerance`, a failure). The start hovers 15-30 mm from the socket (beyond the lead-in's capture), and
 the cameras see a panel at a fixed height with the socket's opening, not the socket's hidden height.
@@ -117,17 +117,18 @@ class PlugInsertion(Task):
     seat_tolerance: float = 0.001
     hold_steps: int = 30  # 1 s: a stable fit, not a transient touch of the floor
     version: int = 2  # the task design (tasks v3 below; docs/sim_tasks.md)
-    latch_window: BreakawayWindow = BreakawayWindow(work=(8.0, 32.0), gap=(7.0, 10.0))  # v3
+    latch_window: BreakawayWindow = BreakawayWindow(work=(10.0, 34.0), gap=(7.0, 10.0))  # v3
     latch_travel: float = 0.004  # v3: the latch is home this far below its rest
     latch_damping: float = 30.0  # N s/m, v3
-    mount_damping: float = 300.0  # N s/m, v3: the panel clip, once it slips
-    mount_tolerance: float = 0.0015  # v3: the socket pushed this far out of its clip fails the trial
+    mount_damping: float = 2000.0  # N s/m, v3: the panel clip, once it slips (a brief overload moves it little)
+    mount_tolerance: float = 0.003  # v3: the socket pushed this far out of its clip fails the trial
     start_radius: tuple[float, float] = (0.015, 0.03)  # v3: the start hovers this far from the socket
 
     @classmethod
     def version3(cls) -> PlugInsertion:
-        """Tasks v3: the latch and the panel clip decide; the socket's absolute limits only catch a ram."""
-        return cls(version=3, force_limit=70.0, sustained_limit=60.0)
+        """Tasks v3: the latch and the panel clip decide; the socket's absolute limits only catch a ram. 15 s:
+        the start is further away and the latch may need a 2 s ramp."""
+        return cls(version=3, force_limit=70.0, sustained_limit=60.0, max_steps=450)
 
     @property
     def hole_radius(self) -> float:

@@ -116,8 +116,8 @@ class PressFitAssembly(Task):
     hold_steps: int = 30  # 1 s: a stable fit, not a bushing passing through its seat
     version: int = 2  # the task design (tasks v3 below; docs/sim_tasks.md)
     press_window: BreakawayWindow = BreakawayWindow(work=(8.0, 34.0), gap=(8.0, 11.0))  # v3
-    mount_damping: float = 300.0  # N s/m, v3: the fixture, once it slips
-    mount_tolerance: float = 0.0015  # v3: the housing pushed this far out of its fixture fails the trial
+    mount_damping: float = 1000.0  # N s/m, v3: the fixture, once it slips (a brief overload moves it little)
+    mount_tolerance: float = 0.002  # v3: the housing pushed this far out of its fixture fails the trial
     start_radius: tuple[float, float] = (0.015, 0.03)  # v3: the start hovers this far from the housing
 
     @classmethod
