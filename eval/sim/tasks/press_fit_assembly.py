@@ -27,7 +27,7 @@ range and the press-fit force not at all. A position-only stroke either stalls b
 little overdrive for this press-fit, or a housing lower than nominal) or rams the seated bushing.
 
 Tasks v3 (`version=3`, docs/sim_tasks.md): the housing is clamped in a fixture (a breakaway mount) that gives
-way a hidden 8-11 N above the bushing's press fit, itself hidden over 8-34 N (`BreakawayWindow`): a push under
+way a hidden 5-7 N above the bushing's press fit, itself hidden over 8-40 N (`BreakawayWindow`): a push under
 the press fit stalls, one over the fixture's force pushes the housing out of it (`mount_tolerance`, a
 failure). The start hovers 15-30 mm from the housing, and the cameras see a plate at a fixed height with the
 bore's opening, not the housing's hidden height or the bushing.
@@ -115,7 +115,7 @@ class PressFitAssembly(Task):
     seat_tolerance: float = 0.0005
     hold_steps: int = 30  # 1 s: a stable fit, not a bushing passing through its seat
     version: int = 2  # the task design (tasks v3 below; docs/sim_tasks.md)
-    press_window: BreakawayWindow = BreakawayWindow(work=(8.0, 34.0), gap=(8.0, 11.0))  # v3
+    press_window: BreakawayWindow = BreakawayWindow(work=(8.0, 40.0), gap=(5.0, 7.0))  # v3
     mount_damping: float = 1000.0  # N s/m, v3: the fixture, once it slips (a brief overload moves it little)
     mount_tolerance: float = 0.002  # v3: the housing pushed this far out of its fixture fails the trial
     start_radius: tuple[float, float] = (0.015, 0.03)  # v3: the start hovers this far from the housing
