@@ -74,8 +74,8 @@ def test_start_is_beyond_the_capture_radius(task):
 
 
 # Measured with `psr sim eval --task-version 3 --seed 20000 --episodes 40` (docs/sim_tasks.md): the first three
-# design seeds of each task, per policy (on the 40 seeds: scripted 40, 40 and 39 of 40; proprio 19, 28 and
-# 15; blind 6, 2 and 5, for plug_insertion / board_wiping / press_fit_assembly).
+# design seeds of each task, per policy (on the 40 seeds: scripted 40, 40 and 39 of 40; proprio 15, 28 and
+# 15; blind 5, 2 and 5, for plug_insertion / board_wiping / press_fit_assembly).
 V3_OUTCOMES = {
     "plug_insertion": {"scripted": [True, True, True], "proprio": [False, False, False],
                        "blind": [False, False, False]},

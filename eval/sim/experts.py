@@ -410,7 +410,7 @@ PROPRIO_PLANS: dict[tuple[str, int], ProprioPlan] = {
     ("plug_insertion", 2): ProprioPlan(descend_offset=0.003, contact_offset=0.003),
     ("board_wiping", 2): ProprioPlan(descend_offset=0.003, contact_offset=0.0055, stroke=0.02),
     ("press_fit_assembly", 2): ProprioPlan(descend_offset=0.003, contact_offset=0.016, ramp_rate=0.01, seat_travel=0.008),
-    ("plug_insertion", 3): ProprioPlan(descend_offset=0.003, contact_offset=0.015, ramp_rate=0.01, seat_travel=0.003),
+    ("plug_insertion", 3): ProprioPlan(descend_offset=0.003, contact_offset=0.012, ramp_rate=0.01, seat_travel=0.003),
     ("board_wiping", 3): ProprioPlan(descend_offset=0.003, contact_offset=0.009, stroke=0.02),
     ("press_fit_assembly", 3): ProprioPlan(descend_offset=0.003, contact_offset=0.012, ramp_rate=0.01, seat_travel=0.008),
 }

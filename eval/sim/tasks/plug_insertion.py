@@ -27,7 +27,7 @@ tolerates: a brief impact (e.g. a correction after a jump in the commanded pose)
 
 Tasks v3 (`version=3`, docs/sim_tasks.md): the socket is clipped into a panel (a breakaway mount, no spring)
 and the plug seats only when it pushes the socket's latch home (a breakaway floor, `latch_travel` deep). The
-latch force (10-40 N) and the clip's margin above it (6-8 N) are hidden per episode (`BreakawayWindow`): a
+latch force (10-40 N) and the clip's margin above it (5-7 N) are hidden per episode (`BreakawayWindow`): a
 push under the latch force never seats, one over the clip's force pushes the socket out of its panel
 (`mount_tolerance`, a failure). The start hovers 15-30 mm from the socket (beyond the lead-in's capture), and
 the cameras see a panel at a fixed height with the socket's opening, not the socket's hidden height.
@@ -117,7 +117,7 @@ class PlugInsertion(Task):
     seat_tolerance: float = 0.001
     hold_steps: int = 30  # 1 s: a stable fit, not a transient touch of the floor
     version: int = 2  # the task design (tasks v3 below; docs/sim_tasks.md)
-    latch_window: BreakawayWindow = BreakawayWindow(work=(10.0, 40.0), gap=(6.0, 8.0))  # v3
+    latch_window: BreakawayWindow = BreakawayWindow(work=(10.0, 40.0), gap=(5.0, 7.0))  # v3
     latch_travel: float = 0.004  # v3: the latch is home this far below its rest
     latch_damping: float = 30.0  # N s/m, v3
     mount_damping: float = 2000.0  # N s/m, v3: the panel clip, once it slips (a brief overload moves it little)
