@@ -146,7 +146,8 @@ class LeRobotWriter:
                              np.asarray(frames[k]), codec=self.codec)
             else:
                 x = np.asarray(frames[k], np.float32)
-                columns[k] = pa.FixedSizeListArray.from_arrays(pa.array(x.reshape(-1)), x.shape[1])
+                offsets = pa.array(np.arange(0, x.size + 1, x.shape[1], dtype=np.int32))
+                columns[k] = pa.ListArray.from_arrays(offsets, pa.array(x.reshape(-1)))  # list<float>, as LeRobot's
         index = {"episode_index": np.full(n, ep, np.int64), "frame_index": np.arange(n, dtype=np.int64),
                  "timestamp": (np.arange(n) / FPS).astype(np.float32), "next.done": np.arange(n) == n - 1,
                  "index": self.frames + np.arange(n, dtype=np.int64), "task_index": np.zeros(n, np.int64)}
