@@ -98,12 +98,12 @@ def main(argv: list[str] | None = None) -> int:
         writer.add_episode(episode_frames(frames, demo.actions))
         t_record += time.perf_counter() - t
         report["kept_seeds"].append(seed)
+        writer.finalize()  # the meta files after every episode: an interrupted run leaves a readable dataset
+        (args.out / "generate_report.json").write_text(json.dumps(report, indent=2))
         bar.update(1)
         bar.set_postfix(attempts=report["attempts"])
     bar.close()
     kept = len(report["kept_seeds"])
-    if kept:
-        writer.finalize()
     report |= {"kept": kept, "attempts_per_kept_episode": round(report["attempts"] / kept, 3) if kept else None,
                "wall_s": round(time.perf_counter() - t0, 1), "script_and_check_s": round(t_script, 1),
                "render_and_write_s": round(t_record, 1)}

@@ -106,12 +106,12 @@ class ScriptedPolicy:
 
     @staticmethod
     def _insertion(left0, right0, state):
-        """Each arm grasps its object from above (the right the peg, the left the socket) and lifts it to a
+        """Each arm grasps its object from straight above (the right the peg, the left the socket), lifts it to a
         meeting point; once both are up (`_aim_insertion`) the peg is aimed at the socket's axis and both
         move together along x until the peg enters the socket and touches its pin."""
         peg, socket = np.array([*state[0:2], PEG_GRASP_Z]), np.array([*state[7:9], SOCKET_GRASP_Z])
-        right_q = quat_mul(axis_angle((0, 1, 0), -60), right0[3:])
-        left_q = quat_mul(axis_angle((0, 1, 0), 60), left0[3:])
+        right_q = quat_mul(axis_angle((0, 1, 0), -INSERT_TILT), right0[3:])
+        left_q = quat_mul(axis_angle((0, 1, 0), INSERT_TILT), left0[3:])
         meet = np.array([0.0, 0.5, 0.15])
         W = Waypoint  # noqa: N806
         right = [W(0, right0[:3], right0[3:], 0), W(100, peg + [0, 0, 0.08], right_q, 1),
@@ -154,6 +154,8 @@ def rotate(q: np.ndarray, v) -> np.ndarray:
 
 
 CUBE_HALF = 0.02  # the cube's half size: its centre height at rest
+INSERT_TILT = 89  # degrees down from horizontal for the insertion grasps: from straight above, the fingers
+# straddle the peg's full height (60 degrees, ACT's angle, held the 2 cm peg by its top edge: it slipped out)
 PEG_GRASP_Z, SOCKET_GRASP_Z = 0.015, 0.03  # tool point heights of the grasps (deep, fingertips clear of the table)
 PEG_HALF, PIN_HALF, SOCKET_HALF = 0.06, 0.04, 0.06  # half lengths along x: peg, the socket's pin, socket
 AIM_STEP = {"insertion": 260, "transfer_cube": 230}  # the step whose observation re-aims the plan
