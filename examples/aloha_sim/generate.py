@@ -8,7 +8,8 @@ waypoint plan in the mocap env, replays its joint trajectory (400 steps, 50 Hz) 
 env and is kept only if the replay reaches reward 4; a kept attempt is replayed once more with the three
 cameras rendering (the physics is the same: rendering does not touch it) and written as the next episode.
 It stops after N kept episodes or M attempts (default 10 N). DIR/generate_report.json records the
-attempts, the kept seeds, the failures' best rewards and the wall times.
+attempts, the kept seeds, the failures' best rewards and the wall times. `--check-only` runs and checks
+the attempts without rendering or writing (the attempts per kept episode, in seconds).
 
 Runs in the example's environment (README.md), never in the project's.
 """
@@ -64,6 +65,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="every camera's size (default 480x640, the public datasets')")
     p.add_argument("--codec", choices=("h264", "av1"), default="h264")
     p.add_argument("--max-attempts", type=positive, default=None)
+    p.add_argument("--check-only", action="store_true",
+                   help="run and check the demonstrations without rendering or writing a dataset (DIR gets the report)")
     args = p.parse_args(argv)
     if (args.out / "meta" / "info.json").exists():
         print(f"generate.py: {args.out} already holds a dataset; pick another --out", file=sys.stderr)
@@ -73,11 +76,11 @@ def main(argv: list[str] | None = None) -> int:
     from lerobot_writer import LeRobotWriter
     from tqdm import tqdm
 
-    mocap, blind, camera = make_envs(args.task, args.image_size)
-    writer = LeRobotWriter(args.out, args.task, image_size=args.image_size, codec=args.codec)
+    mocap, blind, camera = make_envs(args.task, None if args.check_only else args.image_size)
+    writer = None if args.check_only else LeRobotWriter(args.out, args.task, image_size=args.image_size, codec=args.codec)
     max_attempts = args.max_attempts or 10 * args.episodes
-    report = {"task": args.task, "seed": args.seed, "episodes_asked": args.episodes, "attempts": 0, "kept_seeds": [],
-              "failed": [], "image_size": list(args.image_size), "codec": args.codec, "steps": 400}
+    report = {"task": args.task, "check_only": args.check_only, "seed": args.seed, "episodes_asked": args.episodes,
+              "attempts": 0, "kept_seeds": [], "failed": [], "image_size": list(args.image_size), "codec": args.codec, "steps": 400}
     t0 = time.perf_counter()
     t_script = t_record = 0.0
     bar = tqdm(total=args.episodes, desc=f"{args.task} episodes", file=sys.stderr)
@@ -90,6 +93,10 @@ def main(argv: list[str] | None = None) -> int:
         if not demo.success:
             report["failed"].append({"seed": seed, "mocap_reward": demo.mocap_reward, "replay_reward": demo.replay_reward})
             bar.set_postfix(attempts=report["attempts"])
+            continue
+        if args.check_only:
+            report["kept_seeds"].append(seed)
+            bar.update(1)
             continue
         t = time.perf_counter()
         best, frames = replay(camera, seed, demo.actions, record=True)
