@@ -30,8 +30,8 @@ def main() -> int:
     args = p.parse_args()
     h, w = (int(v) for v in args.image_size.split("x"))
 
-    import gymnasium as gym
     import gym_aloha  # noqa: F401  (registers the envs)
+    import gymnasium as gym
     from aloha_env import AlohaSim, EnvConfig
     from demonstrate import make_envs, scripted_joint_trajectory
 

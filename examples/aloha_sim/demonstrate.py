@@ -12,6 +12,7 @@ import dataclasses
 
 import numpy as np
 from aloha_env import EPISODE_STEPS, MAX_REWARD, AlohaSim, EnvConfig, object_pose
+from dm_control.rl.control import PhysicsError
 from gym_aloha.constants import normalize_puppet_gripper_position
 from scripted_policy import ScriptedPolicy
 
@@ -58,8 +59,16 @@ def replay(joint: AlohaSim, seed: int, actions: np.ndarray, record: bool = False
 
 
 def demonstrate(mocap: AlohaSim, joint_blind: AlohaSim, seed: int, steps: int = EPISODE_STEPS) -> Demo:
-    actions, mocap_best = scripted_joint_trajectory(mocap, seed, steps)
-    replay_best, _ = replay(joint_blind, seed, actions)
+    """A diverged simulation (MuJoCo's bad-acceleration check, dm_control's PhysicsError) fails the attempt:
+    its best reward is reported as -1."""
+    try:
+        actions, mocap_best = scripted_joint_trajectory(mocap, seed, steps)
+    except PhysicsError:
+        return Demo(seed=seed, actions=np.zeros((0, 14), np.float32), mocap_reward=-1.0, replay_reward=-1.0)
+    try:
+        replay_best, _ = replay(joint_blind, seed, actions)
+    except PhysicsError:
+        replay_best = -1.0
     return Demo(seed=seed, actions=actions, mocap_reward=mocap_best, replay_reward=replay_best)
 
 

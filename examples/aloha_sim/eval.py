@@ -227,6 +227,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"eval.py: --policy must be 'scripted' or ws://HOST:PORT, got {args.policy!r}", file=sys.stderr)
         return 2
     from aloha_env import AlohaSim, EnvConfig
+    from dm_control.rl.control import PhysicsError
     from tqdm import tqdm
 
     scripted = args.policy == "scripted"
@@ -239,9 +240,12 @@ def main(argv: list[str] | None = None) -> int:
     rows, t0 = [], time.perf_counter()
     for i in tqdm(range(args.episodes), desc=f"{args.task} episodes", file=sys.stderr):
         t = time.perf_counter()
-        row = rollout(env, policy, args.seed + i, replan_interval=args.replan_interval,
-                      ensemble_decay=args.ensemble_decay, max_steps=args.max_steps, prompt=TASK_TEXT[args.task])
-        row.pop("actions")
+        try:
+            row = rollout(env, policy, args.seed + i, replan_interval=args.replan_interval,
+                          ensemble_decay=args.ensemble_decay, max_steps=args.max_steps, prompt=TASK_TEXT[args.task])
+            row.pop("actions")
+        except PhysicsError as e:  # the simulation diverged (MuJoCo's bad-acceleration check): a failed episode
+            row = {"seed": args.seed + i, "success": False, "max_reward": None, "error": f"physics diverged: {e}"}
         rows.append(row | {"wall_s": round(time.perf_counter() - t, 2)})
     result = {**summary(rows), "task": args.task, "policy": args.policy, "seed": args.seed,
               "replan_interval": args.replan_interval, "ensemble_decay": args.ensemble_decay,
