@@ -142,8 +142,8 @@ class ScriptedPolicy:
         q, t0 = self.right[-1].quat, AIM_STEP["insertion"]
         W = Waypoint  # noqa: N806
         self.right = [w for w in self.right if w.t <= t0] + [
-            W(t0 + 40, tip_at(SOCKET_HALF + 0.04), q, 0), W(t0 + 100, tip_at(PIN_HALF - 0.01), q, 0),
-            W(400, tip_at(PIN_HALF - 0.01), q, 0)]
+            W(t0 + 40, tip_at(SOCKET_HALF + 0.04), q, 0), W(t0 + 100, tip_at(PIN_HALF - PUSH_PAST), q, 0),
+            W(400, tip_at(PIN_HALF - PUSH_PAST), q, 0)]
         self.left = [w for w in self.left if w.t <= t0] + [W(400, tool_l, self.left[-1].quat, 0)]
 
 
@@ -158,4 +158,5 @@ INSERT_TILT = 89  # degrees down from horizontal for the insertion grasps: from 
 # straddle the peg's full height (60 degrees, ACT's angle, held the 2 cm peg by its top edge: it slipped out)
 PEG_GRASP_Z, SOCKET_GRASP_Z = 0.015, 0.03  # tool point heights of the grasps (deep, fingertips clear of the table)
 PEG_HALF, PIN_HALF, SOCKET_HALF = 0.06, 0.04, 0.06  # half lengths along x: peg, the socket's pin, socket
+PUSH_PAST = 0.01  # how far past the pin's end the plan pushes the peg's tip (m)
 AIM_STEP = {"insertion": 260, "transfer_cube": 230}  # the step whose observation re-aims the plan
