@@ -111,6 +111,25 @@ def test_writer_refuses_wrong_shapes_and_an_existing_dataset(tmp_path):
         lerobot_writer.LeRobotWriter(tmp_path / "e", "insertion")
 
 
+def test_writer_resumes_an_interrupted_dataset(tmp_path):
+    import pyarrow.parquet as pq
+
+    write(tmp_path / "r", [3, 2])
+    with pytest.raises(ValueError, match="features differ"):
+        lerobot_writer.LeRobotWriter(tmp_path / "r", "transfer_cube", image_size=(48, 64), resume=True)
+    writer = lerobot_writer.LeRobotWriter(tmp_path / "r", "transfer_cube", image_size=(24, 32), resume=True)
+    assert writer.add_episode(episode_arrays(2, 4)) == 2
+    writer.finalize()
+    info = json.loads((tmp_path / "r" / "meta" / "info.json").read_text())
+    assert (info["total_episodes"], info["total_frames"], info["splits"]) == (3, 9, {"train": "0:3"})
+    episodes = [json.loads(x) for x in (tmp_path / "r" / "meta" / "episodes.jsonl").read_text().splitlines()]
+    assert [(e["episode_index"], e["length"]) for e in episodes] == [(0, 3), (1, 2), (2, 4)]
+    stats = (tmp_path / "r" / "meta" / "episodes_stats.jsonl").read_text().splitlines()
+    assert [json.loads(x)["episode_index"] for x in stats] == [0, 1, 2]
+    index = pq.read_table(tmp_path / "r" / "data/chunk-000/episode_000002.parquet")["index"].to_pylist()
+    assert index == [5, 6, 7, 8]  # global frame index continues after the 5 frames already written
+
+
 # ------------------------------------------------------------------------------------------ import
 
 

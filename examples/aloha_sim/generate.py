@@ -65,11 +65,13 @@ def main(argv: list[str] | None = None) -> int:
                    help="every camera's size (default 480x640, the public datasets')")
     p.add_argument("--codec", choices=("h264", "av1"), default="h264")
     p.add_argument("--max-attempts", type=positive, default=None)
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run in DIR (its generate_report.json: attempts and kept seeds so far)")
     p.add_argument("--check-only", action="store_true",
                    help="run and check the demonstrations without rendering or writing a dataset (DIR gets the report)")
     args = p.parse_args(argv)
-    if (args.out / "meta" / "info.json").exists():
-        print(f"generate.py: {args.out} already holds a dataset; pick another --out", file=sys.stderr)
+    if (args.out / "meta" / "info.json").exists() and not args.resume:
+        print(f"generate.py: {args.out} already holds a dataset; pick another --out (or --resume)", file=sys.stderr)
         return 2
 
     from demonstrate import demonstrate, make_envs, replay
@@ -77,13 +79,26 @@ def main(argv: list[str] | None = None) -> int:
     from tqdm import tqdm
 
     mocap, blind, camera = make_envs(args.task, None if args.check_only else args.image_size)
-    writer = None if args.check_only else LeRobotWriter(args.out, args.task, image_size=args.image_size, codec=args.codec)
+    writer = None if args.check_only else LeRobotWriter(args.out, args.task, image_size=args.image_size, codec=args.codec,
+                                                        resume=args.resume)
     max_attempts = args.max_attempts or 10 * args.episodes
     report = {"task": args.task, "check_only": args.check_only, "seed": args.seed, "episodes_asked": args.episodes,
               "attempts": 0, "kept_seeds": [], "failed": [], "image_size": list(args.image_size), "codec": args.codec, "steps": 400}
+    previous = args.out / "generate_report.json"
+    if args.resume and previous.is_file():  # attempts continue from the last seed tried
+        done = json.loads(previous.read_text())
+        if (done["task"], done["seed"]) != (args.task, args.seed):
+            print(f"generate.py: {previous} is for --task {done['task']} --seed {done['seed']}", file=sys.stderr)
+            return 2
+        report |= {k: done[k] for k in ("attempts", "kept_seeds", "failed")}
+        report["previous_wall_s"] = done.get("wall_s_so_far", done.get("wall_s"))
+        if writer is not None and len(writer.episodes) != len(report["kept_seeds"]):
+            print(f"generate.py: {args.out} holds {len(writer.episodes)} episodes, its report {len(report['kept_seeds'])}",
+                  file=sys.stderr)
+            return 2
     t0 = time.perf_counter()
     t_script = t_record = 0.0
-    bar = tqdm(total=args.episodes, desc=f"{args.task} episodes", file=sys.stderr)
+    bar = tqdm(total=args.episodes, initial=len(report["kept_seeds"]), desc=f"{args.task} episodes", file=sys.stderr)
     while len(report["kept_seeds"]) < args.episodes and report["attempts"] < max_attempts:
         seed = args.seed + report["attempts"]
         report["attempts"] += 1
@@ -106,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
         t_record += time.perf_counter() - t
         report["kept_seeds"].append(seed)
         writer.finalize()  # the meta files after every episode: an interrupted run leaves a readable dataset
+        report["wall_s_so_far"] = round(time.perf_counter() - t0, 1)
         (args.out / "generate_report.json").write_text(json.dumps(report, indent=2))
         bar.update(1)
         bar.set_postfix(attempts=report["attempts"])

@@ -99,23 +99,35 @@ def _stats(x: np.ndarray, image: bool = False) -> dict:
             "count": [int(len(x))]}
 
 
+def _jsonl(path: pathlib.Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
 class LeRobotWriter:
     """`add_episode(frames)` per episode, then `finalize()` writes the meta files.
 
     `frames` maps feature names to per-frame arrays of equal length T: `observation.state` and `action`
     float[T, 14], with extras `observation.ft` float[T, 12] and `observation.effort` float[T, 14], and every
-    video feature uint8[T, H, W, 3]."""
+    video feature uint8[T, H, W, 3]. `resume=True` appends to the dataset at `root` (same features)."""
 
     def __init__(self, root: str | pathlib.Path, task: str, *, image_size: tuple[int, int] = (480, 640),
-                 extras: bool = True, codec: str = "h264"):
+                 extras: bool = True, codec: str = "h264", resume: bool = False):
         self.root = pathlib.Path(root)
-        if (self.root / "meta" / "info.json").exists():
-            raise FileExistsError(f"{self.root} already holds a dataset (meta/info.json)")
         self.task_text = TASK_TEXT[task]
         self.image_size, self.codec = tuple(image_size), codec
         self.features = features(self.image_size, extras=extras, codec=codec)
         self.episodes: list[dict] = []
         self.frames = 0
+        meta = self.root / "meta"
+        if (meta / "info.json").exists():
+            if not resume:
+                raise FileExistsError(f"{self.root} already holds a dataset (meta/info.json)")
+            info = json.loads((meta / "info.json").read_text())
+            if info["features"] != self.features:
+                raise ValueError(f"{self.root}: its features differ from this writer's (another image size or codec?)")
+            stats = {int(r["episode_index"]): r["stats"] for r in _jsonl(meta / "episodes_stats.jsonl")}
+            self.episodes = [r | {"stats": stats[int(r["episode_index"])]} for r in _jsonl(meta / "episodes.jsonl")]
+            self.frames = int(info["total_frames"])
 
     @property
     def video_keys(self) -> list[str]:
