@@ -41,7 +41,7 @@ Compilers (`--targets`, for every program):
          `f32_param_copy_bytes` (serve rows) sums those copies: entry-level converts of a whole bf16
          parameter to float32 in the optimized HLO.
     gpu  the same programs compiled by XLA's GPU compiler for D H100s (deviceless: `jax.experimental.
-         topologies` with `H100_TARGET`, no GPU needed; JAX's CUDA plugin must be installed,
+         topologies` with `psr_train.targets.H100_TARGET`, no GPU needed; JAX's CUDA plugin must be installed,
          `pip install "jax-cuda12-plugin[with-cuda]==<jax version>"`, not a project dependency), with
          `GPU_COMPILER_OPTIONS`. Keys and rows get a `_gpu` suffix (`serve_bytes_<preset>_bf16_gpu`,
          `stage1_bytes_per_device_gpu`, rows `serve_gpu`, ...).
@@ -99,12 +99,13 @@ import optax  # noqa: E402
 from psr_train import config as cfg_lib  # noqa: E402
 from psr_train import step as step_lib  # noqa: E402
 from psr_train.config import OptimizerConfig  # noqa: E402
+from psr_train.plan import abstract_batch, memory_of  # noqa: E402  (shared with psr plan)
 from psr_train.policy import make_sample_fn, run_config, served_params  # noqa: E402
+from psr_train.targets import GPU_COMPILER_OPTIONS, H100_TARGET, GpuTargetError, gpu_devices  # noqa: E402, F401
 
-from openpi_bridge.errors import EXPECTED_ERRORS, ExpectedError, one_line  # noqa: E402
+from openpi_bridge.errors import EXPECTED_ERRORS, one_line  # noqa: E402
 from psr_jax import partition  # noqa: E402
 from psr_jax import sharding as sh  # noqa: E402
-from psr_jax.data.schema import ACTION_KEYS, CAMERAS, HISTORY_KEYS, TARGET_KEYS  # noqa: E402
 from psr_jax.model_inputs import model_inputs  # noqa: E402
 from psr_jax.psr_vla import PSRVLA, PSRVLAConfig, config_from_dict, config_to_dict, vla_preset  # noqa: E402
 
@@ -117,37 +118,6 @@ VARIANTS: Mapping[str, tuple[str, ...]] = {  # `--set` items on the training pre
 }
 SERVE_FLOW_STEPS = 10  # openpi's default Euler steps (TrainConfig.eval_flow_steps)
 TARGETS = ("cpu", "gpu")
-# A deviceless compile cannot autotune, and without autotuning XLA's Triton GEMM emitter fails to tile some of
-# the train steps' small matmuls ("Couldn't find output tile sizes"): every GPU program uses cuBLAS GEMMs.
-GPU_COMPILER_OPTIONS: Mapping[str, Any] = {"xla_gpu_enable_triton_gemm": False}
-# XLA's GPU device description (stream_executor GpuTargetConfigProto, text form) of an H100 SXM 80 GB:
-# what a deviceless compile needs instead of querying a device (SM 9.0, 132 SMs, 50 MiB L2, 79.1 GiB).
-H100_TARGET = """
-gpu_device_info {
-  cuda_compute_capability { major: 9 minor: 0 }
-  core_count: 132
-  fpus_per_core: 128
-  threads_per_warp: 32
-  threads_per_block_limit: 1024
-  threads_per_core_limit: 2048
-  block_dim_limit_x: 2147483647
-  block_dim_limit_y: 65535
-  block_dim_limit_z: 65535
-  shared_memory_per_block: 49152
-  shared_memory_per_block_optin: 232448
-  shared_memory_per_core: 233472
-  registers_per_core_limit: 65536
-  registers_per_block_limit: 65536
-  l2_cache_size: 52428800
-  memory_bandwidth: 3352320000000
-  clock_rate_ghz: 1.98
-  device_memory_size: 84929347584
-}
-platform_name: "CUDA"
-dnn_version_info { major: 9 minor: 8 }
-runtime_version { major: 12 minor: 8 }
-device_description_str: "NVIDIA H100 80GB HBM3"
-"""
 PAPER_BATCH = 32  # paper Sec. IV-A
 Params = dict[str, Any]
 
@@ -166,45 +136,7 @@ def paper_optimizer() -> optax.GradientTransformation:
 
 
 # ------------------------------------------------------------------------------------------------------------
-# Abstract inputs
-
-
-def abstract_batch(config: PSRVLAConfig, batch_size: int, stage: str) -> dict[str, Any]:
-    """The loader's batch (psr_jax/data/schema.py keys, as model_inputs / training_targets read them) as
-    ShapeDtypeStructs: images already float32[-1, 1] at the model's resolution, prompts tokenized."""
-    p, c, b = config.pi05, config.psr, batch_size
-    f32, i32, bool_ = jnp.float32, jnp.int32, jnp.bool_
-    h, k, a, L = c.history, p.action_horizon, p.action_dim, p.max_token_len
-    hw = tuple(p.image_resolution)
-    s = jax.ShapeDtypeStruct
-    shapes: dict[str, Any] = {
-        "images": {cam: s((b, *hw, 3), f32) for cam in p.image_keys},
-        "image_masks": {cam: s((b,), bool_) for cam in p.image_keys},
-        "state": s((b, a), f32),
-        "tokenized_prompt": s((b, L), i32),
-        "tokenized_prompt_mask": s((b, L), bool_),
-        "ft_history": s((b, h, c.ft_channels), f32),
-        "joint_state_history": s((b, h, a), f32),
-        "joint_effort_history": s((b, h, c.effort_channels), f32),
-        "history_mask": s((b, h), bool_),
-        "joint_mask": s((b, a), bool_),
-        "ft_mask": s((b, c.ft_channels), bool_),  # channel masks (padded / absent channels)
-        "effort_mask": s((b, c.effort_channels), bool_),
-    }
-    if stage == "stage1":
-        shapes.update({
-            "future_ft": s((b, c.horizon, c.ft_channels), f32),
-            "future_effort": s((b, c.horizon, c.effort_channels), f32),
-            "future_mask": s((b, c.horizon), bool_),
-            "displacement": s((b, a), f32),
-            "displacement_mask": s((b, a), bool_),
-            "displacement_zero": s((b, a), f32),
-        })
-    else:
-        shapes.update({"actions": s((b, k, a), f32), "action_mask": s((b, a), bool_), "action_pad_mask": s((b, k), bool_)})
-    assert set(HISTORY_KEYS) <= set(shapes) and set(p.image_keys) <= set(CAMERAS)
-    assert set(TARGET_KEYS if stage == "stage1" else ACTION_KEYS) <= set(shapes)
-    return shapes
+# Abstract inputs (the batch: psr_train.plan.abstract_batch)
 
 
 def _cast(tree: Any, dtype: Any) -> Any:
@@ -237,14 +169,7 @@ def stage_trees(model: PSRVLA, stage: str, *, frozen_dtype: Any, frozen: str) ->
 
 
 # ------------------------------------------------------------------------------------------------------------
-# Lower, compile, measure
-
-
-def memory_of(compiled: Any) -> dict[str, int]:
-    """Per-device bytes of a compiled program: argument + output + temp - alias, and the parts."""
-    m = compiled.memory_analysis()
-    mem = {k: int(getattr(m, f"{k}_size_in_bytes")) for k in ("argument", "output", "temp", "alias", "generated_code")}
-    return {"bytes_per_device": mem["argument"] + mem["output"] + mem["temp"] - mem["alias"], **mem}
+# Lower, compile, measure (per-device bytes: psr_train.plan.memory_of)
 
 
 def step_memory(model: PSRVLA, stage: str, mesh: jax.sharding.Mesh, *, batch_size: int, frozen_dtype: Any,
@@ -313,22 +238,9 @@ def training_config(preset: str, stage: str, variant: str, *, remat: bool = True
     return cfg_lib.apply_overrides(config, VARIANTS[variant])
 
 
-class GpuTargetError(ExpectedError, RuntimeError):
-    """`--targets gpu` without JAX's CUDA plugin (the deviceless GPU compile needs its compiler)."""
-
-
 def gpu_target_devices(count: int) -> list[Any]:
-    """The devices of a deviceless topology of `count` H100s on one host (`H100_TARGET`): lowering for
-    them runs XLA's GPU compiler on this machine, no GPU needed."""
-    from jax.experimental import topologies
-
-    try:
-        topology = topologies.get_topology_desc(platform="cuda", target_config=H100_TARGET, topology=f"1x1x{count}")
-    except (NotImplementedError, RuntimeError) as err:
-        raise GpuTargetError(
-            f"--targets gpu needs JAX's CUDA plugin for a deviceless GPU compile (pip install "
-            f"\"jax-cuda12-plugin[with-cuda]=={jax.__version__}\"; not a project dependency): {err}") from err
-    return list(topology.devices)
+    """`count` deviceless H100s on one host (psr_train.targets.gpu_devices): XLA's GPU compiler, no GPU."""
+    return gpu_devices(count, what="--targets gpu")
 
 
 def _compiler(device: Any) -> str:

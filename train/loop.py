@@ -8,12 +8,21 @@ the run's last step, one compiled step per batch.
     every save_every      a checkpoint (psr_train.checkpoints)
     at step 0 / the end   a held-out evaluation (at the end only when the run took a step or started at 0),
                           and the last step's checkpoint unless one holds it already
+    on SIGTERM            (a scheduler's preemption notice) the step in flight finishes, its checkpoint is
+                          written and waited for, and the loop raises `Preempted`: `psr train` prints one line
+                          and exits 143 (128 + SIGTERM); the same command resumes from that step, with the
+                          losses of a run never stopped. Several processes agree on the step through JAX's
+                          preemption service (`multihost_utils.reached_preemption_sync_point`), which catches
+                          SIGTERM itself; one process catches it here.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
+import signal
+import threading
 import time
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -23,6 +32,49 @@ from openpi_bridge.errors import ExpectedError
 
 class DivergedError(ExpectedError, ValueError):
     """The loss or the gradient norm became NaN or infinite (one line naming the step)."""
+
+
+class Preempted(Exception):  # noqa: N818 (a stop, not an error)
+    """SIGTERM stopped the run after `step`, whose checkpoint is written."""
+
+    def __init__(self, step: int):
+        super().__init__(f"SIGTERM: stopped after step {step}, checkpoint written; rerun the same command to resume")
+        self.step = step
+
+
+class StopNotice:
+    """Whether a preemption notice (SIGTERM) has come: checked once per step, at the step boundary."""
+
+    def __init__(self):
+        self._flag = threading.Event()
+        self._previous = None
+        self._multi = False
+
+    @contextlib.contextmanager
+    def installed(self):
+        import jax
+
+        self._multi = jax.process_count() > 1
+        # One process: our handler (the main thread only can set one). Several: JAX's preemption service
+        # catches SIGTERM and tells every process the same step to stop at.
+        own = not self._multi and threading.current_thread() is threading.main_thread()
+        if own:
+            self._previous = signal.signal(signal.SIGTERM, lambda signum, frame: self._flag.set())
+        try:
+            yield self
+        finally:
+            if own:
+                signal.signal(signal.SIGTERM, self._previous)
+
+    def stop_at(self, step: int) -> bool:
+        if self._multi:
+            from jax.experimental import multihost_utils
+
+            try:
+                return bool(multihost_utils.reached_preemption_sync_point(step))
+            except RuntimeError:  # jax.distributed without the preemption service
+                return False
+        return self._flag.is_set()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,9 +90,11 @@ class LoopEnd:
 
 def train_loop(config: Any, state: Any, *, step: Any, frozen: Any, loader: Any, ckpts: Any,
                run_eval: Callable[[Any], dict[str, float]] | None, metrics_log: Any, resume_step: int | None,
-               title: str, log: Callable[[str], None], main: bool) -> LoopEnd:
+               title: str, log: Callable[[str], None], main: bool, notice: StopNotice | None = None) -> LoopEnd:
     """Runs `step` (compiled: (state, frozen, batch) -> (state, metrics)) from the state's step to
-    `config.steps` on the schedule of the module docstring; returns the end of the run."""
+    `config.steps` on the schedule of the module docstring; returns the end of the run. `notice`: an
+    installed StopNotice (`psr train` installs it before it compiles, so a SIGTERM during the compile stops
+    the run after its first step); None: one installed for the loop."""
     import jax
     from psr_train import logs
 
@@ -67,6 +121,21 @@ def train_loop(config: Any, state: Any, *, step: Any, frozen: Any, loader: Any, 
         last_eval = evaluate_now(state, 0)
         log("held-out before training: " + format_heldout(last_eval))
     progress = logs.Progress(config.steps, start, f"{config.stage}", enabled=main)
+    with contextlib.ExitStack() as stack:
+        if notice is None:
+            notice = stack.enter_context(StopNotice().installed())
+        return _run_steps(config, state, step=step, frozen=frozen, loader=loader, ckpts=ckpts, metrics_log=metrics_log,
+                          resume_step=resume_step, log=log, progress=progress, start=start, last_eval=last_eval,
+                          evaluate_now=evaluate_now, cpu_collectives=cpu_collectives, notice=notice)
+
+
+def _run_steps(config: Any, state: Any, *, step: Any, frozen: Any, loader: Any, ckpts: Any, metrics_log: Any,
+               resume_step: int | None, log: Callable[[str], None], progress: Any, start: int,
+               last_eval: dict[str, float], evaluate_now: Callable[[Any, int], dict[str, float]],
+               cpu_collectives: bool, notice: StopNotice) -> LoopEnd:
+    import jax
+    from psr_train import logs
+
     last: dict[str, Any] = {}
     t_last, n_since = time.perf_counter(), 0
     steps_per_s = float("nan")
@@ -101,6 +170,15 @@ def train_loop(config: Any, state: Any, *, step: Any, frozen: Any, loader: Any, 
                 ckpts.save(at, state, loader.state(), config.to_dict())
                 if cpu_collectives:  # see above
                     ckpts.wait()
+            if at != config.steps and notice.stop_at(at):
+                # Preemption: this step's state is checkpointed (unless save_every just did) and waited
+                # for, so the rerun resumes here; the loader's position goes with it (the same batches).
+                if ckpts.latest_step() != at:
+                    jax.block_until_ready(state)
+                    ckpts.save(at, state, loader.state(), config.to_dict())
+                ckpts.wait()
+                progress.close()
+                raise Preempted(at)
         progress.close()
         end = int(state.step)
         if end > start or resume_step is None:

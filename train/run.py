@@ -16,8 +16,11 @@ A run directory that holds checkpoints resumes from the latest one (same config,
 fields that differ); one killed before its first checkpoint starts over; `--fresh` discards an old run.
 Every check (paths, dataset keys and channels, config, checkpoint) runs before anything in RUN_DIR is
 written. Multi-host: `--coordinator HOST:PORT --num-processes N --process-id I` (or JAX's environment
-variables) call `jax.distributed.initialize` before any device is touched; every process reads only its
-rows of each global batch and the step sees one global array.
+variables) call `jax.distributed.initialize` before any device is touched, and `--distributed auto` calls it
+with no arguments (JAX detects SLURM, a TPU pod slice, Open MPI, Kubernetes); every process reads only its
+rows of each global batch and the step sees one global array. SIGTERM (preemption) checkpoints the step in
+flight and exits 143; the same command resumes there (`loop.py`). `psr plan` compiles the same step for a
+target without its devices (`plan.py`).
 
 The names inside RUN_DIR: `run_files.py`. `train()` lists the program's phases (resolve the run, the mesh
 and the run directory, the parameters, the data, restore or initialize the state, compile, the loop in
@@ -45,6 +48,7 @@ from openpi_bridge.errors import ExpectedError
 from psr_jax.cli_types import nonnegative_int, positive_int
 
 STAGE_TITLE = {"stage1": "Stage-1", "stage2": "Stage-2"}
+PREEMPTED_EXIT = 143  # a run stopped by SIGTERM after checkpointing (128 + 15, the shell's code for SIGTERM)
 
 
 class TrainError(ExpectedError, ValueError):
@@ -134,9 +138,14 @@ def run_state(out: pathlib.Path, fresh: bool) -> str:
 
 
 def _distributed(args: argparse.Namespace) -> None:
-    """jax.distributed.initialize from the flags (or, with none given, JAX's own environment variables)."""
+    """jax.distributed.initialize from the flags (or, with none given, JAX's own environment variables);
+    `--distributed auto`: with no arguments, so JAX detects the cluster itself (SLURM, a TPU pod slice,
+    Open MPI, Kubernetes) and fills in whatever flag is not given."""
     import jax
 
+    if getattr(args, "distributed", None) == "auto":
+        _distributed_auto(args)
+        return
     env = os.environ
     coord = args.coordinator or env.get("JAX_COORDINATOR_ADDRESS")
     num = args.num_processes if args.num_processes is not None else env.get("JAX_NUM_PROCESSES")
@@ -147,6 +156,30 @@ def _distributed(args: argparse.Namespace) -> None:
         raise TrainError("multi-host: give --coordinator HOST:PORT, --num-processes N and --process-id I together "
                          "(or JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID)")
     jax.distributed.initialize(coordinator_address=coord, num_processes=int(num), process_id=int(pid))
+
+
+# The environments jax.distributed.initialize() detects by itself (jax._src.clusters), by the variables each
+# sets: what the one-line error names when none is found.
+CLUSTER_ENVIRONMENTS = ("SLURM (SLURM_JOB_ID, SLURM_STEP_NODELIST, SLURM_NTASKS, SLURM_PROCID, SLURM_LOCALID)",
+                        "a Cloud TPU VM pod slice (its metadata server)", "Open MPI's mpirun (OMPI_MCA_orte_hnp_uri)",
+                        "Kubernetes (a JobSet / indexed Job)")
+
+
+def _distributed_auto(args: argparse.Namespace) -> None:
+    """`--distributed auto`: jax.distributed.initialize() without arguments (explicit flags still win)."""
+    import jax
+
+    env = os.environ
+    given = (("coordinator_address", args.coordinator, "JAX_COORDINATOR_ADDRESS"),
+             ("num_processes", args.num_processes, "JAX_NUM_PROCESSES"), ("process_id", args.process_id, "JAX_PROCESS_ID"))
+    kwargs = {k: (v if v is not None else env[var]) for k, v, var in given if v is not None or var in env}
+    kwargs.update({k: int(kwargs[k]) for k in ("num_processes", "process_id") if k in kwargs})
+    try:
+        jax.distributed.initialize(**kwargs)
+    except (ValueError, RuntimeError) as e:
+        raise TrainError(f"--distributed auto: no cluster found ({_one_line(e)}); jax detects "
+                         f"{', '.join(CLUSTER_ENVIRONMENTS)} or JAX_COORDINATOR_ADDRESS with JAX_NUM_PROCESSES and "
+                         f"JAX_PROCESS_ID; on one host drop --distributed") from None
 
 
 def _train_tokenizer(ds, normalizer, out_path: pathlib.Path, vocab: int) -> pathlib.Path:
@@ -179,7 +212,7 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
     tokenizer = write_run_dir(run, normalizer, main=main, log=log)
     _log_run(run, mesh, log)
 
-    k_init, k_run, k_eval = jax.random.split(jax.random.key(config.seed, impl=config.rng_impl), 3)
+    k_init, k_run, k_eval = run_keys(config)
     model, num_params, trainable, frozen = initial_params(run, mesh, k_init, log)
     layout = state_layout(config, trainable, frozen, mesh, k_run)
     data = build_data(run, mesh, normalizer, tokenizer)
@@ -187,22 +220,24 @@ def train(config: TrainConfig, paths: RunPaths, *, fresh: bool = False, preset_n
         ckpts = RunCheckpoints(run.out, save_every=config.save_every, keep=config.keep)
         closing.callback(ckpts.close)
         closing.callback(data.loader.close)
+        # SIGTERM from here on checkpoints the step in flight and stops (psr_train.loop: Preempted).
+        notice = closing.enter_context(loop.StopNotice().installed())
         state = restore_or_init(run, ckpts, layout, trainable, data.loader, log)
         del trainable  # the state holds its own copy
         # A finished run rerun (e.g. to rewrite its policy in another policy.dtype) takes no step: no compile.
-        step = (compile_step(model, config, layout, state, frozen, data.example_batch, mesh, log)
-                if (run.resume_step or 0) < config.steps else None)
+        step, step_program = (compile_step(model, config, layout, state, frozen, data.example_batch, mesh, log)
+                              if (run.resume_step or 0) < config.steps else (None, None))
         run_eval = heldout_evaluation(model, config, layout, frozen, data, mesh, k_eval)
         metrics_log = logs.MetricsLog(run.out, resume_step=run.resume_step, enabled=main)
         closing.callback(metrics_log.close)
         try:
             end = loop.train_loop(config, state, step=step, frozen=frozen, loader=data.loader, ckpts=ckpts,
                                   run_eval=run_eval, metrics_log=metrics_log, resume_step=run.resume_step,
-                                  title=STAGE_TITLE[config.stage], log=log, main=main)
+                                  title=STAGE_TITLE[config.stage], log=log, main=main, notice=notice)
         except loop.DivergedError as e:
             raise TrainError(str(e)) from None
         return finish(run, end, model=model, frozen=frozen, data=data, num_params=num_params, mesh=mesh,
-                      k_eval=k_eval, t_start=t_start, main=main, log=log)
+                      k_eval=k_eval, t_start=t_start, main=main, log=log, step_program=step_program)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -259,11 +294,12 @@ def resolve_run(config: TrainConfig, paths: RunPaths, *, fresh: bool) -> Run:
                pi05_from=pi05_from)
 
 
-def build_mesh(config: TrainConfig) -> Any:
-    """The device mesh of `sharding.mesh` (batch x fsdp), checked to divide the global batch."""
+def build_mesh(config: TrainConfig, devices: Any = None) -> Any:
+    """The device mesh of `sharding.mesh` (batch x fsdp) over `devices` (default: every device of every
+    process; `psr plan`: a target's deviceless ones), checked to divide the global batch."""
     from psr_jax import sharding as sh
 
-    mesh = sh.make_mesh(sh.MeshShape.parse(config.sharding.mesh))
+    mesh = sh.make_mesh(sh.MeshShape.parse(config.sharding.mesh), devices)
     sh.check_batch_divisible(config.data.batch_size, mesh)
     return mesh
 
@@ -335,6 +371,13 @@ def _log_run(run: Run, mesh: Any, log: Callable[[str], None]) -> None:
         f"fsdp={mesh.shape['fsdp']}; global batch {run.config.data.batch_size}")
 
 
+def run_keys(config: TrainConfig) -> tuple[Any, Any, Any]:
+    """(init, run, eval) keys of the run's seed: the parameters' init, the step key, the evaluation's draws."""
+    import jax
+
+    return tuple(jax.random.split(jax.random.key(config.seed, impl=config.rng_impl), 3))
+
+
 class InitialParams(NamedTuple):
     model: Any  # the method (psr_jax.methods.get_method)
     num_params: dict[str, int]  # per parameter group and "total"
@@ -347,16 +390,9 @@ def initial_params(run: Run, mesh: Any, k_init: Any, log: Callable[[str], None])
     own leaves (`_method_params`), split into the stage's trainable and frozen parts. A resumed run gets
     shapes (the restore target) wherever its checkpoint holds the leaves."""
     from psr_jax import partition
-    from psr_jax.methods import count_params, get_method
 
     config, stage = run.config, run.config.stage
-    model = get_method(config.method, config.model, remat=config.remat)
-    every = model.abstract_params()  # the method's whole tree (traced once: the init below reuses it)
-    abstract = every
-    if stage == "stage2":
-        abstract = {k: v for k, v in every.items() if k != "psr_decoder"}  # never loaded in Stage 2
-    num_params = {g: count_params(sub) for g, sub in partition.groups(abstract).items()}
-    num_params["total"] = count_params(abstract)
+    model, every, abstract, num_params = stage_model(config)
     log(f"method {config.method}: {num_params['total']:,} parameters ("
         + ", ".join(f"{g} {n:,}" for g, n in num_params.items() if g != "total") + ")")
     pi05 = _pi05_params(run, abstract, mesh, log)
@@ -365,6 +401,58 @@ def initial_params(run: Run, mesh: Any, k_init: Any, log: Callable[[str], None])
     # Only the frozen part the stage's loss reads stays on the devices (Stage 1: SigLIP, not the Gemma
     # mixture; Stage 2: nothing, the decoder was never loaded). bench/memory.py shows what this saves.
     return InitialParams(model, num_params, trainable, partition.frozen_used(frozen, stage))
+
+
+def stage_model(config: TrainConfig) -> tuple[Any, dict[str, Any], dict[str, Any], dict[str, int]]:
+    """(the method, its whole abstract tree, the stage's tree: Stage 2 never loads the decoder, the
+    parameter count per group and "total")."""
+    from psr_jax import partition
+    from psr_jax.methods import count_params, get_method
+
+    model = get_method(config.method, config.model, remat=config.remat)
+    every = model.abstract_params()  # the method's whole tree (traced once: the init reuses it)
+    abstract = every
+    if config.stage == "stage2":
+        abstract = {k: v for k, v in every.items() if k != "psr_decoder"}  # never loaded in Stage 2
+    num_params = {g: count_params(sub) for g, sub in partition.groups(abstract).items()}
+    num_params["total"] = count_params(abstract)
+    return model, every, abstract, num_params
+
+
+def pi05_abstract(config: TrainConfig, abstract: Mapping[str, Any]) -> dict[str, Any]:
+    """pi0.5's leaves of the stage's tree in the dtype the run holds them in (Stage 1: frozen_dtype;
+    Stage 2: pi05.param_dtype), as ShapeDtypeStructs."""
+    import jax
+    import jax.numpy as jnp
+
+    from psr_jax import partition
+
+    dtype = jnp.dtype(config.pi05.param_dtype if config.stage == "stage2" else config.frozen_dtype)
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, dtype if jnp.issubdtype(x.dtype, jnp.floating)
+                                                       else x.dtype),
+                        {k: abstract[k] for k in partition.PI05_KEYS})
+
+
+def placed(tree: Any, mesh: Any, min_size: int) -> Any:
+    """ShapeDtypeStructs of `tree` carrying the one sharding rule's placement on `mesh`."""
+    import jax
+
+    from psr_jax import sharding as sh
+
+    return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), tree,
+                        sh.param_shardings(tree, mesh, min_size))
+
+
+def abstract_params(config: TrainConfig, mesh: Any) -> InitialParams:
+    """`initial_params` without a parameter: the same split into trainable and frozen (the frozen part the
+    loss reads), the same dtypes and shardings, as placed ShapeDtypeStructs (`psr plan`)."""
+    from psr_jax import partition
+
+    model, _, abstract, num_params = stage_model(config)
+    own = {k: abstract[k] for k in abstract if k not in partition.PI05_KEYS}  # drawn as model.init_* draws them
+    tree = placed({**pi05_abstract(config, abstract), **own}, mesh, config.sharding.min_size)
+    trainable, frozen = partition.split(tree, config.stage)
+    return InitialParams(model, num_params, trainable, partition.frozen_used(frozen, config.stage))
 
 
 def _pi05_params(run: Run, abstract: Mapping[str, Any], mesh: Any, log: Callable[[str], None]) -> dict[str, Any]:
@@ -376,27 +464,18 @@ def _pi05_params(run: Run, abstract: Mapping[str, Any], mesh: Any, log: Callable
 
     from openpi_bridge.checkpoint import CheckpointFormatError, CheckpointMismatchError
     from psr_jax import partition
-    from psr_jax import sharding as sh
 
     config, stage = run.config, run.config.stage
-    frozen_dtype = jnp.dtype(config.frozen_dtype)
-
-    def abstract_of(tree, dtype_of):
-        return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, dtype_of(x)), tree)
-
-    pi05_abstract = {k: abstract[k] for k in partition.PI05_KEYS}
-    pi05_dtype = jnp.dtype(config.pi05.param_dtype) if stage == "stage2" else frozen_dtype
-    pi05_abstract = abstract_of(pi05_abstract, lambda x: pi05_dtype if jnp.issubdtype(x.dtype, jnp.floating)
-                                else x.dtype)
-    pi05_sharding = sh.param_shardings(pi05_abstract, mesh, config.sharding.min_size)
-    if run.resume_step is not None and all(partition.is_trainable(k, stage) for k in pi05_abstract):
+    pi05_tree = placed(pi05_abstract(config, abstract), mesh, config.sharding.min_size)
+    pi05_dtype = jnp.dtype(config.pi05.param_dtype if stage == "stage2" else config.frozen_dtype)
+    if run.resume_step is not None and all(partition.is_trainable(k, stage) for k in pi05_tree):
         # Resuming a stage that trains all of pi0.5 (Stage 2): the checkpoint holds every leaf, so the base
         # checkpoint is not read at all (only shapes: the restore target).
-        return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), pi05_abstract,
-                            pi05_sharding)
+        return pi05_tree
     try:
-        pi05 = pi05_source.load(run.pi05_from, config.pi05, pi05_abstract, dtype=pi05_dtype, out=run.out,
-                                shardings=pi05_sharding)
+        pi05 = pi05_source.load(run.pi05_from, config.pi05,
+                                jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), pi05_tree),
+                                dtype=pi05_dtype, out=run.out, shardings=jax.tree.map(lambda x: x.sharding, pi05_tree))
     except (FileNotFoundError, CheckpointFormatError, CheckpointMismatchError) as e:
         raise TrainError(f"pi0.5 from {run.pi05_from.describe()}: {_one_line(e)}") from None
     log(f"pi0.5 from {run.pi05_from.describe()}")
@@ -418,8 +497,7 @@ def _method_params(run: Run, model: Any, abstract: Mapping[str, Any], every: Map
     paths, min_size = run.paths, run.config.sharding.min_size
     psr_abstract = {k: abstract[k] for k in abstract if k not in partition.PI05_KEYS}
     if run.resume_step is not None:
-        return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), psr_abstract,
-                            sh.param_shardings(psr_abstract, mesh, min_size))
+        return placed(psr_abstract, mesh, min_size)
     # One init program for both stages: every fresh leaf of the method is drawn (the same values as drawing
     # only the stage's: each top-level key has its own split of k_init) and Stage 2 drops the decoder after,
     # so Stage 1 and Stage 2 of one config and mesh compile it once (the persistent compilation cache).
@@ -545,30 +623,40 @@ def restore_or_init(run: Run, ckpts: Any, layout: StateLayout, trainable: Any, l
 
 
 def compile_step(model: Any, config: TrainConfig, layout: StateLayout, state: Any, frozen: Any,
-                 example_batch: Any, mesh: Any, log: Callable[[str], None]) -> Any:
+                 example_batch: Any, mesh: Any, log: Callable[[str], None]) -> tuple[Any, dict[str, Any]]:
     """The stage's train step (psr_train.step), compiled for the state and batch shardings; logs the
-    per-device memory plan."""
+    per-device memory plan. Also returns what result.json records of the program (`step_program`: its
+    memory analysis and the SHA-256 of its lowered text, which `psr plan` reports for the same run)."""
+    import hashlib
+
     import jax
     from psr_train import logs
-    from psr_train import step as step_lib
+    from psr_train.plan import memory_of
 
     from psr_jax import sharding as sh
 
-    loss_fn = step_lib.make_loss_fns(model)[config.stage]
-    step_fn = step_lib.make_train_step(loss_fn, layout.optimizer, layout.schedule, rng_impl=config.rng_impl,
-                                       mesh=mesh, state_sharding=layout.sharding,
-                                       frozen_sharding=layout.frozen_sharding,
-                                       batch_sharding=jax.tree.map(lambda x: x.sharding, example_batch),
-                                       ema_decay=layout.ema_decay)
+    step_fn = train_step_fn(model, config, layout, jax.tree.map(lambda x: x.sharding, example_batch), mesh)
     with logs.announce(f"compiling the {STAGE_TITLE[config.stage]} step", log):
-        compiled = step_fn.lower(state, frozen, example_batch).compile()
+        lowered = step_fn.lower(state, frozen, example_batch)
+        compiled = lowered.compile()
     log(logs.memory_plan(compiled, {
         "trainable parameters": sh.bytes_per_device(state.trainable),
         "optimizer state": sh.bytes_per_device(state.opt_state),
         **({"parameter EMA": sh.bytes_per_device(state.ema)} if state.ema is not None else {}),
         "frozen parameters": sh.bytes_per_device(frozen),
     }))
-    return compiled
+    return compiled, {"memory": memory_of(compiled), "program_sha256": hashlib.sha256(lowered.as_text().encode()).hexdigest()}
+
+
+def train_step_fn(model: Any, config: TrainConfig, layout: StateLayout, batch_sharding: Any, mesh: Any) -> Any:
+    """The stage's jitted train step (psr_train.step) for the layout's state and frozen shardings and
+    `batch_sharding`: what `compile_step` compiles and `psr plan` compiles for a target."""
+    from psr_train import step as step_lib
+
+    loss_fn = step_lib.make_loss_fns(model)[config.stage]
+    return step_lib.make_train_step(loss_fn, layout.optimizer, layout.schedule, rng_impl=config.rng_impl,
+                                    mesh=mesh, state_sharding=layout.sharding, frozen_sharding=layout.frozen_sharding,
+                                    batch_sharding=batch_sharding, ema_decay=layout.ema_decay)
 
 
 def heldout_evaluation(model: Any, config: TrainConfig, layout: StateLayout, frozen: Any, data: RunData,
@@ -608,7 +696,8 @@ def heldout_evaluation(model: Any, config: TrainConfig, layout: StateLayout, fro
 
 
 def finish(run: Run, end: Any, *, model: Any, frozen: Any, data: RunData, num_params: Mapping[str, int],
-           mesh: Any, k_eval: Any, t_start: float, main: bool, log: Callable[[str], None]) -> dict[str, Any]:
+           mesh: Any, k_eval: Any, t_start: float, main: bool, log: Callable[[str], None],
+           step_program: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """The stage's outputs from the served parameters (the EMA when kept): Stage 1's RUN_DIR/psr_params/
     (encoder + decoder, --init of Stage 2), Stage 2's RUN_DIR/policy/; then RUN_DIR/result.json, returned."""
     import jax
@@ -622,6 +711,7 @@ def finish(run: Run, end: Any, *, model: Any, frozen: Any, data: RunData, num_pa
                               "init": None if paths.init is None else str(paths.init), "steps": end.steps,
                               "final": end.last, "first_loss": end.first_loss, "heldout": end.heldout,
                               "sharding": sharding_report(end.state, frozen, mesh),
+                              "step_program": step_program,  # None: a finished run rerun (nothing compiled)
                               "wall_s": time.perf_counter() - t_start}
     served = step_lib.served_trainable(end.state)  # the EMA when the run keeps one (optimizer.ema_decay)
     if stage == "stage1":  # every process takes part (orbax), each writing its shards
@@ -717,6 +807,11 @@ def _main(args: argparse.Namespace) -> int:
         train(config, paths, fresh=args.fresh, preset_name=args.preset)
         return 0
     except Exception as e:
+        from psr_train.loop import Preempted
+
+        if isinstance(e, Preempted):  # SIGTERM: checkpointed; 128 + SIGTERM tells a scheduler it did not finish
+            sys.stderr.write(f"psr train {args.stage}: {e}\n")
+            return PREEMPTED_EXIT
         from psr_jax.sharding import MeshSpecError
 
         if args.debug or not isinstance(e, (TrainError, cfg_lib.ConfigError, MeshSpecError, FileNotFoundError)):
@@ -756,6 +851,9 @@ def register(subparsers: Any) -> None:
         s.add_argument("--log-every", type=positive_int, default=None)
         s.add_argument("--eval-every", type=nonnegative_int, default=None)
         s.add_argument("--fresh", action="store_true", help="discard an existing run in --out")
+        s.add_argument("--distributed", default=None, choices=("auto",),
+                       help="auto: jax.distributed.initialize() with no arguments (SLURM, TPU pod slices, Open MPI, "
+                            "Kubernetes are detected; explicit --coordinator/--num-processes/--process-id still win)")
         s.add_argument("--coordinator", default=None, help="multi-host: HOST:PORT of process 0 "
                        "(or JAX_COORDINATOR_ADDRESS; with JAX_NUM_PROCESSES and JAX_PROCESS_ID)")
         s.add_argument("--num-processes", type=positive_int, default=None)

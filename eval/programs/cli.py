@@ -28,6 +28,7 @@ _SUBCOMMANDS: tuple[tuple[str, str], ...] = (
     ("sim", "psr_eval.sim.cli"),
     ("demo", "psr_eval.programs.demo"),
     ("train", "psr_train.run"),
+    ("plan", "psr_train.plan"),
     ("serve", "psr_train.serve"),
     ("eval", "psr_eval.eval_cli"),
     ("reproduce", "psr_eval.programs.reproduce"),
