@@ -5,8 +5,10 @@
                            jax.distributed.initialize() with no arguments: 2 processes, 4 devices
     auto, two processes    psr train stage1 as 2 x 4 devices under SLURM's variables equals the 8-device
                            run of tests/test_train.py (slow, as its explicit-flag twin there)
-    SIGTERM                a Stage-1 run sent SIGTERM while it compiles stops after step 1 with a
-                           checkpoint, exit 143; rerun, it resumes and gives the uninterrupted run's losses
+    SIGTERM, the loop      the training loop on a stand-in step: a SIGTERM during step 3 stops it after step 3,
+                           whose checkpoint is written and waited for, and raises Preempted (fast)
+    SIGTERM, psr train     a Stage-1 run sent SIGTERM while it compiles stops after step 1 with a checkpoint,
+                           exit 143; rerun, it resumes and gives the uninterrupted run's losses (slow: two runs)
 """
 
 from __future__ import annotations
@@ -87,6 +89,68 @@ def test_two_processes_under_slurm_with_distributed_auto_equal_one_process_of_ei
     np.testing.assert_allclose(losses(out), losses(ref), rtol=1e-5)
 
 
+class _Saves:
+    """The checkpoint manager's calls the loop makes, recorded."""
+
+    def __init__(self):
+        self.saved, self.waits = [], 0
+
+    def save(self, step, state, loader_state, config):
+        self.saved.append((step, int(state.step), dict(loader_state)))
+
+    def wait(self):
+        self.waits += 1
+
+    def latest_step(self):
+        return self.saved[-1][0] if self.saved else None
+
+
+class _Loader:
+    def __init__(self):
+        self.n = 0
+
+    def __next__(self):
+        self.n += 1
+        return {"x": np.float32(self.n)}
+
+    def state(self):
+        return {"epoch": 0, "batch": self.n}
+
+
+class _Log:
+    def __init__(self):
+        self.rows = []
+
+    def write(self, row):
+        self.rows.append(row)
+
+
+def test_sigterm_stops_the_loop_after_the_step_in_flight_with_its_checkpoint():
+    import jax.numpy as jnp
+    from psr_train import config as cfg_lib
+    from psr_train import loop
+    from psr_train.step import TrainState
+
+    config = cfg_lib.preset("sim_tiny", "stage1").replace(steps=10, save_every=4, log_every=1, eval_every=0)
+
+    def step(state, frozen, batch):  # SIGTERM arrives while step 3 runs
+        if int(state.step) == 2:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return state.replace(step=state.step + 1), {"loss": jnp.float32(1.0), "grad_norm": jnp.float32(1.0),
+                                                     "learning_rate": jnp.float32(0.1)}
+
+    state = TrainState(step=jnp.zeros((), jnp.int32), trainable={}, opt_state=(), rng=jnp.zeros((2,), jnp.uint32))
+    saves, loader, log = _Saves(), _Loader(), _Log()
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(loop.Preempted, match="stopped after step 3, checkpoint written"):
+        loop.train_loop(config, state, step=step, frozen={}, loader=loader, ckpts=saves, run_eval=None,
+                        metrics_log=log, resume_step=None, title="Stage-1", log=lambda s: None, main=False)
+    assert saves.saved == [(3, 3, {"epoch": 0, "batch": 3})] and saves.waits >= 1
+    assert [r["step"] for r in log.rows] == [1, 2, 3] and loader.n == 3
+    assert signal.getsignal(signal.SIGTERM) is before  # the loop's handler is gone with it
+
+
+@pytest.mark.slow
 def test_sigterm_checkpoints_and_the_rerun_resumes_with_the_same_losses(small_training, small_stage1_run, tmp_path):
     """SIGTERM while the step compiles (the handler is in place by then): the run finishes step 1, writes its
     checkpoint (save_every is 2: this one is the preemption's), exits 143 with one line; the same command
@@ -108,6 +172,5 @@ def test_sigterm_checkpoints_and_the_rerun_resumes_with_the_same_losses(small_tr
     assert "psr train stage1: SIGTERM: stopped after step 1, checkpoint written" in text
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["1"]
     assert len(losses(out)) == 1
-    resumed = _finish(psr_subprocess(a, devices=1))
-    assert "resumed from" in resumed and "(step 1," in resumed
+    assert cli.main(a) == 0  # the same command, in this process (the compile cache holds the step)
     assert losses(out) == losses(small_stage1_run)

@@ -61,12 +61,17 @@ def test_a_plan_that_does_not_fit_is_one_line_and_exit_2(small_training, tmp_pat
     monkeypatch.setattr(targets.Target, "memory_bytes", property(lambda self: 2**20))
     out = tmp_path / "plan.json"
     assert cli.main(plan_argv(small_training, "stage2", "cpu:1", out, "--method", "pi05")) == 2
-    err = capsys.readouterr().err.strip().splitlines()
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
     res = json.loads(out.read_text())
-    assert len(err) == 1 and err[0].startswith("psr plan stage2: does not fit cpu:1: peak "), err
+    # stderr: the compile's progress lines, then the error as one line (no traceback)
+    errors = [line for line in err if line.startswith("psr plan stage2: does not fit")]
+    assert errors == [err[-1]] and "Traceback" not in captured.err, err
+    assert err[-1].startswith("psr plan stage2: does not fit cpu:1: peak ")
+    assert "fits: NO" in captured.out  # the plan itself is still printed (and written)
     assert res["fits"] is False and res["bytes_per_device"]["peak"] > 2**20
     big = res["largest_arrays"][0]
-    assert f"largest buffer {big['path']} {big['dtype']}{big['shape']}" in err[0]
+    assert f"largest buffer {big['path']} {big['dtype']}{big['shape']}" in err[-1]
 
 
 def test_targets_parse_and_tpu_slices_have_cloud_tpu_shapes():
