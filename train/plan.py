@@ -342,7 +342,9 @@ def _compile(fn: Any, args: tuple, target: Target, what: str, log: Callable[[str
     mem = memory_of(compiled)
     cost = compiled.cost_analysis()
     cost = (cost[0] if isinstance(cost, list) else cost) or {}
-    n = len(target.devices()) if target.platform != "cpu" else target.count
+    xla_flops = float(cost.get("flops", math.nan))
+    xla_flops = xla_flops if math.isfinite(xla_flops) else None  # None: the backend reports none (deviceless GPU)
+    n = target.count
     peak_flops = target.bf16_flops
     return {
         "target": target.spec, "devices": n, "hosts": target.hosts,
@@ -351,7 +353,7 @@ def _compile(fn: Any, args: tuple, target: Target, what: str, log: Callable[[str
                              "alias": mem["alias"], "generated_code": mem["generated_code"],
                              "total": mem["bytes_per_device"], "peak": mem["peak"]},
         "flops_per_step": flops, "flops_exact": exact,
-        "xla_flops_per_device": float(cost.get("flops", float("nan"))),
+        "xla_flops_per_device": xla_flops,
         "step_s_at_40pct": None if peak_flops is None else flops / (n * peak_flops * UTILIZATION),
         "fits": None if target.memory_bytes is None else mem["peak"] <= target.memory_bytes,
         "program_sha256": hashlib.sha256(lowered.as_text().encode()).hexdigest(),
@@ -468,7 +470,7 @@ def _main(args: argparse.Namespace) -> int:
     if args.json:
         path = pathlib.Path(args.json)
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(res, indent=1) + "\n")
+        path.write_text(json.dumps(res, indent=1, allow_nan=False) + "\n")
     if res["fits"] is False:
         raise NoFitError(no_fit_line(res))
     return 0
