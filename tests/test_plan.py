@@ -4,6 +4,7 @@
               subprocess of 8 simulated devices: the plan's memory analysis and lowered program are the run's
     no fit    the small setup's plan on 1 device against a 1 MiB device: one line naming the largest
               buffer, exit 2, the JSON still written
+    --pi05    a checkpoint whose shapes are not the config's: one line, exit 2 (metadata only)
     targets   target strings, TPU slice shapes, the FLOP count of a scanned program
 
 Deviceless GPU / TPU compiles need the `cuda12` / `tpu` extras, which the tests never need; those plans are
@@ -38,7 +39,8 @@ def test_plan_on_cpu8_is_the_memory_analysis_of_the_step_psr_train_compiles(smal
     run_dir, plan_json = tmp_path / "run", tmp_path / "plan.json"
     mesh = ("--mesh", "batch=2,fsdp=4")
     _finish(psr_subprocess(argv(setup, "stage1", run_dir, "--steps", "1", *mesh),
-                           plan_argv(setup, "stage1", "cpu:8", plan_json, *mesh), devices=8))
+                           plan_argv(setup, "stage1", "cpu:8", plan_json, *mesh, "--pi05", str(setup["pi05"])),
+                           devices=8))
     trained = json.loads((run_dir / "result.json").read_text())["step_program"]
     planned = json.loads(plan_json.read_text())
     assert planned["program_sha256"] == trained["program_sha256"]  # the same lowered program
@@ -72,6 +74,17 @@ def test_a_plan_that_does_not_fit_is_one_line_and_exit_2(small_training, tmp_pat
     assert res["fits"] is False and res["bytes_per_device"]["peak"] > 2**20
     big = res["largest_arrays"][0]
     assert f"largest buffer {big['path']} {big['dtype']}{big['shape']}" in err[-1]
+
+
+def test_a_pi05_checkpoint_of_other_shapes_is_one_line_and_exit_2(small_training, tmp_path, capsys):
+    """--pi05 is checked by its metadata: the small setup's checkpoint against sim_tiny's own pi0.5 (no --set)."""
+    a = ["plan", "stage1", "--preset", "sim_tiny", "--target", "cpu:1", "--pi05", str(small_training["pi05"]),
+         "--json", str(tmp_path / "p.json")]
+    assert cli.main(a) == 2
+    captured = capsys.readouterr()
+    last = captured.err.strip().splitlines()[-1]
+    assert last.startswith(f"psr plan stage1: --pi05 {small_training['pi05']}: ") and "parameters differ" in last
+    assert "Traceback" not in captured.err and not (tmp_path / "p.json").exists()
 
 
 def test_targets_parse_and_tpu_slices_have_cloud_tpu_shapes():
