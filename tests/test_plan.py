@@ -13,6 +13,7 @@ measured in docs/clusters.md.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 
 import jax
@@ -110,3 +111,19 @@ def test_flops_count_every_scanned_layer_and_the_backward_pass():
     assert exact and fwd == 10 * 2 * 64 * 256 * 256
     grad, _ = plan_lib.jaxpr_flops(jax.make_jaxpr(jax.grad(f, argnums=(0, 1)))(x, w).jaxpr)
     assert grad == 3 * fwd  # forward, and the two matmuls of each layer's backward
+
+
+_HAS = {"gpu": importlib.util.find_spec("jax_plugins") is not None
+        and importlib.util.find_spec("jax_plugins.xla_cuda12") is not None,
+        "tpu": importlib.util.find_spec("libtpu") is not None}
+
+
+@pytest.mark.parametrize(("target", "needs"), [("gpu:h100x8", "needs JAX's CUDA plugin"), ("tpu:v5e-16", "needs libtpu")])
+def test_an_accelerator_target_without_its_compiler_is_one_line_and_exit_2(target, needs, tmp_path, capsys):
+    if _HAS[target[:3]]:
+        pytest.skip(f"the {target[:3]} compiler is installed here: the target compiles")
+    assert cli.main(["plan", "stage2", "--target", target, "--json", str(tmp_path / "p.json")]) == 2
+    captured = capsys.readouterr()
+    last = captured.err.strip().splitlines()[-1]
+    assert last.startswith(f"psr plan stage2: --target {target}") and needs in last, last
+    assert "Traceback" not in captured.err and not (tmp_path / "p.json").exists()
