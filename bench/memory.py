@@ -99,9 +99,9 @@ import optax  # noqa: E402
 from psr_train import config as cfg_lib  # noqa: E402
 from psr_train import step as step_lib  # noqa: E402
 from psr_train.config import OptimizerConfig  # noqa: E402
-from psr_train.plan import abstract_batch, memory_of  # noqa: E402  (shared with psr plan)
+from psr_train.plan import abstract_batch  # noqa: E402  (shared with psr plan)
 from psr_train.policy import make_sample_fn, run_config, served_params  # noqa: E402
-from psr_train.targets import GPU_COMPILER_OPTIONS, H100_TARGET, GpuTargetError, gpu_devices  # noqa: E402, F401
+from psr_train.targets import GPU_COMPILER_OPTIONS, H100_TARGET, GpuTargetError, gpu_devices, memory_of  # noqa: E402, F401
 
 from openpi_bridge.errors import EXPECTED_ERRORS, one_line  # noqa: E402
 from psr_jax import partition  # noqa: E402
@@ -169,7 +169,7 @@ def stage_trees(model: PSRVLA, stage: str, *, frozen_dtype: Any, frozen: str) ->
 
 
 # ------------------------------------------------------------------------------------------------------------
-# Lower, compile, measure (per-device bytes: psr_train.plan.memory_of)
+# Lower, compile, measure (per-device bytes: psr_train.targets.memory_of)
 
 
 def step_memory(model: PSRVLA, stage: str, mesh: jax.sharding.Mesh, *, batch_size: int, frozen_dtype: Any,

@@ -286,7 +286,7 @@ def test_cli_eval_runs_a_saved_policy(trained, tmp_path, capsys):
                    "--out", str(out)])
     assert rc == 0
     res = json.loads(out.read_text())
-    assert list(res) == ["task", "policy", "knockout", "success_rate", "wilson95", "trials"]
+    assert list(res) == ["task", "policy", "knockout", "success_rate", "wilson95", "trials", "task_version"]
     assert res["task"] == TASK and res["policy"] == str(trained["root"])
     (trial,) = res["trials"]
     assert trial["seed"] == 3 and 1 <= trial["steps"] <= 6 and trial["infer_calls"] == -(-trial["steps"] // 2)

@@ -54,7 +54,7 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from psr_train import config as cfg_lib
-from psr_train.targets import GiB, Target, parse_target
+from psr_train.targets import GiB, Target, memory_of, parse_target
 
 from openpi_bridge.errors import ExpectedError
 
@@ -120,16 +120,6 @@ def abstract_batch(config: Any, batch_size: int, stage: str) -> dict[str, Any]:
 
 # ------------------------------------------------------------------------------------------------------------
 # Measures of a compiled program
-
-
-def memory_of(compiled: Any) -> dict[str, int]:
-    """Per-device bytes of a compiled program: argument + output + temp - alias (`bytes_per_device`), the
-    parts, and XLA's `peak` where the backend reports one (else the sum)."""
-    m = compiled.memory_analysis()
-    mem = {k: int(getattr(m, f"{k}_size_in_bytes")) for k in ("argument", "output", "temp", "alias", "generated_code")}
-    total = mem["argument"] + mem["output"] + mem["temp"] - mem["alias"]
-    peak = int(getattr(m, "peak_memory_in_bytes", 0) or 0)
-    return {"bytes_per_device": total, **mem, "peak": peak or total}
 
 
 def _shape_of(v: Any) -> tuple[int, ...]:

@@ -631,7 +631,7 @@ def compile_step(model: Any, config: TrainConfig, layout: StateLayout, state: An
 
     import jax
     from psr_train import logs
-    from psr_train.plan import memory_of
+    from psr_train.targets import memory_of
 
     from psr_jax import sharding as sh
 

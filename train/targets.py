@@ -196,3 +196,13 @@ def tpu_devices(chip: str, count: int, *, what: str = "--target tpu") -> list[An
         raise TargetError(f"{what}: a deviceless TPU compile needs libtpu (pip install -e \".[tpu]\"); "
                           f"topology {name}: {type(err).__name__}: {' '.join(str(err).split())[:300]}") from err
     return list(topology.devices)
+
+
+def memory_of(compiled: Any) -> dict[str, int]:
+    """Per-device bytes of a compiled program: argument + output + temp - alias (`bytes_per_device`), the
+    parts, and XLA's `peak` where the backend reports one (else the sum)."""
+    m = compiled.memory_analysis()
+    mem = {k: int(getattr(m, f"{k}_size_in_bytes")) for k in ("argument", "output", "temp", "alias", "generated_code")}
+    total = mem["argument"] + mem["output"] + mem["temp"] - mem["alias"]
+    peak = int(getattr(m, "peak_memory_in_bytes", 0) or 0)
+    return {"bytes_per_device": total, **mem, "peak": peak or total}
